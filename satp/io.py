@@ -1,0 +1,178 @@
+"""Atomic writes, content hashes and manifests.
+
+Every artifact is written to a temporary path beside its final one and then
+renamed, so a half-written file or folder is never visible. Manifests record
+the hashes of a stage's inputs, its parameters and the code version; a stage
+whose manifest matches is not recomputed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import uuid
+from pathlib import Path
+from typing import Any, Iterator
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from satp import __version__
+
+
+def _tmp_sibling(path: Path) -> Path:
+    return path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary sibling path; on success rename it onto ``path``.
+
+    Works for files and directories. An existing target is replaced. On an
+    exception the temporary path is removed and nothing is visible.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp_sibling(path)
+    try:
+        yield tmp
+        if path.is_dir() and not path.is_symlink():
+            old = _tmp_sibling(path)
+            path.rename(old)
+            tmp.rename(path)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, path)
+    except BaseException:
+        if tmp.is_dir():
+            shutil.rmtree(tmp, ignore_errors=True)
+        elif tmp.exists():
+            tmp.unlink()
+        raise
+
+
+def clean_stale_tmp(folder: str | os.PathLike) -> int:
+    """Remove temporary siblings left by a killed process; return the count."""
+    folder = Path(folder)
+    if not folder.exists():
+        return 0
+    n = 0
+    for p in folder.rglob(".*.tmp-*"):
+        if p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+        n += 1
+    return n
+
+
+def write_json(path: str | os.PathLike, obj: Any) -> None:
+    """Write ``obj`` as sorted, indented JSON atomically."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n")
+
+
+def read_json(path: str | os.PathLike) -> Any:
+    return json.loads(Path(path).read_text())
+
+
+def write_parquet(
+    table: pa.Table, path: str | os.PathLike, metadata: dict[str, Any] | None = None
+) -> None:
+    """Write an Arrow table atomically, with provenance in the key-value metadata.
+
+    Deterministic: no timestamps are written, so the same table and metadata
+    give byte-identical files.
+    """
+    meta = dict(table.schema.metadata or {})
+    if metadata:
+        meta.update({k.encode(): json.dumps(v, sort_keys=True, default=str).encode() for k, v in metadata.items()})
+    table = table.replace_schema_metadata(meta)
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp, compression="zstd", write_statistics=True)
+
+
+def read_parquet_metadata(path: str | os.PathLike) -> dict[str, Any]:
+    """Return the JSON-decoded key-value metadata written by :func:`write_parquet`."""
+    raw = pq.read_schema(path).metadata or {}
+    out = {}
+    for k, v in raw.items():
+        key = k.decode()
+        if key == "ARROW:schema":
+            continue
+        try:
+            out[key] = json.loads(v)
+        except (ValueError, UnicodeDecodeError):
+            out[key] = v.decode(errors="replace")
+    return out
+
+
+def file_hash(path: str | os.PathLike, chunk: int = 1 << 22) -> str:
+    """SHA-256 of a file's bytes (hex)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while b := f.read(chunk):
+            h.update(b)
+    return h.hexdigest()
+
+
+def tree_hash(root: str | os.PathLike, pattern: str = "**/*") -> str:
+    """SHA-256 over the relative paths and contents of every file under ``root``.
+
+    Hidden files (temporary siblings, manifests starting with '.') are skipped.
+    """
+    root = Path(root)
+    h = hashlib.sha256()
+    if root.is_file():
+        h.update(file_hash(root).encode())
+        return h.hexdigest()
+    for p in sorted(root.glob(pattern)):
+        if p.is_file() and not any(part.startswith(".") for part in p.relative_to(root).parts):
+            h.update(str(p.relative_to(root)).encode())
+            h.update(file_hash(p).encode())
+    return h.hexdigest()
+
+
+def params_hash(params: Any) -> str:
+    """SHA-256 of a JSON-serialisable parameter object (key order ignored)."""
+    return hashlib.sha256(json.dumps(params, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def git_commit() -> str:
+    """The git commit of the satp source tree, or 'unknown' outside a checkout."""
+    here = Path(__file__).resolve().parent
+    try:
+        out = subprocess.run(
+            ["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5
+        )
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def code_version() -> str:
+    """satp's version; stages' cache keys include it."""
+    return __version__
+
+
+def make_manifest(stage: str, inputs: dict[str, str], params: Any) -> dict[str, Any]:
+    """A stage manifest: input hashes, parameters, code version and a combined key."""
+    body = {"stage": stage, "inputs": inputs, "params": params, "code_version": code_version()}
+    body["key"] = params_hash(body)
+    body["git_commit"] = git_commit()
+    return body
+
+
+def manifest_matches(path: str | os.PathLike, manifest: dict[str, Any]) -> bool:
+    """True when the manifest at ``path`` exists and has the same key."""
+    path = Path(path)
+    if not path.exists():
+        return False
+    try:
+        return read_json(path).get("key") == manifest["key"]
+    except (ValueError, OSError):
+        return False

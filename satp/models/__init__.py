@@ -1,0 +1,1 @@
+"""Neural models: the GRIP++-style predictor, the self-awareness module, baselines."""

@@ -1,0 +1,190 @@
+"""The GRIP++-style trajectory predictor (Sec. III-A, III-D; GRIP++, arXiv 1907.07792).
+
+Input: a (B, C, T_h, V) tensor (C = 4 channels: dx, dy, heading, mask; T_h = 6
+history steps at 2 Hz; V agent slots) and the fixed graph (B, K, V, V) from
+:func:`satp.graph.fixed_graph` (K = max_hop + 1).
+
+Encoder: BatchNorm2d over the input channels, then three graph convolution
+blocks (64 channels, temporal kernel 5, residual connections) with learnable
+additive edge importance, as GRIP++. Its (B, 64, T_h, V) output is the *graph
+feature* of Fig. 2.
+
+Decoder: three Seq2Seq GRU networks (2-layer encoder and decoder, hidden size
+60) over each agent's 64-channel feature sequence, each predicting the T_f
+future per-step displacements starting from the last observed displacement;
+the prediction is their average. Unlike GRIP++'s own code, the decoders run
+over the occupied slots only (a packed index), which gives the same result on
+those slots (tested) at a fraction of the cost.
+
+With GRIP++'s published configuration (C=4, V=120, max_hop=2, kernel 5, edge
+importance, 3 x 64 channels, 3 GRUs of hidden 60, 2 layers) the model has
+exactly 496,302 parameters (Table I, MC-dropout row).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+
+@dataclass
+class GripConfig:
+    in_channels: int = 4
+    num_node: int = 120
+    max_hop: int = 2
+    temporal_kernel: int = 5
+    channels: int = 64
+    n_blocks: int = 3
+    edge_importance: bool = True
+    hidden: int = 60
+    rnn_layers: int = 2
+    n_decoders: int = 3
+    dropout: float = 0.5
+    graph_dropout: float = 0.0
+    future: int = 6
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class ConvTemporalGraphical(nn.Module):
+    """1x1 convolution to K * C_out channels, then aggregation over the K hop matrices."""
+
+    def __init__(self, c_in: int, c_out: int, k: int):
+        super().__init__()
+        self.k = k
+        self.conv = nn.Conv2d(c_in, c_out * k, kernel_size=(1, 1))
+
+    def forward(self, x: torch.Tensor, A: torch.Tensor) -> torch.Tensor:
+        x = self.conv(x)
+        n, kc, t, v = x.shape
+        x = x.view(n, self.k, kc // self.k, t, v)
+        return torch.einsum("nkctv,nkvw->nctw", x, A).contiguous()
+
+
+class GraphConvBlock(nn.Module):
+    """GRIP++ graph operation layer: graph conv, BN, ReLU, temporal conv, BN, dropout, residual."""
+
+    def __init__(self, c_in: int, c_out: int, k: int, t_kernel: int, dropout: float = 0.0, residual: bool = True):
+        super().__init__()
+        pad = ((t_kernel - 1) // 2, 0)
+        self.gcn = ConvTemporalGraphical(c_in, c_out, k)
+        self.tcn = nn.Sequential(
+            nn.BatchNorm2d(c_out),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(c_out, c_out, (t_kernel, 1), (1, 1), pad),
+            nn.BatchNorm2d(c_out),
+            nn.Dropout(dropout, inplace=True),
+        )
+        if not residual:
+            self.residual = None
+        elif c_in == c_out:
+            self.residual = nn.Identity()
+        else:
+            self.residual = nn.Sequential(nn.Conv2d(c_in, c_out, kernel_size=1), nn.BatchNorm2d(c_out))
+        self.relu = nn.ReLU(inplace=True)
+
+    def forward(self, x: torch.Tensor, A: torch.Tensor) -> torch.Tensor:
+        res = 0 if self.residual is None else self.residual(x)
+        return self.relu(self.tcn(self.gcn(x, A)) + res)
+
+
+class Seq2Seq(nn.Module):
+    """GRIP++'s GRU Seq2Seq: encode a feature sequence, decode T_f residual steps of size 2."""
+
+    def __init__(self, in_size: int, out_size: int = 2, hidden: int = 60, layers: int = 2, dropout: float = 0.5):
+        super().__init__()
+        self.encoder = nn.GRU(in_size, hidden, layers, batch_first=True)
+        self.decoder = nn.GRU(out_size, hidden, layers, batch_first=True)
+        self.dropout = nn.Dropout(dropout)
+        self.linear = nn.Linear(hidden, out_size)
+
+    def forward(self, seq: torch.Tensor, last: torch.Tensor, steps: int) -> torch.Tensor:
+        """seq (N, T_h, F), last (N, 1, 2) -> (N, steps, 2)."""
+        _, h = self.encoder(seq)
+        inp = last
+        outs = []
+        for _ in range(steps):
+            o, h = self.decoder(inp, h)
+            inp = self.linear(self.dropout(o)) + inp
+            outs.append(inp)
+        return torch.cat(outs, dim=1)
+
+
+class GripPredictor(nn.Module):
+    """GRIP++-style predictor. See the module docstring for shapes and the parameter count."""
+
+    feature_dim = 64
+
+    def __init__(self, cfg: GripConfig | None = None):
+        super().__init__()
+        self.cfg = cfg = cfg or GripConfig()
+        k = cfg.max_hop + 1
+        self.feature_dim = cfg.channels
+        self.input_bn = nn.BatchNorm2d(cfg.in_channels)
+        blocks = [GraphConvBlock(cfg.in_channels, cfg.channels, k, cfg.temporal_kernel, cfg.graph_dropout)]
+        blocks += [GraphConvBlock(cfg.channels, cfg.channels, k, cfg.temporal_kernel, cfg.graph_dropout)
+                   for _ in range(cfg.n_blocks - 1)]
+        self.blocks = nn.ModuleList(blocks)
+        # GRIP++ keeps one importance tensor per entry of its layer list, the input BN included.
+        n_imp = cfg.n_blocks + 1
+        if cfg.edge_importance:
+            self.edge_importance = nn.ParameterList(
+                [nn.Parameter(torch.ones(k, cfg.num_node, cfg.num_node)) for _ in range(n_imp)]
+            )
+        else:
+            self.edge_importance = None
+        self.decoders = nn.ModuleList(
+            [Seq2Seq(cfg.channels, 2, cfg.hidden, cfg.rnn_layers, cfg.dropout) for _ in range(cfg.n_decoders)]
+        )
+
+    # -- encoder -------------------------------------------------------------------------
+    def encode(self, x: torch.Tensor, A: torch.Tensor) -> torch.Tensor:
+        """x (B, C, T_h, V), A (B, K, V, V) -> graph feature (B, 64, T_h, V)."""
+        x = self.input_bn(x)
+        for i, block in enumerate(self.blocks):
+            a = A if self.edge_importance is None else A + self.edge_importance[i + 1]
+            x = block(x, a)
+        return x
+
+    # -- decoder -------------------------------------------------------------------------
+    @staticmethod
+    def pack(t: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        """(B, C, T, V) -> (N, T, C) rows of the flat slot index ``idx`` (b * V + v)."""
+        B, C, T, V = t.shape
+        return t.permute(0, 3, 2, 1).reshape(B * V, T, C).index_select(0, idx)
+
+    def decode_packed(self, feat: torch.Tensor, last: torch.Tensor) -> torch.Tensor:
+        """feat (N, T_h, 64), last (N, 1, 2) -> per-step displacements (N, T_f, 2), mean of the decoders."""
+        out = self.decoders[0](feat, last, self.cfg.future)
+        for dec in self.decoders[1:]:
+            out = out + dec(feat, last, self.cfg.future)
+        return out / len(self.decoders)
+
+    def forward(self, x: torch.Tensor, A: torch.Tensor, present: torch.Tensor | None = None):
+        """Predict per-step future displacements.
+
+        Args:
+            x: (B, C, T_h, V) input; channels 0, 1 are per-step displacements (m).
+            A: (B, K, V, V) fixed graph.
+            present: (B, V) bool slots to decode; all slots when None.
+
+        Returns:
+            disp (N, T_f, 2) per-step displacements (m) of the packed slots,
+            feat (N, T_h, 64) their graph features, idx (N,) flat slot indices b * V + v.
+        """
+        g = self.encode(x, A)
+        B, _, _, V = x.shape
+        if present is None:
+            idx = torch.arange(B * V, device=x.device)
+        else:
+            idx = present.reshape(-1).nonzero(as_tuple=False).squeeze(1)
+        feat = self.pack(g, idx)
+        last = self.pack(x[:, :2, -1:, :], idx)  # (N, 1, 2)
+        return self.decode_packed(feat, last), feat, idx
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
