@@ -1,0 +1,68 @@
+"""Raw track rows -> the canonical ``tracks`` table (schema ``schemas/tracks.json``).
+
+Shared by the SinD and INTERACTION adapters. Units: x, y, length, width in
+metres, vx, vy in m/s, heading in rad, t in seconds = ``timestamp_ms / 1000``
+in float64 (SinD's fractional milliseconds, 100.1001... ms steps, are kept as
+they are, never rounded). See :mod:`satp.ingest.base` for the bad-input policy.
+"""
+
+from __future__ import annotations
+
+import polars as pl
+
+from satp import schemas
+from satp.ingest.base import (
+    apply_rejects,
+    count_repairs,
+    ensure_columns,
+    finite,
+    map_agent_type,
+    null_invalid,
+    reject_duplicates,
+)
+from satp.ingest.report import FileReport
+
+F64, I64, STR = pl.Float64, pl.Int64, pl.String
+BASE_DTYPES: dict[str, pl.DataType] = {
+    "track_id": STR, "frame_id": I64, "timestamp_ms": F64, "agent_type": STR, "x": F64, "y": F64,
+    "vx": F64, "vy": F64, "length": F64, "width": F64,
+}
+
+
+def canonical_tracks(df: pl.DataFrame, rep: FileReport, location: str, heading_cols: list[str]) -> pl.DataFrame:
+    """Check, repair and canonicalise one raw track file (already read by ``read_csv_checked``).
+
+    ``heading_cols``: raw heading columns in priority order (first non-null
+    wins; a fallback value counts as the ``heading_from_<col>`` repair); [] for
+    pedestrians (heading null). Returns rows sorted by (track_id, frame) with
+    the tracks schema's non-partition columns.
+    """
+    df = ensure_columns(df, {**BASE_DTYPES, **{c: F64 for c in heading_cols}})
+    df = apply_rejects(df, rep, [
+        ("missing_track_id", pl.col("track_id").is_null() | (pl.col("track_id").str.strip_chars() == "")),
+        ("invalid_frame", pl.col("frame_id").is_null()),
+        ("invalid_timestamp", ~finite("timestamp_ms")),
+        ("invalid_xy", ~finite("x") | ~finite("y")),
+    ])
+    df = reject_duplicates(df, rep, ["track_id", "frame_id"])
+    df = null_invalid(df, ["vx", "vy", "length", "width", *heading_cols])
+    raw_t, typ, grp = map_agent_type(pl.col("agent_type"))
+    heading = pl.coalesce([pl.col(c) for c in heading_cols]) if heading_cols else pl.lit(None, F64)
+    flags = [
+        (pl.col("frame_id") < pl.col("frame_id").shift(1).over("track_id")).fill_null(False).alias("__rep_frames_out_of_order"),
+        (typ == "unknown").alias("__rep_unknown_agent_type"),
+    ]
+    flags += [
+        (pl.col(heading_cols[0]).is_null() & pl.col(c).is_not_null()).alias(f"__rep_heading_from_{c}")
+        for c in heading_cols[1:]
+    ]
+    df = df.with_columns(flags)
+    df = df.with_columns(
+        pl.lit(location).alias("location"), raw_t, typ, grp,
+        pl.col("frame_id").alias("frame"), (pl.col("timestamp_ms") / 1000.0).alias("t"), heading.alias("heading"),
+    )
+    df = count_repairs(df, rep)
+    out = schemas.load("tracks").conform(df, exclude_partitions=True).sort(["track_id", "frame"])
+    rep.rows_written = out.height
+    rep.output_rows = out.height
+    return out

@@ -1,0 +1,109 @@
+"""A small predictor interface, so the self-awareness module attaches to any predictor.
+
+A *batch* is the dict produced by :class:`satp.window_store.WindowsDataset` and
+the default collate (or :func:`satp.predictor.gather_batch`): features
+(B, 4, T_h, V), hist_xy (B, 2, T_h, V), fut_xy (B, 2, T_f, V) (relative metres),
+fut_mask (B, T_f, V), present (B, V), target (B, V), origin (B, 2), group,
+sample_id (B,).
+
+A :class:`Predictor` maps a batch to a :class:`PredictorOutput` for the slots
+it is asked to decode (``"present"`` or ``"target"``), packed in flat slot
+order ``idx = b * V + v`` (ascending).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import torch
+from torch import nn
+
+from satp.graph import fixed_graph
+from satp.models.grip import GripPredictor
+
+
+@dataclass
+class PredictorOutput:
+    """Packed per-agent outputs.
+
+    pred_rel: (N, T_f, 2) predicted positions relative to each agent's last
+        observed position (metres).
+    feature: (N, T_h, F) per-agent feature sequence (F = ``feature_dim``).
+    idx: (N,) int64 flat slot index b * V + v.
+    """
+
+    pred_rel: torch.Tensor
+    feature: torch.Tensor
+    idx: torch.Tensor
+
+
+@runtime_checkable
+class Predictor(Protocol):
+    """Anything with ``feature_dim`` and ``predict(batch, slots) -> PredictorOutput``."""
+
+    feature_dim: int
+
+    def predict(self, batch: dict, slots: str = "target") -> PredictorOutput: ...
+
+
+def slot_mask(batch: dict, slots: str) -> torch.Tensor:
+    """(B, V) bool: the slots to decode, ``"present"`` (occupied at t0) or ``"target"``."""
+    if slots not in ("present", "target"):
+        raise ValueError(f"slots must be 'present' or 'target', got {slots!r}")
+    return batch[slots].bool()
+
+
+def last_observed(batch: dict) -> torch.Tensor:
+    """(B, 2, V) position at t0 relative to the sample origin (metres); slots present at t0 only."""
+    return batch["hist_xy"][:, :, -1, :]
+
+
+class GripAdapter(nn.Module):
+    """:class:`GripPredictor` plus the fixed-graph construction from a windows batch.
+
+    Args:
+        model: the GRIP++-style network.
+        radius: neighbour radius of the fixed graph (metres), from windows meta.json.
+        max_hop: hops of the fixed graph, from windows meta.json.
+    """
+
+    def __init__(self, model: GripPredictor, radius: float, max_hop: int):
+        super().__init__()
+        self.model = model
+        self.radius = float(radius)
+        self.max_hop = int(max_hop)
+        self.feature_dim = model.feature_dim
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.model.parameters()).device
+
+    def inputs(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """-> x (B, 4, T_h, V) float32, A (B, K, V, V) fixed graph, present (B, V) bool, on the model's device."""
+        dev = self.device
+        x = batch["features"].to(dev, torch.float32, non_blocking=True)
+        present = batch["present"].to(dev).bool()
+        pos = last_observed(batch).to(dev, torch.float32).transpose(1, 2)  # (B, V, 2)
+        A = fixed_graph(pos, present, self.radius, self.max_hop)
+        return x, A, present
+
+    def predict(self, batch: dict, slots: str = "target", all_slots: bool = False) -> PredictorOutput:
+        """Run the network; decode only ``slots`` (packed), or every slot when ``all_slots``.
+
+        With ``all_slots=True`` the decoders run over all B * V slots (GRIP++'s
+        own way) and the rows of ``slots`` are selected afterwards; the result
+        is the same (tested), only slower.
+        """
+        x, A, present = self.inputs(batch)
+        want = slot_mask(batch, slots).to(x.device)
+        if all_slots:
+            disp, feat, idx = self.model(x, A, None)
+            keep = want.reshape(-1).nonzero(as_tuple=False).squeeze(1)
+            disp, feat, idx = disp[keep], feat[keep], idx[keep]
+        else:
+            disp, feat, idx = self.model(x, A, want)
+        return PredictorOutput(disp.cumsum(1), feat, idx)
+
+    def forward(self, batch: dict, slots: str = "target") -> PredictorOutput:
+        return self.predict(batch, slots)

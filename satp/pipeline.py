@@ -1,0 +1,484 @@
+"""One command end to end: TOML run configs, stage caching and resumable runs.
+
+A config in ``pipeline/`` names which data, which stages and which parameters.
+Each table of the config is the keyword arguments of one library function, so
+the config is validated against those functions' signatures: an unknown key is
+an error naming the file, the table and the allowed keys.
+
+``run_pipeline`` runs the enabled stages in order::
+
+    synth -> ingest -> resample -> windows -> predictor -> cache -> sa -> joint
+          -> mu -> mc_dropout -> ensemble -> ae -> evaluate -> bench -> report
+
+Everything lives under ``--out DIR``: ``DIR/raw`` (synthetic raw CSVs),
+``DIR/data`` (DATA_DIR), ``DIR/run`` (RUN_DIR), ``DIR/report``,
+``DIR/manifests/<stage>.json`` and ``DIR/run.log``.
+
+Caching: a stage's key hashes its parameters, the keys of the stages it depends
+on, the hashes of raw inputs (ingest) and the code version. A stage whose
+manifest has the same key is skipped with a one-line message; a changed
+parameter re-runs that stage and everything that depends on it, nothing else.
+Before a stage runs, ``DIR/manifests/<stage>.started`` records its key; a run
+killed mid-stage resumes that stage on the next call (training stages continue
+from their last completed epoch) when the key is unchanged, and starts it
+afresh (its outputs cleared) when it changed.
+"""
+
+from __future__ import annotations
+
+import inspect
+import logging
+import shutil
+import sys
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from satp.io import code_version, make_manifest, read_json, tree_hash, write_json
+
+PIPELINE_DIR = Path(__file__).resolve().parent.parent / "pipeline"
+
+log = logging.getLogger("satp.pipeline")
+
+
+class ConfigError(ValueError):
+    """A pipeline config is invalid; the message names the file and key."""
+
+
+# --------------------------------------------------------------------------------------
+# Context and stage table
+# --------------------------------------------------------------------------------------
+@dataclass
+class Ctx:
+    config_path: Path
+    config: dict
+    out: Path
+    report_dir: Path
+    device: str = "auto"
+    seed: int = 0
+    quiet: bool = False
+
+    @property
+    def raw(self) -> Path:
+        return self.out / "raw"
+
+    @property
+    def data(self) -> Path:
+        return self.out / "data"
+
+    @property
+    def run(self) -> Path:
+        return self.out / "run"
+
+    def section(self, name: str) -> dict:
+        return dict(self.config.get(name, {}))
+
+
+@dataclass
+class Stage:
+    name: str
+    deps: tuple[str, ...]
+    run: Callable[[Ctx], Any]
+    enabled: Callable[[Ctx], bool]
+    outputs: Callable[[Ctx], list[Path]] = field(default=lambda ctx: [])
+    raw_inputs: Callable[[Ctx], dict[str, Path]] = field(default=lambda ctx: {})
+    help: str = ""
+
+
+def _kw(ctx: Ctx, section: str, drop: tuple[str, ...] = ()) -> dict:
+    return {k: v for k, v in ctx.section(section).items() if k not in drop and not isinstance(v, dict)}
+
+
+# -- stage bodies ------------------------------------------------------------------------
+def _synth(ctx: Ctx) -> None:
+    from satp import synth
+
+    cfg = ctx.section("synth")
+    if "sind" in cfg:
+        synth.synth_sind(ctx.raw / "sind", **cfg["sind"])
+    if "interaction" in cfg:
+        synth.synth_interaction(ctx.raw / "interaction", **cfg["interaction"])
+
+
+def _ingest_sources(ctx: Ctx) -> dict[str, Path]:
+    cfg = ctx.section("ingest")
+    synth_cfg = ctx.section("synth")
+    src: dict[str, Path] = {}
+    for ds in ("sind", "interaction"):
+        if cfg.get(ds):
+            p = Path(cfg[ds]).expanduser()
+            src[ds] = p if p.is_absolute() else (ctx.config_path.parent / p).resolve() if not p.exists() else p
+        elif ds in synth_cfg:
+            src[ds] = ctx.raw / ds
+    return src
+
+
+def _ingest(ctx: Ctx) -> None:
+    from satp import ingest
+
+    src = _ingest_sources(ctx)
+    if not src:
+        raise ConfigError(f"{ctx.config_path}: no data: give [ingest] sind/interaction paths or a [synth] table")
+    for ds, path in src.items():
+        if not path.exists():
+            raise ConfigError(f"{ctx.config_path}: [ingest] {ds} = {path}: no such folder")
+        getattr(ingest, f"ingest_{ds}")(path, ctx.data)
+
+
+def _resample(ctx: Ctx) -> None:
+    from satp.resample import resample
+
+    resample(ctx.data, **_kw(ctx, "resample"))
+
+
+def _windows(ctx: Ctx) -> None:
+    from satp.windows import build_windows
+
+    kw = _kw(ctx, "windows")
+    splits = ctx.section("windows").get("splits")
+    build_windows(ctx.data, splits=splits, **kw)
+
+
+def _predictor(ctx: Ctx) -> None:
+    from satp.predictor import train_predictor
+
+    train_predictor(ctx.data, ctx.run, device=ctx.device, **{"seed": ctx.seed, **_kw(ctx, "predictor")})
+
+
+def _cache(ctx: Ctx) -> None:
+    from satp.cache import build_cache
+
+    build_cache(ctx.run, device=ctx.device)
+
+
+def _sa(ctx: Ctx) -> None:
+    from satp import sa
+
+    cfg = ctx.section("sa")
+    common = {"seed": ctx.seed, **{k: v for k, v in cfg.items() if k != "variants"}}
+    variants = cfg.get("variants") or [{}]
+    for v in variants:
+        sa.train_sa(ctx.run, device=ctx.device, **{**common, **v})
+
+
+def _joint(ctx: Ctx) -> None:
+    from satp import sa
+
+    sa.train_joint(ctx.data, ctx.run, device=ctx.device, **{"seed": ctx.seed, **_kw(ctx, "joint")})
+
+
+def _baseline(name: str) -> Callable[[Ctx], None]:
+    def body(ctx: Ctx) -> None:
+        from satp import baselines
+
+        kw = {"seed": ctx.seed, **ctx.section("baselines").get(name, {})}
+        baselines.train_baseline(name.replace("_", "-"), ctx.data, ctx.run, device=ctx.device, **kw)
+        for method in _BASELINE_METHODS[name]:
+            baselines.diagnose(ctx.run, method, device=ctx.device)
+
+    return body
+
+
+_BASELINE_METHODS = {
+    "mu": ("mu_nmap", "mu_entropy"),
+    "mc_dropout": ("mc_dropout",),
+    "ensemble": ("ensemble",),
+    "ae": ("ae",),
+}
+
+
+def _evaluate(ctx: Ctx) -> None:
+    from satp.evaluate import evaluate
+
+    evaluate(ctx.run, **{"seed": ctx.seed, **_kw(ctx, "evaluate")})
+
+
+def _bench(ctx: Ctx) -> None:
+    from satp.bench_inference import bench_inference
+
+    bench_inference(ctx.run, device=ctx.device, **_kw(ctx, "bench"))
+
+
+def _report(ctx: Ctx) -> None:
+    from satp.report import build_report
+
+    build_report(ctx.run, ctx.report_dir)
+
+
+def _has(section: str) -> Callable[[Ctx], bool]:
+    return lambda ctx: section in ctx.config
+
+
+def _baseline_enabled(name: str) -> Callable[[Ctx], bool]:
+    return lambda ctx: name in ctx.section("baselines").get("methods", [])
+
+
+STAGES: list[Stage] = [
+    Stage("synth", (), _synth, _has("synth"), lambda c: [c.raw], help="write synthetic raw CSVs"),
+    Stage("ingest", ("synth",), _ingest, lambda c: True,
+          lambda c: [c.data / n for n in ("tracks", "vehicle_meta", "ped_meta", "traffic_lights",
+                                          "recording_meta", "ingest_report.json")],
+          raw_inputs=_ingest_sources, help="raw CSVs -> canonical Parquet"),
+    Stage("resample", ("ingest",), _resample, lambda c: True, lambda c: [c.data / "tracks_2hz"],
+          help="tracks -> 2 Hz grid"),
+    Stage("windows", ("resample",), _windows, lambda c: True, lambda c: [c.data / "windows"],
+          help="6 s windows and graph tensors"),
+    Stage("predictor", ("windows",), _predictor, lambda c: True, lambda c: [c.run / "predictor"],
+          help="train the GRIP++-style predictor"),
+    Stage("cache", ("predictor",), _cache, lambda c: True,
+          lambda c: [c.run / "cache", c.run / "predictions" / "predictor__default.parquet"],
+          help="cache predictions and graph features"),
+    Stage("sa", ("cache",), _sa, _has("sa"), lambda c: [c.run / "sa"], help="train the self-awareness module"),
+    Stage("joint", ("windows",), _joint, _has("joint"), lambda c: [c.run / "joint"],
+          help="single-stage predictor + module (Table IV)"),
+    *[
+        Stage(b, ("cache",), _baseline(b), _baseline_enabled(b), lambda c, b=b: [c.run / "baselines" / b],
+              help=f"baseline {b}")
+        for b in ("mu", "mc_dropout", "ensemble", "ae")
+    ],
+    Stage("evaluate", ("cache", "sa", "joint", "mu", "mc_dropout", "ensemble", "ae"), _evaluate, _has("evaluate"),
+          lambda c: [c.run / "metrics.parquet"], help="cutoff curves, AUCOC, SAS"),
+    Stage("bench", ("cache", "sa", "mu", "mc_dropout", "ensemble", "ae"), _bench, _has("bench"),
+          lambda c: [c.run / "efficiency.parquet"], help="parameters and time per frame"),
+    Stage("report", ("evaluate", "bench"), _report, _has("report"), lambda c: [c.report_dir],
+          help="self-contained HTML report"),
+]
+STAGE_NAMES = [s.name for s in STAGES]
+_BY_NAME = {s.name: s for s in STAGES}
+
+
+# --------------------------------------------------------------------------------------
+# Config loading and validation
+# --------------------------------------------------------------------------------------
+def _allowed(fn: Callable, skip: int) -> set[str] | None:
+    """Keyword names ``fn`` accepts after its first ``skip`` positional args (None = any)."""
+    sig = inspect.signature(fn)
+    params = list(sig.parameters.values())[skip:]
+    if any(p.kind == p.VAR_KEYWORD for p in params):
+        return None
+    return {p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+
+
+def _targets() -> dict[str, tuple[str, str, int]]:
+    """Config table -> (module, function, positional args the pipeline supplies)."""
+    return {
+        "synth.sind": ("satp.synth", "synth_sind", 1),
+        "synth.interaction": ("satp.synth", "synth_interaction", 1),
+        "resample": ("satp.resample", "resample", 1),
+        "windows": ("satp.windows", "build_windows", 1),
+        "predictor": ("satp.predictor", "train_predictor", 2),
+        "sa": ("satp.sa", "train_sa", 1),
+        "sa.variants": ("satp.sa", "train_sa", 1),
+        "joint": ("satp.sa", "train_joint", 2),
+        "baselines.mu": ("satp.baselines", "train_baseline", 3),
+        "baselines.mc_dropout": ("satp.baselines", "train_baseline", 3),
+        "baselines.ensemble": ("satp.baselines", "train_baseline", 3),
+        "baselines.ae": ("satp.baselines", "train_baseline", 3),
+        "evaluate": ("satp.evaluate", "evaluate", 1),
+        "bench": ("satp.bench_inference", "bench_inference", 1),
+    }
+
+
+_TOP = {
+    "run": {"name", "seed", "device", "description"},
+    "synth": {"sind", "interaction"},
+    "ingest": {"sind", "interaction"},
+    "baselines": {"methods", "mu", "mc_dropout", "ensemble", "ae"},
+    "report": {"title"},
+}
+_EXTRA = {"windows": {"splits"}, "sa": {"variants"}}
+
+
+def _check_keys(path: Path, where: str, got: dict, allowed: set[str] | None) -> None:
+    if allowed is None:
+        return
+    unknown = sorted(set(got) - allowed)
+    if unknown:
+        raise ConfigError(f"{path}: [{where}] unknown key(s) {unknown}; allowed: {sorted(allowed)}")
+
+
+def validate_config(path: Path, cfg: dict) -> None:
+    """Raise :class:`ConfigError` for unknown tables or keys (checked against the stage functions)."""
+    import importlib
+
+    known_tables = set(_TOP) | {"resample", "windows", "predictor", "cache", "sa", "joint", "evaluate", "bench"}
+    _check_keys(path, "<top level>", cfg, known_tables)
+    for table, keys in _TOP.items():
+        if table in cfg:
+            if not isinstance(cfg[table], dict):
+                raise ConfigError(f"{path}: [{table}] must be a table")
+            _check_keys(path, table, cfg[table], keys)
+    bl = cfg.get("baselines", {}).get("methods", [])
+    bad = sorted(set(bl) - set(_BASELINE_METHODS))
+    if bad:
+        raise ConfigError(f"{path}: [baselines] methods: unknown {bad}; allowed: {sorted(_BASELINE_METHODS)}")
+    for dotted, (mod, fn, skip) in _targets().items():
+        parts = dotted.split(".")
+        node: Any = cfg
+        for p in parts:
+            node = node.get(p) if isinstance(node, dict) else None
+            if node is None:
+                break
+        if node is None:
+            continue
+        try:
+            allowed = _allowed(getattr(importlib.import_module(mod), fn), skip)
+        except (ImportError, AttributeError) as e:
+            raise ConfigError(f"{path}: [{dotted}] needs {mod}.{fn}, which is not available: {e}") from e
+        if allowed is not None:
+            allowed = allowed - {"device"} | _EXTRA.get(dotted, set())
+        items = node if isinstance(node, list) else [node]
+        for item in items:
+            if not isinstance(item, dict):
+                raise ConfigError(f"{path}: [{dotted}] must be a table")
+            sub = {k: v for k, v in item.items() if not (isinstance(v, dict) and k not in _EXTRA.get(dotted, ()))}
+            if dotted == "sa":
+                sub.pop("variants", None)
+            _check_keys(path, dotted, sub, allowed)
+
+
+def load_config(path: str | Path) -> dict:
+    """Read and validate a pipeline TOML file; a bare name is looked up in ``pipeline/``."""
+    path = Path(path)
+    if not path.exists() and (PIPELINE_DIR / path).exists():
+        path = PIPELINE_DIR / path
+    if not path.exists() and (PIPELINE_DIR / f"{path}.toml").exists():
+        path = PIPELINE_DIR / f"{path}.toml"
+    if not path.exists():
+        raise ConfigError(f"{path}: no such pipeline config")
+    try:
+        cfg = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: invalid TOML: {e}") from e
+    validate_config(path, cfg)
+    return cfg
+
+
+# --------------------------------------------------------------------------------------
+# Running
+# --------------------------------------------------------------------------------------
+def _setup_logging(out: Path, quiet: bool, verbose: bool) -> logging.Handler:
+    out.mkdir(parents=True, exist_ok=True)
+    log.setLevel(logging.DEBUG)
+    fh = logging.FileHandler(out / "run.log")
+    fh.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+    fh.setLevel(logging.DEBUG)
+    log.addHandler(fh)
+    if not quiet:
+        sh = logging.StreamHandler(sys.stderr)
+        sh.setFormatter(logging.Formatter("%(message)s"))
+        sh.setLevel(logging.DEBUG if verbose else logging.INFO)
+        log.addHandler(sh)
+    return fh
+
+
+def _stage_key(ctx: Ctx, stage: Stage, keys: dict[str, str]) -> dict:
+    params = {"config": ctx.section(stage.name), "seed": ctx.seed}
+    if stage.name in _BASELINE_METHODS:
+        params["config"] = ctx.section("baselines").get(stage.name, {})
+    if stage.name == "ingest":
+        params["sources"] = {k: str(v) for k, v in stage.raw_inputs(ctx).items()}
+    inputs = {d: keys[d] for d in stage.deps if d in keys}
+    for name, p in stage.raw_inputs(ctx).items():
+        if stage.name == "ingest" and "synth" in keys and name in ctx.section("synth"):
+            continue  # synthetic raw data is covered by the synth stage's key
+        inputs[f"raw:{name}"] = tree_hash(p) if p.exists() else "missing"
+    return make_manifest(stage.name, inputs, params)
+
+
+def _clear(paths: list[Path]) -> None:
+    for p in paths:
+        if p.is_dir():
+            shutil.rmtree(p)
+        elif p.exists():
+            p.unlink()
+
+
+def run_pipeline(
+    config: str | Path,
+    out: str | Path,
+    from_stage: str | None = None,
+    until: str | None = None,
+    force: tuple[str, ...] | list[str] = (),
+    quiet: bool = False,
+    verbose: bool = False,
+    report_dir: str | Path | None = None,
+) -> dict:
+    """Run a pipeline config's stages under ``out``; return {stage: 'ran'|'skipped'|'disabled'} and timings."""
+    for s in [from_stage, until, *force]:
+        if s is not None and s not in STAGE_NAMES:
+            raise ConfigError(f"unknown stage '{s}'; stages: {', '.join(STAGE_NAMES)}")
+    cfg_path = Path(config)
+    cfg = load_config(cfg_path)
+    out = Path(out)
+    run_cfg = cfg.get("run", {})
+    ctx = Ctx(config_path=cfg_path, config=cfg, out=out,
+              report_dir=Path(report_dir) if report_dir else out / "report",
+              device=run_cfg.get("device", "auto"), seed=int(run_cfg.get("seed", 0)), quiet=quiet)
+    handler = _setup_logging(out, quiet, verbose)
+    man_dir = out / "manifests"
+    man_dir.mkdir(parents=True, exist_ok=True)
+    lo = STAGE_NAMES.index(from_stage) if from_stage else 0
+    hi = STAGE_NAMES.index(until) if until else len(STAGE_NAMES) - 1
+    forced: set[str] = set()
+    for f in force:  # a forced stage re-runs with everything downstream of it
+        forced |= {f} | _downstream(f)
+    status: dict[str, str] = {}
+    timings: dict[str, float] = {}
+    keys: dict[str, str] = {}
+    t_all = time.perf_counter()
+    log.info(f"satp {code_version()} pipeline {cfg_path} -> {out}")
+    try:
+        for i, stage in enumerate(STAGES):
+            if not stage.enabled(ctx):
+                status[stage.name] = "disabled"
+                continue
+            manifest = _stage_key(ctx, stage, keys)
+            keys[stage.name] = manifest["key"]
+            done_path = man_dir / f"{stage.name}.json"
+            if not (lo <= i <= hi):
+                status[stage.name] = "out of range"
+                continue
+            done = done_path.exists() and read_json(done_path).get("key") == manifest["key"]
+            if done and stage.name not in forced:
+                status[stage.name] = "skipped"
+                log.info(f"[{stage.name}] up to date, skipped")
+                continue
+            started = man_dir / f"{stage.name}.started"
+            resumable = (started.exists() and read_json(started).get("key") == manifest["key"]
+                         and stage.name not in forced)
+            if not resumable:
+                _clear(stage.outputs(ctx))
+            done_path.unlink(missing_ok=True)
+            write_json(started, manifest)
+            log.info(f"[{stage.name}] {'resuming' if resumable else 'running'}: {stage.help}")
+            t0 = time.perf_counter()
+            stage.run(ctx)
+            timings[stage.name] = time.perf_counter() - t0
+            manifest["seconds"] = round(timings[stage.name], 3)
+            write_json(done_path, manifest)
+            started.unlink(missing_ok=True)
+            status[stage.name] = "ran"
+            log.info(f"[{stage.name}] done in {timings[stage.name]:.1f} s")
+    finally:
+        log.info(f"pipeline finished in {time.perf_counter() - t_all:.1f} s: "
+                 + ", ".join(f"{k}={v}" for k, v in status.items()))
+        log.removeHandler(handler)
+        handler.close()
+        for h in list(log.handlers):
+            log.removeHandler(h)
+    return {"status": status, "timings": timings, "out": str(out), "report": str(ctx.report_dir / "index.html")}
+
+
+def _downstream(name: str) -> set[str]:
+    found: set[str] = set()
+    changed = True
+    while changed:
+        changed = False
+        for s in STAGES:
+            if s.name not in found and (name in s.deps or found & set(s.deps)):
+                found.add(s.name)
+                changed = True
+    return found

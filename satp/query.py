@@ -1,0 +1,196 @@
+"""DuckDB views over everything a run has written, for ad-hoc SQL.
+
+``PATH`` may be
+
+* a data directory (``DATA_DIR``: ``tracks/``, ``tracks_2hz/``, ``windows/``),
+* a run directory (``RUN_DIR``: ``run.json``, ``predictions/``,
+  ``diagnostics/``, ``metrics.parquet``, ``efficiency.parquet``); it also sees
+  the views of the data directory named by ``run.json``'s ``data_dir``
+  (absolute, or relative to the run directory),
+* the pipeline's out directory (``DIR`` with ``DIR/data`` and ``DIR/run``),
+  which sees both.
+
+Views (only those whose files exist): ``tracks``, ``tracks_2hz`` (hive
+partitions ``dataset`` / ``record`` as strings), ``windows`` (=
+``windows/index.parquet``), ``samples`` (``windows/samples.parquet``),
+``predictions``, ``diagnostics`` (all ``<method>__<variant>.parquet`` files,
+columns unioned by name), ``metrics``, ``efficiency``. Units are those of the
+schemas in ``schemas/*.json`` (metres, seconds, ms).
+
+Example::
+
+    from satp.query import query
+    print(query("runs/demo", "SELECT method, count(*) FROM predictions GROUP BY 1"))
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import duckdb
+
+__all__ = ["resolve", "connect", "query", "schema", "VIEWS"]
+
+#: Every view name, in the order ``--schema`` lists them.
+VIEWS = ("tracks", "tracks_2hz", "windows", "samples", "predictions", "diagnostics", "metrics", "efficiency")
+
+
+def _is_run_dir(p: Path) -> bool:
+    return any((p / n).exists() for n in ("run.json", "predictions", "diagnostics", "metrics.parquet", "efficiency.parquet"))
+
+
+def _is_data_dir(p: Path) -> bool:
+    return any((p / n).exists() for n in ("tracks", "tracks_2hz", "windows"))
+
+
+def resolve(path: str | Path) -> tuple[Path | None, Path | None]:
+    """Return ``(data_dir, run_dir)`` for a data, run or pipeline out directory.
+
+    Raises FileNotFoundError naming the path when it is none of these, or when
+    ``run.json`` names a data directory that does not exist.
+    """
+    p = Path(path)
+    if not p.is_dir():
+        raise FileNotFoundError(f"{p}: no such directory")
+    if (p / "run").is_dir() or (p / "data").is_dir():
+        data = p / "data" if (p / "data").is_dir() else None
+        run = p / "run" if (p / "run").is_dir() else None
+        if data is None and run is not None:
+            data = _data_of_run(run)
+        return data, run
+    if _is_run_dir(p):
+        return _data_of_run(p), p
+    if _is_data_dir(p):
+        return p, None
+    raise FileNotFoundError(
+        f"{p}: not a data directory (tracks/, tracks_2hz/, windows/), a run directory "
+        "(run.json, predictions/, metrics.parquet) or a pipeline out directory (data/, run/)"
+    )
+
+
+def _data_of_run(run: Path) -> Path | None:
+    rj = run / "run.json"
+    if not rj.exists():
+        return None
+    try:
+        d = json.loads(rj.read_text()).get("data_dir")
+    except ValueError as e:
+        raise ValueError(f"{rj}: not valid JSON ({e})") from e
+    if not d:
+        return None
+    dd = Path(d)
+    if not dd.is_absolute():
+        dd = run / dd
+    if not dd.is_dir():
+        raise FileNotFoundError(f"{rj}: data_dir '{d}' does not exist (resolved to {dd})")
+    return dd
+
+
+def _sql_str(p: Path) -> str:
+    return "'" + str(p).replace("'", "''") + "'"
+
+
+def _view_sources(data: Path | None, run: Path | None) -> dict[str, str]:
+    """View name -> DuckDB table expression, for the files that exist."""
+    src: dict[str, str] = {}
+    if data is not None:
+        for name in ("tracks", "tracks_2hz"):
+            if any((data / name).glob("**/*.parquet")):
+                glob = _sql_str(data / name / "**" / "*.parquet")
+                src[name] = f"read_parquet({glob}, hive_partitioning=1, hive_types_autocast=0)"
+        for name, file in (("windows", "index.parquet"), ("samples", "samples.parquet")):
+            if (data / "windows" / file).exists():
+                src[name] = f"read_parquet({_sql_str(data / 'windows' / file)})"
+    if run is not None:
+        for name in ("predictions", "diagnostics"):
+            if any((run / name).glob("*.parquet")):
+                src[name] = f"read_parquet({_sql_str(run / name / '*.parquet')}, union_by_name=1)"
+        for name in ("metrics", "efficiency"):
+            if (run / f"{name}.parquet").exists():
+                src[name] = f"read_parquet({_sql_str(run / f'{name}.parquet')})"
+    return src
+
+
+def connect(path: str | Path) -> duckdb.DuckDBPyConnection:
+    """An in-memory DuckDB connection with a view per existing table of ``path``.
+
+    See the module docstring for what ``path`` may be and which views exist.
+    """
+    data, run = resolve(path)
+    con = duckdb.connect(":memory:")
+    for name, expr in _view_sources(data, run).items():
+        con.execute(f"CREATE VIEW {name} AS SELECT * FROM {expr}")
+    return con
+
+
+def views(con: duckdb.DuckDBPyConnection) -> list[str]:
+    """Names of the satp views defined on ``con``, in :data:`VIEWS` order."""
+    have = {r[0] for r in con.execute("SELECT view_name FROM duckdb_views() WHERE NOT internal").fetchall()}
+    return [v for v in VIEWS if v in have]
+
+
+def _format(cols: list[str], rows: list[tuple], fmt: str) -> str:
+    if fmt == "json":
+        return json.dumps([dict(zip(cols, r)) for r in rows], indent=2, default=str)
+    if fmt == "csv":
+        import csv
+        import io
+
+        buf = io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")
+        w.writerow(cols)
+        w.writerows(rows)
+        return buf.getvalue().rstrip("\n")
+    if fmt == "table":
+        cells = [cols] + [[_cell(v) for v in r] for r in rows]
+        width = [max(len(row[i]) for row in cells) for i in range(len(cols))]
+        line = lambda row: " | ".join(c.ljust(w) for c, w in zip(row, width))  # noqa: E731
+        sep = "-+-".join("-" * w for w in width)
+        return "\n".join([line(cells[0]), sep] + [line(r) for r in cells[1:]] + [f"({len(rows)} rows)"])
+    raise ValueError(f"unknown format '{fmt}': use table, csv or json")
+
+
+def _cell(v) -> str:
+    if v is None:
+        return "NULL"
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return str(v)
+
+
+def query(path: str | Path, sql: str, fmt: str = "table") -> str:
+    """Run ``sql`` against the views of ``path``; return the result as text.
+
+    ``fmt``: ``table`` (aligned columns, floats to 6 significant digits),
+    ``csv`` (full precision) or ``json`` (a list of row objects).
+    """
+    if fmt not in ("table", "csv", "json"):
+        raise ValueError(f"unknown format '{fmt}': use table, csv or json")
+    con = connect(path)
+    try:
+        cur = con.execute(sql)
+        cols = [d[0] for d in cur.description] if cur.description else []
+        rows = cur.fetchall() if cols else []
+    except duckdb.Error as e:
+        have = ", ".join(views(con)) or "none"
+        raise ValueError(f"query failed on {path} (views: {have}): {e}") from e
+    finally:
+        con.close()
+    return _format(cols, rows, fmt)
+
+
+def schema(path: str | Path) -> str:
+    """List every view of ``path`` with its columns and DuckDB types."""
+    con = connect(path)
+    try:
+        out = []
+        for v in views(con):
+            cols = con.execute(f"DESCRIBE {v}").fetchall()
+            out.append(f"{v}:")
+            out.extend(f"  {c[0]}  {c[1]}" for c in cols)
+        if not out:
+            return f"{path}: no views (no tables written yet)"
+        return "\n".join(out)
+    finally:
+        con.close()

@@ -1,0 +1,440 @@
+"""Window samples from the 2 Hz tracks: the model inputs and targets (Sec. III-A, Fig. 2).
+
+``build_windows(DATA_DIR)`` reads ``DATA_DIR/tracks_2hz/dataset=<d>/record=<r>/
+part-0.parquet`` (schema ``tracks``, ``frame`` = grid index k, ``t = k / hz``)
+and writes ``DATA_DIR/windows/`` in the format of :mod:`satp.window_store`.
+
+Samples. One sample per record and current frame t0 (every ``stride`` frames)
+whose whole window lies inside the record's time span: history frames
+t0 - (history-1)/hz ... t0 (6 frames = 2.5 s back at 2 Hz), future frames
+t0 + 1/hz ... t0 + future/hz (0.5 ... 3.0 s). A record spanning fewer than
+history + future frames gives no sample (counted in the build report); a t0
+at which no agent is observed gives no sample (counted). Every agent observed
+at t0 gets a slot; when more than V = ``max_agents`` are, the V nearest the
+scene centre (mean position of all agents observed at t0) are kept, slots
+ordered by that distance (ties by track order), the rest counted per sample
+(``n_dropped``) and in the report.
+
+Reference. ``origin`` = mean position of the *kept* agents at t0, world metres;
+positions are stored relative to it (world = origin + relative). Translation
+only, no rotation: a scene holds many agents with different headings, so no
+single rotation is "canonical" for all of them; translation already removes the
+dataset-specific coordinate offsets (SinD and INTERACTION maps have origins
+hundreds of metres apart), headings stay in the world frame so the heading
+channel and the positions agree, and mapping back is one addition.
+
+Targets (``target_policy``): ``"full"`` (default) = observed at all history
+and all future frames; ``"t0"`` = observed at t0 and at least one future frame
+(the unobserved future frames stay masked in ``fut_mask``). Missing positions
+are never filled in: they are 0 with mask 0.
+
+Graph. Not stored: :func:`satp.graph.fixed_graph` rebuilds it from
+``hist_xy[:, :, -1]`` and ``present`` with ``neighbor_radius`` / ``max_hop``
+from ``meta.json``. Default radius :data:`DEFAULT_NEIGHBOR_RADIUS` = 20 m:
+GRIP/GRIP++ used 10 m on ApolloScape urban traffic, where interacting agents
+are in adjacent lanes; at a signalized intersection the agents that matter
+(a turning car and the oncoming traffic or a crossing pedestrian) are one
+conflict zone apart, 15-25 m at SinD's ~40 m wide junction, and a vehicle at
+8-10 m/s covers 25-30 m in the 3 s horizon. 20 m with ``max_hop`` = 2 reaches
+40 m, the junction's width, while a 10 m radius would leave most vehicles
+isolated.
+
+Implementation. Record by record (memory bounded): the record's long table is
+pivoted into dense (frames x agents) arrays, slots are chosen for every frame
+at once (lexsort by frame and distance), and all windows are gathered with one
+fancy index (S, T, V); arrays are appended to the ``.npy`` files sequentially,
+so memory is a few records' worth regardless of the load.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import polars as pl
+from tqdm import tqdm
+
+from satp import schemas
+from satp.agents import AGENT_GROUPS
+from satp.io import atomic_path, make_manifest, manifest_matches, read_json, tree_hash, write_json, write_parquet
+from satp.splits import SplitSpec
+from satp.window_store import ARRAYS, CHANNELS, DTYPES
+
+DEFAULT_NEIGHBOR_RADIUS = 20.0
+TARGET_POLICIES = ("full", "t0")
+_COLS = ["location", "track_id", "agent_type", "agent_group", "frame", "t", "x", "y", "vx", "vy", "heading"]
+
+
+@dataclass
+class DenseRecord:
+    """One record pivoted to dense arrays; column A (the last) is an empty padding agent.
+
+    Attributes (F frames from ``frame0``, A agents):
+        x, y, heading: (F, A + 1) float64, metres / rad, NaN / 0 where unobserved.
+        obs: (F, A + 1) bool.
+        track_id, agent_type, agent_group: (A,) str; group: (A + 1,) int8 (-1 pad).
+        slots: (F, V) int64 agent index per slot (A = empty), n_present / n_dropped: (F,).
+    """
+
+    dataset: str
+    record: str
+    location: str
+    hz: float
+    frame0: int
+    x: np.ndarray
+    y: np.ndarray
+    heading: np.ndarray
+    obs: np.ndarray
+    track_id: np.ndarray
+    agent_type: np.ndarray
+    agent_group: np.ndarray
+    group: np.ndarray
+    slots: np.ndarray
+    n_present: np.ndarray
+    n_dropped: np.ndarray
+
+    @property
+    def n_frames(self) -> int:
+        return self.x.shape[0]
+
+    @property
+    def n_agents(self) -> int:
+        return self.x.shape[1] - 1
+
+
+def record_files(data_dir: str | Path) -> list[tuple[str, str, Path]]:
+    """``(dataset, record, path)`` of every ``tracks_2hz`` partition, sorted."""
+    root = Path(data_dir) / "tracks_2hz"
+    files = sorted(root.glob("dataset=*/record=*/*.parquet"))
+    if not files:
+        raise FileNotFoundError(f"{root}: no dataset=<d>/record=<r>/*.parquet files; run the resampler first")
+    out: dict[tuple[str, str], Path] = {}
+    for f in files:
+        ds, rec = f.parent.parent.name.split("=", 1)[1], f.parent.name.split("=", 1)[1]
+        if (ds, rec) in out:
+            raise ValueError(f"{f}: more than one parquet file for dataset={ds} record={rec}")
+        out[(ds, rec)] = f
+    return [(d, r, p) for (d, r), p in sorted(out.items())]
+
+
+def read_record(path: Path) -> pl.DataFrame:
+    """Read one record's 2 Hz tracks, validated against the ``tracks`` schema (partition cols excluded)."""
+    df = pl.read_parquet(path)
+    schemas.load("tracks").validate(df, source=str(path), exclude_partitions=True)
+    df = df.select(_COLS)
+    dup = df.select(pl.struct("track_id", "frame").is_duplicated().arg_true()).to_series()
+    if len(dup):
+        raise ValueError(f"{path}: rows {dup.head(5).to_list()}: duplicate (track_id, frame)")
+    return df
+
+
+def infer_hz(df: pl.DataFrame, path: Path | str = "<table>") -> float:
+    """The grid rate from ``t = frame / hz``; raises naming the rows that disagree."""
+    f, t = df["frame"].to_numpy(), df["t"].to_numpy()
+    nz = t != 0
+    if not nz.any():
+        return 2.0
+    hz = float(np.median(f[nz] / t[nz]))
+    bad = np.flatnonzero(np.abs(t * hz - f) > 1e-6 * np.maximum(1.0, np.abs(f)))
+    if len(bad):
+        raise ValueError(f"{path}: rows {bad[:5].tolist()}: column 't' is not frame / {hz:g} Hz")
+    return round(hz, 9)
+
+
+def _heading_expr() -> pl.Expr:
+    h = pl.col("heading")
+    vel = pl.arctan2(pl.col("vy"), pl.col("vx"))
+    raw = (
+        pl.when(h.is_not_null() & h.is_not_nan()).then(h)
+        .when(pl.col("vx").is_not_null() & pl.col("vy").is_not_null() & vel.is_not_nan()).then(vel)
+        .otherwise(0.0)
+    )
+    return pl.arctan2(raw.sin(), raw.cos())  # wrapped to [-pi, pi]
+
+
+def densify(df: pl.DataFrame, dataset: str, record: str, max_agents: int, hz: float) -> DenseRecord:
+    """Pivot a record's long table into dense (F, A+1) arrays and choose the slots of every frame."""
+    df = df.with_columns(_heading_expr().alias("h"))
+    tid, ai = np.unique(df["track_id"].to_numpy().astype(str), return_inverse=True)
+    A = len(tid)
+    frame = df["frame"].to_numpy()
+    f0 = int(frame.min()) if len(frame) else 0
+    fi = frame - f0
+    F = int(fi.max()) + 1 if len(fi) else 0
+    x = np.full((F, A + 1), np.nan)
+    y = np.full((F, A + 1), np.nan)
+    h = np.zeros((F, A + 1))
+    obs = np.zeros((F, A + 1), dtype=bool)
+    xv, yv = df["x"].to_numpy(), df["y"].to_numpy()
+    x[fi, ai], y[fi, ai], h[fi, ai], obs[fi, ai] = xv, yv, df["h"].to_numpy(), True
+    # per-agent attributes (first row of each agent)
+    first = np.unique(ai, return_index=True)[1]
+    atype = df["agent_type"].to_numpy().astype(str)[first]
+    agroup = df["agent_group"].to_numpy().astype(str)[first]
+    gcode = np.full(A + 1, -1, dtype=np.int8)
+    names = np.array(AGENT_GROUPS)
+    by_name = np.argsort(names)
+    gcode[:A] = by_name[np.searchsorted(names[by_name], agroup)]
+    # slots: per frame, agents sorted by distance to the centre of all present agents
+    cnt = np.bincount(fi, minlength=F)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cx = np.bincount(fi, weights=xv, minlength=F) / cnt
+        cy = np.bincount(fi, weights=yv, minlength=F) / cnt
+    d2 = (xv - cx[fi]) ** 2 + (yv - cy[fi]) ** 2
+    order = np.lexsort((ai, d2, fi))
+    starts = np.concatenate([[0], np.cumsum(cnt)[:-1]])
+    rank = np.arange(len(order)) - starts[fi[order]]
+    keep = rank < max_agents
+    slots = np.full((F, max_agents), A, dtype=np.int64)
+    slots[fi[order][keep], rank[keep]] = ai[order][keep]
+    loc = df["location"][0] if df.height else ""
+    return DenseRecord(
+        dataset, record, loc, hz, f0, x, y, h, obs, tid, atype, agroup, gcode, slots,
+        cnt, np.maximum(cnt - max_agents, 0),
+    )
+
+
+def t0_frames(n_frames: int, n_present: np.ndarray, history: int, future: int, stride: int) -> np.ndarray:
+    """Frame indices (from the record's first frame) of the samples: whole window inside, someone present."""
+    if n_frames < history + future:
+        return np.zeros(0, dtype=np.int64)
+    fr = np.arange(history - 1, n_frames - future, stride, dtype=np.int64)
+    return fr[n_present[fr] > 0]
+
+
+def gather(d: DenseRecord, fr0: np.ndarray, history: int, future: int, target_policy: str) -> dict[str, np.ndarray]:
+    """All windows of one record at once: arrays of :data:`satp.window_store.ARRAYS` for the t0 frames ``fr0``."""
+    T = history + future
+    win = fr0[:, None] + np.arange(-(history - 1), future + 1)[None, :]  # (S, T)
+    ag = d.slots[fr0]  # (S, V)
+    present = ag < d.n_agents
+    wi, ai = win[:, :, None], ag[:, None, :]
+    obs = d.obs[wi, ai]  # (S, T, V)
+    x, y = d.x[wi, ai], d.y[wi, ai]
+    hp = history - 1
+    n = present.sum(1)
+    origin = np.stack(
+        [np.where(present, x[:, hp], 0.0).sum(1) / n, np.where(present, y[:, hp], 0.0).sum(1) / n], axis=1
+    )
+    rx = np.where(obs, x - origin[:, 0, None, None], 0.0)
+    ry = np.where(obs, y - origin[:, 1, None, None], 0.0)
+    hobs = obs[:, :history]
+    both = hobs[:, 1:] & hobs[:, :-1]
+    dx = np.zeros_like(rx[:, :history])
+    dy = np.zeros_like(dx)
+    dx[:, 1:] = np.where(both, rx[:, 1:history] - rx[:, : history - 1], 0.0)
+    dy[:, 1:] = np.where(both, ry[:, 1:history] - ry[:, : history - 1], 0.0)
+    head = np.where(hobs, d.heading[wi[:, :history], ai], 0.0)
+    fmask = obs[:, history:]
+    if target_policy == "full":
+        target = present & obs.all(1)
+    else:
+        target = present & fmask.any(1)
+    return {
+        "features": np.stack([dx, dy, head, hobs], axis=1).astype(np.float32),
+        "hist_xy": np.stack([rx[:, :history], ry[:, :history]], axis=1),
+        "fut_xy": np.stack([rx[:, history:], ry[:, history:]], axis=1),
+        "fut_mask": fmask,
+        "present": present,
+        "target": target,
+        "origin": origin,
+        "group": d.group[ag],
+    }
+
+
+def _index_rows(d: DenseRecord, arrays: dict, fr0: np.ndarray, sid0: int, split: str) -> tuple[pl.DataFrame, pl.DataFrame]:
+    s, v = np.nonzero(arrays["present"])
+    a = d.slots[fr0][s, v]
+    t0 = (fr0 + d.frame0) / d.hz
+    index = pl.DataFrame({
+        "sample_id": (s + sid0).astype(np.int64), "dataset": d.dataset, "record": d.record,
+        "t0": t0[s], "split": split, "slot": v.astype(np.int16), "track_id": d.track_id[a],
+        "agent_type": d.agent_type[a], "agent_group": d.agent_group[a], "is_target": arrays["target"][s, v],
+    })
+    samples = pl.DataFrame({
+        "sample_id": np.arange(sid0, sid0 + len(fr0), dtype=np.int64), "dataset": d.dataset,
+        "location": d.location, "record": d.record, "t0": t0, "split": split,
+        "n_agents": arrays["present"].sum(1).astype(np.int64), "n_targets": arrays["target"].sum(1).astype(np.int64),
+        "n_dropped": d.n_dropped[fr0].astype(np.int64),
+    })
+    return index, samples
+
+
+class _NpyAppender:
+    """Write an .npy file of known shape by appending C-ordered chunks along axis 0."""
+
+    def __init__(self, path: Path, dtype, shape: tuple[int, ...]):
+        self.f = open(path, "wb")
+        np.lib.format.write_array_header_1_0(
+            self.f, {"descr": np.lib.format.dtype_to_descr(np.dtype(dtype)), "fortran_order": False, "shape": shape}
+        )
+        self.dtype, self.shape, self.rows = np.dtype(dtype), shape, 0
+
+    def append(self, a: np.ndarray) -> None:
+        a = np.ascontiguousarray(a, dtype=self.dtype)
+        if a.shape[1:] != self.shape[1:]:
+            raise ValueError(f"{self.f.name}: chunk shape {a.shape} does not fit {self.shape}")
+        self.f.write(a.tobytes())
+        self.rows += len(a)
+
+    def close(self) -> None:
+        self.f.close()
+        if self.rows != self.shape[0]:
+            raise RuntimeError(f"{self.f.name}: wrote {self.rows} rows, header says {self.shape[0]}")
+
+
+def _shapes(S: int, history: int, future: int, V: int) -> dict[str, tuple[int, ...]]:
+    return {
+        "features": (S, len(CHANNELS), history, V), "hist_xy": (S, 2, history, V), "fut_xy": (S, 2, future, V),
+        "fut_mask": (S, future, V), "present": (S, V), "target": (S, V), "origin": (S, 2), "group": (S, V),
+    }
+
+
+def _count_samples(path: Path, history: int, future: int, stride: int) -> tuple[int, int, int]:
+    """(n_samples, n_frames, n_empty_t0) of a record from its frame column only."""
+    fr = pl.read_parquet(path, columns=["frame"])["frame"].to_numpy()
+    if not len(fr):
+        return 0, 0, 0
+    fi = fr - fr.min()
+    F = int(fi.max()) + 1
+    cnt = np.bincount(fi, minlength=F)
+    n_all = len(np.arange(history - 1, F - future, stride)) if F >= history + future else 0
+    n = len(t0_frames(F, cnt, history, future, stride))
+    return n, F, n_all - n
+
+
+def build_windows(
+    data_dir: str | Path,
+    history: int = 6,
+    future: int = 6,
+    stride: int = 1,
+    max_agents: int = 120,
+    neighbor_radius: float = DEFAULT_NEIGHBOR_RADIUS,
+    max_hop: int = 2,
+    splits: SplitSpec | dict | str | Path | None = None,
+    target_policy: str = "full",
+    force: bool = False,
+) -> dict[str, Any]:
+    """Build ``DATA_DIR/windows/`` from ``DATA_DIR/tracks_2hz/``; return the build report.
+
+    Args:
+        data_dir: the DATA_DIR.
+        history, future: frames of history (t0 included) and future (T_h, T_f).
+        stride: frames between consecutive t0 of a record.
+        max_agents: V, agent slots per sample.
+        neighbor_radius: fixed-graph radius in metres (stored in meta.json).
+        max_hop: fixed-graph hops (stored in meta.json).
+        splits: a :class:`SplitSpec`, dict, TOML/JSON path or None (defaults).
+        target_policy: ``"full"`` or ``"t0"`` (see module docstring).
+        force: rebuild even when ``windows/manifest.json`` matches.
+
+    Skips the work (report ``skipped: true``) when the manifest (input hash of
+    tracks_2hz + parameters) matches.
+    """
+    if target_policy not in TARGET_POLICIES:
+        raise ValueError(f"target_policy must be one of {TARGET_POLICIES}, got {target_policy!r}")
+    if history < 1 or future < 1 or stride < 1 or max_agents < 1:
+        raise ValueError("history, future, stride and max_agents must be >= 1")
+    data_dir = Path(data_dir)
+    out_dir = data_dir / "windows"
+    files = record_files(data_dir)
+    spec = SplitSpec.from_obj(splits)
+    assignment = spec.assign((d, r) for d, r, _ in files)
+    params = {
+        "history": history, "future": future, "stride": stride, "max_agents": max_agents,
+        "neighbor_radius": float(neighbor_radius), "max_hop": max_hop, "target_policy": target_policy,
+        "splits": spec.to_dict(), "assignment": {f"{d}/{r}": s for (d, r), s in sorted(assignment.items())},
+    }
+    manifest = make_manifest("windows", {"tracks_2hz": tree_hash(data_dir / "tracks_2hz")}, params)
+    if not force and manifest_matches(out_dir / "manifest.json", manifest) and (out_dir / "build_report.json").exists():
+        return {**read_json(out_dir / "build_report.json"), "skipped": True}
+    t_start = time.perf_counter()
+    counts = [_count_samples(p, history, future, stride) for _, _, p in files]
+    S = sum(c[0] for c in counts)
+    shapes = _shapes(S, history, future, max_agents)
+    report_recs, index_parts, sample_parts, hz_seen = [], [], [], set()
+    with atomic_path(out_dir) as tmp:
+        tmp.mkdir(parents=True)
+        writers = {k: _NpyAppender(tmp / f"{k}.npy", DTYPES[k], shapes[k]) for k in ARRAYS}
+        sid = 0
+        for (ds, rec, path), (n_s, n_f, n_empty) in tqdm(
+            list(zip(files, counts)), desc="build-windows", unit="record", file=sys.stderr, disable=None
+        ):
+            df = read_record(path)
+            hz = infer_hz(df, path)
+            hz_seen.add(hz)
+            if len(hz_seen) > 1:
+                raise ValueError(f"{path}: grid rate {hz} Hz differs from other records ({sorted(hz_seen)})")
+            d = densify(df, ds, rec, max_agents, hz)
+            fr0 = t0_frames(d.n_frames, d.n_present, history, future, stride)
+            assert len(fr0) == n_s
+            arrays = gather(d, fr0, history, future, target_policy)
+            for k in ARRAYS:
+                writers[k].append(arrays[k])
+            idx, smp = _index_rows(d, arrays, fr0, sid, assignment[(ds, rec)])
+            index_parts.append(idx)
+            sample_parts.append(smp)
+            report_recs.append(_record_report(d, fr0, arrays, assignment[(ds, rec)], n_empty, history + future))
+            sid += len(fr0)
+        for w in writers.values():
+            w.close()
+        hz = hz_seen.pop() if hz_seen else 2.0
+        index = schemas.load("windows_index").conform(_concat(index_parts, _empty_index()))
+        samples = _concat(sample_parts, _empty_samples())
+        prov = {"manifest_key": manifest["key"], "params": params}
+        write_parquet(index.to_arrow(), tmp / "index.parquet", metadata=prov)
+        write_parquet(samples.to_arrow(), tmp / "samples.parquet", metadata=prov)
+        report = _report(report_recs, samples, params, time.perf_counter() - t_start)
+        meta = {
+            **{k: params[k] for k in ("history", "future", "stride", "max_agents", "neighbor_radius", "max_hop", "target_policy")},
+            "hz": hz, "step_s": 1.0 / hz, "channels": list(CHANNELS), "n_samples": S,
+            "shapes": {k: list(v) for k, v in shapes.items()}, "dtypes": {k: np.dtype(v).name for k, v in DTYPES.items()},
+            "groups": list(AGENT_GROUPS), "origin": "world metres = origin + relative position (translation only)",
+            "samples_per_split": report["samples_per_split"], "assignment": params["assignment"],
+        }
+        write_json(tmp / "meta.json", meta)
+        write_json(tmp / "build_report.json", report)
+        write_json(tmp / "manifest.json", manifest)
+    return {**report, "skipped": False}
+
+
+def _concat(parts: list[pl.DataFrame], empty: pl.DataFrame) -> pl.DataFrame:
+    return pl.concat(parts, how="vertical") if parts else empty
+
+
+def _empty_index() -> pl.DataFrame:
+    return pl.DataFrame(schema=schemas.load("windows_index").polars_schema())
+
+
+def _empty_samples() -> pl.DataFrame:
+    return pl.DataFrame(schema={
+        "sample_id": pl.Int64, "dataset": pl.String, "location": pl.String, "record": pl.String, "t0": pl.Float64,
+        "split": pl.String, "n_agents": pl.Int64, "n_targets": pl.Int64, "n_dropped": pl.Int64,
+    })
+
+
+def _record_report(d: DenseRecord, fr0, arrays, split: str, n_empty: int, window: int) -> dict[str, Any]:
+    return {
+        "dataset": d.dataset, "record": d.record, "split": split, "n_frames": d.n_frames, "n_tracks": d.n_agents,
+        "n_samples": len(fr0), "too_short": bool(d.n_frames < window), "empty_t0": int(n_empty),
+        "agents_kept": int(arrays["present"].sum()), "agents_dropped": int(d.n_dropped[fr0].sum()),
+        "samples_with_dropped": int((d.n_dropped[fr0] > 0).sum()), "targets": int(arrays["target"].sum()),
+    }
+
+
+def _report(recs: list[dict], samples: pl.DataFrame, params: dict, seconds: float) -> dict[str, Any]:
+    per_split = {s: int((samples["split"] == s).sum()) for s in ("train", "val", "test")}
+    return {
+        "n_records": len(recs), "n_samples": samples.height, "samples_per_split": per_split,
+        "records_per_split": {s: sum(r["split"] == s for r in recs) for s in ("train", "val", "test")},
+        "agents_kept": sum(r["agents_kept"] for r in recs), "agents_dropped": sum(r["agents_dropped"] for r in recs),
+        "samples_with_dropped": sum(r["samples_with_dropped"] for r in recs),
+        "max_dropped_in_sample": int(samples["n_dropped"].max() or 0) if samples.height else 0,
+        "targets": sum(r["targets"] for r in recs), "empty_t0": sum(r["empty_t0"] for r in recs),
+        "records_too_short": [f"{r['dataset']}/{r['record']}" for r in recs if r["too_short"]],
+        "records": recs, "params": params, "seconds": round(seconds, 3),
+    }
