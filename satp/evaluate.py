@@ -28,6 +28,7 @@ trajectories on those agents (equal to ``aucoc_random`` by definition).
 from __future__ import annotations
 
 import sys
+import warnings
 import zlib
 from pathlib import Path
 
@@ -156,8 +157,6 @@ def _row_seed(seed: int, key: tuple) -> int:
 
 
 def _metric_row(e: np.ndarray, s: np.ndarray, n_boot: int, seed: int) -> dict:
-    import warnings
-
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # undefined SAS is reported as null below
         val = M.sas(e, s)
@@ -199,9 +198,14 @@ def compute_metrics(joined: pl.DataFrame, n_boot: int = 200, seed: int = 0) -> p
             rows.append({"table": table, "method": method, "variant": variant, "dataset": dataset,
                          "split": SPLIT, "error_kind": kind, "agent_group": group, **stats})
     schema = load_schema("metrics")
-    df = pl.DataFrame(rows, schema=schema.polars_schema()) if rows else pl.DataFrame(schema=schema.polars_schema())
+    df = pl.DataFrame(rows, schema=schema.polars_schema())
     df = df.sort(["table", "method", "variant", "dataset", "split", "error_kind", "agent_group"])
     schema.validate(df, source="metrics")
+    undefined = df.filter(pl.col("sas").is_null())
+    if undefined.height:
+        first = undefined.select(_GROUP_KEYS).row(0)
+        warnings.warn(f"{undefined.height} metric row(s) have undefined SAS (all errors equal, stored as null); "
+                      f"first: {first}", RuntimeWarning, stacklevel=2)
     return df
 
 
@@ -244,16 +248,16 @@ def headline(metrics_df: pl.DataFrame) -> str:
     if t.height == 0:
         return "(no Table I rows)"
     datasets = sorted(t["dataset"].unique().to_list())
-    fmt = lambda x: "  nan" if x is None else f"{x:5.3f}"  # noqa: E731
+    fmt = lambda x: "   nan" if x is None else f"{0.0 if abs(x) < 5e-4 else x:6.3f}"  # noqa: E731
     cells: dict[tuple[str, str], dict[str, dict[str, str]]] = {}
     for r in t.iter_rows(named=True):  # a few dozen rows: presentation only
         cells.setdefault((r["method"], r["variant"]), {}).setdefault(r["dataset"], {})[r["error_kind"]] = fmt(r["sas"])
     order = lambda mv: (METHOD_ORDER.index(mv[0]) if mv[0] in METHOD_ORDER else len(METHOD_ORDER), mv)  # noqa: E731
     keys = sorted(cells, key=order)
     w = max(len("method"), *(len(_label(*k)) for k in keys))
-    lines = ["SAS ADE / SAS FDE (test split)", f"{'method':<{w}}  " + "  ".join(f"{d:>13}" for d in datasets)]
+    lines = ["SAS ADE / SAS FDE (test split)", f"{'method':<{w}}  " + "  ".join(f"{d:>15}" for d in datasets)]
     for k in keys:
         vals = [cells[k].get(d, {}) for d in datasets]
         lines.append(f"{_label(*k):<{w}}  " + "  ".join(
-            f"{v.get('ade', '    -'):>5} / {v.get('fde', '    -'):>5}" for v in vals))
+            f"{v.get('ade', '-'):>6} / {v.get('fde', '-'):>6}" for v in vals))
     return "\n".join(lines)

@@ -81,19 +81,22 @@ def read_json(path: str | os.PathLike) -> Any:
 
 
 def write_parquet(
-    table: pa.Table, path: str | os.PathLike, metadata: dict[str, Any] | None = None
+    table: pa.Table, path: str | os.PathLike, metadata: dict[str, Any] | None = None,
+    use_dictionary: bool | list[str] = True,
 ) -> None:
     """Write an Arrow table atomically, with provenance in the key-value metadata.
 
     Deterministic: no timestamps are written, so the same table and metadata
-    give byte-identical files.
+    give byte-identical files. ``use_dictionary`` is passed to
+    ``pyarrow.parquet.write_table`` (a list of column names limits dictionary
+    encoding to them, much faster for tables of noisy floats).
     """
     meta = dict(table.schema.metadata or {})
     if metadata:
         meta.update({k.encode(): json.dumps(v, sort_keys=True, default=str).encode() for k, v in metadata.items()})
     table = table.replace_schema_metadata(meta)
     with atomic_path(path) as tmp:
-        pq.write_table(table, tmp, compression="zstd", write_statistics=True)
+        pq.write_table(table, tmp, compression="zstd", write_statistics=True, use_dictionary=use_dictionary)
 
 
 def read_parquet_metadata(path: str | os.PathLike) -> dict[str, Any]:

@@ -39,16 +39,17 @@ Bootstrap
     :func:`sas_bootstrap` resamples agents with replacement (seeded
     ``numpy.random.Generator``) and returns the percentile 95 % interval of
     SAS. A resample is represented by the counts ``w_i`` of every agent; the
-    repeats of one agent are ties, so the AUCOC of a resample has the closed
-    form per tie group ``g`` (sizes ``W_g``, error sums ``S_g``, start
-    ``a_g`` in the sorted resample, end ``b_g = a_g + W_g``, harmonic numbers
-    ``H``):
+    repeats of one agent are ties, so the AUCOC of a resample has a closed
+    form. A sample at position ``p`` (0-based) of the sorted resample counts in
+    ``c_0..c_p``, i.e. with weight ``sum_{k<=p} 1/(N-k) = H_N - H_{N-p-1}``
+    (harmonic numbers ``H``); averaging that weight over the positions
+    ``a_g..b_g-1`` of tie group ``g`` (size ``W_g``, error sum ``S_g``) gives
 
-    .. math:: N\,\mathrm{AUCOC} = \sum_g R_g (H_{N-a_g} - H_{N-b_g})
-              + \frac{S_g}{W_g}\big(W_g - (N-b_g)(H_{N-a_g} - H_{N-b_g})\big)
+    .. math:: N\,\mathrm{AUCOC} = \sum_g S_g \Big(H_N
+              - \frac{CH_{N-a_g} - CH_{N-b_g}}{W_g}\Big),
+              \quad CH_m = \sum_{i<m} H_i,
 
-    where ``R_g`` is the error sum of the groups after ``g``. This is
-    vectorised over bootstrap replicates.
+    vectorised over bootstrap replicates (O(N) per replicate after two sorts).
 
 All functions are O(N log N) (one argsort) and fine for 10 million samples.
 """
@@ -167,29 +168,29 @@ def sas(errors, scores) -> float:
 # ---------------------------------------------------------------- bootstrap
 
 
-def _group_ids(sorted_keys: np.ndarray) -> np.ndarray:
-    """Tie-group id (0..G-1) of each element of a sorted key array, (N,)."""
-    return np.cumsum(np.r_[False, np.diff(sorted_keys) != 0])
+def _group_starts(sorted_keys: np.ndarray) -> np.ndarray | None:
+    """Start index of every tie group of a sorted key array, or None when all keys differ."""
+    starts = np.flatnonzero(np.r_[True, np.diff(sorted_keys) != 0])
+    return None if starts.size == sorted_keys.size else starts
 
 
-def _weighted_aucoc(ew: np.ndarray, w: np.ndarray, gid: np.ndarray, n_groups: int, harm: np.ndarray, n: int):
-    """AUCOC of resamples given in score order.
+def _weighted_aucoc(ew: np.ndarray, w: np.ndarray, starts: np.ndarray | None, ch: np.ndarray, h_n: float, n: int):
+    """AUCOC of resamples given in score order (closed form of the module docstring).
 
-    ``ew`` (B, N): count * error of each original agent (in score order);
-    ``w`` (B, N): counts; ``gid`` (N,): tie group of each agent. Returns (B,).
+    ``ew`` (B, N) float: count * error of each original agent, in score order;
+    ``w`` (B, N) int: the counts; ``starts``: tie-group starts (None: no ties);
+    ``ch`` (N+1,): cumulative harmonic numbers ``CH(m) = sum_{i<m} H(i)``; ``h_n`` = H(N).
+    Returns (B,).
     """
-    b = w.shape[0]
-    offs = (np.arange(b)[:, None] * n_groups + gid[None, :]).ravel()
-    W = np.bincount(offs, weights=w.ravel(), minlength=b * n_groups).reshape(b, n_groups)
-    S = np.bincount(offs, weights=ew.ravel(), minlength=b * n_groups).reshape(b, n_groups)
+    if starts is not None:
+        W, S = np.add.reduceat(w, starts, axis=1), np.add.reduceat(ew, starts, axis=1)
+    else:
+        W, S = w, ew
     end = np.cumsum(W, axis=1)
-    start = end - W
-    after = S.sum(axis=1, keepdims=True) - np.cumsum(S, axis=1)
-    ia, ib = (n - start).astype(np.int64), (n - end).astype(np.int64)
-    dh = harm[ia] - harm[ib]
-    mean = np.divide(S, W, out=np.zeros_like(S), where=W > 0)
-    total = after * dh + mean * (W - (n - end) * dh)
-    return total.sum(axis=1) / n
+    c = ch[n - end]  # CH(N - b_g)
+    c_start = np.concatenate([np.full((W.shape[0], 1), ch[n]), c[:, :-1]], axis=1)  # CH(N - a_g)
+    q = (c_start - c) / np.maximum(W, 1)  # mean of H(N-p-1) over the group's positions p
+    return (h_n * S.sum(axis=1) - np.einsum("bg,bg->b", S, q)) / n
 
 
 def sas_bootstrap(errors, scores, n_boot: int = 200, seed: int = 0, level: float = 0.95) -> tuple[float, float]:
@@ -205,20 +206,21 @@ def sas_bootstrap(errors, scores, n_boot: int = 200, seed: int = 0, level: float
         return float("nan"), float("nan")
     n = e.size
     rng = np.random.default_rng(seed)
-    harm = np.r_[0.0, np.cumsum(1.0 / np.arange(1, n + 1, dtype=np.float64))]
+    harm = np.r_[0.0, np.cumsum(1.0 / np.arange(1, n + 1, dtype=np.float64))]  # H(0..N)
+    ch = np.r_[0.0, np.cumsum(harm[:-1])]  # CH(m) = sum_{i<m} H(i), m = 0..N
     o_s = np.argsort(-s, kind="stable")
-    g_s = _group_ids(s[o_s])
+    g_s = _group_starts(s[o_s])
     o_e = np.argsort(-e, kind="stable")
-    g_e = _group_ids(e[o_e])
+    g_e = _group_starts(e[o_e])
     chunk = max(1, min(n_boot, (1 << 22) // n))
     out = []
     for lo in range(0, n_boot, chunk):
         b = min(chunk, n_boot - lo)
         idx = rng.integers(0, n, size=(b, n))
-        w = np.bincount((idx + n * np.arange(b)[:, None]).ravel(), minlength=b * n).reshape(b, n).astype(np.float64)
+        w = np.stack([np.bincount(r, minlength=n) for r in idx])  # (b, N) counts, per replicate
         ew = w * e[None, :]
-        m = _weighted_aucoc(ew[:, o_s], w[:, o_s], g_s, int(g_s[-1]) + 1, harm, n)
-        opt = _weighted_aucoc(ew[:, o_e], w[:, o_e], g_e, int(g_e[-1]) + 1, harm, n)
+        m = _weighted_aucoc(ew[:, o_s], w[:, o_s], g_s, ch, harm[n], n)
+        opt = _weighted_aucoc(ew[:, o_e], w[:, o_e], g_e, ch, harm[n], n)
         rand = ew.sum(axis=1) / n
         # all errors of a resample equal <=> its optimal equals its mean (up to rounding)
         val = _sas_from(rand, m, opt)

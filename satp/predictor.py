@@ -54,10 +54,14 @@ class SampleIds(Dataset):
 
 
 def gather_batch(store: WindowStore, ids: np.ndarray | torch.Tensor) -> dict[str, torch.Tensor]:
-    """The batch of samples ``ids`` (B,), with the keys and dtypes of a collated WindowsDataset batch."""
+    """The batch of samples ``ids`` (B,): the keys of a collated WindowsDataset batch.
+
+    Same dtypes, except that hist_xy and fut_xy stay float64 (relative metres), so
+    world positions (origin + relative) are exact; the model casts to float32.
+    """
     ids = np.asarray(ids.cpu() if isinstance(ids, torch.Tensor) else ids, dtype=np.int64)
     a = store.array
-    f32 = {"features", "hist_xy", "fut_xy"}
+    f32 = {"features"}
     out = {}
     for k in BATCH_KEYS:
         v = np.asarray(a(k)[ids])

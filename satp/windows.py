@@ -71,13 +71,13 @@ _COLS = ["location", "track_id", "agent_type", "agent_group", "frame", "t", "x",
 
 @dataclass
 class DenseRecord:
-    """One record pivoted to dense arrays; column A (the last) is an empty padding agent.
+    """One record pivoted to dense (frame x agent) arrays; agent A (the last) is an empty padding agent.
 
-    Attributes (F frames from ``frame0``, A agents):
-        x, y, heading: (F, A + 1) float64, metres / rad, NaN / 0 where unobserved.
-        obs: (F, A + 1) bool.
-        track_id, agent_type, agent_group: (A,) str; group: (A + 1,) int8 (-1 pad).
-        slots: (F, V) int64 agent index per slot (A = empty), n_present / n_dropped: (F,).
+    Attributes (A agents, F frames from ``frame0``):
+        xyh: (3, F, A + 1) float64: x, y (metres), heading (rad); NaN where unobserved.
+        agents: (A rows) track_id, agent_type, agent_group, in agent-index order.
+        group: (A + 1,) int8 index into AGENT_GROUPS (-1 for the pad agent).
+        slots: (F, V) int64 agent index per slot (A = empty); n_present, n_dropped: (F,).
     """
 
     dataset: str
@@ -85,13 +85,8 @@ class DenseRecord:
     location: str
     hz: float
     frame0: int
-    x: np.ndarray
-    y: np.ndarray
-    heading: np.ndarray
-    obs: np.ndarray
-    track_id: np.ndarray
-    agent_type: np.ndarray
-    agent_group: np.ndarray
+    xyh: np.ndarray
+    agents: pl.DataFrame
     group: np.ndarray
     slots: np.ndarray
     n_present: np.ndarray
@@ -99,11 +94,11 @@ class DenseRecord:
 
     @property
     def n_frames(self) -> int:
-        return self.x.shape[0]
+        return self.xyh.shape[1]
 
     @property
     def n_agents(self) -> int:
-        return self.x.shape[1] - 1
+        return self.xyh.shape[2] - 1
 
 
 def record_files(data_dir: str | Path) -> list[tuple[str, str, Path]]:
@@ -125,11 +120,7 @@ def read_record(path: Path) -> pl.DataFrame:
     """Read one record's 2 Hz tracks, validated against the ``tracks`` schema (partition cols excluded)."""
     df = pl.read_parquet(path)
     schemas.load("tracks").validate(df, source=str(path), exclude_partitions=True)
-    df = df.select(_COLS)
-    dup = df.select(pl.struct("track_id", "frame").is_duplicated().arg_true()).to_series()
-    if len(dup):
-        raise ValueError(f"{path}: rows {dup.head(5).to_list()}: duplicate (track_id, frame)")
-    return df
+    return df.select(_COLS)
 
 
 def infer_hz(df: pl.DataFrame, path: Path | str = "<table>") -> float:
@@ -156,30 +147,32 @@ def _heading_expr() -> pl.Expr:
     return pl.arctan2(raw.sin(), raw.cos())  # wrapped to [-pi, pi]
 
 
-def densify(df: pl.DataFrame, dataset: str, record: str, max_agents: int, hz: float) -> DenseRecord:
-    """Pivot a record's long table into dense (F, A+1) arrays and choose the slots of every frame."""
-    df = df.with_columns(_heading_expr().alias("h"))
-    tid, ai = np.unique(df["track_id"].to_numpy().astype(str), return_inverse=True)
-    A = len(tid)
+def densify(
+    df: pl.DataFrame, dataset: str, record: str, max_agents: int, hz: float, source: str | Path = "<table>"
+) -> DenseRecord:
+    """Pivot a record's long table into the dense (3, F, A+1) array and choose the slots of every frame.
+
+    Raises ValueError naming ``source`` and the rows when a (track_id, frame) occurs twice.
+    """
+    df = df.with_columns(_heading_expr().alias("h"), (pl.col("track_id").rank("dense") - 1).cast(pl.Int64).alias("ai"))
+    agents = df.unique(subset="ai", keep="first", maintain_order=True).sort("ai").select(
+        "track_id", "agent_type", "agent_group")
+    A = agents.height
+    ai = df["ai"].to_numpy()
     frame = df["frame"].to_numpy()
     f0 = int(frame.min()) if len(frame) else 0
     fi = frame - f0
     F = int(fi.max()) + 1 if len(fi) else 0
-    x = np.full((F, A + 1), np.nan)
-    y = np.full((F, A + 1), np.nan)
-    h = np.zeros((F, A + 1))
-    obs = np.zeros((F, A + 1), dtype=bool)
+    cell = fi * (A + 1) + ai
+    dup = np.flatnonzero(np.bincount(cell, minlength=F * (A + 1))[cell] > 1)
+    if len(dup):
+        raise ValueError(f"{source}: rows {dup[:5].tolist()}: duplicate (track_id, frame)")
     xv, yv = df["x"].to_numpy(), df["y"].to_numpy()
-    x[fi, ai], y[fi, ai], h[fi, ai], obs[fi, ai] = xv, yv, df["h"].to_numpy(), True
-    # per-agent attributes (first row of each agent)
-    first = np.unique(ai, return_index=True)[1]
-    atype = df["agent_type"].to_numpy().astype(str)[first]
-    agroup = df["agent_group"].to_numpy().astype(str)[first]
+    xyh = np.full((3, F, A + 1), np.nan)
+    xyh[0, fi, ai], xyh[1, fi, ai], xyh[2, fi, ai] = xv, yv, df["h"].to_numpy()
     gcode = np.full(A + 1, -1, dtype=np.int8)
-    names = np.array(AGENT_GROUPS)
-    by_name = np.argsort(names)
-    gcode[:A] = by_name[np.searchsorted(names[by_name], agroup)]
-    # slots: per frame, agents sorted by distance to the centre of all present agents
+    gcode[:A] = agents["agent_group"].replace_strict({g: i for i, g in enumerate(AGENT_GROUPS)}, return_dtype=pl.Int8)
+    # slots: per frame, agents sorted by distance to the centre of all present agents (ties: track order)
     cnt = np.bincount(fi, minlength=F)
     with np.errstate(invalid="ignore", divide="ignore"):
         cx = np.bincount(fi, weights=xv, minlength=F) / cnt
@@ -192,10 +185,7 @@ def densify(df: pl.DataFrame, dataset: str, record: str, max_agents: int, hz: fl
     slots = np.full((F, max_agents), A, dtype=np.int64)
     slots[fi[order][keep], rank[keep]] = ai[order][keep]
     loc = df["location"][0] if df.height else ""
-    return DenseRecord(
-        dataset, record, loc, hz, f0, x, y, h, obs, tid, atype, agroup, gcode, slots,
-        cnt, np.maximum(cnt - max_agents, 0),
-    )
+    return DenseRecord(dataset, record, loc, hz, f0, xyh, agents, gcode, slots, cnt, np.maximum(cnt - max_agents, 0))
 
 
 def t0_frames(n_frames: int, n_present: np.ndarray, history: int, future: int, stride: int) -> np.ndarray:
@@ -206,55 +196,73 @@ def t0_frames(n_frames: int, n_present: np.ndarray, history: int, future: int, s
     return fr[n_present[fr] > 0]
 
 
+def _scatter(out: np.ndarray, base: np.ndarray, chans: list[np.ndarray]) -> None:
+    """``out[s, c, t, v] = chans[c][t, n]`` for the pairs n with flat base offset ``s * C*T*V + v``."""
+    S, C, T, V = out.shape
+    flat = out.reshape(-1)
+    idx = base[None, :] + (np.arange(T) * V)[:, None]  # (T, N)
+    for c, arr in enumerate(chans):
+        np.put(flat, idx if c == 0 else idx + c * T * V, arr)
+
+
 def gather(d: DenseRecord, fr0: np.ndarray, history: int, future: int, target_policy: str) -> dict[str, np.ndarray]:
-    """All windows of one record at once: arrays of :data:`satp.window_store.ARRAYS` for the t0 frames ``fr0``."""
-    T = history + future
-    win = fr0[:, None] + np.arange(-(history - 1), future + 1)[None, :]  # (S, T)
+    """All windows of one record at once: arrays of :data:`satp.window_store.ARRAYS` for the t0 frames ``fr0``.
+
+    The N occupied (sample, slot) pairs are gathered with one flat fancy index
+    into the dense (3, F, A+1) array as (T, N) arrays (T = history + future;
+    pairs innermost, so every numpy operation runs over long contiguous rows),
+    computed on packed, and scattered into the zero-filled (S, ...) outputs.
+    """
+    T, S, V, A1 = history + future, len(fr0), d.slots.shape[1], d.n_agents + 1
+    hp = history - 1
     ag = d.slots[fr0]  # (S, V)
     present = ag < d.n_agents
-    wi, ai = win[:, :, None], ag[:, None, :]
-    obs = d.obs[wi, ai]  # (S, T, V)
-    x, y = d.x[wi, ai], d.y[wi, ai]
-    hp = history - 1
-    n = present.sum(1)
-    origin = np.stack(
-        [np.where(present, x[:, hp], 0.0).sum(1) / n, np.where(present, y[:, hp], 0.0).sum(1) / n], axis=1
-    )
-    rx = np.where(obs, x - origin[:, 0, None, None], 0.0)
-    ry = np.where(obs, y - origin[:, 1, None, None], 0.0)
-    hobs = obs[:, :history]
-    both = hobs[:, 1:] & hobs[:, :-1]
-    dx = np.zeros_like(rx[:, :history])
-    dy = np.zeros_like(dx)
-    dx[:, 1:] = np.where(both, rx[:, 1:history] - rx[:, : history - 1], 0.0)
-    dy[:, 1:] = np.where(both, ry[:, 1:history] - ry[:, : history - 1], 0.0)
-    head = np.where(hobs, d.heading[wi[:, :history], ai], 0.0)
-    fmask = obs[:, history:]
-    if target_policy == "full":
-        target = present & obs.all(1)
-    else:
-        target = present & fmask.any(1)
-    return {
-        "features": np.stack([dx, dy, head, hobs], axis=1).astype(np.float32),
-        "hist_xy": np.stack([rx[:, :history], ry[:, :history]], axis=1),
-        "fut_xy": np.stack([rx[:, history:], ry[:, history:]], axis=1),
-        "fut_mask": fmask,
-        "present": present,
-        "target": target,
-        "origin": origin,
-        "group": d.group[ag],
+    s, v = np.nonzero(present)
+    fidx = (fr0[s] - hp)[None, :] * A1 + (np.arange(T) * A1)[:, None] + ag[s, v][None, :]  # (T, N)
+    flat = d.xyh.reshape(3, -1)
+    x, y, head = np.take(flat[0], fidx), np.take(flat[1], fidx), np.take(flat[2], fidx[:history])
+    obs = ~np.isnan(x)  # (T, N)
+    unobs = ~obs
+    with np.errstate(invalid="ignore", divide="ignore"):
+        n = np.bincount(s, minlength=S)
+        origin = np.stack([np.bincount(s, x[hp], S), np.bincount(s, y[hp], S)], axis=1) / n[:, None]
+    x -= origin[s, 0]
+    y -= origin[s, 1]
+    np.copyto(x, 0.0, where=unobs)
+    np.copyto(y, 0.0, where=unobs)
+    both = unobs[1:history] | unobs[:hp]
+    dxy = []
+    for r in (x, y):
+        dr = np.zeros((history, len(s)), np.float32)
+        np.subtract(r[1:history], r[:hp], out=dr[1:], casting="same_kind")
+        np.copyto(dr[1:], 0.0, where=both)
+        dxy.append(dr)
+    np.copyto(head, 0.0, where=unobs[:history])
+    is_t = obs.all(0) if target_policy == "full" else obs[history:].any(0)
+    out = {
+        "features": np.zeros((S, 4, history, V), np.float32), "hist_xy": np.zeros((S, 2, history, V)),
+        "fut_xy": np.zeros((S, 2, future, V)), "fut_mask": np.zeros((S, 1, future, V), bool),
+        "present": present, "target": np.zeros((S, V), bool), "origin": origin, "group": d.group[ag],
     }
+    _scatter(out["features"], s * (4 * history * V) + v, [*dxy, head, obs[:history]])
+    _scatter(out["hist_xy"], s * (2 * history * V) + v, [x[:history], y[:history]])
+    _scatter(out["fut_xy"], s * (2 * future * V) + v, [x[history:], y[history:]])
+    _scatter(out["fut_mask"], s * (future * V) + v, [obs[history:]])
+    out["fut_mask"] = out["fut_mask"][:, 0]
+    out["target"][s, v] = is_t
+    return out
 
 
 def _index_rows(d: DenseRecord, arrays: dict, fr0: np.ndarray, sid0: int, split: str) -> tuple[pl.DataFrame, pl.DataFrame]:
     s, v = np.nonzero(arrays["present"])
     a = d.slots[fr0][s, v]
     t0 = (fr0 + d.frame0) / d.hz
-    index = pl.DataFrame({
-        "sample_id": (s + sid0).astype(np.int64), "dataset": d.dataset, "record": d.record,
-        "t0": t0[s], "split": split, "slot": v.astype(np.int16), "track_id": d.track_id[a],
-        "agent_type": d.agent_type[a], "agent_group": d.agent_group[a], "is_target": arrays["target"][s, v],
-    })
+    index = d.agents[a].select(
+        pl.Series("sample_id", (s + sid0).astype(np.int64)), pl.lit(d.dataset).alias("dataset"),
+        pl.lit(d.record).alias("record"), pl.Series("t0", t0[s]), pl.lit(split).alias("split"),
+        pl.Series("slot", v.astype(np.int16)), "track_id", "agent_type", "agent_group",
+        pl.Series("is_target", arrays["target"][s, v]),
+    )
     samples = pl.DataFrame({
         "sample_id": np.arange(sid0, sid0 + len(fr0), dtype=np.int64), "dataset": d.dataset,
         "location": d.location, "record": d.record, "t0": t0, "split": split,
@@ -278,7 +286,7 @@ class _NpyAppender:
         a = np.ascontiguousarray(a, dtype=self.dtype)
         if a.shape[1:] != self.shape[1:]:
             raise ValueError(f"{self.f.name}: chunk shape {a.shape} does not fit {self.shape}")
-        self.f.write(a.tobytes())
+        a.tofile(self.f)
         self.rows += len(a)
 
     def close(self) -> None:
@@ -339,6 +347,7 @@ def build_windows(
         raise ValueError(f"target_policy must be one of {TARGET_POLICIES}, got {target_policy!r}")
     if history < 1 or future < 1 or stride < 1 or max_agents < 1:
         raise ValueError("history, future, stride and max_agents must be >= 1")
+    t_start = time.perf_counter()
     data_dir = Path(data_dir)
     out_dir = data_dir / "windows"
     files = record_files(data_dir)
@@ -352,7 +361,6 @@ def build_windows(
     manifest = make_manifest("windows", {"tracks_2hz": tree_hash(data_dir / "tracks_2hz")}, params)
     if not force and manifest_matches(out_dir / "manifest.json", manifest) and (out_dir / "build_report.json").exists():
         return {**read_json(out_dir / "build_report.json"), "skipped": True}
-    t_start = time.perf_counter()
     counts = [_count_samples(p, history, future, stride) for _, _, p in files]
     S = sum(c[0] for c in counts)
     shapes = _shapes(S, history, future, max_agents)
@@ -369,7 +377,7 @@ def build_windows(
             hz_seen.add(hz)
             if len(hz_seen) > 1:
                 raise ValueError(f"{path}: grid rate {hz} Hz differs from other records ({sorted(hz_seen)})")
-            d = densify(df, ds, rec, max_agents, hz)
+            d = densify(df, ds, rec, max_agents, hz, path)
             fr0 = t0_frames(d.n_frames, d.n_present, history, future, stride)
             assert len(fr0) == n_s
             arrays = gather(d, fr0, history, future, target_policy)

@@ -168,7 +168,7 @@ def test_exact_sas_sa_default(metrics, fake, ds):
     mask = _test_mask(fake["agents"], ds)
     err, est = fake["err_pred"][mask], fake["est_sa"][mask]
     for kind, e, s in [("ade", err.mean(1), est.mean(1)), ("fde", err[:, -1], est[:, -1])]:
-        r = _row(metrics, table="I", method="sa", dataset=ds, error_kind=kind)
+        r = _row(metrics, table="I", variant="concat-lstm-distance", dataset=ds, error_kind=kind)
         assert r["n"] == mask.sum()
         assert r["sas"] == pytest.approx(M.sas(e, s), abs=1e-12)
         assert r["aucoc"] == pytest.approx(M.aucoc(e, s), abs=1e-12)
@@ -279,10 +279,26 @@ def test_headline_and_cli(run_dir, metrics):
     assert lines[0] == "SAS ADE / SAS FDE (test split)"
     assert lines[1].split() == ["method", "interaction", "sind"]
     assert lines[2].startswith("sa ")  # sa first
-    sa = _row(metrics, table="I", method="sa", dataset="sind", error_kind="ade")["sas"]
+    sa = _row(metrics, table="I", variant="concat-lstm-distance", dataset="sind", error_kind="ade")["sas"]
     assert f"{sa:5.3f}" in lines[2]
     assert any(ln.startswith("sa[concat-lstm-distance-src_val]") for ln in lines)
     assert len(lines) == 2 + 4
     res = CliRunner().invoke(app, ["evaluate", str(run_dir), "--n-boot", "50", "--seed", "0"])
     assert res.exit_code == 0, res.output
     assert text in res.output and "metrics.parquet (68 rows)" in res.output
+
+
+def test_undefined_sas_is_null_with_warning(run_dir, tmp_path):
+    # a Table VI group with one agent (sind test): all its errors are equal -> SAS undefined
+    bad = tmp_path / "one"
+    shutil.copytree(run_dir, bad)
+    (bad / "metrics.parquet").unlink()
+    for f in (bad / "diagnostics").glob("*.parquet"):
+        df = pl.read_parquet(f)
+        df = df.with_columns(agent_group=pl.when((pl.col("sample_id") == 4) & (pl.col("slot") == 0))
+                             .then(pl.lit("unknown")).otherwise(pl.col("agent_group")))
+        df.write_parquet(f)
+    with pytest.warns(RuntimeWarning, match=r"2 metric row\(s\) have undefined SAS"):
+        m = evaluate(bad, n_boot=10)
+    u = m.filter(pl.col("agent_group") == "unknown")
+    assert u.height == 2 and u["n"].to_list() == [1, 1] and u["sas"].null_count() == 2

@@ -1,7 +1,74 @@
-"""CLI commands of the ingest area (placeholder until the area's issue lands)."""
+"""CLI commands of the ingest area: ``satp ingest sind|interaction`` and ``satp resample``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
 
 import typer
+
+ingest_app = typer.Typer(help="Ingest raw SinD / INTERACTION CSVs into the canonical tables.\n\n"
+                         "Example: satp ingest sind ../shared/data/sind --out data", no_args_is_help=True)
+
+
+def _run(fn, *args, **kw) -> None:
+    from satp.ingest import IngestError
+
+    try:
+        out = fn(*args, **kw)
+    except (IngestError, FileNotFoundError, ValueError) as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2)
+    typer.echo(json.dumps(out, sort_keys=True))
+
+
+@ingest_app.command("sind")
+def sind(
+    raw_dir: Path = typer.Argument(..., help="SinD download: city folders of record folders, or one record folder"),
+    out: Path = typer.Option(..., "--out", help="DATA_DIR to write tables and ingest_report.json into"),
+    force: bool = typer.Option(False, help="re-ingest even when the manifest matches"),
+) -> None:
+    """Ingest SinD tracks, metadata and traffic lights into DATA_DIR.
+
+    Example: satp ingest sind ../shared/data/sind --out data
+    """
+    from satp.ingest import ingest_sind
+
+    _run(ingest_sind, raw_dir, out, force=force)
+
+
+@ingest_app.command("interaction")
+def interaction(
+    raw_dir: Path = typer.Argument(..., help="INTERACTION root, recorded_trackfiles/ or one scenario folder"),
+    out: Path = typer.Option(..., "--out", help="DATA_DIR to write tables and ingest_report.json into"),
+    force: bool = typer.Option(False, help="re-ingest even when the manifest matches"),
+) -> None:
+    """Ingest INTERACTION vehicle/pedestrian track files into DATA_DIR.
+
+    Example: satp ingest interaction ../shared/data/interaction --out data
+    """
+    from satp.ingest import ingest_interaction
+
+    _run(ingest_interaction, raw_dir, out, force=force)
+
+
+def resample_cmd(
+    data_dir: Path = typer.Argument(..., help="DATA_DIR holding tracks/"),
+    hz: float = typer.Option(2.0, "--hz", help="grid rate in Hz (t = k / hz)"),
+    max_gap: float = typer.Option(0.5, "--max-gap", help="no interpolation across raw gaps longer than this (s)"),
+    force: bool = typer.Option(False, help="recompute even when the manifest matches"),
+) -> None:
+    """Resample DATA_DIR/tracks onto a t = k / hz grid into DATA_DIR/tracks_2hz.
+
+    Example: satp resample data --hz 2 --max-gap 0.5
+    """
+    from satp.resample import resample
+
+    _run(resample, data_dir, hz=hz, max_gap=max_gap, force=force)
 
 
 def register(app: typer.Typer) -> None:
     """Add this area's commands to the top-level app."""
+    app.add_typer(ingest_app, name="ingest", help="Ingest raw SinD / INTERACTION CSVs (sind, interaction).\n\n"
+                   "Example: satp ingest sind ../shared/data/sind --out data")
+    app.command("resample", help=None)(resample_cmd)

@@ -1,7 +1,54 @@
-"""CLI commands of the report area (placeholder until the area's issue lands)."""
+"""CLI commands of the report area: ``satp report`` and ``satp query``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
 
 import typer
 
 
+def report(
+    run_dir: Path = typer.Argument(..., help="RUN_DIR (or the pipeline's out DIR with run/ inside)"),
+    out: Path = typer.Option(..., "--out", help="output folder; index.html is written inside"),
+) -> None:
+    """Write a self-contained HTML report (Tables I-VI beside the paper's, figures, efficiency).
+
+    Example: satp report runs/demo/run --out reports/demo
+    """
+    from satp.report import build_report
+
+    path = build_report(run_dir, out)
+    typer.echo(str(path))
+
+
+def query(
+    path: Path = typer.Argument(..., help="a data dir, a run dir or the pipeline's out dir"),
+    sql: Optional[str] = typer.Argument(None, help="SQL over the views tracks, tracks_2hz, windows, samples, "
+                                        "predictions, diagnostics, metrics, efficiency"),
+    fmt: str = typer.Option("table", "--format", help="table, csv or json"),
+    show_schema: bool = typer.Option(False, "--schema", help="list the views and their columns"),
+) -> None:
+    """Run DuckDB SQL over the Parquet tables a run has written.
+
+    Example: satp query runs/demo "SELECT method, error_kind, sas FROM metrics WHERE \"table\" = 'I'"
+    """
+    from satp.query import query as run_query
+    from satp.query import schema
+
+    if show_schema:
+        typer.echo(schema(path))
+        return
+    if not sql:
+        raise typer.BadParameter("give an SQL string or --schema", param_hint="SQL")
+    try:
+        typer.echo(run_query(path, sql, fmt))
+    except (ValueError, FileNotFoundError) as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from e
+
+
 def register(app: typer.Typer) -> None:
     """Add this area's commands to the top-level app."""
+    app.command("report")(report)
+    app.command("query")(query)

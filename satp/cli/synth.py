@@ -1,7 +1,61 @@
-"""CLI commands of the synth area (placeholder until the area's issue lands)."""
+"""CLI commands of the synth area: synthetic SinD / INTERACTION raw trees."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
 
 import typer
 
+synth_app = typer.Typer(help="Generate synthetic intersection traffic in raw SinD / INTERACTION layouts.", no_args_is_help=True)
+
+
+@synth_app.command("sind")
+def sind(
+    out_dir: Path = typer.Argument(..., help="raw tree root; records go to OUT_DIR/<city>/syn_<r>/"),
+    records: int = typer.Option(1, help="number of record folders"),
+    minutes: float = typer.Option(1.0, help="duration of each record (min)"),
+    seed: int = typer.Option(0, help="random seed (same seed -> byte-identical files)"),
+    city: str = typer.Option("Synthetic", help="city folder name"),
+    density: float = typer.Option(1.0, help="arrival-rate multiplier (1 = Tianjin 8_2_1 rates)"),
+    plot: Optional[Path] = typer.Option(None, help="write a PNG of the first record's paths"),
+) -> None:
+    """Write synthetic SinD-layout records (tracks, metas, traffic lights at 9.99 Hz).
+
+    Example: satp synth sind raw/sind --records 8 --minutes 3 --seed 0 --plot raw/sind.png
+    """
+    from satp.synth import SIND_SCENE, synth_sind
+    from satp.synth.plot import plot_sind_record
+
+    folders = synth_sind(out_dir, records=records, minutes=minutes, seed=seed, city=city, density=density)
+    for f in folders:
+        typer.echo(str(f))
+    if plot is not None and folders:
+        typer.echo(str(plot_sind_record(folders[0], SIND_SCENE, plot)))
+
+
+@synth_app.command("interaction")
+def interaction(
+    out_dir: Path = typer.Argument(..., help="raw tree root; writes OUT_DIR/recorded_trackfiles/<scenario>/"),
+    scenario: str = typer.Option("SYN_Intersection_VA", help="scenario folder name"),
+    minutes: float = typer.Option(1.0, help="duration (min)"),
+    seed: int = typer.Option(0, help="random seed"),
+    density: float = typer.Option(1.0, help="arrival-rate multiplier"),
+    plot: Optional[Path] = typer.Option(None, help="write a PNG of the paths"),
+) -> None:
+    """Write a synthetic INTERACTION-layout scenario (10 Hz, other geometry and speeds).
+
+    Example: satp synth interaction raw/interaction --scenario SYN_Intersection_VA --minutes 3 --seed 0
+    """
+    from satp.synth import INTERACTION_SCENE, synth_interaction
+    from satp.synth.plot import plot_interaction
+
+    folder = synth_interaction(out_dir, scenario=scenario, minutes=minutes, seed=seed, density=density)
+    typer.echo(str(folder))
+    if plot is not None:
+        typer.echo(str(plot_interaction(folder, INTERACTION_SCENE, plot)))
+
 
 def register(app: typer.Typer) -> None:
-    """Add this area's commands to the top-level app."""
+    """Add ``satp synth sind|interaction`` to the top-level app."""
+    app.add_typer(synth_app, name="synth")

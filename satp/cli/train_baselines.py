@@ -1,7 +1,84 @@
-"""CLI commands of the train_baselines area (placeholder until the area's issue lands)."""
+"""CLI of the baselines area: ``satp train baseline``, ``satp diagnose``, ``satp bench-inference``."""
+
+from __future__ import annotations
+
+import json
+from enum import Enum
+from pathlib import Path
+from typing import List, Optional
 
 import typer
 
 
+class Baseline(str, Enum):
+    mu = "mu"
+    mc_dropout = "mc-dropout"
+    ensemble = "ensemble"
+    ae = "ae"
+
+
+def train_baseline_cmd(
+    name: Baseline = typer.Argument(..., help="Baseline to train: mu, mc-dropout, ensemble or ae."),
+    data_dir: Path = typer.Argument(..., help="DATA_DIR with windows/."),
+    run: Path = typer.Option(..., "--run", help="RUN_DIR (with predictor/ for mc-dropout and ae)."),
+    epochs: Optional[int] = typer.Option(None, help="Epochs (default: the stage-1 predictor's)."),
+    batch_size: Optional[int] = typer.Option(None, "--batch-size", help="Samples per batch (default: predictor's)."),
+    lr: Optional[float] = typer.Option(None, help="Adam learning rate (default: predictor's)."),
+    seed: int = typer.Option(0, help="Base seed (ensemble member k uses 1000 (k + 1) + seed)."),
+    members: int = typer.Option(5, help="Ensemble members."),
+    modes: int = typer.Option(4, help="MU: number of learned maneuver modes K."),
+    device: str = typer.Option("auto", help="auto (CUDA if available, else CPU), cpu or cuda."),
+    force: bool = typer.Option(False, "--force", help="Retrain even when the manifest matches."),
+) -> None:
+    """Train a baseline of Sec. IV-C into RUN_DIR/baselines/<name>/ and print its parameter count.
+
+    Example: satp train baseline ensemble runs/demo/data --run runs/demo/run --epochs 10
+    """
+    from satp.baselines import train_baseline
+
+    res = train_baseline(name.value, data_dir, run, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
+                         device=device, members=members, modes=modes, force=force)
+    typer.echo(json.dumps(res, indent=2, default=str))
+
+
+def diagnose_cmd(
+    run_dir: Path = typer.Argument(..., help="RUN_DIR with the trained baseline."),
+    method: str = typer.Option(..., "--method", help="mu (= mu_nmap + mu_entropy), mc_dropout, ensemble or ae."),
+    split: Optional[List[str]] = typer.Option(None, "--split", help="Splits to diagnose (repeatable; default all)."),
+    device: str = typer.Option("auto", help="auto (CUDA if available, else CPU), cpu or cuda."),
+    batch_size: int = typer.Option(64, "--batch-size", help="Samples per forward pass."),
+    data: Optional[Path] = typer.Option(None, "--data", help="DATA_DIR (default: RUN_DIR/run.json's)."),
+) -> None:
+    """Write a baseline's predictions/ and diagnostics/ tables for the target agents.
+
+    Example: satp diagnose runs/demo/run --method mc_dropout
+    """
+    from satp.baselines import diagnose
+
+    out = diagnose(run_dir, method, device=device, splits=tuple(split) if split else None,
+                   batch_size=batch_size, data_dir=data)
+    typer.echo(json.dumps(out, indent=2))
+
+
+def bench_inference_cmd(
+    run_dir: Path = typer.Argument(..., help="RUN_DIR with the predictor and any trained methods."),
+    frames: int = typer.Option(200, help="Timed frames (test samples, batch of one) per method and device."),
+    threads: int = typer.Option(2, help="torch intra-op threads on the CPU."),
+    device: str = typer.Option("auto", help="auto (CPU, plus CUDA when present), cpu or cuda."),
+    warmup: int = typer.Option(20, help="Untimed warm-up frames."),
+) -> None:
+    """Measure parameters and ms per frame of every method; write RUN_DIR/efficiency.parquet.
+
+    Example: satp bench-inference runs/demo/run --frames 200 --threads 2 --device auto
+    """
+    from satp.bench_inference import bench_inference, format_ratios
+
+    df = bench_inference(run_dir, frames=frames, threads=threads, device=device, warmup=warmup, quiet=True)
+    typer.echo(format_ratios(df))
+
+
 def register(app: typer.Typer, train_app: typer.Typer) -> None:
     """Add this area's commands: top-level ones to app, satp train X ones to train_app."""
+    train_app.command("baseline")(train_baseline_cmd)
+    app.command("diagnose")(diagnose_cmd)
+    app.command("bench-inference")(bench_inference_cmd)

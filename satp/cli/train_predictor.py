@@ -1,7 +1,59 @@
-"""CLI commands of the train_predictor area (placeholder until the area's issue lands)."""
+"""CLI of the predictor area: ``satp train predictor`` and ``satp cache``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
 
 import typer
 
 
+def _summary(res: dict) -> str:
+    return json.dumps(res, indent=2, default=str)
+
+
+def train_predictor_cmd(
+    data_dir: Path = typer.Argument(..., help="DATA_DIR with windows/ (from `satp build-windows`)."),
+    run: Path = typer.Option(..., "--run", help="RUN_DIR to write predictor/ and run.json into."),
+    epochs: int = typer.Option(10, help="Training epochs."),
+    batch_size: int = typer.Option(32, "--batch-size", help="Samples per batch."),
+    lr: float = typer.Option(1e-3, help="Adam learning rate."),
+    seed: int = typer.Option(0, help="Seed of the initialisation, shuffling and dropout."),
+    step_size: int = typer.Option(10, "--step-size", help="StepLR step (epochs)."),
+    gamma: float = typer.Option(0.5, help="StepLR decay factor."),
+    device: str = typer.Option("auto", help="auto (CUDA if available, else CPU), cpu or cuda."),
+    force: bool = typer.Option(False, "--force", help="Retrain even when the manifest matches."),
+) -> None:
+    """Train the GRIP++-style predictor on DATA_DIR/windows (resumes after an interruption).
+
+    Example: satp train predictor runs/demo/data --run runs/demo/run --epochs 10 --batch-size 32
+    """
+    from satp.predictor import train_predictor
+
+    res = train_predictor(data_dir, run, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
+                          device=device, step_size=step_size, gamma=gamma, force=force)
+    res.pop("history", None)
+    typer.echo(_summary(res))
+
+
+def cache_cmd(
+    run_dir: Path = typer.Argument(..., help="RUN_DIR with a trained predictor/."),
+    device: str = typer.Option("auto", help="auto (CUDA if available, else CPU), cpu or cuda."),
+    batch_size: int = typer.Option(64, "--batch-size", help="Samples per forward pass."),
+    force: bool = typer.Option(False, "--force", help="Rebuild even when the manifest matches."),
+) -> None:
+    """Run the frozen predictor over every split; write RUN_DIR/cache and predictor/cv predictions.
+
+    Example: satp cache runs/demo/run --device auto
+    """
+    from satp.cache import build_cache
+
+    res = build_cache(run_dir, device=device, batch_size=batch_size, force=force)
+    short = {k: (v["metrics"] if isinstance(v, dict) and "metrics" in v else v) for k, v in res.items()}
+    typer.echo(_summary(short))
+
+
 def register(app: typer.Typer, train_app: typer.Typer) -> None:
-    """Add this area's commands: top-level ones to app, satp train X ones to train_app."""
+    """Add this area's commands: ``satp cache`` to app, ``satp train predictor`` to train_app."""
+    train_app.command("predictor")(train_predictor_cmd)
+    app.command("cache")(cache_cmd)

@@ -1,7 +1,66 @@
-"""CLI commands of the train_sa area (placeholder until the area's issue lands)."""
+"""CLI of the self-awareness area: ``satp train sa`` (stage 2) and ``satp train joint`` (Table IV)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
 
 import typer
 
 
+def _echo(res: dict) -> None:
+    res = {k: v for k, v in res.items() if k != "history"}
+    typer.echo(json.dumps(res, indent=2, default=str))
+
+
+def train_sa_cmd(
+    run_dir: Path = typer.Argument(..., help="RUN_DIR with cache/ (from `satp cache RUN_DIR`)."),
+    fusion: str = typer.Option("concat", help="Fusion: concat (paper), add or gf (graph feature only)."),
+    estimator: str = typer.Option("lstm", help="Error-estimation model: lstm (paper), mlp, conv or none."),
+    label: str = typer.Option("distance", help="Output form: distance (paper), position or velocity."),
+    source: str = typer.Option("train", help="Rows stage 2 learns from: train (paper) or val (kfold: not implemented)."),
+    epochs: int = typer.Option(30, help="Training epochs."),
+    batch_size: int = typer.Option(256, "--batch-size", help="Agents per batch."),
+    lr: float = typer.Option(1e-3, help="Adam learning rate."),
+    step_size: int = typer.Option(10, "--step-size", help="StepLR step (epochs)."),
+    gamma: float = typer.Option(0.5, help="StepLR decay factor."),
+    seed: int = typer.Option(0, help="Seed of the initialisation and shuffling."),
+    device: str = typer.Option("auto", help="auto (CUDA if available, else CPU), cpu or cuda."),
+    force: bool = typer.Option(False, "--force", help="Retrain even when the manifest matches."),
+) -> None:
+    """Train the self-awareness module on the frozen predictor's cache; write its diagnostics.
+
+    Example: satp train sa runs/demo/run --fusion concat --estimator lstm --label distance --epochs 30
+    """
+    from satp.sa import train_sa
+
+    _echo(train_sa(run_dir, fusion=fusion, estimator=estimator, label=label, source=source, epochs=epochs,
+                   batch_size=batch_size, lr=lr, step_size=step_size, gamma=gamma, seed=seed, device=device,
+                   force=force))
+
+
+def train_joint_cmd(
+    data_dir: Path = typer.Argument(..., help="DATA_DIR with windows/."),
+    run: Path = typer.Option(..., "--run", help="RUN_DIR to write joint/, predictions and diagnostics into."),
+    lam: float = typer.Option(0.1, "--lambda", help="Weight of L_sa in L = L_tp + lambda * L_sa (Eq. 4)."),
+    epochs: int = typer.Option(10, help="Training epochs."),
+    batch_size: int = typer.Option(32, "--batch-size", help="Samples per batch."),
+    lr: float = typer.Option(1e-3, help="Adam learning rate."),
+    seed: int = typer.Option(0, help="Seed of the initialisation, shuffling and dropout."),
+    device: str = typer.Option("auto", help="auto (CUDA if available, else CPU), cpu or cuda."),
+    force: bool = typer.Option(False, "--force", help="Retrain even when the manifest matches."),
+) -> None:
+    """Single-stage variant: train the predictor and the SA module together (Table IV).
+
+    Example: satp train joint runs/demo/data --run runs/demo/run --lambda 0.1 --epochs 10
+    """
+    from satp.sa import train_joint
+
+    _echo(train_joint(data_dir, run, lam=lam, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
+                      device=device, force=force))
+
+
 def register(app: typer.Typer, train_app: typer.Typer) -> None:
-    """Add this area's commands: top-level ones to app, satp train X ones to train_app."""
+    """Add ``satp train sa`` and ``satp train joint`` to train_app."""
+    train_app.command("sa")(train_sa_cmd)
+    train_app.command("joint")(train_joint_cmd)

@@ -22,8 +22,8 @@ non-integer / empty frame      reject     ``invalid_frame``
 non-numeric/NaN/inf/empty t    reject     ``invalid_timestamp``
 non-numeric/NaN/inf/empty x,y  reject     ``invalid_xy``
 same (track, frame) twice      reject     ``duplicate_track_frame`` (first row kept)
-frames out of order            repair     ``frames_out_of_order`` (rows sorted by
-                                          track_id, frame)
+frames out of order            repair     ``frames_out_of_order`` (each track's rows
+                                          put together, frames ascending)
 non-numeric/NaN/inf vx, vy,    repair     ``invalid_<col>_to_null`` (set to null)
 heading, length, width
 unknown / empty agent type     repair     ``unknown_agent_type`` -> 'unknown', raw
@@ -224,11 +224,18 @@ def ensure_columns(df: pl.DataFrame, dtypes: dict[str, pl.DataType]) -> pl.DataF
     return df.with_columns(add) if add else df
 
 
-def map_agent_type(raw: pl.Expr) -> tuple[pl.Expr, pl.Expr, pl.Expr]:
-    """(raw_agent_type, agent_type, agent_group) expressions from a raw label column."""
-    raw_s = raw.fill_null("")
-    typ = raw_s.str.strip_chars().str.to_lowercase().replace_strict(RAW_TO_TYPE, default="unknown", return_dtype=pl.String)
-    grp = typ.replace_strict(TYPE_TO_GROUP, default="unknown", return_dtype=pl.String)
+def map_agent_type(df: pl.DataFrame, col: str) -> tuple[pl.Expr, pl.Expr, pl.Expr]:
+    """(raw_agent_type, agent_type, agent_group) expressions for the raw label column ``col``.
+
+    Labels are matched stripped and lower-cased against ``RAW_TO_TYPE``; the
+    mapping is built from the column's few distinct labels, then applied as one
+    hash lookup per row.
+    """
+    labels = df.get_column(col).fill_null("").unique().to_list()
+    to_type = {lab: RAW_TO_TYPE.get(lab.strip().lower(), "unknown") for lab in labels}
+    raw_s = pl.col(col).fill_null("")
+    typ = raw_s.replace_strict(to_type, default="unknown", return_dtype=pl.String)
+    grp = raw_s.replace_strict({k: TYPE_TO_GROUP[v] for k, v in to_type.items()}, default="unknown", return_dtype=pl.String)
     return raw_s.alias("raw_agent_type"), typ.alias("agent_type"), grp.alias("agent_group")
 
 

@@ -29,7 +29,7 @@ class FileReport:
 
     dataset: str
     record: str
-    table: str
+    kind: str
     path: str
     sha256: str = ""
     rows_read: int = 0

@@ -32,7 +32,6 @@ import polars as pl
 
 from satp import schemas
 from satp.ingest.base import (
-    LINE,
     Adapter,
     IngestError,
     RawFile,
@@ -42,6 +41,7 @@ from satp.ingest.base import (
     ensure_columns,
     map_agent_type,
     read_csv_checked,
+    read_header,
     reject_duplicates,
 )
 from satp.ingest.report import FileReport
@@ -73,14 +73,14 @@ FILE_KINDS: dict[str, tuple[re.Pattern, str]] = {
 }
 
 
-def _classify(folder: Path) -> tuple[dict[str, list[Path]], list[str]]:
+def _classify(folder: Path) -> dict[str, list[Path]]:
     found: dict[str, list[Path]] = {}
     for p in sorted(folder.iterdir()):
         if p.is_file():
             for kind, (pat, _) in FILE_KINDS.items():
                 if pat.match(p.name):
                     found.setdefault(kind, []).append(p)
-    return found, []
+    return found
 
 
 class SindAdapter(Adapter):
@@ -96,7 +96,7 @@ class SindAdapter(Adapter):
         for folder in cands:
             if any(part.startswith(".") for part in folder.relative_to(raw_dir).parts):
                 continue
-            found, _ = _classify(folder)
+            found = _classify(folder)
             if not found:
                 continue
             rid = folder.name
@@ -158,7 +158,7 @@ def read_meta(path: Path, rep: FileReport, location: str, table: str) -> pl.Data
     df = apply_rejects(df, rep, [("missing_track_id", pl.col("trackId").is_null() | (pl.col("trackId").str.strip_chars() == ""))])
     df = _strip(df, ["trackId"] + [c for c in ("CrossType", "Signal_Violation_Behavior") if c in dtypes])
     df = reject_duplicates(df, rep, ["trackId"])
-    raw_c, typ, grp = map_agent_type(pl.col("class"))
+    raw_c, typ, grp = map_agent_type(df, "class")
     bad_num = [c for c in dtypes if dtypes[c] != STR]
     df = df.with_columns(
         pl.lit(location).alias("location"), pl.col("trackId").alias("track_id"), raw_c.alias("raw_class"), typ, grp,
@@ -189,8 +189,6 @@ def light_columns(path: Path, header: list[str]) -> dict[str, tuple[str, int]]:
 
 def read_lights(path: Path, rep: FileReport, location: str) -> pl.DataFrame:
     """A SinD traffic-light file (wide: one column per light) -> long traffic_lights rows."""
-    from satp.ingest.base import read_header
-
     header = read_header(path)
     lights = light_columns(path, header) if header else {}
     dtypes = {"RawFrameID": I64, "timestamp(ms)": F64, **{c: I64 for c in lights}}

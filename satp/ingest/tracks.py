@@ -34,8 +34,9 @@ def canonical_tracks(df: pl.DataFrame, rep: FileReport, location: str, heading_c
 
     ``heading_cols``: raw heading columns in priority order (first non-null
     wins; a fallback value counts as the ``heading_from_<col>`` repair); [] for
-    pedestrians (heading null). Returns rows sorted by (track_id, frame) with
-    the tracks schema's non-partition columns.
+    pedestrians (heading null). Returns rows with
+    the tracks schema's non-partition columns, tracks in order of their
+    first row in the file, frames ascending within a track.
     """
     df = ensure_columns(df, {**BASE_DTYPES, **{c: F64 for c in heading_cols}})
     df = apply_rejects(df, rep, [
@@ -44,14 +45,15 @@ def canonical_tracks(df: pl.DataFrame, rep: FileReport, location: str, heading_c
         ("invalid_timestamp", ~finite("timestamp_ms")),
         ("invalid_xy", ~finite("x") | ~finite("y")),
     ])
-    df = reject_duplicates(df, rep, ["track_id", "frame_id"])
+    in_order = _in_track_order(df)  # then no (track, frame) can repeat
+    if not in_order:
+        df = reject_duplicates(df, rep, ["track_id", "frame_id"])
     df = null_invalid(df, ["vx", "vy", "length", "width", *heading_cols])
-    raw_t, typ, grp = map_agent_type(pl.col("agent_type"))
+    raw_t, typ, grp = map_agent_type(df, "agent_type")
     heading = pl.coalesce([pl.col(c) for c in heading_cols]) if heading_cols else pl.lit(None, F64)
-    flags = [
-        (pl.col("frame_id") < pl.col("frame_id").shift(1).over("track_id")).fill_null(False).alias("__rep_frames_out_of_order"),
-        (typ == "unknown").alias("__rep_unknown_agent_type"),
-    ]
+    order_flag = pl.lit(False) if in_order else (
+        pl.col("frame_id") < pl.col("frame_id").shift(1).over("track_id")).fill_null(False)
+    flags = [order_flag.alias("__rep_frames_out_of_order"), (typ == "unknown").alias("__rep_unknown_agent_type")]
     flags += [
         (pl.col(heading_cols[0]).is_null() & pl.col(c).is_not_null()).alias(f"__rep_heading_from_{c}")
         for c in heading_cols[1:]
@@ -62,7 +64,22 @@ def canonical_tracks(df: pl.DataFrame, rep: FileReport, location: str, heading_c
         pl.col("frame_id").alias("frame"), (pl.col("timestamp_ms") / 1000.0).alias("t"), heading.alias("heading"),
     )
     df = count_repairs(df, rep)
-    out = schemas.load("tracks").conform(df, exclude_partitions=True).sort(["track_id", "frame"])
+    out = schemas.load("tracks").conform(df, exclude_partitions=True)
+    if not in_order:
+        first = pl.col("__row").min().over("track_id")
+        out = out.with_row_index("__row").sort([first, pl.col("frame")]).drop("__row")
     rep.rows_written = out.height
     rep.output_rows = out.height
     return out
+
+
+def _in_track_order(df: pl.DataFrame) -> bool:
+    """True when every track's rows are contiguous with strictly increasing frames."""
+    if df.height < 2:
+        return True
+    same = pl.col("track_id") == pl.col("track_id").shift(1)
+    r = df.select(
+        (same & (pl.col("frame_id") <= pl.col("frame_id").shift(1))).any().alias("back"),
+        ((~same).fill_null(True).sum() == pl.col("track_id").n_unique()).alias("contiguous"),
+    ).row(0)
+    return (not r[0]) and bool(r[1])

@@ -72,7 +72,7 @@ def agent_scores(run_dir: Path, split: str = "test") -> pl.DataFrame | None:
         return None
     con = connect(run_dir)
     try:
-        df = con.execute(
+        cur = con.sql(
             """
             SELECT d.method, d.variant, d.pred_method, d.pred_variant, d.dataset, d.split,
                    d.sample_id, d.slot, d.agent_group, p.ade, p.fde, d.score_ade, d.score_fde
@@ -82,8 +82,9 @@ def agent_scores(run_dir: Path, split: str = "test") -> pl.DataFrame | None:
             WHERE d.step = 1 AND d.split = ?
             ORDER BY d.method, d.variant, d.sample_id, d.slot
             """,
-            [split],
-        ).pl()
+            params=[split],
+        )
+        df = pl.from_arrow(cur.to_arrow_table())
     finally:
         con.close()
     return df if df.height else None
@@ -95,7 +96,7 @@ def agent_steps(run_dir: Path, method: str, variant: str, keys: pl.DataFrame) ->
     con = connect(run_dir)
     try:
         con.register("keys", keys.select("sample_id", "slot").to_arrow())
-        return con.execute(
+        cur = con.sql(
             """
             SELECT d.sample_id, d.slot, d.step, p.pred_x, p.pred_y, p.gt_x, p.gt_y, p.err, d.est
             FROM diagnostics d
@@ -106,8 +107,9 @@ def agent_steps(run_dir: Path, method: str, variant: str, keys: pl.DataFrame) ->
             WHERE d.method = ? AND d.variant = ?
             ORDER BY d.sample_id, d.slot, d.step
             """,
-            [method, variant],
-        ).pl()
+            params=[method, variant],
+        )
+        return pl.from_arrow(cur.to_arrow_table())
     finally:
         con.close()
 

@@ -45,17 +45,16 @@ def _v(row: dict, field: str) -> str:
 def _cell(row: dict, table: str) -> str:
     sas = _v(row, "sas")
     ci = f'<span class="ci">95% CI [{_v(row, "sas_lo")}, {_v(row, "sas_hi")}]</span>'
-    n = f'<span class="ci">n = {_v(row, "n")}</span>'
+    n = f'n = {_v(row, "n")}'
     if table in ("I", "IV"):
         main = f'{_v(row, "aucoc")}/{sas}'
-        extra = f'<span class="ci">mean error {_v(row, "mean_error")} m</span>'
+        n = f'mean error {_v(row, "mean_error")} m, {n}'
     elif table == "V":
         main = f'{_v(row, "aucoc_random")}/{_v(row, "aucoc")}/{_v(row, "aucoc_optimal")}/{sas}'
-        extra = ""
     else:
-        main, extra = sas, ""
+        main = sas
     key = "|".join(escape(str(row[k])) for k in KEY)
-    return f'<td data-m="{key}"><span class="main">{main}</span>{ci}{extra}{n}</td>'
+    return f'<td data-m="{key}"><span class="main">{main}</span>{ci}<span class="ci">{n}</span></td>'
 
 
 def parse_variant(variant: str) -> dict[str, str]:
@@ -81,7 +80,8 @@ def _row_header(table: str, r: dict, many_methods: bool) -> list[str]:
         rest = f' ({pv["fusion"]}-{pv["estimator"]}{"-" + pv["suffix"] if pv.get("suffix") else ""})' if "fusion" in pv else ""
         return [escape(lab + rest)]
     if table == "IV":
-        proc = {"sa": "Two-stage (ours)", "joint": "Single-stage (weighting)"}.get(r["method"], name)
+        single = r["method"] == "joint" or r["variant"].endswith("-joint")
+        proc = "Single-stage (weighting)" if single else "Two-stage (ours)" if r["method"] == "sa" else name
         return [escape(proc + (f" [{var}]" if var else ""))]
     if table == "V":
         step = r["error_kind"].removeprefix("step")

@@ -105,7 +105,7 @@ def draw_population(
         cols["length"].append(np.maximum(rng.normal(lm, ls, n), 0.6 * lm))
         cols["width"].append(np.maximum(rng.normal(wm, wsd, n), 0.6 * wm))
         cols["v0"].append(np.clip(rng.normal(vm, vs, n), 0.5 * vm, 1.6 * vm))
-        cols["a_max"].append(am * rng.uniform(0.8, 1.2, n))
+        cols["a_max"].append(am * rng.uniform(0.8, 1.2, n) * np.where(runner & (kind != 2), 1.4, 1.0))
         cols["b"].append(bm * rng.uniform(0.8, 1.2, n))
         cols["T"].append(tm * rng.uniform(0.8, 1.2, n))
         cols["s0"].append(np.full(n, s0))

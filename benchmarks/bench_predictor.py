@@ -1,0 +1,133 @@
+"""Benchmark the GRIP++-style predictor: training throughput and per-frame inference latency.
+
+Compares our packed decoding (the GRU decoders run over the occupied /
+target slots only) with all-slots decoding of the same model in the same run
+(GRIP++'s way: the decoders run over all V = 120 slots), and prints ratios.
+
+Data: tests/_dummies.make_windows with 48 slots (12..48 agents per sample),
+zero-padded to V = 120 slots, so a sample looks like a SinD frame with a
+realistic number of agents in GRIP++'s 120-slot tensor.
+
+Usage: .venv/bin/python benchmarks/bench_predictor.py [--threads 2] [--steps 12] [--runs 200] [--device cpu]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from satp.device import resolve  # noqa: E402
+from satp.models.grip import GripConfig, count_parameters  # noqa: E402
+from satp.predictor import build_adapter, gather_batch, masked_errors, predictor_frame_fn  # noqa: E402
+from satp.window_store import WindowStore, write_windows  # noqa: E402
+from tests._dummies import make_windows  # noqa: E402
+
+GRIPPP_TRAIN_SPS = 47.0  # GRIP++'s own code on this CPU (issue 6), samples/s, 2 threads
+GRIPPP_FRAME_MS = 12.8  # GRIP++'s own code on this CPU (issue 6), median ms per 120-slot frame
+
+
+def padded_windows(out: Path, n: int, v_small: int = 48, V: int = 120, seed: int = 0) -> Path:
+    """make_windows with v_small slots, zero-padded to V slots."""
+    small = make_windows(out / "small", n_samples=n, V=v_small, seed=seed)
+    st = WindowStore(small)
+    arrays = {}
+    for k in ("features", "hist_xy", "fut_xy", "fut_mask", "present", "target", "group"):
+        a = np.asarray(st.array(k))
+        pad = [(0, 0)] * (a.ndim - 1) + [(0, V - v_small)]
+        arrays[k] = np.pad(a, pad, constant_values=-1 if k == "group" else 0)
+    arrays["origin"] = np.asarray(st.array("origin"))
+    meta = dict(st.meta, max_agents=V)
+    return write_windows(out / "windows", arrays, st.index, st.samples, meta)
+
+
+def train_throughput(adapter, store, ids, batch_size, steps, all_slots) -> float:
+    adapter.train()
+    opt = torch.optim.Adam(adapter.parameters(), lr=1e-3)
+    batches = [gather_batch(store, ids[i * batch_size:(i + 1) * batch_size]) for i in range(steps + 2)]
+
+    def step(b):
+        opt.zero_grad(set_to_none=True)
+        out = adapter.predict(b, "target", all_slots=all_slots)
+        err, mask = masked_errors(out, b)
+        m = mask.float()
+        loss = (err * m).sum() / m.sum().clamp(min=1)
+        loss.backward()
+        opt.step()
+
+    for b in batches[:2]:  # warm-up
+        step(b)
+    sync(adapter)
+    t0 = time.perf_counter()
+    for b in batches[2:]:
+        step(b)
+    sync(adapter)
+    return steps * batch_size / (time.perf_counter() - t0)
+
+
+def sync(adapter) -> None:
+    if adapter.device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def frame_latency(frame, batch, runs: int, warmup: int = 20) -> list[float]:
+    for _ in range(warmup):
+        frame(batch)
+    ts = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        frame(batch)
+        ts.append((time.perf_counter() - t0) * 1e3)
+    return ts
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--steps", type=int, default=12)
+    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--runs", type=int, default=200)
+    ap.add_argument("--agents", type=int, default=40)
+    ap.add_argument("--device", default="cpu")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    dev = resolve(args.device)
+    with tempfile.TemporaryDirectory() as tmp:
+        n = args.batch_size * (args.steps + 2)
+        store = WindowStore(padded_windows(Path(tmp), n))
+        ids = np.arange(n)
+        present = np.asarray(store.array("present"))
+        target = np.asarray(store.array("target"))
+        adapter = build_adapter(GripConfig(), 15.0, 2).to(dev)
+        print(f"device={dev} threads={args.threads} params={count_parameters(adapter.model)} V=120 "
+              f"agents/sample={present.sum(1).mean():.1f} targets/sample={target.sum(1).mean():.1f}")
+        sps = {k: train_throughput(adapter, store, ids, args.batch_size, args.steps, k == "all")
+               for k in ("packed", "all")}
+        print(f"train  samples/s  packed={sps['packed']:.1f}  all-slots={sps['all']:.1f}  "
+              f"ratio={sps['packed'] / sps['all']:.2f}x  (GRIP++ code reference {GRIPPP_TRAIN_SPS}: "
+              f"{sps['packed'] / GRIPPP_TRAIN_SPS:.2f}x)")
+        s = int(np.argmin(np.abs(present.sum(1) - args.agents)))
+        batch = gather_batch(store, np.array([s]))
+        n_ag = int(present[s].sum())
+        adapter.eval()
+        lat = {}
+        for k in ("packed", "all"):
+            ts = frame_latency(predictor_frame_fn(adapter, None, dev, all_slots=(k == "all")), batch, args.runs)
+            lat[k] = (statistics.median(ts), float(np.percentile(ts, 90)))
+        print(f"frame  ms (median / p90 over {args.runs}, batch of one, {n_ag} agents in 120 slots)  "
+              f"packed={lat['packed'][0]:.2f}/{lat['packed'][1]:.2f}  all-slots={lat['all'][0]:.2f}/{lat['all'][1]:.2f}  "
+              f"speed-up={lat['all'][0] / lat['packed'][0]:.2f}x  (GRIP++ code reference {GRIPPP_FRAME_MS} ms: "
+              f"{GRIPPP_FRAME_MS / lat['packed'][0]:.2f}x)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,199 @@
+"""Benchmark of ``satp build-windows`` on a synthetic SinD-size load (not a test).
+
+Generates 23 records x 15 min of 2 Hz random-walk tracks directly in the
+``tracks_2hz`` schema (~50 agents present per frame, ~600 tracks per record,
+like SinD), then runs ``satp build-windows`` in a subprocess and prints its
+wall time, samples/s and peak RSS (``getrusage(RUSAGE_CHILDREN)``), and on one
+record the time of a straightforward per-frame Python loop (the way GRIP's
+``data_process.py`` builds its windows: for each frame, for each agent, for
+each window step, a dictionary lookup) against ``build_windows`` on the same
+record, in the same run. Targets: whole load <= 60 s, peak <= 4 GB, >= 20x.
+
+Usage: .venv/bin/python benchmarks/bench_windows.py [--records 23] [--minutes 15] [--agents 50]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+
+from satp import schemas
+from satp.agents import TYPE_TO_GROUP
+from satp.io import write_parquet
+from satp.tables import partition_path
+from satp.window_store import WindowStore
+from satp import windows as W
+from satp.windows import build_windows
+
+HZ = 2.0
+TYPES = np.array(["car", "car", "car", "pedestrian", "bicycle", "motorcycle", "bus", "truck", "tricycle"])
+
+
+def synth_record(rng: np.random.Generator, record: str, n_frames: int, n_present: int) -> pl.DataFrame:
+    """Random-walk tracks of 30-120 s; arrivals sized so ~n_present agents are present per frame."""
+    mean_dur = 150  # frames (75 s)
+    n_tracks = int(n_present * (n_frames + mean_dur) / mean_dur)
+    dur = rng.integers(60, 241, size=n_tracks)
+    start = rng.integers(-dur, n_frames)
+    lo, hi = np.maximum(start, 0), np.minimum(start + dur, n_frames)
+    keep = hi > lo
+    lo, hi = lo[keep], hi[keep]
+    n = hi - lo
+    tr = np.repeat(np.arange(len(n)), n)
+    off = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
+    frame = lo[tr] + off
+    speed = rng.uniform(0.5, 10.0, size=len(n))[tr]
+    yaw = rng.uniform(-np.pi, np.pi, size=len(n))[tr] + np.cumsum(rng.normal(0, 0.05, size=len(tr)))
+    vx, vy = speed * np.cos(yaw), speed * np.sin(yaw)
+    p0 = rng.uniform(-40, 40, size=(len(n), 2))
+    # cumulative positions within each track (reset at each track start)
+    cx, cy = np.cumsum(vx / HZ), np.cumsum(vy / HZ)
+    first = np.cumsum(n) - n
+    x = p0[tr, 0] + cx - (cx[first] - vx[first] / HZ)[tr]
+    y = p0[tr, 1] + cy - (cy[first] - vy[first] / HZ)[tr]
+    atype = TYPES[rng.integers(0, len(TYPES), size=len(n))][tr]
+    heading = np.where(atype == "pedestrian", np.nan, yaw)
+    return pl.DataFrame({
+        "location": "synth", "track_id": pl.Series(tr.astype(str)), "agent_type": atype, "raw_agent_type": atype,
+        "agent_group": pl.Series(atype).replace_strict(TYPE_TO_GROUP), "frame": frame.astype(np.int64),
+        "t": frame / HZ, "x": x, "y": y, "vx": vx, "vy": vy, "heading": pl.Series(heading).fill_nan(None),
+        "length": 4.5, "width": 1.8,
+    })
+
+
+def write_load(data_dir: Path, records: int, minutes: float, agents: int, seed: int = 0) -> int:
+    rng = np.random.default_rng(seed)
+    sch = schemas.load("tracks")
+    rows = 0
+    for r in range(records):
+        df = sch.conform(synth_record(rng, f"{r:02d}", int(minutes * 60 * HZ), agents), exclude_partitions=True)
+        write_parquet(df.to_arrow(), partition_path(data_dir / "tracks_2hz", dataset="sind", record=f"{r:02d}"))
+        rows += df.height
+    return rows
+
+
+def loop_windows(path: Path, history: int = 6, future: int = 6, V: int = 120) -> dict[str, np.ndarray]:
+    """GRIP-style reference: per frame, per agent, per step Python loops over a dict of rows."""
+    df = pl.read_parquet(path)
+    by_frame: dict[int, dict[str, tuple]] = {}
+    for tid, k, x, y, vx, vy, h in df.select("track_id", "frame", "x", "y", "vx", "vy", "heading").iter_rows():
+        h = math.atan2(math.sin(h), math.cos(h)) if h is not None else math.atan2(vy, vx)
+        by_frame.setdefault(k, {})[tid] = (x, y, h)
+    k_min, k_max = min(by_frame), max(by_frame)
+    feats, hists, futs, origins = [], [], [], []
+    for k0 in range(k_min + history - 1, k_max - future + 1):
+        now = by_frame.get(k0, {})
+        if not now:
+            continue
+        cx = sum(p[0] for p in now.values()) / len(now)
+        cy = sum(p[1] for p in now.values()) / len(now)
+        ids = sorted(now, key=lambda a: (now[a][0] - cx) ** 2 + (now[a][1] - cy) ** 2)[:V]
+        ox = sum(now[a][0] for a in ids) / len(ids)
+        oy = sum(now[a][1] for a in ids) / len(ids)
+        feat = np.zeros((4, history, V), np.float32)
+        hist = np.zeros((2, history, V))
+        fut = np.zeros((2, future, V))
+        for v, a in enumerate(ids):
+            prev = None
+            for i, k in enumerate(range(k0 - history + 1, k0 + future + 1)):
+                p = by_frame.get(k, {}).get(a)
+                if p is None:
+                    prev = None
+                    continue
+                rx, ry = p[0] - ox, p[1] - oy
+                if i < history:
+                    hist[:, i, v] = rx, ry
+                    feat[2, i, v], feat[3, i, v] = p[2], 1.0
+                    if prev is not None:
+                        feat[0, i, v], feat[1, i, v] = rx - prev[0], ry - prev[1]
+                    prev = (rx, ry)
+                else:
+                    fut[:, i - history, v] = rx, ry
+        feats.append(feat)
+        hists.append(hist)
+        futs.append(fut)
+        origins.append((ox, oy))
+    return {"features": np.stack(feats), "hist_xy": np.stack(hists), "fut_xy": np.stack(futs),
+            "origin": np.array(origins)}
+
+
+def core_windows(path: Path) -> dict[str, np.ndarray]:
+    """The vectorised per-record work of build_windows without hashing and file writes."""
+    df = W.read_record(path)
+    d = W.densify(df, "sind", "00", 120, W.infer_hz(df, path), path)
+    fr0 = W.t0_frames(d.n_frames, d.n_present, 6, 6, 1)
+    arrays = W.gather(d, fr0, 6, 6, "full")
+    W._index_rows(d, arrays, fr0, 0, "train")
+    return arrays
+
+
+def best_of(n: int, f) -> float:
+    times = []
+    for _ in range(n):
+        t = time.perf_counter()
+        f()
+        times.append(time.perf_counter() - t)
+    return min(times)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--records", type=int, default=23)
+    ap.add_argument("--minutes", type=float, default=15.0)
+    ap.add_argument("--agents", type=int, default=50, help="agents present per frame (mean)")
+    ap.add_argument("--out", type=Path, default=None, help="work folder (default: a temp folder, removed)")
+    args = ap.parse_args()
+    work = args.out or Path(tempfile.mkdtemp(prefix="bench_windows_"))
+    data = work / "data"
+    try:
+        t = time.perf_counter()
+        rows = write_load(data, args.records, args.minutes, args.agents)
+        print(f"synthetic load: {args.records} records x {args.minutes} min, {rows:,} rows "
+              f"({rows / (args.records * args.minutes * 120):.1f} agents/frame) in {time.perf_counter() - t:.1f} s")
+        satp_bin = Path(sys.executable).with_name("satp")
+        t = time.perf_counter()
+        subprocess.run([str(satp_bin), "build-windows", str(data), "--force"], check=True, stdout=subprocess.DEVNULL)
+        wall = time.perf_counter() - t
+        ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+        peak, cpu = ru.ru_maxrss / 1024**2, ru.ru_utime + ru.ru_stime  # KiB -> GiB; s
+        n = len(WindowStore(data / "windows"))
+        inproc = json.loads((data / "windows" / "build_report.json").read_text())["seconds"]
+        size = sum(p.stat().st_size for p in (data / "windows").iterdir()) / 1024**3
+        print(f"satp build-windows: {n:,} samples in {wall:.2f} s wall (incl. process start; build_windows itself {inproc:.2f} s; "
+              f"CPU {cpu:.2f} s) = {n / wall:,.0f} samples/s, peak RSS {peak:.2f} GiB, output {size:.2f} GiB  "
+              f"[targets: <= 60 s, <= 4 GiB]; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+
+        one = work / "one"
+        src = partition_path(data / "tracks_2hz", dataset="sind", record="00")
+        dst = partition_path(one / "tracks_2hz", dataset="sind", record="00")
+        dst.parent.mkdir(parents=True)
+        shutil.copy(src, dst)
+        t_e2e = best_of(3, lambda: build_windows(one, force=True))
+        t_core = best_of(3, lambda: core_windows(src))
+        t_loop = best_of(2, lambda: loop_windows(src))
+        ref = loop_windows(src)
+        st = WindowStore(one / "windows")
+        err = max(float(np.abs(st.array(k)[:] - ref[k]).max()) for k in ("hist_xy", "fut_xy", "origin", "features"))
+        print(f"one record ({len(st):,} samples, best of 3 / 2): per-frame loop {t_loop:.2f} s; vectorised core "
+              f"(read + pivot + gather + index) {t_core:.2f} s -> {t_loop / t_core:.1f}x; build_windows end to end "
+              f"(+ hash, .npy/.parquet writes) {t_e2e:.2f} s -> {t_loop / t_e2e:.1f}x  [target >= 20x]; "
+              f"max |diff| vs loop {err:.1e}")
+    finally:
+        if args.out is None:
+            shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,228 @@
+"""The self-awareness (SA) module (Sec. III-B, III-D; Fig. 2) and its ablation variants.
+
+Inputs, per target agent (N agents, T_h = 6 history and T_f = 6 future steps at 2 Hz):
+
+* ``feature`` (N, T_h, F): the predictor's graph feature (F = 64 for GRIP++),
+  time-major, as in the stage-1 cache;
+* ``pred`` (N, T_f, 2): the predicted positions relative to the agent's last
+  observed position (metres).
+
+Submodules:
+
+1. *Graph-feature processing*: a Seq2Seq network (GRIP++'s, :class:`satp.models.grip.Seq2Seq`):
+   2-layer GRU encoder (hidden 60) over the normalised feature, 2-layer GRU
+   decoder whose first input is 0, a linear layer per step to 2 values, each
+   step's output fed back (residually) as the next input -> (N, T_f, 2), the
+   predicted trajectory's size.
+2. *Fusion* (``fusion``): ``concat`` (the paper's: [processed feature, pred]
+   per step -> 4 values), ``add`` (processed feature + pred -> 2) or ``gf``
+   (processed feature only -> 2). ``pred`` enters divided by ``pos_scale``.
+3. *Error estimation* (``estimator``): ``lstm`` (the paper's: per-step MLP
+   encoder Linear(C, 50) + ReLU, 2-layer LSTM (hidden 50) over the T_f steps,
+   per-step MLP decoder Linear(50, D)); ``mlp`` (the LSTM replaced by two
+   per-step Linear(50, 50) + ReLU layers, no mixing across steps); ``conv``
+   (the LSTM replaced by two Conv1d(50, 50, kernel 3, padding 1) + ReLU over
+   the steps); ``none`` (no estimation submodule: Linear(C, D) per step). A
+   ReLU ends every variant, so estimates are non-negative; the output is
+   multiplied by the buffer ``out_scale`` (metres, the training labels' mean).
+
+Output forms (``label``), D values per step, metres:
+
+* ``distance`` (D = 1, the paper's): z_t = ||s_t - s^_t|| (Eq. 1).
+* ``position`` (D = 2): (|dx_t|, |dy_t|) of the position error.
+* ``velocity`` (D = 2): (|dvx_t|, |dvy_t|), dv_t = (p^_t - p^_{t-1}) - (p_t - p_{t-1}),
+  p_0 = 0 (the last observed position) - the per-step displacement error.
+
+:func:`step_estimates` turns an output into a per-step Euclidean error estimate
+est_t (metres): distance: the output itself; position: sqrt(ex^2 + ey^2);
+velocity: the position error reconstructed as the cumulative sum of the
+per-step velocity errors per axis (an upper bound of |position error| by the
+triangle inequality), then sqrt(ex^2 + ey^2). The diagnostics against ADE and
+FDE (Sec. IV-B) are score_ade = mean_t est_t and score_fde = est_{T_f}.
+
+Normalisation buffers (not parameters, fitted on the stage-2 training rows by
+:meth:`SAModule.fit_normalisation`): per-channel feature mean/std, a scalar
+``pos_scale`` (RMS of pred, m) and ``out_scale`` (mean label per output value, m).
+
+Parameter count with the paper's configuration (concat-lstm-distance, F = 64):
+Seq2Seq 78,242 + encoder 250 + LSTM 40,800 + decoder 51 = **119,343**, which with
+the 496,302-parameter GRIP++ predictor gives Table I's 615,645.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+from satp.models.grip import Seq2Seq
+
+FUSIONS = ("concat", "add", "gf")
+ESTIMATORS = ("lstm", "mlp", "conv", "none")
+LABELS = ("distance", "position", "velocity")
+LABEL_DIM = {"distance": 1, "position": 2, "velocity": 2}
+
+
+@dataclass
+class SAConfig:
+    feature_dim: int = 64
+    history: int = 6
+    future: int = 6
+    fusion: str = "concat"
+    estimator: str = "lstm"
+    label: str = "distance"
+    gf_hidden: int = 60  # Seq2Seq GRU hidden size (GRIP++'s)
+    gf_layers: int = 2
+    hidden: int = 50  # error-estimation width (encoder out, LSTM hidden)
+    layers: int = 2
+    conv_kernel: int = 3
+    dropout: float = 0.0
+
+    def __post_init__(self):
+        for name, allowed in (("fusion", FUSIONS), ("estimator", ESTIMATORS), ("label", LABELS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"SAConfig.{name} = {getattr(self, name)!r}; expected one of {allowed}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @property
+    def out_dim(self) -> int:
+        return LABEL_DIM[self.label]
+
+    @property
+    def fused_dim(self) -> int:
+        return 4 if self.fusion == "concat" else 2
+
+
+class _PerStepMLP(nn.Module):
+    def __init__(self, width: int, layers: int):
+        super().__init__()
+        mods: list[nn.Module] = []
+        for _ in range(layers):
+            mods += [nn.Linear(width, width), nn.ReLU()]
+        self.net = nn.Sequential(*mods)
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        return self.net(h)
+
+
+class _StepConv(nn.Module):
+    def __init__(self, width: int, layers: int, kernel: int):
+        super().__init__()
+        mods: list[nn.Module] = []
+        for _ in range(layers):
+            mods += [nn.Conv1d(width, width, kernel, padding=kernel // 2), nn.ReLU()]
+        self.net = nn.Sequential(*mods)
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:  # (N, T, C)
+        return self.net(h.transpose(1, 2)).transpose(1, 2)
+
+
+class _StepLSTM(nn.Module):
+    def __init__(self, width: int, layers: int, dropout: float):
+        super().__init__()
+        self.lstm = nn.LSTM(width, width, layers, batch_first=True, dropout=dropout if layers > 1 else 0.0)
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        return self.lstm(h)[0]
+
+
+class SAModule(nn.Module):
+    """Self-awareness module: ``forward(feature (N,T_h,F), pred (N,T_f,2)) -> (N, T_f, D)`` metres."""
+
+    def __init__(self, cfg: SAConfig | None = None):
+        super().__init__()
+        self.cfg = cfg = cfg or SAConfig()
+        self.gf = Seq2Seq(cfg.feature_dim, 2, cfg.gf_hidden, cfg.gf_layers, cfg.dropout)
+        c, w, d = cfg.fused_dim, cfg.hidden, cfg.out_dim
+        if cfg.estimator == "none":
+            self.encoder, self.temporal, self.decoder = nn.Identity(), nn.Identity(), nn.Linear(c, d)
+        else:
+            self.encoder = nn.Sequential(nn.Linear(c, w), nn.ReLU())
+            self.temporal = {"lstm": lambda: _StepLSTM(w, cfg.layers, cfg.dropout),
+                             "mlp": lambda: _PerStepMLP(w, cfg.layers),
+                             "conv": lambda: _StepConv(w, cfg.layers, cfg.conv_kernel)}[cfg.estimator]()
+            self.decoder = nn.Linear(w, d)
+        self.register_buffer("feat_mean", torch.zeros(cfg.feature_dim))
+        self.register_buffer("feat_std", torch.ones(cfg.feature_dim))
+        self.register_buffer("pos_scale", torch.ones(()))
+        self.register_buffer("out_scale", torch.ones(d))
+
+    @torch.no_grad()
+    def fit_normalisation(self, feature: torch.Tensor, pred: torch.Tensor, label: torch.Tensor) -> None:
+        """Set the buffers from training rows: feature (N,T_h,F), pred (N,T_f,2), label (N,T_f,D)."""
+        f = feature.double().reshape(-1, feature.shape[-1])
+        self.feat_mean.copy_(f.mean(0).float())
+        self.feat_std.copy_(f.std(0, unbiased=False).clamp(min=1e-3).float())
+        self.pos_scale.copy_(pred.double().pow(2).mean().sqrt().clamp(min=1e-3).float())
+        self.out_scale.copy_(label.double().reshape(-1, label.shape[-1]).mean(0).clamp(min=1e-3).float())
+
+    def process_feature(self, feature: torch.Tensor) -> torch.Tensor:
+        """(N, T_h, F) -> (N, T_f, 2): the Seq2Seq with first decoding input 0."""
+        x = (feature - self.feat_mean) / self.feat_std
+        zero = x.new_zeros((x.shape[0], 1, 2))
+        return self.gf(x, zero, self.cfg.future)
+
+    def fuse(self, g: torch.Tensor, pred: torch.Tensor) -> torch.Tensor:
+        p = pred / self.pos_scale
+        if self.cfg.fusion == "concat":
+            return torch.cat([g, p], dim=-1)
+        if self.cfg.fusion == "add":
+            return g + p
+        return g
+
+    def forward(self, feature: torch.Tensor, pred: torch.Tensor) -> torch.Tensor:
+        h = self.fuse(self.process_feature(feature), pred.to(feature.dtype))
+        h = self.temporal(self.encoder(h))
+        return torch.relu(self.decoder(h)) * self.out_scale
+
+
+# -- labels and estimates -----------------------------------------------------------------
+def _steps(p: torch.Tensor) -> torch.Tensor:
+    """(N, T, 2) positions relative to p_0 = 0 -> per-step displacements (N, T, 2)."""
+    return torch.diff(p, dim=1, prepend=torch.zeros_like(p[:, :1]))
+
+
+def make_label(pred: torch.Tensor, gt: torch.Tensor, label: str) -> torch.Tensor:
+    """Training label (N, T_f, D), metres, from pred/gt (N, T_f, 2) relative to the last observed position."""
+    if label == "distance":
+        return torch.linalg.vector_norm(pred - gt, dim=-1, keepdim=True)
+    if label == "position":
+        return (pred - gt).abs()
+    if label == "velocity":
+        return (_steps(pred) - _steps(gt)).abs()
+    raise ValueError(f"label {label!r}; expected one of {LABELS}")
+
+
+def step_estimates(out: torch.Tensor, label: str) -> torch.Tensor:
+    """Module output (N, T_f, D) -> per-step Euclidean error estimate est (N, T_f), metres."""
+    if label == "distance":
+        return out[..., 0]
+    if label == "position":
+        return torch.linalg.vector_norm(out, dim=-1)
+    if label == "velocity":
+        return torch.linalg.vector_norm(out.cumsum(1), dim=-1)
+    raise ValueError(f"label {label!r}; expected one of {LABELS}")
+
+
+def scores(est: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """est (N, T_f) -> (score_ade (N,) = mean over steps, score_fde (N,) = last step)."""
+    return est.mean(1), est[:, -1]
+
+
+def sa_loss(out: torch.Tensor, label: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Eq. 2: mean over the T_f steps (and the D values) of |label - estimate|, averaged over agents.
+
+    ``mask`` (N, T_f) restricts the mean to valid steps (joint training on windows).
+    """
+    d = (label - out).abs().mean(-1)  # (N, T_f)
+    if mask is None:
+        return d.mean()
+    m = mask.to(d.dtype)
+    return (d * m).sum() / m.sum().clamp(min=1.0)
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())

@@ -1,0 +1,508 @@
+"""Stage 2: train the self-awareness module on the frozen predictor's cache; the joint variant.
+
+``train_sa(RUN_DIR, fusion, estimator, label, source)`` reads only
+``RUN_DIR/cache`` (graph features, predicted and true future positions, Eq. 1
+errors: :mod:`satp.cache_store`); the predictor's weights are never loaded, so
+they stay frozen by construction (and the optimiser only sees the module's
+parameters). It writes
+
+``RUN_DIR/sa/<variant>/`` best.pt, last.pt (resumable), train_log.jsonl,
+config.json, manifest.json (cache hash + params; a matching one skips training)
+``RUN_DIR/diagnostics/sa__<variant>.parquet`` (schema diagnostics) for every cached agent.
+
+Variants (:func:`variant_name`): ``<fusion>-<estimator>-<label>`` (e.g. the
+paper's ``concat-lstm-distance``), with ``-src_val`` when the module learns
+from the validation split's (out-of-sample) errors instead of the training
+split's, and ``-joint`` for the single-stage model of :func:`train_joint`.
+
+Rows a variant learns from (``source``):
+
+* ``train`` (the paper's): cache rows of split train; validation loss and the
+  best checkpoint on split val.
+* ``val``: cache rows of split val, whose samples are divided (seeded
+  permutation of sample ids) into 80 % for fitting and 20 % held out for the
+  validation loss / best checkpoint. The predictor chose its best epoch on
+  val, so these errors are out-of-sample for the weights, not for that choice.
+* ``kfold``: not implemented (it needs k predictors on k-1 folds of the
+  training records, and their graph-feature spaces differ from the deployed
+  predictor's, so the module would be trained on features it never sees at
+  test time); asking for it raises a clear error.
+
+Diagnostics: est_t = the module's per-step Euclidean error estimate (m,
+:func:`satp.models.sa.step_estimates`), score_ade = mean_t est_t, score_fde =
+est_{T_f}; pred_method/pred_variant = predictor/default (joint: joint/default).
+"""
+
+from __future__ import annotations
+
+import shutil
+import sys
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from satp.cache_store import CacheStore
+from satp.device import resolve
+from satp.io import file_hash, git_commit, make_manifest, manifest_matches, params_hash, read_json, write_json
+from satp.models.sa import (SAConfig, SAModule, count_parameters, make_label, sa_loss, scores,
+                            step_estimates)
+from satp.outputs import write_diagnostics
+from satp.training import TrainConfig, fit, load_checkpoint, seed_everything
+
+SOURCES = ("train", "val", "kfold")
+NORM_ROWS = 100_000  # rows sampled to fit the normalisation buffers
+VAL_HOLDOUT = 0.2  # source=val: fraction of val samples held out for the validation loss
+
+
+# -- names and folders --------------------------------------------------------------------
+def variant_name(fusion: str = "concat", estimator: str = "lstm", label: str = "distance",
+                 source: str = "train", joint: bool = False) -> str:
+    """``concat-lstm-distance`` [``-src_val`` | ``-src_kfold``] [``-joint``]."""
+    SAConfig(fusion=fusion, estimator=estimator, label=label)  # validates
+    if source not in SOURCES:
+        raise ValueError(f"source {source!r}; expected one of {SOURCES}")
+    name = f"{fusion}-{estimator}-{label}"
+    if source != "train":
+        name += f"-src_{source}"
+    return name + ("-joint" if joint else "")
+
+
+def parse_variant(variant: str) -> dict:
+    """Inverse of :func:`variant_name` -> {fusion, estimator, label, source, joint}."""
+    parts = variant.split("-")
+    if len(parts) < 3:
+        raise ValueError(f"SA variant {variant!r}: expected <fusion>-<estimator>-<label>[-src_X][-joint]")
+    out = {"fusion": parts[0], "estimator": parts[1], "label": parts[2], "source": "train", "joint": False}
+    for p in parts[3:]:
+        if p == "joint":
+            out["joint"] = True
+        elif p.startswith("src_"):
+            out["source"] = p[4:]
+        else:
+            raise ValueError(f"SA variant {variant!r}: unknown suffix {p!r}")
+    return out
+
+
+def sa_dir(run_dir: str | Path, variant: str) -> Path:
+    return Path(run_dir) / "sa" / variant
+
+
+def cache_hash(cache_dir: str | Path) -> str:
+    """Hash of a cache: its meta.json (predictor checkpoint + windows hashes), err.npy and index."""
+    c = Path(cache_dir)
+    return params_hash({n: file_hash(c / n) for n in ("meta.json", "err.npy", "index.parquet")})
+
+
+# -- data ---------------------------------------------------------------------------------
+class RowIds(torch.utils.data.Dataset):
+    """Cache row numbers; the loss gathers the batch from the memory maps (:func:`gather_rows`)."""
+
+    def __init__(self, rows: np.ndarray):
+        self.rows = np.asarray(rows, dtype=np.int64)
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def __getitem__(self, i: int) -> int:
+        return int(self.rows[i])
+
+
+def gather_rows(store: CacheStore, rows, label: str, device: torch.device | str = "cpu") -> dict:
+    """-> feature (N,T_h,F), pred, gt (N,T_f,2), err (N,T_f), label (N,T_f,D) float32 tensors on ``device``."""
+    r = np.asarray(rows.cpu() if isinstance(rows, torch.Tensor) else rows, dtype=np.int64)
+    t = {k: torch.from_numpy(np.ascontiguousarray(store.array(a)[r], dtype=np.float32)).to(device)
+         for k, a in (("feature", "graph_features"), ("pred", "pred"), ("gt", "gt"), ("err", "err"))}
+    t["label"] = t["err"][..., None] if label == "distance" else make_label(t["pred"], t["gt"], label)
+    return t
+
+
+def source_rows(store: CacheStore, source: str, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """-> (fit rows, validation rows) of the cache for a stage-2 ``source`` (module docstring)."""
+    idx = store.index
+    where = store.path / "index.parquet"
+    if source == "kfold":
+        raise NotImplementedError(
+            "source=kfold is not implemented: it needs k predictors trained on k-1 folds of the training "
+            "records, whose feature spaces differ from the deployed predictor's; use source=train or val")
+    if source not in SOURCES:
+        raise ValueError(f"source {source!r}; expected one of {SOURCES}")
+    split = idx["split"].to_numpy()
+    rows = idx["row"].to_numpy()
+    if source == "train":
+        fit_rows, val_rows = rows[split == "train"], rows[split == "val"]
+    else:
+        v = split == "val"
+        sids = np.unique(idx["sample_id"].to_numpy()[v])
+        if len(sids) < 2:
+            raise ValueError(f"{where}: source=val needs >= 2 val samples (column split), found {len(sids)}")
+        perm = np.random.default_rng(seed).permutation(sids)
+        hold = set(perm[: max(1, int(round(VAL_HOLDOUT * len(sids))))].tolist())
+        held = np.isin(idx["sample_id"].to_numpy(), list(hold))
+        fit_rows, val_rows = rows[v & ~held], rows[v & held]
+    for name, r in (("fit", fit_rows), ("validation", val_rows)):
+        if len(r) == 0:
+            raise ValueError(f"{where}: no cache rows for the {name} set of source={source} (column split)")
+    return np.sort(fit_rows), np.sort(val_rows)
+
+
+# -- estimates ----------------------------------------------------------------------------
+@torch.no_grad()
+def estimate(module: SAModule, store: CacheStore, rows: np.ndarray | None = None, batch_size: int = 8192,
+             quiet: bool = True) -> np.ndarray:
+    """Per-step error estimates est (M, T_f) float64 (metres) of cache ``rows`` (all rows when None)."""
+    rows = np.arange(len(store)) if rows is None else np.asarray(rows)
+    dev = next(module.parameters()).device
+    module.eval()
+    outs = []
+    for s in tqdm(range(0, len(rows), batch_size), desc="sa estimate", disable=quiet, file=sys.stderr):
+        b = gather_rows(store, rows[s:s + batch_size], "distance", dev)
+        outs.append(step_estimates(module(b["feature"], b["pred"]), module.cfg.label).double().cpu().numpy())
+    return np.concatenate(outs) if outs else np.zeros((0, store.array("err").shape[1]))
+
+
+@torch.no_grad()
+def mean_loss(module: SAModule, store: CacheStore, rows: np.ndarray, batch_size: int = 8192) -> float:
+    """Eq. 2 averaged over ``rows`` (metres)."""
+    dev = next(module.parameters()).device
+    tot = 0.0
+    for s in range(0, len(rows), batch_size):
+        b = gather_rows(store, rows[s:s + batch_size], module.cfg.label, dev)
+        tot += float(sa_loss(module(b["feature"], b["pred"]), b["label"])) * len(b["err"])
+    return tot / max(len(rows), 1)
+
+
+def summarise(est: np.ndarray, err: np.ndarray, split: np.ndarray) -> dict:
+    """Per split: SAS for ADE and FDE (satp.metrics.sas) and the mean est / err per step (m)."""
+    try:
+        from satp.metrics import sas
+    except ImportError:  # metrics area not present
+        sas = None
+    out = {}
+    for s in sorted(set(split.tolist())):
+        m = split == s
+        e, z = err[m], est[m]
+        sa, sf = scores(torch.from_numpy(z))
+        rec = {"n_agents": int(m.sum()), "est_step_mean": z.mean(0).round(4).tolist(),
+               "err_step_mean": e.mean(0).round(4).tolist()}
+        if sas is not None and m.sum() > 1:
+            rec["sas_ade"] = float(sas(e.mean(1), sa.numpy()))
+            rec["sas_fde"] = float(sas(e[:, -1], sf.numpy()))
+        out[s] = rec
+    return out
+
+
+def _write_diag(module: SAModule, store: CacheStore, run_dir: Path, variant: str, pred_method: str,
+                metadata: dict) -> dict:
+    est = estimate(module, store)
+    sa, sf = scores(torch.from_numpy(est))
+    index = store.index.sort("row")
+    path = write_diagnostics(run_dir, "sa", variant, pred_method, "default", index, est, sa.numpy(), sf.numpy(),
+                             metadata=metadata)
+    return {"diagnostics": str(path),
+            "summary": summarise(est, np.asarray(store.array("err"), dtype=np.float64), index["split"].to_numpy())}
+
+
+# -- load / save --------------------------------------------------------------------------
+def load_sa(run_dir: str | Path, variant: str = "concat-lstm-distance", device: str = "auto",
+            which: str = "best") -> SAModule:
+    """A trained module in eval mode with frozen parameters (joint variants: the SA half of RUN_DIR/joint)."""
+    joint = parse_variant(variant)["joint"]
+    path = (Path(run_dir) / "joint" if joint else sa_dir(run_dir, variant)) / f"{which}.pt"
+    if not path.exists():
+        cmd = "satp train joint DATA_DIR --run RUN_DIR" if joint else f"satp train sa {run_dir}"
+        raise FileNotFoundError(f"{path}: no SA checkpoint for variant {variant}; run `{cmd}`")
+    dev = resolve(device)
+    ck = load_checkpoint(path, map_location=dev)
+    module = SAModule(SAConfig(**ck["meta"]["sa_config"]))
+    state = ck["model"]
+    if joint:
+        state = {k[3:]: v for k, v in state.items() if k.startswith("sa.")}
+    module.load_state_dict(state)
+    module.to(dev).eval()
+    for p in module.parameters():
+        p.requires_grad_(False)
+    return module
+
+
+def sa_frame_fn(predictor_model, predictor_meta: dict | None, sa_module: SAModule,
+                device: str | torch.device = "auto") -> Callable[[dict], tuple]:
+    """callable(batch) -> (PredictorOutput of the present agents, est (N, T_f) m): predictor + SA per frame.
+
+    Eval mode, no grad, CUDA-synchronised, for the inference benchmark. ``predictor_meta`` is unused.
+    """
+    dev = resolve(device) if isinstance(device, str) else device
+    predictor_model = predictor_model.to(dev).eval()
+    sa_module = sa_module.to(dev).eval()
+    label = sa_module.cfg.label
+
+    def frame(batch: dict):
+        with torch.no_grad():
+            out = predictor_model.predict(batch, "present")
+            est = step_estimates(sa_module(out.feature, out.pred_rel), label)
+        if dev.type == "cuda":
+            torch.cuda.synchronize(dev)
+        return out, est
+
+    return frame
+
+
+def _clear(d: Path) -> None:
+    for name in ("best.pt", "last.pt", "train_log.jsonl", "manifest.json", "config.json"):
+        (d / name).unlink(missing_ok=True)
+
+
+def _stale(d: Path, tcfg: TrainConfig, meta: dict, keys: tuple[str, ...]) -> bool:
+    last = d / "last.pt"
+    if not last.exists():
+        return (d / "train_log.jsonl").exists()
+    ck = load_checkpoint(last)
+    old = ck.get("meta", {})
+    return ck.get("train_config") != tcfg.to_dict() or any(old.get(k) != meta[k] for k in keys)
+
+
+# -- stage 2 ------------------------------------------------------------------------------
+def train_sa(
+    run_dir: str | Path,
+    fusion: str = "concat",
+    estimator: str = "lstm",
+    label: str = "distance",
+    source: str = "train",
+    epochs: int = 30,
+    batch_size: int = 256,
+    lr: float = 1e-3,
+    seed: int = 0,
+    device: str = "auto",
+    step_size: int = 10,
+    gamma: float = 0.5,
+    config: SAConfig | None = None,
+    force: bool = False,
+    quiet: bool = False,
+) -> dict:
+    """Train one SA variant on RUN_DIR/cache and write its diagnostics (module docstring).
+
+    Args:
+        config: module sizes (fusion/estimator/label and feature_dim/steps are set from the
+            other arguments and the cache); None = the paper's.
+
+    Returns {"variant", "skipped", "parameters", "best" (val_loss in m), "history",
+    "diagnostics" (path), "summary" ({split: sas_ade, sas_fde, est/err per step}), "manifest"}.
+    """
+    run_dir = Path(run_dir)
+    variant = variant_name(fusion, estimator, label, source)
+    store = CacheStore(run_dir / "cache")
+    shp = store.meta.get("shapes", {})
+    T_h, F = (shp.get("graph_features") or list(store.array("graph_features").shape))[1:]
+    base = (config or SAConfig()).to_dict()
+    base.update(fusion=fusion, estimator=estimator, label=label, feature_dim=int(F), history=int(T_h),
+                future=int(store.array("err").shape[1]))
+    cfg = SAConfig(**base)
+    tcfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, step_size=step_size, gamma=gamma, seed=seed)
+    chash = cache_hash(store.path)
+    out = sa_dir(run_dir, variant)
+    manifest = make_manifest("sa", {"cache": chash},
+                             {"variant": variant, "source": source, "sa": cfg.to_dict(), "train": tcfg.to_dict()})
+    if not force and manifest_matches(out / "manifest.json", manifest) and (out / "best.pt").exists():
+        res = read_json(out / "manifest.json").get("result", {})
+        if not Path(res.get("diagnostics", "")).exists():
+            res.update(_write_diag(load_sa(run_dir, variant, device), store, run_dir, variant, "predictor",
+                                   _prov(variant, chash, out, seed)))
+        return {**res, "skipped": True, "manifest": str(out / "manifest.json")}
+    meta = {"sa_config": cfg.to_dict(), "variant": variant, "source": source, "cache_hash": chash,
+            "cache_meta": store.meta, "git_commit": git_commit()}
+    out.mkdir(parents=True, exist_ok=True)
+    if force or _stale(out, tcfg, meta, ("sa_config", "cache_hash", "source")):
+        _clear(out)
+    write_json(out / "config.json", {k: v for k, v in meta.items() if k != "git_commit"})
+    dev = resolve(device)
+    seed_everything(seed)
+    fit_rows, val_rows = source_rows(store, source, seed)
+    module = SAModule(cfg)
+    norm_rows = np.sort(np.random.default_rng(seed).permutation(fit_rows)[:NORM_ROWS])
+    nb = gather_rows(store, norm_rows, label)
+    module.fit_normalisation(nb["feature"], nb["pred"], nb["label"])
+    module.to(dev)
+    n_params = count_parameters(module)
+    if not quiet:
+        print(f"[sa {variant}] module parameters: {n_params:,}; fit rows {len(fit_rows)}, val rows "
+              f"{len(val_rows)}", file=sys.stderr)
+
+    def loss_fn(m: SAModule, rows) -> torch.Tensor:
+        b = gather_rows(store, rows, label, dev)
+        return sa_loss(m(b["feature"], b["pred"]), b["label"])
+
+    def val_fn(m: SAModule) -> dict:
+        return {"val_loss": mean_loss(m, store, val_rows)}
+
+    res = fit(module, RowIds(fit_rows), loss_fn, val_fn, out, tcfg, metric="val_loss",
+              params=list(module.parameters()), meta=meta, desc=f"sa {variant}", quiet=quiet)
+    best = load_sa(run_dir, variant, device)
+    result = {"variant": variant, "parameters": n_params, "best": res["best"], "history": res["history"],
+              "epochs_run": res["epochs_run"], "fit_rows": int(len(fit_rows)), "val_rows": int(len(val_rows)),
+              "best_checkpoint_hash": file_hash(out / "best.pt")}
+    result.update(_write_diag(best, store, run_dir, variant, "predictor", _prov(variant, chash, out, seed)))
+    manifest["result"] = result
+    write_json(out / "manifest.json", manifest)
+    return {**result, "skipped": False, "manifest": str(out / "manifest.json")}
+
+
+def _prov(variant: str, chash: str, ckpt_dir: Path, seed: int) -> dict:
+    return {"variant": variant, "cache_hash": chash, "seed": seed,
+            "checkpoint_hash": file_hash(ckpt_dir / "best.pt"), "git_commit": git_commit()}
+
+
+def diagnose_sa(run_dir: str | Path, variant: str = "concat-lstm-distance", device: str = "auto") -> dict:
+    """(Re)write RUN_DIR/diagnostics/sa__<variant>.parquet from a trained variant's best checkpoint.
+
+    Two-stage variants read RUN_DIR/cache (pred_method predictor); joint ones RUN_DIR/joint/cache
+    (pred_method joint). Returns {"diagnostics": path, "summary": {split: ...}}.
+    """
+    run_dir = Path(run_dir)
+    joint = parse_variant(variant)["joint"]
+    cdir = run_dir / "joint" / "cache" if joint else run_dir / "cache"
+    ckdir = run_dir / "joint" if joint else sa_dir(run_dir, variant)
+    store = CacheStore(cdir)
+    seed = load_checkpoint(ckdir / "best.pt")["train_config"]["seed"] if (ckdir / "best.pt").exists() else 0
+    return _write_diag(load_sa(run_dir, variant, device), store, run_dir, variant,
+                       "joint" if joint else "predictor", _prov(variant, cache_hash(cdir), ckdir, seed))
+
+
+def remove_sa(run_dir: str | Path, variant: str) -> None:
+    """Delete RUN_DIR/sa/<variant> (tests and --force flows)."""
+    shutil.rmtree(sa_dir(run_dir, variant), ignore_errors=True)
+
+
+# -- single-stage (joint) training, Table IV ------------------------------------------------
+class JointModel(nn.Module):
+    """The GRIP++ adapter and an SA module trained together (Eq. 4)."""
+
+    def __init__(self, adapter: nn.Module, sa: SAModule):
+        super().__init__()
+        self.adapter = adapter
+        self.sa = sa
+
+    def losses(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> (L_tp: mean Euclidean error of the targets (m), L_sa: Eq. 2 against the detached live error)."""
+        from satp.predictor import masked_errors
+
+        out = self.adapter.predict(batch, "target")
+        err, mask = masked_errors(out, batch)
+        m = mask.to(err.dtype)
+        l_tp = (err * m).sum() / m.sum().clamp(min=1.0)
+        est = self.sa(out.feature, out.pred_rel)
+        return l_tp, sa_loss(est, err.detach()[..., None], mask)
+
+
+def _joint_scales(store, ids: np.ndarray) -> tuple[float, float]:
+    """-> (RMS of the targets' true future positions relative to the last observed one,
+    mean constant-velocity error of the targets), both metres, over samples ``ids``."""
+    from satp.models.cv import cv_rel
+
+    tgt = np.asarray(store.array("target")[ids])  # (S, V)
+    fut = np.asarray(store.array("fut_xy")[ids])  # (S, 2, T_f, V)
+    last = np.asarray(store.array("hist_xy")[ids])[:, :, -1:, :]
+    rel = (fut - last).transpose(0, 3, 2, 1)[tgt]  # (N, T_f, 2)
+    if not rel.size:
+        return 1.0, 1.0
+    disp = np.asarray(store.array("features")[ids])[:, :2, -1, :].transpose(0, 2, 1)[tgt]  # (N, 2)
+    cv_err = np.linalg.norm(cv_rel(disp, rel.shape[1]) - rel, axis=-1).mean()
+    return float(np.sqrt((rel ** 2).mean())), float(cv_err)
+
+
+def train_joint(
+    data_dir: str | Path,
+    run_dir: str | Path,
+    lam: float = 0.1,
+    epochs: int = 10,
+    batch_size: int = 32,
+    lr: float = 1e-3,
+    seed: int = 0,
+    device: str = "auto",
+    step_size: int = 10,
+    gamma: float = 0.5,
+    grip_config=None,
+    sa_config: SAConfig | None = None,
+    force: bool = False,
+    quiet: bool = False,
+) -> dict:
+    """Single-stage training (Table IV): GRIP++ + SA module with L = L_tp + lam * L_sa (Eq. 4).
+
+    The SA label is the live predictor's per-step error, detached; L_sa's gradient does reach
+    the predictor through its feature and trajectory (that is what the paper compares). The
+    SA module's feature normalisation is the identity (the predictor changes while training),
+    pos_scale the RMS of the training targets' relative future positions and out_scale their
+    mean constant-velocity error (m), a predictor-independent error scale.
+    Best checkpoint: lowest val L_tp + lam * L_sa. Writes RUN_DIR/joint/ (best.pt, last.pt,
+    train_log.jsonl, manifest.json, cache/), predictions/joint__default.parquet (world metres)
+    and diagnostics/sa__<fusion>-<estimator>-<label>-joint.parquet (pred_method joint).
+    """
+    from satp.cache import cache_predictor
+    from satp.predictor import (SampleIds, build_adapter, data_hash, gather_batch, grip_config_for,
+                                split_ids, windows_path, write_run_json)
+    from satp.window_store import WindowStore
+
+    data_dir, run_dir = Path(data_dir), Path(run_dir)
+    store = WindowStore(windows_path(data_dir))
+    wm = store.meta
+    gcfg = grip_config_for(wm, grip_config)
+    base = (sa_config or SAConfig()).to_dict()
+    base.update(feature_dim=gcfg.channels, history=int(wm["history"]), future=int(wm["future"]))
+    scfg = SAConfig(**base)
+    variant = variant_name(scfg.fusion, scfg.estimator, scfg.label, joint=True)
+    tcfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, step_size=step_size, gamma=gamma, seed=seed)
+    dhash = data_hash(store.path)
+    radius, max_hop = float(wm["neighbor_radius"]), int(wm["max_hop"])
+    out = run_dir / "joint"
+    manifest = make_manifest("joint", {"windows": dhash}, {"grip": gcfg.to_dict(), "sa": scfg.to_dict(),
+                                                           "train": tcfg.to_dict(), "lambda": lam, "radius": radius})
+    write_run_json(run_dir, data_dir)
+    diag_path = run_dir / "diagnostics" / f"sa__{variant}.parquet"
+    if (not force and manifest_matches(out / "manifest.json", manifest) and (out / "best.pt").exists()
+            and diag_path.exists()):
+        return {**read_json(out / "manifest.json").get("result", {}), "skipped": True}
+    meta = {"grip_config": gcfg.to_dict(), "sa_config": scfg.to_dict(), "train_config": tcfg.to_dict(),
+            "data_hash": dhash, "lambda": lam, "radius": radius, "max_hop": max_hop, "variant": variant,
+            "git_commit": git_commit()}
+    out.mkdir(parents=True, exist_ok=True)
+    if force or _stale(out, tcfg, meta, ("grip_config", "sa_config", "data_hash", "lambda")):
+        _clear(out)
+    dev = resolve(device)
+    seed_everything(seed)
+    train_ids, val_ids = split_ids(store, "train"), split_ids(store, "val")
+    sa = SAModule(scfg)
+    pos_scale, cv_err = _joint_scales(store, train_ids)
+    sa.pos_scale.fill_(max(pos_scale, 1e-3))
+    sa.out_scale.fill_(max(cv_err, 1e-3))
+    joint = JointModel(build_adapter(gcfg, radius, max_hop), sa).to(dev)
+
+    def loss_fn(m: JointModel, ids) -> torch.Tensor:
+        l_tp, l_sa = m.losses(gather_batch(store, ids))
+        return l_tp + lam * l_sa
+
+    def val_fn(m: JointModel) -> dict:
+        tp = sa_l = 0.0
+        for s in range(0, len(val_ids), max(64, batch_size)):
+            ids = val_ids[s:s + max(64, batch_size)]
+            a, b = m.losses(gather_batch(store, ids))
+            tp, sa_l = tp + float(a) * len(ids), sa_l + float(b) * len(ids)
+        tp, sa_l = tp / len(val_ids), sa_l / len(val_ids)
+        return {"val_loss": tp + lam * sa_l, "val_tp": tp, "val_sa": sa_l}
+
+    res = fit(joint, SampleIds(train_ids), loss_fn, val_fn, out, tcfg, metric="val_loss", meta=meta,
+              desc="joint", quiet=quiet)
+    joint.load_state_dict(load_checkpoint(out / "best.pt", map_location=dev)["model"])
+    joint.eval()
+    ck_hash = file_hash(out / "best.pt")
+    cres = cache_predictor(joint.adapter, store.path, out / "cache", run_dir, "joint", "default",
+                           meta={"joint_checkpoint_hash": ck_hash, "lambda": lam}, quiet=quiet)
+    diag = diagnose_sa(run_dir, variant, device)
+    result = {"variant": variant, "best": res["best"], "history": res["history"], "epochs_run": res["epochs_run"],
+              "parameters": {"predictor": count_parameters(joint.adapter), "sa": count_parameters(sa)},
+              "predictions": cres["predictions"], "metrics": cres["metrics"], "best_checkpoint_hash": ck_hash,
+              **diag}
+    manifest["result"] = result
+    write_json(out / "manifest.json", manifest)
+    return {**result, "skipped": False, "manifest": str(out / "manifest.json")}
