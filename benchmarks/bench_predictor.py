@@ -8,12 +8,13 @@ Data: tests/_dummies.make_windows with 48 slots (12..48 agents per sample),
 zero-padded to V = 120 slots, so a sample looks like a SinD frame with a
 realistic number of agents in GRIP++'s 120-slot tensor.
 
-Usage: .venv/bin/python benchmarks/bench_predictor.py [--threads 2] [--steps 12] [--runs 200] [--device cpu]
+Usage: .venv/bin/python benchmarks/bench_predictor.py [--threads 2] [--steps 6] [--runs 200] [--device cpu]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import tempfile
@@ -92,7 +93,7 @@ def frame_latency(frame, batch, runs: int, warmup: int = 20) -> list[float]:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--steps", type=int, default=12)
+    ap.add_argument("--steps", type=int, default=6)
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--runs", type=int, default=200)
     ap.add_argument("--agents", type=int, default=40)
@@ -109,7 +110,8 @@ def main() -> None:
         target = np.asarray(store.array("target"))
         adapter = build_adapter(GripConfig(), 15.0, 2).to(dev)
         print(f"device={dev} threads={args.threads} params={count_parameters(adapter.model)} V=120 "
-              f"agents/sample={present.sum(1).mean():.1f} targets/sample={target.sum(1).mean():.1f}")
+              f"agents/sample={present.sum(1).mean():.1f} targets/sample={target.sum(1).mean():.1f} "
+              f"loadavg(1 min)={os.getloadavg()[0]:.1f}")
         sps = {k: train_throughput(adapter, store, ids, args.batch_size, args.steps, k == "all")
                for k in ("packed", "all")}
         print(f"train  samples/s  packed={sps['packed']:.1f}  all-slots={sps['all']:.1f}  "

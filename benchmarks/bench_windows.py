@@ -9,7 +9,11 @@ record the time of a straightforward per-frame Python loop (the way GRIP's
 each window step, a dictionary lookup) against ``build_windows`` on the same
 record, in the same run. Targets: whole load <= 60 s, peak <= 4 GB, >= 20x.
 
+With ``--source synth`` the load is made by ``satp.synth`` (SinD-layout CSVs at
+10 Hz) -> ``satp.ingest`` -> ``satp.resample`` instead (slower to set up).
+
 Usage: .venv/bin/python benchmarks/bench_windows.py [--records 23] [--minutes 15] [--agents 50]
+       [--source randomwalk|synth] [--density 2.5]
 """
 
 from __future__ import annotations
@@ -84,6 +88,18 @@ def write_load(data_dir: Path, records: int, minutes: float, agents: int, seed: 
     return rows
 
 
+def write_synth_load(work: Path, records: int, minutes: float, density: float, seed: int = 0) -> Path:
+    """satp.synth SinD-layout CSVs -> satp.ingest -> satp.resample; returns the record-00 equivalent's DATA_DIR."""
+    from satp.ingest import ingest_sind
+    from satp.resample import resample
+    from satp.synth import synth_sind
+
+    synth_sind(work / "raw", records=records, minutes=minutes, seed=seed, density=density)
+    ingest_sind(work / "raw", work / "data")
+    resample(work / "data")
+    return work / "data"
+
+
 def loop_windows(path: Path, history: int = 6, future: int = 6, V: int = 120) -> dict[str, np.ndarray]:
     """GRIP-style reference: per frame, per agent, per step Python loops over a dict of rows."""
     df = pl.read_parquet(path)
@@ -129,6 +145,44 @@ def loop_windows(path: Path, history: int = 6, future: int = 6, V: int = 120) ->
             "origin": np.array(origins)}
 
 
+def grip_windows(path: Path, history: int = 6, future: int = 6, V: int = 120) -> dict[str, np.ndarray]:
+    """A port of GRIP's ``data_process.py`` (``process_data`` per frame): per t0, per window frame, a dict
+    comprehension over the frame's objects and one ``np.array`` per frame; dx/dy from position differences
+    afterwards, as GRIP's ``preprocess_data``. GRIP's per-sample neighbour matrix (cdist) is left out, since
+    build_windows rebuilds the graph at load time. Slots: visible objects in ``now_dict`` order (GRIP)."""
+    df = pl.read_parquet(path)
+    now_dict: dict[int, dict[str, np.ndarray]] = {}
+    for tid, k, x, y, vx, vy, h in df.select("track_id", "frame", "x", "y", "vx", "vy", "heading").iter_rows():
+        h = math.atan2(math.sin(h), math.cos(h)) if h is not None else math.atan2(vy, vx)
+        now_dict.setdefault(k, {})[tid] = np.array([x, y, h])
+    k_min, k_max = min(now_dict), max(now_dict)
+    feats, hists, futs, origins = [], [], [], []
+    for k0 in range(k_min + history - 1, k_max - future + 1):
+        if not now_dict.get(k0):
+            continue
+        visible = list(now_dict[k0].keys())[:V]
+        value = np.array(list(now_dict[k0].values()))
+        mean_xy = np.zeros(3)
+        mean_xy[:2] = value[: len(visible), :2].mean(0)
+        frames = []
+        for k in range(k0 - history + 1, k0 + future + 1):
+            fd = {o: list(f - mean_xy) + [1] for o, f in now_dict.get(k, {}).items() if o in visible}
+            frames.append(np.array([fd.get(o, np.zeros(4)) for o in visible]))
+        obj = np.zeros((V, history + future, 4))
+        obj[: len(visible)] = np.transpose(np.array(frames), (1, 0, 2))
+        data = obj.transpose(2, 1, 0)  # (4, T, V): x, y, heading, mask
+        feat = np.zeros((4, history, V), np.float32)
+        m = data[3, :history]
+        feat[:2, 1:] = (data[:2, 1:history] - data[:2, : history - 1]) * (m[1:] * m[:-1])
+        feat[2], feat[3] = data[2, :history], m
+        feats.append(feat)
+        hists.append(data[:2, :history])
+        futs.append(data[:2, history:])
+        origins.append(mean_xy[:2])
+    return {"features": np.stack(feats), "hist_xy": np.stack(hists), "fut_xy": np.stack(futs),
+            "origin": np.array(origins)}
+
+
 def core_windows(path: Path) -> dict[str, np.ndarray]:
     """The vectorised per-record work of build_windows without hashing and file writes."""
     df = W.read_record(path)
@@ -153,13 +207,20 @@ def main() -> None:
     ap.add_argument("--records", type=int, default=23)
     ap.add_argument("--minutes", type=float, default=15.0)
     ap.add_argument("--agents", type=int, default=50, help="agents present per frame (mean)")
+    ap.add_argument("--source", choices=["randomwalk", "synth"], default="randomwalk",
+                    help="randomwalk: tracks_2hz written directly; synth: satp.synth CSVs -> ingest -> resample")
+    ap.add_argument("--density", type=float, default=2.5, help="synth: x Tianjin arrival rates")
     ap.add_argument("--out", type=Path, default=None, help="work folder (default: a temp folder, removed)")
     args = ap.parse_args()
     work = args.out or Path(tempfile.mkdtemp(prefix="bench_windows_"))
     data = work / "data"
     try:
         t = time.perf_counter()
-        rows = write_load(data, args.records, args.minutes, args.agents)
+        if args.source == "synth":
+            write_synth_load(work, args.records, args.minutes, args.density)
+            rows = sum(pl.read_parquet(f, columns=["frame"]).height for f in (data / "tracks_2hz").glob("*/*/*.parquet"))
+        else:
+            rows = write_load(data, args.records, args.minutes, args.agents)
         print(f"synthetic load: {args.records} records x {args.minutes} min, {rows:,} rows "
               f"({rows / (args.records * args.minutes * 120):.1f} agents/frame) in {time.perf_counter() - t:.1f} s")
         satp_bin = Path(sys.executable).with_name("satp")
@@ -176,20 +237,23 @@ def main() -> None:
               f"[targets: <= 60 s, <= 4 GiB]; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
 
         one = work / "one"
-        src = partition_path(data / "tracks_2hz", dataset="sind", record="00")
-        dst = partition_path(one / "tracks_2hz", dataset="sind", record="00")
+        src = sorted((data / "tracks_2hz").glob("dataset=*/record=*/part-0.parquet"))[0]
+        dst = one / src.relative_to(data)
         dst.parent.mkdir(parents=True)
         shutil.copy(src, dst)
         t_e2e = best_of(3, lambda: build_windows(one, force=True))
         t_core = best_of(3, lambda: core_windows(src))
         t_loop = best_of(2, lambda: loop_windows(src))
+        t_grip = best_of(1, lambda: grip_windows(src))
         ref = loop_windows(src)
         st = WindowStore(one / "windows")
         err = max(float(np.abs(st.array(k)[:] - ref[k]).max()) for k in ("hist_xy", "fut_xy", "origin", "features"))
-        print(f"one record ({len(st):,} samples, best of 3 / 2): per-frame loop {t_loop:.2f} s; vectorised core "
-              f"(read + pivot + gather + index) {t_core:.2f} s -> {t_loop / t_core:.1f}x; build_windows end to end "
-              f"(+ hash, .npy/.parquet writes) {t_e2e:.2f} s -> {t_loop / t_e2e:.1f}x  [target >= 20x]; "
-              f"max |diff| vs loop {err:.1e}")
+        print(f"one record ({len(st):,} samples): vectorised core (read + pivot + gather + index, best of 3) "
+              f"{t_core:.2f} s, build_windows end to end (+ manifest hash, .npy/.parquet writes) {t_e2e:.2f} s")
+        print(f"  GRIP data_process-style per-frame loop {t_grip:.2f} s -> {t_grip / t_core:.1f}x core, "
+              f"{t_grip / t_e2e:.1f}x end to end  [target >= 20x]")
+        print(f"  lean per-frame dict loop (best of 2) {t_loop:.2f} s -> {t_loop / t_core:.1f}x core, "
+              f"{t_loop / t_e2e:.1f}x end to end; max |diff| vs lean loop {err:.1e}")
     finally:
         if args.out is None:
             shutil.rmtree(work, ignore_errors=True)

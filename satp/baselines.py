@@ -320,9 +320,9 @@ def available_methods(run_dir: str | Path) -> list[str]:
 
 def load_runner(run_dir: str | Path, method: str, device: str = "auto") -> Runner:
     """A runner by name: predictor, mu, mc_dropout, ensemble, ae or sa:<variant>."""
+    if method.startswith("sa:"):  # variant names keep their dashes
+        return sa_runner(run_dir, method[3:], device)
     m = _canon(method)
-    if m.startswith("sa:"):
-        return sa_runner(run_dir, m[3:], device)
     if m not in RUNNERS:
         raise ValueError(f"unknown method {method!r}; expected one of {sorted(RUNNERS)} or sa:<variant>")
     return RUNNERS[m](run_dir, device)

@@ -9,6 +9,7 @@ whose manifest matches is not recomputed.
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import json
 import os
@@ -157,9 +158,19 @@ def git_commit() -> str:
         return "unknown"
 
 
+@functools.lru_cache(maxsize=1)
 def code_version() -> str:
-    """satp's version; stages' cache keys include it."""
-    return __version__
+    """satp's version plus a hash of its Python sources; stages' cache keys include it.
+
+    Any edit of the package's code therefore invalidates cached stages, so a
+    result is never reused across code that could have computed it differently.
+    """
+    h = hashlib.sha256()
+    pkg = Path(__file__).resolve().parent
+    for p in sorted(pkg.rglob("*.py")):
+        h.update(str(p.relative_to(pkg)).encode())
+        h.update(p.read_bytes())
+    return f"{__version__}+{h.hexdigest()[:12]}"
 
 
 def make_manifest(stage: str, inputs: dict[str, str], params: Any) -> dict[str, Any]:

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import duckdb
 
-__all__ = ["resolve", "connect", "query", "schema", "VIEWS"]
+__all__ = ["resolve", "connect", "views", "query", "schema", "VIEWS"]
 
 #: Every view name, in the order ``--schema`` lists them.
 VIEWS = ("tracks", "tracks_2hz", "windows", "samples", "predictions", "diagnostics", "metrics", "efficiency")

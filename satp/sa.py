@@ -175,6 +175,16 @@ def mean_loss(module: SAModule, store: CacheStore, rows: np.ndarray, batch_size:
     return tot / max(len(rows), 1)
 
 
+def _val_sas(module: SAModule, store: CacheStore, rows: np.ndarray) -> float:
+    """Mean of the ADE and FDE SAS (Eq. 3) over cache ``rows``; 0 when undefined."""
+    from satp.metrics import sas
+
+    est = estimate(module, store, rows)
+    err = np.asarray(store.array("err")[rows], dtype=np.float64)
+    v = 0.5 * (sas(err.mean(1), est.mean(1)) + sas(err[:, -1], est[:, -1]))
+    return float(v) if np.isfinite(v) else 0.0
+
+
 def summarise(est: np.ndarray, err: np.ndarray, split: np.ndarray) -> dict:
     """Per split: SAS for ADE and FDE (satp.metrics.sas) and the mean est / err per step (m)."""
     try:
@@ -197,10 +207,12 @@ def summarise(est: np.ndarray, err: np.ndarray, split: np.ndarray) -> dict:
 
 def _write_diag(module: SAModule, store: CacheStore, run_dir: Path, variant: str, pred_method: str,
                 metadata: dict) -> dict:
+    """Diagnose every cache row; pred_method/pred_variant from the cache meta (method/variant) when recorded."""
     est = estimate(module, store)
     sa, sf = scores(torch.from_numpy(est))
     index = store.index.sort("row")
-    path = write_diagnostics(run_dir, "sa", variant, pred_method, "default", index, est, sa.numpy(), sf.numpy(),
+    pm, pv = store.meta.get("method", pred_method), store.meta.get("variant", "default")
+    path = write_diagnostics(run_dir, "sa", variant, pm, pv, index, est, sa.numpy(), sf.numpy(),
                              metadata=metadata)
     return {"diagnostics": str(path),
             "summary": summarise(est, np.asarray(store.array("err"), dtype=np.float64), index["split"].to_numpy())}
@@ -279,10 +291,17 @@ def train_sa(
     step_size: int = 10,
     gamma: float = 0.5,
     config: SAConfig | None = None,
+    select: str = "sas",
     force: bool = False,
     quiet: bool = False,
 ) -> dict:
     """Train one SA variant on RUN_DIR/cache and write its diagnostics (module docstring).
+
+    The Eq. 2 validation loss is logged every epoch; the best checkpoint is the epoch with
+    the highest mean validation SAS (ADE and FDE) when ``select="sas"`` (default), or the
+    lowest validation loss with ``select="loss"``. Measured on the smoke pipeline, the L1
+    loss favours a near-constant early epoch (test SAS ~0) while later epochs rank errors
+    well (test SAS 0.65), because the val errors' level differs from the in-sample train errors'.
 
     Args:
         config: module sizes (fusion/estimator/label and feature_dim/steps are set from the
@@ -303,18 +322,20 @@ def train_sa(
     tcfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, step_size=step_size, gamma=gamma, seed=seed)
     chash = cache_hash(store.path)
     out = sa_dir(run_dir, variant)
-    manifest = make_manifest("sa", {"cache": chash},
-                             {"variant": variant, "source": source, "sa": cfg.to_dict(), "train": tcfg.to_dict()})
+    if select not in ("sas", "loss"):
+        raise ValueError(f"select {select!r}; expected 'sas' or 'loss'")
+    manifest = make_manifest("sa", {"cache": chash}, {"variant": variant, "source": source, "sa": cfg.to_dict(),
+                                                      "train": tcfg.to_dict(), "select": select})
     if not force and manifest_matches(out / "manifest.json", manifest) and (out / "best.pt").exists():
         res = read_json(out / "manifest.json").get("result", {})
         if not Path(res.get("diagnostics", "")).exists():
             res.update(_write_diag(load_sa(run_dir, variant, device), store, run_dir, variant, "predictor",
                                    _prov(variant, chash, out, seed)))
         return {**res, "skipped": True, "manifest": str(out / "manifest.json")}
-    meta = {"sa_config": cfg.to_dict(), "variant": variant, "source": source, "cache_hash": chash,
+    meta = {"sa_config": cfg.to_dict(), "variant": variant, "source": source, "cache_hash": chash, "select": select,
             "cache_meta": store.meta, "git_commit": git_commit()}
     out.mkdir(parents=True, exist_ok=True)
-    if force or _stale(out, tcfg, meta, ("sa_config", "cache_hash", "source")):
+    if force or _stale(out, tcfg, meta, ("sa_config", "cache_hash", "source", "select")):
         _clear(out)
     write_json(out / "config.json", {k: v for k, v in meta.items() if k != "git_commit"})
     dev = resolve(device)
@@ -335,9 +356,13 @@ def train_sa(
         return sa_loss(m(b["feature"], b["pred"]), b["label"])
 
     def val_fn(m: SAModule) -> dict:
-        return {"val_loss": mean_loss(m, store, val_rows)}
+        rec = {"val_loss": mean_loss(m, store, val_rows)}
+        if select == "sas":
+            rec["val_neg_sas"] = -_val_sas(m, store, val_rows)
+        return rec
 
-    res = fit(module, RowIds(fit_rows), loss_fn, val_fn, out, tcfg, metric="val_loss",
+    res = fit(module, RowIds(fit_rows), loss_fn, val_fn, out, tcfg,
+              metric="val_neg_sas" if select == "sas" else "val_loss",
               params=list(module.parameters()), meta=meta, desc=f"sa {variant}", quiet=quiet)
     best = load_sa(run_dir, variant, device)
     result = {"variant": variant, "parameters": n_params, "best": res["best"], "history": res["history"],

@@ -12,7 +12,7 @@ history + future frames gives no sample (counted in the build report); a t0
 at which no agent is observed gives no sample (counted). Every agent observed
 at t0 gets a slot; when more than V = ``max_agents`` are, the V nearest the
 scene centre (mean position of all agents observed at t0) are kept, slots
-ordered by that distance (ties by track order), the rest counted per sample
+ordered by that distance (ties by sorted track_id), the rest counted per sample
 (``n_dropped``) and in the report.
 
 Reference. ``origin`` = mean position of the *kept* agents at t0, world metres;
@@ -28,9 +28,11 @@ and all future frames; ``"t0"`` = observed at t0 and at least one future frame
 (the unobserved future frames stay masked in ``fut_mask``). Missing positions
 are never filled in: they are 0 with mask 0.
 
-Graph. Not stored: :func:`satp.graph.fixed_graph` rebuilds it from
-``hist_xy[:, :, -1]`` and ``present`` with ``neighbor_radius`` / ``max_hop``
-from ``meta.json``. Default radius :data:`DEFAULT_NEIGHBOR_RADIUS` = 20 m:
+Graph. Not stored (S x 3 x 120 x 120 float32 would be 7 GB for SinD's
+~41,000 samples): :func:`satp.graph.fixed_graph` rebuilds it
+deterministically from ``hist_xy[:, :, -1]`` and ``present`` with
+``neighbor_radius`` / ``max_hop`` from ``meta.json`` (translation does not
+change distances, so relative positions give the world-frame graph). Default radius :data:`DEFAULT_NEIGHBOR_RADIUS` = 20 m:
 GRIP/GRIP++ used 10 m on ApolloScape urban traffic, where interacting agents
 are in adjacent lanes; at a signalized intersection the agents that matter
 (a turning car and the oncoming traffic or a crossing pedestrian) are one
@@ -40,10 +42,15 @@ conflict zone apart, 15-25 m at SinD's ~40 m wide junction, and a vehicle at
 isolated.
 
 Implementation. Record by record (memory bounded): the record's long table is
-pivoted into dense (frames x agents) arrays, slots are chosen for every frame
-at once (lexsort by frame and distance), and all windows are gathered with one
-fancy index (S, T, V); arrays are appended to the ``.npy`` files sequentially,
-so memory is a few records' worth regardless of the load.
+pivoted into a dense (3, F frames, A agents + 1 pad) float64 array (x, y,
+heading; NaN = unobserved; 1800 x 600 -> 26 MB for a 15 min SinD record),
+the slots of every frame are chosen at once (lexsort by frame, distance,
+track), the N occupied (sample, slot) pairs of all windows are gathered with
+one flat fancy index as (C, T, N) arrays and scattered into the (S, C, T, V)
+outputs, which are appended to the ``.npy`` files sequentially (header first,
+shape known from a cheap counting pass over the frame column), so memory is
+one record's arrays plus the index table, whatever the load. No Python loop
+over rows, frames or samples.
 """
 
 from __future__ import annotations
@@ -196,20 +203,17 @@ def t0_frames(n_frames: int, n_present: np.ndarray, history: int, future: int, s
     return fr[n_present[fr] > 0]
 
 
-def _scatter(out: np.ndarray, base: np.ndarray, chans: list[np.ndarray]) -> None:
-    """``out[s, c, t, v] = chans[c][t, n]`` for the pairs n with flat base offset ``s * C*T*V + v``."""
+def _scatter(out: np.ndarray, s: np.ndarray, v: np.ndarray, packed: np.ndarray) -> None:
+    """``out[s[n], c, t, v[n]] = packed[c, t, n]`` for out (S, C, T, V) and packed (C, T, N)."""
     S, C, T, V = out.shape
-    flat = out.reshape(-1)
-    idx = base[None, :] + (np.arange(T) * V)[:, None]  # (T, N)
-    for c, arr in enumerate(chans):
-        np.put(flat, idx if c == 0 else idx + c * T * V, arr)
+    out.reshape(S, C * T, V)[s, :, v] = packed.reshape(C * T, -1).T
 
 
 def gather(d: DenseRecord, fr0: np.ndarray, history: int, future: int, target_policy: str) -> dict[str, np.ndarray]:
     """All windows of one record at once: arrays of :data:`satp.window_store.ARRAYS` for the t0 frames ``fr0``.
 
     The N occupied (sample, slot) pairs are gathered with one flat fancy index
-    into the dense (3, F, A+1) array as (T, N) arrays (T = history + future;
+    into the dense (3, F, A+1) array as (C, T, N) arrays (T = history + future;
     pairs innermost, so every numpy operation runs over long contiguous rows),
     computed on packed, and scattered into the zero-filled (S, ...) outputs.
     """
@@ -218,37 +222,33 @@ def gather(d: DenseRecord, fr0: np.ndarray, history: int, future: int, target_po
     ag = d.slots[fr0]  # (S, V)
     present = ag < d.n_agents
     s, v = np.nonzero(present)
+    N = len(s)
     fidx = (fr0[s] - hp)[None, :] * A1 + (np.arange(T) * A1)[:, None] + ag[s, v][None, :]  # (T, N)
     flat = d.xyh.reshape(3, -1)
-    x, y, head = np.take(flat[0], fidx), np.take(flat[1], fidx), np.take(flat[2], fidx[:history])
-    obs = ~np.isnan(x)  # (T, N)
+    xy = np.take(flat[:2], fidx, axis=1)  # (2, T, N)
+    obs = ~np.isnan(xy[0])  # (T, N)
     unobs = ~obs
     with np.errstate(invalid="ignore", divide="ignore"):
         n = np.bincount(s, minlength=S)
-        origin = np.stack([np.bincount(s, x[hp], S), np.bincount(s, y[hp], S)], axis=1) / n[:, None]
-    x -= origin[s, 0]
-    y -= origin[s, 1]
-    np.copyto(x, 0.0, where=unobs)
-    np.copyto(y, 0.0, where=unobs)
-    both = unobs[1:history] | unobs[:hp]
-    dxy = []
-    for r in (x, y):
-        dr = np.zeros((history, len(s)), np.float32)
-        np.subtract(r[1:history], r[:hp], out=dr[1:], casting="same_kind")
-        np.copyto(dr[1:], 0.0, where=both)
-        dxy.append(dr)
-    np.copyto(head, 0.0, where=unobs[:history])
+        origin = np.stack([np.bincount(s, xy[0, hp], S), np.bincount(s, xy[1, hp], S)], axis=1) / n[:, None]
+    xy -= origin[s].T[:, None, :]
+    np.copyto(xy, 0.0, where=unobs[None])
+    pf = np.zeros((4, history, N), np.float32)
+    np.subtract(xy[:, 1:history], xy[:, :hp], out=pf[:2, 1:], casting="same_kind")
+    np.copyto(pf[:2, 1:], 0.0, where=(unobs[1:history] | unobs[:hp])[None])
+    pf[2] = np.take(flat[2], fidx[:history])
+    np.copyto(pf[2], 0.0, where=unobs[:history])
+    pf[3] = obs[:history]
     is_t = obs.all(0) if target_policy == "full" else obs[history:].any(0)
     out = {
         "features": np.zeros((S, 4, history, V), np.float32), "hist_xy": np.zeros((S, 2, history, V)),
-        "fut_xy": np.zeros((S, 2, future, V)), "fut_mask": np.zeros((S, 1, future, V), bool),
+        "fut_xy": np.zeros((S, 2, future, V)), "fut_mask": np.zeros((S, future, V), bool),
         "present": present, "target": np.zeros((S, V), bool), "origin": origin, "group": d.group[ag],
     }
-    _scatter(out["features"], s * (4 * history * V) + v, [*dxy, head, obs[:history]])
-    _scatter(out["hist_xy"], s * (2 * history * V) + v, [x[:history], y[:history]])
-    _scatter(out["fut_xy"], s * (2 * future * V) + v, [x[history:], y[history:]])
-    _scatter(out["fut_mask"], s * (future * V) + v, [obs[history:]])
-    out["fut_mask"] = out["fut_mask"][:, 0]
+    _scatter(out["features"], s, v, pf)
+    _scatter(out["hist_xy"], s, v, xy[:, :history])
+    _scatter(out["fut_xy"], s, v, xy[:, history:])
+    out["fut_mask"][s, :, v] = obs[history:].T
     out["target"][s, v] = is_t
     return out
 
@@ -362,14 +362,30 @@ def build_windows(
     if not force and manifest_matches(out_dir / "manifest.json", manifest) and (out_dir / "build_report.json").exists():
         return {**read_json(out_dir / "build_report.json"), "skipped": True}
     counts = [_count_samples(p, history, future, stride) for _, _, p in files]
-    S = sum(c[0] for c in counts)
-    shapes = _shapes(S, history, future, max_agents)
-    report_recs, index_parts, sample_parts, hz_seen = [], [], [], set()
+    shapes = _shapes(sum(c[0] for c in counts), history, future, max_agents)
     with atomic_path(out_dir) as tmp:
         tmp.mkdir(parents=True)
-        writers = {k: _NpyAppender(tmp / f"{k}.npy", DTYPES[k], shapes[k]) for k in ARRAYS}
-        sid = 0
-        for (ds, rec, path), (n_s, n_f, n_empty) in tqdm(
+        recs, index, samples, hz = _write_records(tmp, files, counts, shapes, assignment, params)
+        prov = {"manifest_key": manifest["key"], "inputs": manifest["inputs"], "params": params}
+        write_parquet(index.to_arrow(), tmp / "index.parquet", metadata=prov)
+        write_parquet(samples.to_arrow(), tmp / "samples.parquet", metadata=prov)
+        report = _report(recs, samples, params, time.perf_counter() - t_start)
+        write_json(tmp / "meta.json", _meta(params, hz, shapes, report))
+        write_json(tmp / "build_report.json", report)
+        write_json(tmp / "manifest.json", manifest)
+    return {**report, "skipped": False}
+
+
+def _write_records(tmp: Path, files, counts, shapes, assignment, params) -> tuple[list, pl.DataFrame, pl.DataFrame, float]:
+    """Process the records in order, appending their arrays to the .npy files in ``tmp``.
+
+    Returns (per-record reports, index, samples, hz).
+    """
+    H, Fu, V = params["history"], params["future"], params["max_agents"]
+    recs, index_parts, sample_parts, hz_seen, sid = [], [], [], set(), 0
+    writers = {k: _NpyAppender(tmp / f"{k}.npy", DTYPES[k], shapes[k]) for k in ARRAYS}
+    try:
+        for (ds, rec, path), (n_s, _, n_empty) in tqdm(
             list(zip(files, counts)), desc="build-windows", unit="record", file=sys.stderr, disable=None
         ):
             df = read_record(path)
@@ -377,37 +393,36 @@ def build_windows(
             hz_seen.add(hz)
             if len(hz_seen) > 1:
                 raise ValueError(f"{path}: grid rate {hz} Hz differs from other records ({sorted(hz_seen)})")
-            d = densify(df, ds, rec, max_agents, hz, path)
-            fr0 = t0_frames(d.n_frames, d.n_present, history, future, stride)
-            assert len(fr0) == n_s
-            arrays = gather(d, fr0, history, future, target_policy)
+            d = densify(df, ds, rec, V, hz, path)
+            fr0 = t0_frames(d.n_frames, d.n_present, H, Fu, params["stride"])
+            if len(fr0) != n_s:
+                raise RuntimeError(f"{path}: {len(fr0)} samples, the counting pass found {n_s}")
+            arrays = gather(d, fr0, H, Fu, params["target_policy"])
             for k in ARRAYS:
                 writers[k].append(arrays[k])
             idx, smp = _index_rows(d, arrays, fr0, sid, assignment[(ds, rec)])
             index_parts.append(idx)
             sample_parts.append(smp)
-            report_recs.append(_record_report(d, fr0, arrays, assignment[(ds, rec)], n_empty, history + future))
+            recs.append(_record_report(d, fr0, arrays, assignment[(ds, rec)], n_empty, H + Fu))
             sid += len(fr0)
+    finally:
         for w in writers.values():
-            w.close()
-        hz = hz_seen.pop() if hz_seen else 2.0
-        index = schemas.load("windows_index").conform(_concat(index_parts, _empty_index()))
-        samples = _concat(sample_parts, _empty_samples())
-        prov = {"manifest_key": manifest["key"], "params": params}
-        write_parquet(index.to_arrow(), tmp / "index.parquet", metadata=prov)
-        write_parquet(samples.to_arrow(), tmp / "samples.parquet", metadata=prov)
-        report = _report(report_recs, samples, params, time.perf_counter() - t_start)
-        meta = {
-            **{k: params[k] for k in ("history", "future", "stride", "max_agents", "neighbor_radius", "max_hop", "target_policy")},
-            "hz": hz, "step_s": 1.0 / hz, "channels": list(CHANNELS), "n_samples": S,
-            "shapes": {k: list(v) for k, v in shapes.items()}, "dtypes": {k: np.dtype(v).name for k, v in DTYPES.items()},
-            "groups": list(AGENT_GROUPS), "origin": "world metres = origin + relative position (translation only)",
-            "samples_per_split": report["samples_per_split"], "assignment": params["assignment"],
-        }
-        write_json(tmp / "meta.json", meta)
-        write_json(tmp / "build_report.json", report)
-        write_json(tmp / "manifest.json", manifest)
-    return {**report, "skipped": False}
+            w.f.close()
+    for w in writers.values():
+        w.close()
+    index = schemas.load("windows_index").conform(_concat(index_parts, _empty_index()))
+    return recs, index, _concat(sample_parts, _empty_samples()), (hz_seen.pop() if hz_seen else 2.0)
+
+
+def _meta(params: dict, hz: float, shapes: dict, report: dict) -> dict[str, Any]:
+    keys = ("history", "future", "stride", "max_agents", "neighbor_radius", "max_hop", "target_policy")
+    return {
+        **{k: params[k] for k in keys},
+        "hz": hz, "step_s": 1.0 / hz, "channels": list(CHANNELS), "n_samples": report["n_samples"],
+        "shapes": {k: list(v) for k, v in shapes.items()}, "dtypes": {k: np.dtype(v).name for k, v in DTYPES.items()},
+        "groups": list(AGENT_GROUPS), "origin": "world metres = origin + relative position (translation only)",
+        "samples_per_split": report["samples_per_split"], "assignment": params["assignment"],
+    }
 
 
 def _concat(parts: list[pl.DataFrame], empty: pl.DataFrame) -> pl.DataFrame:

@@ -167,3 +167,21 @@ def test_frame_fn_predicts_every_present_agent(trained, data):
     assert out.idx.tolist() == batch["present"][0].nonzero().squeeze(1).tolist()
     ref = P.predictor_frame_fn(model, meta, "cpu", all_slots=True)(batch)
     torch.testing.assert_close(out.pred_rel, ref.pred_rel, rtol=0, atol=1e-6)
+
+
+def test_adapter_accepts_a_collated_windows_dataset_batch(data):
+    from torch.utils.data import DataLoader
+
+    from satp.window_store import WindowsDataset
+
+    torch.manual_seed(2)
+    store = WindowStore(data / "windows")
+    ad = GripAdapter(GripPredictor(GripConfig(num_node=12)), 15.0, 2).eval()
+    ids = store.sample_ids("test")
+    dl_batch = next(iter(DataLoader(WindowsDataset(store, ids=ids), batch_size=len(ids))))
+    with torch.no_grad():
+        a = ad.predict(dl_batch, "target")
+        b = ad.predict(P.gather_batch(store, ids), "target")
+    assert torch.equal(a.idx, b.idx)
+    torch.testing.assert_close(a.pred_rel, b.pred_rel, rtol=0, atol=1e-5)
+    assert torch.equal(dl_batch["sample_id"], torch.tensor(np.array(ids)))

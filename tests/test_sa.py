@@ -128,7 +128,7 @@ def test_diagnostics_join_predictions_in_duckdb(run, trained):
     r = run / "run"
     n = duckdb.sql(f"""select count(*), count(p.err) from read_parquet('{res["diagnostics"]}') d
                       left join read_parquet('{r}/predictions/predictor__default.parquet') p
-                      using (sample_id, slot, step)""").fetchone()
+                      using (sample_id, slot, step)""").fetchall()[0]
     assert n[0] == n[1] > 0
 
 
@@ -202,7 +202,7 @@ def test_joint_training_writes_predictions_and_diagnostics(run):
     assert set(d["variant"]) == {"concat-lstm-distance-joint"}
     j = p.join(d, on=["sample_id", "slot", "step"], how="inner")
     assert j.height == p.height
-    assert res["parameters"]["sa"] == count_parameters(SAModule(SMALL_SA))
+    assert res["parameters"]["sa"] == count_parameters(SAModule(SAConfig(feature_dim=16, gf_hidden=8, hidden=8)))
     assert isinstance(S.load_sa(r, "concat-lstm-distance-joint", "cpu"), SAModule)
 
 

@@ -281,3 +281,18 @@ def test_cli_build_windows(tmp_path):
     assert set(st.samples["split"]) == {"val"}
     help_ = CliRunner().invoke(app, ["build-windows", "--help"])
     assert "Example:" in help_.output
+
+
+def test_deterministic_bytes(tmp_path):
+    import hashlib
+
+    rng = np.random.default_rng(11)
+    for r in range(2):
+        write_record(tmp_path, random_record(rng, 12, 30, record=f"r{r}"), record=f"r{r}")
+    digests = []
+    for _ in range(2):
+        build_windows(tmp_path, max_agents=8, force=True)
+        w = tmp_path / "windows"
+        names = [f"{k}.npy" for k in ARRAYS] + ["index.parquet", "samples.parquet", "meta.json"]
+        digests.append({n: hashlib.sha256((w / n).read_bytes()).hexdigest() for n in names})
+    assert digests[0] == digests[1]

@@ -70,3 +70,19 @@ def test_fixed_graph_chain_hops():
     assert A[1, 0, 1] > 0 and A[1, 0, 2] == 0 and A[2, 0, 2] > 0 and A[:, 0, 3].sum() == 0
     # column j: 1/deg(j); agent 1 reaches 0, 1, 2, 3 within 2 hops
     np.testing.assert_allclose(A[:, :, 1].sum(0)[:4].numpy(), [0.25] * 4, atol=1e-7)
+
+
+def test_graph_from_built_windows_equals_brute_force_on_world_positions(tmp_path):
+    from satp.window_store import WindowStore
+    from satp.windows import build_windows
+    from tests.windows_helpers import random_record, write_record
+
+    write_record(tmp_path, random_record(np.random.default_rng(2), 20, 16, scale=25.0))
+    build_windows(tmp_path, max_agents=24)
+    st = WindowStore(tmp_path / "windows")
+    r, hop = st.meta["neighbor_radius"], st.meta["max_hop"]
+    hist, present = np.array(st.array("hist_xy")), np.array(st.array("present"))
+    world = hist[:, :, -1].transpose(0, 2, 1) + st.array("origin")[:, None, :]  # (S, V, 2) world metres
+    got = fixed_graph(torch.from_numpy(hist[:, :, -1]).transpose(1, 2), torch.from_numpy(present), r, hop).numpy()
+    for s in range(len(st)):
+        np.testing.assert_allclose(got[s], brute_graph(world[s], present[s], r, hop), atol=1e-6)

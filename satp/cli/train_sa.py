@@ -26,6 +26,7 @@ def train_sa_cmd(
     gamma: float = typer.Option(0.5, help="StepLR decay factor."),
     seed: int = typer.Option(0, help="Seed of the initialisation and shuffling."),
     device: str = typer.Option("auto", help="auto (CUDA if available, else CPU), cpu or cuda."),
+    select: str = typer.Option("sas", help="Best checkpoint by validation sas (default) or loss (Eq. 2)."),
     force: bool = typer.Option(False, "--force", help="Retrain even when the manifest matches."),
 ) -> None:
     """Train the self-awareness module on the frozen predictor's cache; write its diagnostics.
@@ -36,7 +37,7 @@ def train_sa_cmd(
 
     _echo(train_sa(run_dir, fusion=fusion, estimator=estimator, label=label, source=source, epochs=epochs,
                    batch_size=batch_size, lr=lr, step_size=step_size, gamma=gamma, seed=seed, device=device,
-                   force=force))
+                   select=select, force=force))
 
 
 def train_joint_cmd(

@@ -25,6 +25,8 @@ Submodules:
    the steps); ``none`` (no estimation submodule: Linear(C, D) per step). A
    ReLU ends every variant, so estimates are non-negative; the output is
    multiplied by the buffer ``out_scale`` (metres, the training labels' mean).
+   The decoder bias starts at 1 (est = out_scale), so the ReLU is not dead at
+   initialisation.
 
 Output forms (``label``), D values per step, metres:
 
@@ -145,6 +147,8 @@ class SAModule(nn.Module):
                              "mlp": lambda: _PerStepMLP(w, cfg.layers),
                              "conv": lambda: _StepConv(w, cfg.layers, cfg.conv_kernel)}[cfg.estimator]()
             self.decoder = nn.Linear(w, d)
+        # start at est = out_scale (the mean label) so the final ReLU is open for every agent
+        nn.init.constant_(self.decoder.bias, 1.0)
         self.register_buffer("feat_mean", torch.zeros(cfg.feature_dim))
         self.register_buffer("feat_std", torch.ones(cfg.feature_dim))
         self.register_buffer("pos_scale", torch.ones(()))
