@@ -107,9 +107,11 @@ def _ingest_sources(ctx: Ctx) -> dict[str, Path]:
     synth_cfg = ctx.section("synth")
     src: dict[str, Path] = {}
     for ds in ("sind", "interaction"):
-        if cfg.get(ds):
+        if cfg.get(ds):  # a relative path is taken from the working folder, else from the config's folder
             p = Path(cfg[ds]).expanduser()
-            src[ds] = p if p.is_absolute() else (ctx.config_path.parent / p).resolve() if not p.exists() else p
+            if not p.is_absolute() and not p.exists():
+                p = (ctx.config_path.parent / p).resolve()
+            src[ds] = p
         elif ds in synth_cfg:
             src[ds] = ctx.raw / ds
     return src
@@ -175,8 +177,8 @@ def _baseline(name: str) -> Callable[[Ctx], None]:
 
         kw = {"seed": ctx.seed, **ctx.section("baselines").get(name, {})}
         baselines.train_baseline(name.replace("_", "-"), ctx.data, ctx.run, device=ctx.device, **kw)
-        for method in _BASELINE_METHODS[name]:
-            baselines.diagnose(ctx.run, method, device=ctx.device)
+        for method in _BASELINE_METHODS[name]:  # evaluation reads the test split only
+            baselines.diagnose(ctx.run, method, device=ctx.device, splits=["test"])
 
     return body
 

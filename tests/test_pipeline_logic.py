@@ -154,11 +154,14 @@ def test_unknown_keys_and_stages_are_clear_errors(tmp_path, stubbed):
         run_pipeline(_cfg(tmp_path), tmp_path / "o", quiet=True, from_stage="trian")
 
 
-def test_shipped_configs_parse():
+def test_shipped_configs_validate_against_the_stage_functions():
     for name in ("smoke", "demo", "sind_interaction"):
-        path = pipeline.PIPELINE_DIR / f"{name}.toml"
-        assert path.exists()
-        import tomllib
-
-        cfg = tomllib.loads(path.read_text())
+        cfg = pipeline.load_config(pipeline.PIPELINE_DIR / f"{name}.toml")
         assert "run" in cfg and "windows" in cfg
+
+
+def test_a_key_the_stage_function_does_not_take_is_an_error(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text("[predictor]\nepochs = 1\nepoch = 2\n")
+    with pytest.raises(ConfigError, match=r"\[predictor\] unknown key\(s\) \['epoch'\]"):
+        pipeline.load_config(p)

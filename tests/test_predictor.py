@@ -185,3 +185,20 @@ def test_adapter_accepts_a_collated_windows_dataset_batch(data):
     assert torch.equal(a.idx, b.idx)
     torch.testing.assert_close(a.pred_rel, b.pred_rel, rtol=0, atol=1e-5)
     assert torch.equal(dl_batch["sample_id"], torch.tensor(np.array(ids)))
+
+
+def test_fused_inference_decoders_equal_the_modules():
+    """decode_packed's fused inference path (all decoders at once) equals running each Seq2Seq module."""
+    from satp.models.grip import GripPredictor, fused_seq2seq
+
+    torch.manual_seed(3)
+    m = GripPredictor().eval()
+    feat, last = torch.randn(9, 6, 64), torch.randn(9, 1, 2)
+    with torch.no_grad():
+        fused = fused_seq2seq(m.decoders, feat, last, 6)
+        modules = torch.stack([d(feat, last, 6) for d in m.decoders])
+        assert torch.allclose(fused, modules, atol=1e-5, rtol=0)
+        assert torch.allclose(m.decode_packed(feat, last), modules.mean(0), atol=1e-5, rtol=0)
+    # with grad (training) the modules themselves run
+    out = m.decode_packed(feat, last)
+    assert out.requires_grad

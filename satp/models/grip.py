@@ -157,7 +157,16 @@ class GripPredictor(nn.Module):
         return t.permute(0, 3, 2, 1).reshape(B * V, T, C).index_select(0, idx)
 
     def decode_packed(self, feat: torch.Tensor, last: torch.Tensor) -> torch.Tensor:
-        """feat (N, T_h, 64), last (N, 1, 2) -> per-step displacements (N, T_f, 2), mean of the decoders."""
+        """feat (N, T_h, 64), last (N, 1, 2) -> per-step displacements (N, T_f, 2), mean of the decoders.
+
+        In inference (no grad, no active dropout) the decoders run fused
+        (:func:`fused_seq2seq`: the same GRU equations, all decoders at once with
+        batched matmuls), which gives the module-by-module result to float
+        rounding at a fraction of the per-call overhead; training and MC-dropout
+        sampling use the modules themselves.
+        """
+        if not torch.is_grad_enabled() and not any(d.dropout.training for d in self.decoders):
+            return fused_seq2seq(self.decoders, feat, last, self.cfg.future).mean(0)
         out = self.decoders[0](feat, last, self.cfg.future)
         for dec in self.decoders[1:]:
             out = out + dec(feat, last, self.cfg.future)
@@ -184,6 +193,58 @@ class GripPredictor(nn.Module):
         feat = self.pack(g, idx)
         last = self.pack(x[:, :2, -1:, :], idx)  # (N, 1, 2)
         return self.decode_packed(feat, last), feat, idx
+
+
+def _stack_gru(grus: list[nn.GRU], layer: int):
+    """Per-decoder GRU weights of one layer, stacked for bmm: (D, in, 3H), (D, H, 3H), (D, 1, 3H) x 2."""
+    w_ih = torch.stack([getattr(g, f"weight_ih_l{layer}").t() for g in grus])
+    w_hh = torch.stack([getattr(g, f"weight_hh_l{layer}").t() for g in grus])
+    b_ih = torch.stack([getattr(g, f"bias_ih_l{layer}") for g in grus])[:, None, :]
+    b_hh = torch.stack([getattr(g, f"bias_hh_l{layer}") for g in grus])[:, None, :]
+    return w_ih, w_hh, b_ih, b_hh
+
+
+def _gru_step(gi: torch.Tensor, h: torch.Tensor, w_hh: torch.Tensor, b_hh: torch.Tensor) -> torch.Tensor:
+    """One GRU step for D stacked cells: gi (D, N, 3H) input gates (bias included), h (D, N, H)."""
+    gh = torch.baddbmm(b_hh, h, w_hh)
+    i_r, i_z, i_n = gi.chunk(3, dim=-1)
+    h_r, h_z, h_n = gh.chunk(3, dim=-1)
+    r = torch.sigmoid(i_r + h_r)
+    z = torch.sigmoid(i_z + h_z)
+    n = torch.tanh(i_n + r * h_n)
+    return n + z * (h - n)
+
+
+def fused_seq2seq(decoders, feat: torch.Tensor, last: torch.Tensor, steps: int) -> torch.Tensor:
+    """Run D :class:`Seq2Seq` modules at once (inference): feat (N, T_h, F), last (N, 1, 2) -> (D, N, steps, 2)."""
+    D, (N, T, _) = len(decoders), feat.shape
+    layers = decoders[0].encoder.num_layers
+    H = decoders[0].encoder.hidden_size
+    enc = [_stack_gru([d.encoder for d in decoders], k) for k in range(layers)]
+    dec = [_stack_gru([d.decoder for d in decoders], k) for k in range(layers)]
+    x = feat.unsqueeze(0).expand(D, N, T, feat.shape[-1]).reshape(D, N * T, -1)
+    h = []
+    for k, (w_ih, w_hh, b_ih, b_hh) in enumerate(enc):
+        gi = torch.baddbmm(b_ih, x, w_ih).view(D, N, T, -1)
+        hk = feat.new_zeros(D, N, H)
+        outs = []
+        for t in range(T):
+            hk = _gru_step(gi[:, :, t], hk, w_hh, b_hh)
+            outs.append(hk)
+        h.append(hk)
+        x = torch.stack(outs, dim=2).reshape(D, N * T, H)
+    w_out = torch.stack([d.linear.weight.t() for d in decoders])
+    b_out = torch.stack([d.linear.bias for d in decoders])[:, None, :]
+    inp = last[:, 0].unsqueeze(0).expand(D, N, last.shape[-1])
+    preds = []
+    for _ in range(steps):
+        y = inp
+        for k, (w_ih, w_hh, b_ih, b_hh) in enumerate(dec):
+            h[k] = _gru_step(torch.baddbmm(b_ih, y, w_ih), h[k], w_hh, b_hh)
+            y = h[k]
+        inp = torch.baddbmm(b_out, y, w_out) + inp
+        preds.append(inp)
+    return torch.stack(preds, dim=2)
 
 
 def count_parameters(model: nn.Module) -> int:
