@@ -137,8 +137,9 @@ def predictor_runner(run_dir: str | Path, device: str = "auto") -> Runner:
     adapter, meta = load_predictor(run_dir, device)
 
     def fn(batch: dict, slots: str = "target") -> dict:
-        out = adapter.predict(batch, slots)
-        return {"pred_rel": out.pred_rel, "idx": out.idx}
+        with torch.no_grad():
+            out = adapter.predict(batch, slots)
+            return {"pred_rel": out.pred_rel, "idx": out.idx}
 
     return Runner("predictor", count_parameters(adapter.model), fn, {"predictor": meta["checkpoint_hash"]})
 
@@ -281,7 +282,7 @@ def ae_runner(run_dir: str | Path, device: str = "auto") -> Runner:
 
 def sa_runner(run_dir: str | Path, variant: str, device: str = "auto") -> Runner:
     """Predictor + self-awareness module (satp.sa.load_sa) on the predictor's feature and trajectory."""
-    from satp.sa import load_sa  # written by the sa area; imported lazily
+    from satp.sa import load_sa, predict_with_sa  # imported lazily
 
     adapter, pmeta = load_predictor(run_dir, device)
     loaded = load_sa(run_dir, variant, device)
@@ -290,8 +291,7 @@ def sa_runner(run_dir: str | Path, variant: str, device: str = "auto") -> Runner
 
     def fn(batch: dict, slots: str = "target") -> dict:
         with torch.no_grad():
-            out = adapter.predict(batch, slots)
-            est = module(out.feature, out.pred_rel)
+            out, est = predict_with_sa(adapter, module, batch, slots)
             return {"pred_rel": out.pred_rel, "idx": out.idx, "est": est}
 
     params = count_parameters(adapter.model) + count_parameters(module)

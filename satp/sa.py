@@ -50,6 +50,8 @@ from satp.device import resolve
 from satp.io import file_hash, git_commit, make_manifest, manifest_matches, params_hash, read_json, write_json
 from satp.models.sa import (SAConfig, SAModule, count_parameters, make_label, sa_loss, scores,
                             step_estimates)
+from satp.models.base import PredictorOutput, slot_mask
+from satp.models.grip import GripPredictor, fused_seq2seq
 from satp.outputs import write_diagnostics
 from satp.training import TrainConfig, fit, load_checkpoint, seed_everything
 
@@ -240,6 +242,40 @@ def load_sa(run_dir: str | Path, variant: str = "concat-lstm-distance", device: 
     return module
 
 
+def _fusable(model, module: SAModule) -> bool:
+    """True when the module's graph-feature Seq2Seq has the predictor decoders' shapes."""
+    if not isinstance(model, GripPredictor):
+        return False
+    a, b = model.decoders[0], module.gf
+    return all(getattr(a.encoder, k) == getattr(b.encoder, k) for k in ("input_size", "hidden_size", "num_layers")) \
+        and a.linear.out_features == b.linear.out_features
+
+
+def predict_with_sa(adapter, module: SAModule, batch: dict, slots: str = "target") -> tuple[PredictorOutput, torch.Tensor]:
+    """Self-aware inference (no grad): the predictor's trajectories and the module's raw output (N, T_f, D).
+
+    For the GRIP++ predictor the module's graph-feature Seq2Seq runs fused with the
+    predictor's three decoders (:func:`satp.models.grip.fused_seq2seq`, one batched
+    pass; the two modules "work simultaneously", Fig. 3); the result equals
+    ``module(out.feature, out.pred_rel)`` after ``adapter.predict`` (tested). Any
+    other predictor runs the two calls one after the other.
+    """
+    model = getattr(adapter, "model", None)
+    if torch.is_grad_enabled() or not _fusable(model, module):
+        out = adapter.predict(batch, slots)
+        return out, module(out.feature, out.pred_rel)
+    x, A, _ = adapter.inputs(batch)
+    idx = slot_mask(batch, slots).to(x.device).reshape(-1).nonzero(as_tuple=False).squeeze(1)
+    g = model.encode(x, A)
+    feat, last = model.pack(g, idx), model.pack(x[:, :2, -1:], idx)
+    D = len(model.decoders)
+    xs = torch.cat([feat.expand(D, *feat.shape), module.normalise(feat)[None]])
+    lasts = torch.cat([last.expand(D, *last.shape), last.new_zeros((1, *last.shape))])
+    outs = fused_seq2seq([*model.decoders, module.gf], xs, lasts, model.cfg.future)
+    pred_rel = outs[:D].mean(0).cumsum(1)
+    return PredictorOutput(pred_rel, feat, idx), module.estimate(outs[D], pred_rel)
+
+
 def sa_frame_fn(predictor_model, predictor_meta: dict | None, sa_module: SAModule,
                 device: str | torch.device = "auto") -> Callable[[dict], tuple]:
     """callable(batch) -> (PredictorOutput of the present agents, est (N, T_f) m): predictor + SA per frame.
@@ -253,8 +289,8 @@ def sa_frame_fn(predictor_model, predictor_meta: dict | None, sa_module: SAModul
 
     def frame(batch: dict):
         with torch.no_grad():
-            out = predictor_model.predict(batch, "present")
-            est = step_estimates(sa_module(out.feature, out.pred_rel), label)
+            out, raw = predict_with_sa(predictor_model, sa_module, batch, "present")
+            est = step_estimates(raw, label)
         if dev.type == "cuda":
             torch.cuda.synchronize(dev)
         return out, est

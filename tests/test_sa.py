@@ -215,3 +215,29 @@ def test_cli_help_and_train(run):
                               "--epochs", "1", "--batch-size", "8", "--device", "cpu"])
     assert out.exit_code == 0, out.output
     assert (run / "run" / "diagnostics" / "sa__add-conv-distance.parquet").exists()
+
+
+def test_fused_self_aware_inference_equals_the_two_calls(tmp_path):
+    """predict_with_sa (predictor decoders + the module's Seq2Seq in one pass) = predict, then module."""
+    import torch
+
+    from satp.models.base import GripAdapter
+    from satp.models.grip import GripConfig, GripPredictor
+    from satp.models.sa import SAConfig, SAModule
+    from satp.predictor import gather_batch
+    from satp.sa import predict_with_sa
+    from satp.window_store import WindowStore
+    from tests._dummies import make_windows
+
+    torch.manual_seed(0)
+    store = WindowStore(make_windows(tmp_path / "w", n_samples=4, V=16))
+    adapter = GripAdapter(GripPredictor(GripConfig(num_node=16)), 15.0, 2).eval()
+    module = SAModule(SAConfig()).eval()
+    batch = gather_batch(store, [0, 1, 2])
+    with torch.no_grad():
+        out, est = predict_with_sa(adapter, module, batch, "present")
+        ref = adapter.predict(batch, "present")
+        ref_est = module(ref.feature, ref.pred_rel)
+    assert torch.equal(out.idx, ref.idx)
+    assert torch.allclose(out.pred_rel, ref.pred_rel, atol=1e-5, rtol=0)
+    assert torch.allclose(est, ref_est, atol=1e-5, rtol=0)

@@ -216,13 +216,21 @@ def _gru_step(gi: torch.Tensor, h: torch.Tensor, w_hh: torch.Tensor, b_hh: torch
 
 
 def fused_seq2seq(decoders, feat: torch.Tensor, last: torch.Tensor, steps: int) -> torch.Tensor:
-    """Run D :class:`Seq2Seq` modules at once (inference): feat (N, T_h, F), last (N, 1, 2) -> (D, N, steps, 2)."""
-    D, (N, T, _) = len(decoders), feat.shape
+    """Run D same-shaped :class:`Seq2Seq` modules at once (inference) with batched matmuls.
+
+    Args:
+        feat: (N, T_h, F) shared by all, or (D, N, T_h, F) one input per module.
+        last: (N, 1, 2) or (D, N, 1, 2): each module's first decoder input.
+
+    Returns: (D, N, steps, 2), module d's output at [d] (equal to ``decoders[d](...)``).
+    """
+    D = len(decoders)
+    N, T, F = feat.shape[-3:]
     layers = decoders[0].encoder.num_layers
     H = decoders[0].encoder.hidden_size
     enc = [_stack_gru([d.encoder for d in decoders], k) for k in range(layers)]
     dec = [_stack_gru([d.decoder for d in decoders], k) for k in range(layers)]
-    x = feat.unsqueeze(0).expand(D, N, T, feat.shape[-1]).reshape(D, N * T, -1)
+    x = feat.expand(D, N, T, F).reshape(D, N * T, F)
     h = []
     for k, (w_ih, w_hh, b_ih, b_hh) in enumerate(enc):
         gi = torch.baddbmm(b_ih, x, w_ih).view(D, N, T, -1)
@@ -235,7 +243,7 @@ def fused_seq2seq(decoders, feat: torch.Tensor, last: torch.Tensor, steps: int) 
         x = torch.stack(outs, dim=2).reshape(D, N * T, H)
     w_out = torch.stack([d.linear.weight.t() for d in decoders])
     b_out = torch.stack([d.linear.bias for d in decoders])[:, None, :]
-    inp = last[:, 0].unsqueeze(0).expand(D, N, last.shape[-1])
+    inp = last.expand(D, N, 1, last.shape[-1])[:, :, 0]
     preds = []
     for _ in range(steps):
         y = inp

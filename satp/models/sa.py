@@ -165,7 +165,7 @@ class SAModule(nn.Module):
 
     def process_feature(self, feature: torch.Tensor) -> torch.Tensor:
         """(N, T_h, F) -> (N, T_f, 2): the Seq2Seq with first decoding input 0."""
-        x = (feature - self.feat_mean) / self.feat_std
+        x = self.normalise(feature)
         zero = x.new_zeros((x.shape[0], 1, 2))
         return self.gf(x, zero, self.cfg.future)
 
@@ -177,10 +177,17 @@ class SAModule(nn.Module):
             return g + p
         return g
 
-    def forward(self, feature: torch.Tensor, pred: torch.Tensor) -> torch.Tensor:
-        h = self.fuse(self.process_feature(feature), pred.to(feature.dtype))
-        h = self.temporal(self.encoder(h))
+    def normalise(self, feature: torch.Tensor) -> torch.Tensor:
+        """The graph-feature Seq2Seq's input: (feature - mean) / std, (N, T_h, F)."""
+        return (feature - self.feat_mean) / self.feat_std
+
+    def estimate(self, g: torch.Tensor, pred: torch.Tensor) -> torch.Tensor:
+        """Fusion + error estimation on the processed feature g (N, T_f, 2) -> (N, T_f, D)."""
+        h = self.temporal(self.encoder(self.fuse(g, pred.to(g.dtype))))
         return torch.relu(self.decoder(h)) * self.out_scale
+
+    def forward(self, feature: torch.Tensor, pred: torch.Tensor) -> torch.Tensor:
+        return self.estimate(self.process_feature(feature), pred)
 
 
 # -- labels and estimates -----------------------------------------------------------------
