@@ -17,6 +17,7 @@ from pathlib import Path
 
 import polars as pl
 import pytest
+import torch
 
 from satp.io import file_hash
 from satp.pipeline import PIPELINE_DIR, run_pipeline
@@ -83,7 +84,9 @@ def test_kill_during_training_then_rerun_matches_uninterrupted(smoke_run, tmp_pa
     ref_out, _ = smoke_run
     out = tmp_path / "killed"
     cmd = [sys.executable, "-m", "satp.cli", "run", str(SMOKE), "--out", str(out), "--until", "cache", "--quiet"]
-    proc = subprocess.Popen(cmd)
+    # same intra-op thread count as this process (float reductions depend on it)
+    env = {**os.environ, "OMP_NUM_THREADS": str(torch.get_num_threads())}
+    proc = subprocess.Popen(cmd, env=env)
     last = out / "run" / "predictor" / "last.pt"
     deadline = time.time() + 300
     while not last.exists() and time.time() < deadline and proc.poll() is None:
