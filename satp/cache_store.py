@@ -22,7 +22,6 @@ Arrays are memory-mapped on read, so stage 2 never loads everything at once.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +30,7 @@ import torch
 from torch.utils.data import Dataset
 
 from satp.io import atomic_path, write_json
+from satp.window_store import MemmapFolder
 
 CACHE_ARRAYS = ("graph_features", "pred", "gt", "hist", "err")
 
@@ -50,24 +50,10 @@ def write_cache(out_dir: str | Path, arrays: dict[str, np.ndarray], index: pl.Da
     return out_dir
 
 
-class CacheStore:
+class CacheStore(MemmapFolder):
     """Memory-mapped reader of a cache folder."""
 
-    def __init__(self, path: str | Path):
-        self.path = Path(path)
-        if not (self.path / "meta.json").exists():
-            raise FileNotFoundError(f"{self.path}: not a predictor cache (no meta.json); run `satp cache RUN_DIR`")
-        self.meta = json.loads((self.path / "meta.json").read_text())
-        self._arrays: dict[str, np.ndarray] = {}
-
-    def array(self, name: str) -> np.ndarray:
-        if name not in self._arrays:
-            self._arrays[name] = np.load(self.path / f"{name}.npy", mmap_mode="r")
-        return self._arrays[name]
-
-    @property
-    def index(self) -> pl.DataFrame:
-        return pl.read_parquet(self.path / "index.parquet")
+    missing_hint = "a predictor cache; run `satp cache RUN_DIR`"
 
     def rows(self, split: str | None = None) -> np.ndarray:
         idx = self.index
@@ -77,9 +63,6 @@ class CacheStore:
 
     def __len__(self) -> int:
         return int(self.array("err").shape[0])
-
-    def __getstate__(self):
-        return {"path": self.path, "meta": self.meta, "_arrays": {}}
 
 
 class CacheDataset(Dataset):

@@ -91,13 +91,18 @@ def write_windows(
     return out_dir
 
 
-class WindowStore:
-    """Memory-mapped access to a windows folder."""
+class MemmapFolder:
+    """A folder of ``<name>.npy`` arrays (memory-mapped on first use), ``meta.json`` and ``index.parquet``.
+
+    Pickles as its path only, so DataLoader workers re-open the maps themselves.
+    """
+
+    missing_hint = "a satp array folder"
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
         if not (self.path / "meta.json").exists():
-            raise FileNotFoundError(f"{self.path}: not a windows folder (no meta.json); run `satp build-windows`")
+            raise FileNotFoundError(f"{self.path}: not {self.missing_hint} (no meta.json)")
         self.meta = json.loads((self.path / "meta.json").read_text())
         self._arrays: dict[str, np.ndarray] = {}
 
@@ -106,6 +111,19 @@ class WindowStore:
             self._arrays[name] = np.load(self.path / f"{name}.npy", mmap_mode="r")
         return self._arrays[name]
 
+    @property
+    def index(self) -> pl.DataFrame:
+        return pl.read_parquet(self.path / "index.parquet")
+
+    def __getstate__(self):
+        return {"path": self.path, "meta": self.meta, "_arrays": {}}
+
+
+class WindowStore(MemmapFolder):
+    """Memory-mapped access to a windows folder."""
+
+    missing_hint = "a windows folder; run `satp build-windows`"
+
     def __len__(self) -> int:
         return int(self.array("origin").shape[0])
 
@@ -113,18 +131,11 @@ class WindowStore:
     def samples(self) -> pl.DataFrame:
         return pl.read_parquet(self.path / "samples.parquet")
 
-    @property
-    def index(self) -> pl.DataFrame:
-        return pl.read_parquet(self.path / "index.parquet")
-
     def sample_ids(self, split: str | None = None) -> np.ndarray:
         s = self.samples
         if split is not None:
             s = s.filter(pl.col("split") == split)
         return s["sample_id"].to_numpy()
-
-    def __getstate__(self):  # DataLoader workers re-open the maps
-        return {"path": self.path, "meta": self.meta, "_arrays": {}}
 
 
 class WindowsDataset(Dataset):
