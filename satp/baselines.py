@@ -49,10 +49,10 @@ from satp.models.base import GripAdapter, PredictorOutput
 from satp.models.grip import GripConfig, GripPredictor, count_parameters
 from satp.models.mu import MUConfig, MUPredictor, mu_loss
 from satp.outputs import AGENT_COLUMNS, write_diagnostics, write_predictions
-from satp.predictor import (SampleIds, agent_rows, batch_loss, data_hash, evaluate, gather_batch,
+from satp.predictor import (agent_rows, batch_loss, data_hash, evaluate, gather_batch,
                             grip_config_for, load_predictor, rel_targets, run_data_dir, split_ids, to_world,
                             windows_path)
-from satp.training import TrainConfig, fit, load_checkpoint, seed_everything
+from satp.training import IndexDataset, TrainConfig, fit, load_checkpoint, seed_everything
 from satp.window_store import WindowStore
 
 TRAINABLE = ("mu", "mc-dropout", "ensemble", "ae")
@@ -358,7 +358,7 @@ def _fit_adapter(adapter: GripAdapter, store: WindowStore, out_dir: Path, tcfg: 
         r = evaluate(adapter, store, val_ids, batch_size=max(64, tcfg.batch_size))
         return {"val_ade": r["ade"], "val_fde": r["fde"]}
 
-    return fit(adapter.model, SampleIds(train_ids), loss_fn, val_fn, out_dir, tcfg, metric="val_ade",
+    return fit(adapter.model, IndexDataset(train_ids), loss_fn, val_fn, out_dir, tcfg, metric="val_ade",
                meta=meta, desc=desc, quiet=quiet)
 
 

@@ -27,32 +27,19 @@ from typing import Callable
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset
 
 from satp.device import resolve
 from satp.io import file_hash, git_commit, make_manifest, manifest_matches, read_json, tree_hash, write_json
 from satp.models.base import GripAdapter, PredictorOutput, last_observed
 from satp.models.grip import GripConfig, GripPredictor, count_parameters
-from satp.training import TrainConfig, fit, load_checkpoint, seed_everything
+from satp.training import (IndexDataset, TrainConfig, checkpoint_stale, clear_checkpoints, fit, load_checkpoint,
+                            seed_everything)
 from satp.window_store import WindowStore
 
 BATCH_KEYS = ("features", "hist_xy", "fut_xy", "fut_mask", "present", "target", "origin", "group")
 
 
 # -- data ---------------------------------------------------------------------------------
-class SampleIds(Dataset):
-    """A Dataset of sample ids only; the loss gathers the batch (see :func:`gather_batch`)."""
-
-    def __init__(self, ids: np.ndarray):
-        self.ids = np.asarray(ids, dtype=np.int64)
-
-    def __len__(self) -> int:
-        return len(self.ids)
-
-    def __getitem__(self, i: int) -> int:
-        return int(self.ids[i])
-
-
 def gather_batch(store: WindowStore, ids: np.ndarray | torch.Tensor) -> dict[str, torch.Tensor]:
     """The batch of samples ``ids`` (B,): the keys of a collated WindowsDataset batch.
 
@@ -180,21 +167,6 @@ def build_adapter(cfg: GripConfig, radius: float, max_hop: int) -> GripAdapter:
     return GripAdapter(GripPredictor(cfg), radius, max_hop)
 
 
-def _clear(pdir: Path) -> None:
-    for name in ("best.pt", "last.pt", "train_log.jsonl", "manifest.json", "config.json"):
-        (pdir / name).unlink(missing_ok=True)
-
-
-def _stale(pdir: Path, tcfg: TrainConfig, meta: dict) -> bool:
-    last = pdir / "last.pt"
-    if not last.exists():
-        return (pdir / "train_log.jsonl").exists()
-    ck = load_checkpoint(last)
-    old = ck.get("meta", {})
-    return (ck.get("train_config") != tcfg.to_dict() or old.get("grip_config") != meta["grip_config"]
-            or old.get("data_hash") != meta["data_hash"])
-
-
 def write_run_json(run_dir: Path, data_dir: str | Path) -> None:
     """Record (merge into) RUN_DIR/run.json which data this run uses."""
     path = run_dir / "run.json"
@@ -252,8 +224,8 @@ def train_predictor(
             "git_commit": git_commit(), "radius": radius, "max_hop": max_hop, "windows_meta": wm,
             "data_dir": str(data_dir)}
     pdir.mkdir(parents=True, exist_ok=True)
-    if force or _stale(pdir, tcfg, meta):
-        _clear(pdir)
+    if force or checkpoint_stale(pdir, tcfg, meta, ("grip_config", "data_hash")):
+        clear_checkpoints(pdir)
     write_json(pdir / "config.json", {k: v for k, v in meta.items() if k != "git_commit"})
     dev = resolve(device)
     seed_everything(seed)
@@ -268,7 +240,7 @@ def train_predictor(
         return {"val_ade": r["ade"], "val_fde": r["fde"]}
 
     t0 = time.perf_counter()
-    res = fit(adapter.model, SampleIds(train_ids), loss_fn, val_fn, pdir, tcfg, metric="val_ade",
+    res = fit(adapter.model, IndexDataset(train_ids), loss_fn, val_fn, pdir, tcfg, metric="val_ade",
               meta=meta, desc="predictor", quiet=quiet)
     wall = time.perf_counter() - t0
     train_s = sum(h["seconds"] for h in res["history"][-res["epochs_run"]:]) if res["epochs_run"] else 0.0

@@ -53,7 +53,8 @@ from satp.models.sa import (SAConfig, SAModule, count_parameters, make_label, sa
 from satp.models.base import PredictorOutput, slot_mask
 from satp.models.grip import GripPredictor, fused_seq2seq
 from satp.outputs import write_diagnostics
-from satp.training import TrainConfig, fit, load_checkpoint, seed_everything
+from satp.training import (IndexDataset, TrainConfig, checkpoint_stale, clear_checkpoints, fit, load_checkpoint,
+                            seed_everything)
 
 SOURCES = ("train", "val", "kfold")
 NORM_ROWS = 100_000  # rows sampled to fit the normalisation buffers
@@ -100,19 +101,6 @@ def cache_hash(cache_dir: str | Path) -> str:
 
 
 # -- data ---------------------------------------------------------------------------------
-class RowIds(torch.utils.data.Dataset):
-    """Cache row numbers; the loss gathers the batch from the memory maps (:func:`gather_rows`)."""
-
-    def __init__(self, rows: np.ndarray):
-        self.rows = np.asarray(rows, dtype=np.int64)
-
-    def __len__(self) -> int:
-        return len(self.rows)
-
-    def __getitem__(self, i: int) -> int:
-        return int(self.rows[i])
-
-
 def gather_rows(store: CacheStore, rows, label: str, device: torch.device | str = "cpu") -> dict:
     """-> feature (N,T_h,F), pred, gt (N,T_f,2), err (N,T_f), label (N,T_f,D) float32 tensors on ``device``."""
     r = np.asarray(rows.cpu() if isinstance(rows, torch.Tensor) else rows, dtype=np.int64)
@@ -298,20 +286,6 @@ def sa_frame_fn(predictor_model, predictor_meta: dict | None, sa_module: SAModul
     return frame
 
 
-def _clear(d: Path) -> None:
-    for name in ("best.pt", "last.pt", "train_log.jsonl", "manifest.json", "config.json"):
-        (d / name).unlink(missing_ok=True)
-
-
-def _stale(d: Path, tcfg: TrainConfig, meta: dict, keys: tuple[str, ...]) -> bool:
-    last = d / "last.pt"
-    if not last.exists():
-        return (d / "train_log.jsonl").exists()
-    ck = load_checkpoint(last)
-    old = ck.get("meta", {})
-    return ck.get("train_config") != tcfg.to_dict() or any(old.get(k) != meta[k] for k in keys)
-
-
 # -- stage 2 ------------------------------------------------------------------------------
 def train_sa(
     run_dir: str | Path,
@@ -371,8 +345,8 @@ def train_sa(
     meta = {"sa_config": cfg.to_dict(), "variant": variant, "source": source, "cache_hash": chash, "select": select,
             "cache_meta": store.meta, "git_commit": git_commit()}
     out.mkdir(parents=True, exist_ok=True)
-    if force or _stale(out, tcfg, meta, ("sa_config", "cache_hash", "source", "select")):
-        _clear(out)
+    if force or checkpoint_stale(out, tcfg, meta, ("sa_config", "cache_hash", "source", "select")):
+        clear_checkpoints(out)
     write_json(out / "config.json", {k: v for k, v in meta.items() if k != "git_commit"})
     dev = resolve(device)
     seed_everything(seed)
@@ -397,7 +371,7 @@ def train_sa(
             rec["val_neg_sas"] = -_val_sas(m, store, val_rows)
         return rec
 
-    res = fit(module, RowIds(fit_rows), loss_fn, val_fn, out, tcfg,
+    res = fit(module, IndexDataset(fit_rows), loss_fn, val_fn, out, tcfg,
               metric="val_neg_sas" if select == "sas" else "val_loss",
               params=list(module.parameters()), meta=meta, desc=f"sa {variant}", quiet=quiet)
     best = load_sa(run_dir, variant, device)
@@ -501,7 +475,7 @@ def train_joint(
     and diagnostics/sa__<fusion>-<estimator>-<label>-joint.parquet (pred_method joint).
     """
     from satp.cache import cache_predictor
-    from satp.predictor import (SampleIds, build_adapter, data_hash, gather_batch, grip_config_for,
+    from satp.predictor import (build_adapter, data_hash, gather_batch, grip_config_for,
                                 split_ids, windows_path, write_run_json)
     from satp.window_store import WindowStore
 
@@ -528,8 +502,8 @@ def train_joint(
             "data_hash": dhash, "lambda": lam, "radius": radius, "max_hop": max_hop, "variant": variant,
             "git_commit": git_commit()}
     out.mkdir(parents=True, exist_ok=True)
-    if force or _stale(out, tcfg, meta, ("grip_config", "sa_config", "data_hash", "lambda")):
-        _clear(out)
+    if force or checkpoint_stale(out, tcfg, meta, ("grip_config", "sa_config", "data_hash", "lambda")):
+        clear_checkpoints(out)
     dev = resolve(device)
     seed_everything(seed)
     train_ids, val_ids = split_ids(store, "train"), split_ids(store, "val")
@@ -552,7 +526,7 @@ def train_joint(
         tp, sa_l = tp / len(val_ids), sa_l / len(val_ids)
         return {"val_loss": tp + lam * sa_l, "val_tp": tp, "val_sa": sa_l}
 
-    res = fit(joint, SampleIds(train_ids), loss_fn, val_fn, out, tcfg, metric="val_loss", meta=meta,
+    res = fit(joint, IndexDataset(train_ids), loss_fn, val_fn, out, tcfg, metric="val_loss", meta=meta,
               desc="joint", quiet=quiet)
     joint.load_state_dict(load_checkpoint(out / "best.pt", map_location=dev)["model"])
     joint.eval()

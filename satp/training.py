@@ -71,6 +71,42 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     return torch.load(path, map_location=map_location, weights_only=False)
 
 
+class IndexDataset(Dataset):
+    """A Dataset of integer ids (sample ids, cache rows); the loss gathers the batch from memory maps."""
+
+    def __init__(self, ids: np.ndarray):
+        self.ids = np.asarray(ids, dtype=np.int64)
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def __getitem__(self, i: int) -> int:
+        return int(self.ids[i])
+
+
+CHECKPOINT_FILES = ("best.pt", "last.pt", "train_log.jsonl", "manifest.json", "config.json")
+
+
+def clear_checkpoints(out_dir: Path) -> None:
+    """Delete a training folder's checkpoints, log, manifest and config."""
+    for name in CHECKPOINT_FILES:
+        (out_dir / name).unlink(missing_ok=True)
+
+
+def checkpoint_stale(out_dir: Path, cfg: TrainConfig, meta: dict, keys: tuple[str, ...]) -> bool:
+    """True when ``out_dir`` holds training state from another config (so it must not be resumed).
+
+    Stale: a log without ``last.pt``, or a ``last.pt`` whose TrainConfig or whose
+    ``meta[k]`` for any of ``keys`` differs from the current run's.
+    """
+    last = out_dir / "last.pt"
+    if not last.exists():
+        return (out_dir / "train_log.jsonl").exists()
+    ck = load_checkpoint(last)
+    old = ck.get("meta", {})
+    return ck.get("train_config") != cfg.to_dict() or any(old.get(k) != meta[k] for k in keys)
+
+
 def make_loader(dataset: Dataset, cfg: TrainConfig, epoch: int, shuffle: bool = True) -> DataLoader:
     """A DataLoader whose shuffle order depends only on (seed, epoch)."""
     g = torch.Generator()

@@ -75,8 +75,8 @@ def train_gru_predictor(windows_dir: str | Path, out_dir: str | Path, epochs: in
     Returns (the best model in eval mode, fit's result dict).
     """
     from satp.device import resolve
-    from satp.predictor import SampleIds, batch_loss, evaluate, gather_batch, split_ids
-    from satp.training import TrainConfig, fit, load_checkpoint, seed_everything
+    from satp.predictor import batch_loss, evaluate, gather_batch, split_ids
+    from satp.training import IndexDataset, TrainConfig, fit, load_checkpoint, seed_everything
     from satp.window_store import WindowStore
 
     store = WindowStore(windows_dir)
@@ -85,7 +85,7 @@ def train_gru_predictor(windows_dir: str | Path, out_dir: str | Path, epochs: in
     model = GRUPredictor(hidden=hidden, future=int(store.meta["future"])).to(dev)
     tr, va = split_ids(store, "train"), split_ids(store, "val")
     cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed)
-    res = fit(model, SampleIds(tr), lambda m, ids: batch_loss(m, gather_batch(store, ids)),
+    res = fit(model, IndexDataset(tr), lambda m, ids: batch_loss(m, gather_batch(store, ids)),
               lambda m: {"val_ade": evaluate(m, store, va)["ade"]}, out_dir, cfg, metric="val_ade",
               meta={"hidden": hidden, "future": model.future}, desc="gru predictor", quiet=quiet)
     model.load_state_dict(load_checkpoint(Path(out_dir) / "best.pt", map_location=dev)["model"])
