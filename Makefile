@@ -3,7 +3,7 @@ PY ?= python3.11
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: demo test venv clean bench
+.PHONY: demo test lint venv clean bench mutants
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -18,7 +18,10 @@ venv: $(VENV)/.installed
 demo: venv
 	$(BIN)/satp demo --out runs/demo
 
-test: venv
+lint: venv
+	$(BIN)/ruff check .
+
+test: lint
 	$(BIN)/python -m pytest
 
 bench: venv
@@ -26,3 +29,6 @@ bench: venv
 
 clean:
 	rm -rf runs .pytest_cache
+
+mutants: venv
+	$(BIN)/python tools/mutants.py

@@ -22,8 +22,9 @@
 #
 # Set `SATP_RUN` to a pipeline out dir, a run dir or a data dir
 # (default `runs/demo`, what `satp demo` writes). `SATP_SA_VARIANT` picks the
-# module variant (default: `concat-lstm-distance` if present). When
-# `SATP_NOTEBOOK_OUT` is set, the figures are also saved there as PNG.
+# module variant (default: `concat-lstm-distance` if present). The figures are
+# saved as PNG in `SATP_NOTEBOOK_OUT` (default `reports/notebook`, relative to
+# the working folder) and shown inline when run in Jupyter.
 
 # %%
 import os
@@ -40,7 +41,7 @@ from satp.metrics import cutoff_curve, sas
 from satp.query import connect
 
 RUN = Path(os.environ.get("SATP_RUN", "runs/demo"))
-OUT = Path(os.environ["SATP_NOTEBOOK_OUT"]) if os.environ.get("SATP_NOTEBOOK_OUT") else None
+OUT = Path(os.environ.get("SATP_NOTEBOOK_OUT") or "reports/notebook")
 con = connect(RUN)
 print("views:", [r[0] for r in con.execute("SELECT view_name FROM duckdb_views() WHERE NOT internal").fetchall()])
 
@@ -107,9 +108,8 @@ ax.set_xlabel("estimated FDE (m)")
 ax.set_ylabel("true FDE (m)")
 ax.set_title(f"True vs estimated FDE - sa [{SA}]")
 ax.legend()
-if OUT:
-    OUT.mkdir(parents=True, exist_ok=True)
-    fig.savefig(OUT / "fde_scatter.png", dpi=90)
+OUT.mkdir(parents=True, exist_ok=True)
+fig.savefig(OUT / "fde_scatter.png", dpi=90)
 
 # %% [markdown]
 # ## Mean true and estimated error per future step and agent group
@@ -125,8 +125,7 @@ ax.set_xlabel("future horizon (s)")
 ax.set_ylabel("mean error (m)")
 ax.set_title("Error grows with the horizon: true (solid) and estimated (dashed)")
 ax.legend(fontsize=7, ncol=2)
-if OUT:
-    fig.savefig(OUT / "error_per_step.png", dpi=90)
+fig.savefig(OUT / "error_per_step.png", dpi=90)
 
 # %% [markdown]
 # ## Cutoff curves for FDE per dataset (Fig. 4)
@@ -146,8 +145,8 @@ for ax, (ds, g) in zip(axes[0], agents.groupby("dataset")):
     ax.set_ylabel("mean FDE of the rest (m)")
     ax.set_title(f"{ds}: SAS = {summary[ds]['sas_fde']:.3f}")
     ax.legend()
-if OUT:
-    fig.savefig(OUT / "cutoff_fde.png", dpi=90)
+fig.savefig(OUT / "cutoff_fde.png", dpi=90)
+print(f"figures saved in {OUT}")
 
 # %%
 con.close()

@@ -30,7 +30,6 @@ last.pt, train_log.jsonl and manifest.json.
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -40,8 +39,8 @@ import polars as pl
 import torch
 from torch import nn
 from torch.utils.data import Dataset
-from tqdm import tqdm
 
+from satp.console import progress, say
 from satp.device import resolve
 from satp.io import file_hash, git_commit, make_manifest, manifest_matches, read_json, write_json
 from satp.models.ae import AEConfig, HistoryDecoder, recon_error
@@ -55,7 +54,7 @@ from satp.predictor import (agent_rows, batch_loss, data_hash, evaluate, gather_
 from satp.training import IndexDataset, TrainConfig, fit, load_checkpoint, seed_everything
 from satp.window_store import WindowStore
 
-TRAINABLE = ("mu", "mc-dropout", "ensemble", "ae")
+TRAINABLE = ("mu", "mc_dropout", "ensemble", "ae")  # "mc-dropout" is accepted too
 DIAG_METHODS = ("mu", "mu_nmap", "mu_entropy", "mc_dropout", "ensemble", "ae")
 SIGMA0 = 0.1  # m, entropy floor of gaussian_entropy
 N_SAMPLES = 5
@@ -457,10 +456,10 @@ def train_baseline(
     force: bool = False,
     quiet: bool = False,
 ) -> dict:
-    """Train baseline ``name`` (mu, mc-dropout, ensemble, ae) into RUN_DIR/baselines/<name>/.
+    """Train baseline ``name`` (mu, mc_dropout, ensemble, ae; ``mc-dropout`` is an alias) into RUN_DIR/baselines/<name>/.
 
     The training budget (epochs, batch size, lr, StepLR) defaults to the stage-1
-    predictor's; ``mc-dropout`` trains nothing (it is the stage-1 predictor,
+    predictor's; ``mc_dropout`` trains nothing (it is the stage-1 predictor,
     trained with dropout 0.5 in its decoders) and records its config;
     ``ensemble`` trains ``members`` GripPredictors with seeds 1000 (k + 1) + seed
     (initialisation and shuffle), none of them the stage-1 predictor; ``ae``
@@ -482,7 +481,7 @@ def train_baseline(
     phash = file_hash(ppath) if ppath.exists() else None
     if n == "mc_dropout":
         if phash is None:
-            raise FileNotFoundError(f"{ppath}: mc-dropout uses the stage-1 predictor; train it first")
+            raise FileNotFoundError(f"{ppath}: mc_dropout uses the stage-1 predictor; train it first")
         gcfg = load_checkpoint(ppath)["meta"]["grip_config"]
         if gcfg["dropout"] <= 0 and gcfg.get("graph_dropout", 0) <= 0:
             raise ValueError(f"{ppath}: predictor trained without dropout (GripConfig.dropout = 0)")
@@ -526,7 +525,7 @@ def train_baseline(
             raise FileNotFoundError(f"{ppath}: the AE decodes the stage-1 predictor's feature; train it first")
         man = make_manifest("baseline-ae", {"windows": dh, "predictor": phash}, {"train": tcfg.to_dict()})
         result = _manifested(out, man, force, lambda: _train_ae(run_dir, store, out, tcfg, dev, quiet))
-    print(f"[baseline {n}] total parameters: {result['parameters']:,}", file=sys.stderr)
+    say(f"[baseline {n}] total parameters: {result['parameters']:,}")
     return {"name": n, **result}
 
 
@@ -534,7 +533,7 @@ def train_baseline(
 def _collect(runner: Runner, store: WindowStore, ids: np.ndarray, batch_size: int) -> dict[str, np.ndarray]:
     """Run a runner over the target agents of samples ``ids``; concatenated numpy outputs in (sample, slot) order."""
     parts: dict[str, list] = {}
-    for s in tqdm(range(0, len(ids), batch_size), desc=f"diagnose {runner.method}", file=sys.stderr, leave=False):
+    for s in progress(range(0, len(ids), batch_size), desc=f"diagnose {runner.method}", leave=False):
         batch = gather_batch(store, ids[s:s + batch_size])
         out = runner.fn(batch, "target")
         idx = out["idx"].cpu()
@@ -600,5 +599,5 @@ def diagnose(run_dir: str | Path, method: str, device: str = "auto", splits: tup
         rc = r["recon"]
         out["diagnostics/ae"] = str(write_diagnostics(run_dir, "ae", "default", "predictor", "default", index,
                                                       np.repeat(rc[:, None], T, 1), rc, rc, meta))
-    print(f"[diagnose {base}] {len(index)} agents, parameters {runner.params:,}", file=sys.stderr)
+    say(f"[diagnose {base}] {len(index)} agents, parameters {runner.params:,}")
     return out

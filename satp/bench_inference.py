@@ -19,16 +19,15 @@ table of ratios to the predictor alone on the same device.
 from __future__ import annotations
 
 import platform
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import polars as pl
 import torch
-from tqdm import tqdm
 
 from satp import schemas
+from satp.console import progress, say
 from satp.baselines import Runner, available_methods, load_runner
 from satp.io import git_commit, write_parquet
 from satp.predictor import data_hash, gather_batch, run_data_dir, windows_path
@@ -69,7 +68,7 @@ def _time_device(runners: dict[str, Runner], batches: list[dict], dev: torch.dev
     """Round-robin timing: per frame, every runner once. Returns {method: (frames,) ms}."""
     times = {m: [] for m in runners}
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda *_: None)
-    for i, batch in enumerate(tqdm(batches, desc=f"bench {dev.type}", file=sys.stderr, leave=False)):
+    for i, batch in enumerate(progress(batches, desc=f"bench {dev.type}", leave=False)):
         for m, r in runners.items():
             sync()
             t0 = time.perf_counter()
@@ -122,7 +121,7 @@ def bench_inference(run_dir: str | Path, frames: int = 200, threads: int = 2, de
             "machine": platform.processor() or platform.machine()}
     write_parquet(df.to_arrow(), run_dir / "efficiency.parquet", metadata=meta)
     if not quiet:
-        print(format_ratios(df), file=sys.stderr)
+        say(format_ratios(df))
     return df
 
 

@@ -20,14 +20,13 @@ then slot) it writes
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
 import polars as pl
 import torch
-from tqdm import tqdm
 
+from satp.console import progress
 from satp.cache_store import CACHE_ARRAYS, write_cache
 from satp.io import make_manifest, manifest_matches, read_json, write_json
 from satp.models.base import Predictor
@@ -112,7 +111,7 @@ def cache_predictor(
         predictor.eval()
     parts: list[dict] = []
     with torch.no_grad():
-        for s in tqdm(range(0, len(ids), batch_size), desc=f"cache {method}", disable=quiet, file=sys.stderr):
+        for s in progress(range(0, len(ids), batch_size), desc=f"cache {method}", disable=quiet):
             parts.append(_batch_arrays(predictor, gather_batch(store, ids[s:s + batch_size])))
     cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     index = _agent_index(store, cat["sample_id"], cat["slot"])

@@ -6,10 +6,13 @@ import torch
 
 
 def resolve(device: str = "auto") -> torch.device:
-    """'auto' -> cuda if available else cpu; 'cpu'/'cuda'/'cuda:N' as given (error if unavailable)."""
+    """'auto' -> cuda if available else cpu; 'cpu'/'cuda'/'cuda:N' as given (ValueError if unavailable)."""
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    dev = torch.device(device)
+    try:
+        dev = torch.device(device)
+    except RuntimeError as e:
+        raise ValueError(f"--device {device}: not a device; use auto, cpu, cuda or cuda:N") from e
     if dev.type == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError(f"--device {device}: CUDA is not available on this machine; use --device cpu or auto")
+        raise ValueError(f"--device {device}: CUDA is not available on this machine; use --device cpu or auto")
     return dev

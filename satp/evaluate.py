@@ -27,16 +27,15 @@ trajectories on those agents (equal to ``aucoc_random`` by definition).
 
 from __future__ import annotations
 
-import sys
 import warnings
 import zlib
 from pathlib import Path
 
 import numpy as np
 import polars as pl
-from tqdm import tqdm
 
 from satp import metrics as M
+from satp.console import progress
 from satp.io import file_hash, make_manifest, manifest_matches, write_json, write_parquet
 from satp.schemas import load as load_schema
 
@@ -191,15 +190,15 @@ def compute_metrics(joined: pl.DataFrame, n_boot: int = 200, seed: int = 0) -> p
     long = _long_rows(joined)
     groups = long.partition_by(_GROUP_KEYS, as_dict=True, maintain_order=True)
     rows = []
-    for key, g in tqdm(groups.items(), desc="evaluate", unit="group", file=sys.stderr, disable=None):
+    for key, g in progress(groups.items(), desc="evaluate", unit="group", disable=None):
         method, variant, dataset, kind, group = key
         stats = _metric_row(g["error"].to_numpy(), g["score"].to_numpy(), n_boot, _row_seed(seed, key))
         for table in _tables_of_key(method, variant, kind, group):
-            rows.append({"table": table, "method": method, "variant": variant, "dataset": dataset,
+            rows.append({"paper_table": table, "method": method, "variant": variant, "dataset": dataset,
                          "split": SPLIT, "error_kind": kind, "agent_group": group, **stats})
     schema = load_schema("metrics")
     df = pl.DataFrame(rows, schema=schema.polars_schema())
-    df = df.sort(["table", "method", "variant", "dataset", "split", "error_kind", "agent_group"])
+    df = df.sort(["paper_table", "method", "variant", "dataset", "split", "error_kind", "agent_group"])
     schema.validate(df, source="metrics")
     undefined = df.filter(pl.col("sas").is_null())
     if undefined.height:
@@ -226,13 +225,22 @@ def evaluate(run_dir: str | Path, n_boot: int = 200, seed: int = 0) -> pl.DataFr
     params = {"n_boot": int(n_boot), "seed": int(seed), "split": SPLIT}
     manifest = make_manifest("evaluate", _inputs(run_dir), params)
     if out.exists() and manifest_matches(run_dir / MANIFEST_NAME, manifest):
-        return pl.read_parquet(out)
+        return read_metrics(out)
     df = compute_metrics(load_joined(run_dir), n_boot=n_boot, seed=seed)
     meta = {"stage": "evaluate", "inputs": manifest["inputs"], "params": params, "manifest_key": manifest["key"],
             "code_version": manifest["code_version"]}
     write_parquet(df.to_arrow().cast(load_schema("metrics").arrow_schema()), out, metadata=meta)
     write_json(run_dir / MANIFEST_NAME, manifest)
     return df
+
+
+def read_metrics(path: str | Path) -> pl.DataFrame | None:
+    """``metrics.parquet`` as a frame (None when absent); old runs' column ``table`` is read as ``paper_table``."""
+    path = Path(path)
+    if not path.exists():
+        return None
+    df = pl.read_parquet(path)
+    return df.rename({"table": "paper_table"}) if "table" in df.columns else df
 
 
 def _label(method: str, variant: str) -> str:
@@ -243,7 +251,7 @@ def _label(method: str, variant: str) -> str:
 
 def headline(metrics_df: pl.DataFrame) -> str:
     """Compact text table: Table I rows, method x dataset, cells 'SAS ADE / SAS FDE'."""
-    t = metrics_df.filter((pl.col("table") == "I") & (pl.col("agent_group") == "all")
+    t = metrics_df.filter((pl.col("paper_table") == "I") & (pl.col("agent_group") == "all")
                           & pl.col("error_kind").is_in(["ade", "fde"]))
     if t.height == 0:
         return "(no Table I rows)"

@@ -36,6 +36,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+from satp import console
+from satp.contracts.paths import record_path
 from satp.io import code_version, make_manifest, read_json, tree_hash, write_json
 
 PIPELINE_DIR = Path(__file__).resolve().parent.parent / "pipeline"
@@ -58,7 +60,6 @@ class Ctx:
     report_dir: Path
     device: str = "auto"
     seed: int = 0
-    quiet: bool = False
 
     @property
     def raw(self) -> Path:
@@ -176,7 +177,7 @@ def _baseline(name: str) -> Callable[[Ctx], None]:
         from satp import baselines
 
         kw = {"seed": ctx.seed, **ctx.section("baselines").get(name, {})}
-        baselines.train_baseline(name.replace("_", "-"), ctx.data, ctx.run, device=ctx.device, **kw)
+        baselines.train_baseline(name, ctx.data, ctx.run, device=ctx.device, **kw)
         for method in _BASELINE_METHODS[name]:  # evaluation reads the test split only
             baselines.diagnose(ctx.run, method, device=ctx.device, splits=["test"])
 
@@ -341,8 +342,43 @@ def validate_config(path: Path, cfg: dict) -> None:
             _check_keys(path, dotted, sub, allowed)
 
 
-def load_config(path: str | Path) -> dict:
-    """Read and validate a pipeline TOML file; a bare name is looked up in ``pipeline/``."""
+def parse_override(item: str) -> tuple[list[str], Any]:
+    """``"table.key=value"`` -> (["table", "key"], value).
+
+    The value is read as a TOML value (``50``, ``0.5``, ``true``, ``"text"``,
+    ``[1, 2]``, ``{ a = 1 }``); anything that is not valid TOML is taken as a
+    plain string, so a path needs no quotes (``ingest.sind=/data/SinD``).
+    """
+    key, sep, raw = item.partition("=")
+    parts = [p.strip() for p in key.split(".")]
+    if not sep or not all(parts):
+        raise ConfigError(f"--set {item!r}: expected TABLE.KEY=VALUE, e.g. predictor.epochs=50")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return parts, value
+
+
+def apply_overrides(cfg: dict, overrides: list[str] | tuple[str, ...]) -> dict:
+    """A copy of ``cfg`` with every ``--set TABLE.KEY=VALUE`` applied (validated afterwards like the file)."""
+    import copy
+
+    out = copy.deepcopy(cfg)
+    for item in overrides:
+        parts, value = parse_override(item)
+        node = out
+        for p in parts[:-1]:
+            nxt = node.setdefault(p, {})
+            if not isinstance(nxt, dict):
+                raise ConfigError(f"--set {item!r}: [{p}] is not a table")
+            node = nxt
+        node[parts[-1]] = value
+    return out
+
+
+def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> dict:
+    """Read and validate a pipeline TOML file (plus ``--set`` overrides); a bare name is looked up in ``pipeline/``."""
     path = Path(path)
     if not path.exists() and (PIPELINE_DIR / path).exists():
         path = PIPELINE_DIR / path
@@ -354,6 +390,8 @@ def load_config(path: str | Path) -> dict:
         cfg = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: invalid TOML: {e}") from e
+    if overrides:
+        cfg = apply_overrides(cfg, overrides)
     validate_config(path, cfg)
     return cfg
 
@@ -361,19 +399,24 @@ def load_config(path: str | Path) -> dict:
 # --------------------------------------------------------------------------------------
 # Running
 # --------------------------------------------------------------------------------------
-def _setup_logging(out: Path, quiet: bool, verbose: bool) -> logging.Handler:
+def _setup_logging(out: Path, quiet: bool, verbose: bool) -> list[tuple[logging.Logger, logging.Handler]]:
+    """Stage messages and Python warnings to ``out/run.log``; to stderr too unless ``quiet`` (errors always)."""
     out.mkdir(parents=True, exist_ok=True)
-    log.setLevel(logging.DEBUG)
     fh = logging.FileHandler(out / "run.log")
     fh.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
     fh.setLevel(logging.DEBUG)
-    log.addHandler(fh)
-    if not quiet:
-        sh = logging.StreamHandler(sys.stderr)
-        sh.setFormatter(logging.Formatter("%(message)s"))
-        sh.setLevel(logging.DEBUG if verbose else logging.INFO)
-        log.addHandler(sh)
-    return fh
+    sh = logging.StreamHandler(sys.stderr)
+    sh.setFormatter(logging.Formatter("%(message)s"))
+    sh.setLevel(logging.ERROR if quiet else logging.DEBUG if verbose else logging.INFO)
+    logging.captureWarnings(True)
+    added = []
+    for lg in (log, logging.getLogger("py.warnings")):
+        lg.setLevel(logging.DEBUG)
+        lg.propagate = False
+        for h in (fh, sh):
+            lg.addHandler(h)
+            added.append((lg, h))
+    return added
 
 
 def _stage_key(ctx: Ctx, stage: Stage, keys: dict[str, str]) -> dict:
@@ -381,7 +424,7 @@ def _stage_key(ctx: Ctx, stage: Stage, keys: dict[str, str]) -> dict:
     if stage.name in _BASELINE_METHODS:
         params["config"] = ctx.section("baselines").get(stage.name, {})
     if stage.name == "ingest":
-        params["sources"] = {k: str(v) for k, v in stage.raw_inputs(ctx).items()}
+        params["sources"] = {k: record_path(v, ctx.out / "manifests") for k, v in stage.raw_inputs(ctx).items()}
     inputs = {d: keys[d] for d in stage.deps if d in keys}
     for name, p in stage.raw_inputs(ctx).items():
         if stage.name == "ingest" and "synth" in keys and name in ctx.section("synth"):
@@ -407,19 +450,32 @@ def run_pipeline(
     quiet: bool = False,
     verbose: bool = False,
     report_dir: str | Path | None = None,
+    overrides: list[str] | tuple[str, ...] = (),
 ) -> dict:
-    """Run a pipeline config's stages under ``out``; return {stage: 'ran'|'skipped'|'disabled'} and timings."""
+    """Run a pipeline config's stages under ``out``.
+
+    ``overrides``: ``TABLE.KEY=VALUE`` strings applied on top of the file
+    (:func:`apply_overrides`); they change the stage keys like an edit of the
+    file would, and are written to ``run.log`` and to each stage's manifest.
+    ``quiet``: nothing on the terminal but errors (progress bars, epoch lines
+    and warnings go to ``run.log`` only).
+
+    Returns {"status": {stage: 'ran'|'skipped'|'disabled'|'out of range'|'failed'},
+    "timings", "out", "report"}. A failing stage is logged (``run.log`` names it
+    and its error, ``manifests/<stage>.failed`` records it) and its exception
+    is re-raised.
+    """
     for s in [from_stage, until, *force]:
         if s is not None and s not in STAGE_NAMES:
             raise ConfigError(f"unknown stage '{s}'; stages: {', '.join(STAGE_NAMES)}")
     cfg_path = Path(config)
-    cfg = load_config(cfg_path)
+    cfg = load_config(cfg_path, overrides)
     out = Path(out)
     run_cfg = cfg.get("run", {})
     ctx = Ctx(config_path=cfg_path, config=cfg, out=out,
               report_dir=Path(report_dir) if report_dir else out / "report",
-              device=run_cfg.get("device", "auto"), seed=int(run_cfg.get("seed", 0)), quiet=quiet)
-    handler = _setup_logging(out, quiet, verbose)
+              device=run_cfg.get("device", "auto"), seed=int(run_cfg.get("seed", 0)))
+    handlers = _setup_logging(out, quiet, verbose)
     man_dir = out / "manifests"
     man_dir.mkdir(parents=True, exist_ok=True)
     lo = STAGE_NAMES.index(from_stage) if from_stage else 0
@@ -432,6 +488,9 @@ def run_pipeline(
     keys: dict[str, str] = {}
     t_all = time.perf_counter()
     log.info(f"satp {code_version()} pipeline {cfg_path} -> {out}")
+    for item in overrides:
+        log.info(f"override: --set {item}")
+    failed: tuple[str, BaseException] | None = None
     try:
         for i, stage in enumerate(STAGES):
             if not stage.enabled(ctx):
@@ -457,21 +516,39 @@ def run_pipeline(
             write_json(started, manifest)
             log.info(f"[{stage.name}] {'resuming' if resumable else 'running'}: {stage.help}")
             t0 = time.perf_counter()
-            stage.run(ctx)
+            (man_dir / f"{stage.name}.failed").unlink(missing_ok=True)
+            try:
+                with console.quiet(quiet):
+                    stage.run(ctx)
+            except BaseException as e:
+                failed = (stage.name, e)
+                status[stage.name] = "failed"
+                write_json(man_dir / f"{stage.name}.failed", {**manifest, "error": f"{type(e).__name__}: {e}"})
+                log.error(f"[{stage.name}] FAILED after {time.perf_counter() - t0:.1f} s: {type(e).__name__}: {e}")
+                raise
             timings[stage.name] = time.perf_counter() - t0
             manifest["seconds"] = round(timings[stage.name], 3)
+            manifest["overrides"] = [o for o in overrides if o.split(".")[0].strip() in _sections(stage.name)]
             write_json(done_path, manifest)
             started.unlink(missing_ok=True)
             status[stage.name] = "ran"
             log.info(f"[{stage.name}] done in {timings[stage.name]:.1f} s")
     finally:
-        log.info(f"pipeline finished in {time.perf_counter() - t_all:.1f} s: "
-                 + ", ".join(f"{k}={v}" for k, v in status.items()))
-        log.removeHandler(handler)
-        handler.close()
-        for h in list(log.handlers):
-            log.removeHandler(h)
+        summary = ", ".join(f"{k}={v}" for k, v in status.items())
+        if failed:
+            log.error(f"pipeline FAILED at stage {failed[0]} after {time.perf_counter() - t_all:.1f} s: {summary}")
+        else:
+            log.info(f"pipeline finished in {time.perf_counter() - t_all:.1f} s: {summary}")
+        logging.captureWarnings(False)
+        for lg, h in handlers:
+            lg.removeHandler(h)
+            h.close()
     return {"status": status, "timings": timings, "out": str(out), "report": str(ctx.report_dir / "index.html")}
+
+
+def _sections(stage: str) -> set[str]:
+    """Config tables that feed ``stage`` (for recording which overrides it saw)."""
+    return {"baselines" if stage in _BASELINE_METHODS else stage, "run"}
 
 
 def _downstream(name: str) -> set[str]:

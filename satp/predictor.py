@@ -4,7 +4,7 @@
 ``DATA_DIR/windows`` (train split), validates ADE/FDE on the val split after
 every epoch (best checkpoint: lowest val ADE) and writes
 
-``RUN_DIR/run.json``  {"data_dir": as given, "data_dir_abs": absolute}
+``RUN_DIR/run.json``  {"data_dir": relative to RUN_DIR} (see :mod:`satp.contracts.paths`)
 ``RUN_DIR/predictor/`` best.pt, last.pt (resumable), config.json,
 train_log.jsonl, manifest.json (skips the stage when it matches).
 
@@ -28,6 +28,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from satp.contracts.paths import record_path, run_data_dir, write_run_json  # noqa: F401 (re-exported)
 from satp.device import resolve
 from satp.io import file_hash, git_commit, make_manifest, manifest_matches, read_json, tree_hash, write_json
 from satp.models.base import GripAdapter, PredictorOutput, last_observed
@@ -167,24 +168,6 @@ def build_adapter(cfg: GripConfig, radius: float, max_hop: int) -> GripAdapter:
     return GripAdapter(GripPredictor(cfg), radius, max_hop)
 
 
-def write_run_json(run_dir: Path, data_dir: str | Path) -> None:
-    """Record (merge into) RUN_DIR/run.json which data this run uses."""
-    path = run_dir / "run.json"
-    cur = read_json(path) if path.exists() else {}
-    cur.update(data_dir=str(data_dir), data_dir_abs=str(Path(data_dir).resolve()))
-    write_json(path, cur)
-
-
-def run_data_dir(run_dir: str | Path) -> Path:
-    """DATA_DIR of a run from RUN_DIR/run.json (absolute path when recorded)."""
-    path = Path(run_dir) / "run.json"
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: missing; run `satp train predictor DATA_DIR --run {run_dir}` first")
-    r = read_json(path)
-    p = Path(r.get("data_dir_abs") or r["data_dir"])
-    return p if p.exists() else Path(r["data_dir"])
-
-
 def train_predictor(
     data_dir: str | Path,
     run_dir: str | Path,
@@ -222,7 +205,7 @@ def train_predictor(
         return {**old.get("result", {}), "skipped": True, "manifest": str(pdir / "manifest.json")}
     meta = {"grip_config": cfg.to_dict(), "train_config": tcfg.to_dict(), "data_hash": dhash,
             "git_commit": git_commit(), "radius": radius, "max_hop": max_hop, "windows_meta": wm,
-            "data_dir": str(data_dir)}
+            "data_dir": record_path(data_dir, pdir)}
     pdir.mkdir(parents=True, exist_ok=True)
     if force or checkpoint_stale(pdir, tcfg, meta, ("grip_config", "data_hash")):
         clear_checkpoints(pdir)

@@ -29,6 +29,9 @@ import json
 from pathlib import Path
 
 import duckdb
+import pyarrow.parquet as pq
+
+from satp.contracts.paths import run_data_dir
 
 __all__ = ["resolve", "connect", "views", "query", "schema", "VIEWS"]
 
@@ -70,21 +73,7 @@ def resolve(path: str | Path) -> tuple[Path | None, Path | None]:
 
 
 def _data_of_run(run: Path) -> Path | None:
-    rj = run / "run.json"
-    if not rj.exists():
-        return None
-    try:
-        d = json.loads(rj.read_text()).get("data_dir")
-    except ValueError as e:
-        raise ValueError(f"{rj}: not valid JSON ({e})") from e
-    if not d:
-        return None
-    dd = Path(d)
-    if not dd.is_absolute():
-        dd = run / dd
-    if not dd.is_dir():
-        raise FileNotFoundError(f"{rj}: data_dir '{d}' does not exist (resolved to {dd})")
-    return dd
+    return run_data_dir(run, required=False)
 
 
 def _sql_str(p: Path) -> str:
@@ -109,6 +98,8 @@ def _view_sources(data: Path | None, run: Path | None) -> dict[str, str]:
         for name in ("metrics", "efficiency"):
             if (run / f"{name}.parquet").exists():
                 src[name] = f"read_parquet({_sql_str(run / f'{name}.parquet')})"
+        if "metrics" in src and "table" in pq.read_schema(run / "metrics.parquet").names:  # before paper_table
+            src["metrics"] = f'(SELECT * EXCLUDE ("table"), "table" AS paper_table FROM {src["metrics"]})'
     return src
 
 

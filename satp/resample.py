@@ -18,13 +18,12 @@ Python loop over rows or frames.
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import polars as pl
-from tqdm import tqdm
 
 from satp import schemas
+from satp.console import progress
 from satp.io import atomic_path, code_version, make_manifest, manifest_matches, tree_hash, write_json, write_parquet
 from satp.ingest.stage import to_arrow
 from satp.tables import partition_path
@@ -94,7 +93,7 @@ def resample(data_dir: str | Path, hz: float = 2.0, max_gap: float = 0.5, force:
         return {**_read_summary(dst), "skipped": True}
     summary = {"records": 0, "rows_in": 0, "rows_out": 0, "hz": hz, "max_gap": max_gap}
     with atomic_path(dst) as tmp:
-        for f in tqdm(files, desc="resample", unit="record", file=sys.stderr, disable=len(files) < 2):
+        for f in progress(files, desc="resample", unit="record", disable=len(files) < 2):
             ds, rec = (seg.split("=", 1)[1] for seg in f.relative_to(src).parts[:2])
             df = pl.read_parquet(f, hive_partitioning=False)
             out = resample_frame(df, hz, max_gap)

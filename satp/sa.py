@@ -36,15 +36,14 @@ est_{T_f}; pred_method/pred_variant = predictor/default (joint: joint/default).
 from __future__ import annotations
 
 import shutil
-import sys
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 import torch
 from torch import nn
-from tqdm import tqdm
 
+from satp.console import progress, say
 from satp.cache_store import CacheStore
 from satp.device import resolve
 from satp.io import file_hash, git_commit, make_manifest, manifest_matches, params_hash, read_json, write_json
@@ -148,7 +147,7 @@ def estimate(module: SAModule, store: CacheStore, rows: np.ndarray | None = None
     dev = next(module.parameters()).device
     module.eval()
     outs = []
-    for s in tqdm(range(0, len(rows), batch_size), desc="sa estimate", disable=quiet, file=sys.stderr):
+    for s in progress(range(0, len(rows), batch_size), desc="sa estimate", disable=quiet):
         b = gather_rows(store, rows[s:s + batch_size], "distance", dev)
         outs.append(step_estimates(module(b["feature"], b["pred"]), module.cfg.label).double().cpu().numpy())
     return np.concatenate(outs) if outs else np.zeros((0, store.array("err").shape[1]))
@@ -358,8 +357,8 @@ def train_sa(
     module.to(dev)
     n_params = count_parameters(module)
     if not quiet:
-        print(f"[sa {variant}] module parameters: {n_params:,}; fit rows {len(fit_rows)}, val rows "
-              f"{len(val_rows)}", file=sys.stderr)
+        say(f"[sa {variant}] module parameters: {n_params:,}; fit rows {len(fit_rows)}, val rows "
+              f"{len(val_rows)}")
 
     def loss_fn(m: SAModule, rows) -> torch.Tensor:
         b = gather_rows(store, rows, label, dev)

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import random
-import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -23,8 +22,8 @@ import numpy as np
 import torch
 from torch import nn
 from torch.utils.data import DataLoader, Dataset, RandomSampler
-from tqdm import tqdm
 
+from satp.console import progress, say
 from satp.io import atomic_path
 
 
@@ -157,7 +156,7 @@ def fit(
             _set_rng_state(ck["rng"])
             history, best, start = ck["history"], ck["best"], ck["epoch"] + 1
             if not quiet:
-                print(f"[{desc}] resuming after epoch {start} of {cfg.epochs}", file=sys.stderr)
+                say(f"[{desc}] resuming after epoch {start} of {cfg.epochs}")
     if start == 0:
         seed_everything(cfg.seed)
     log = out / "train_log.jsonl"
@@ -166,7 +165,7 @@ def fit(
         loader = make_loader(train_set, cfg, epoch)
         t0 = time.perf_counter()
         total, n = 0.0, 0
-        bar = tqdm(loader, desc=f"{desc} {epoch + 1}/{cfg.epochs}", leave=False, disable=quiet, file=sys.stderr)
+        bar = progress(loader, desc=f"{desc} {epoch + 1}/{cfg.epochs}", leave=False, disable=quiet)
         for batch in bar:
             opt.zero_grad(set_to_none=True)
             loss = loss_fn(model, batch)
@@ -195,6 +194,6 @@ def fit(
         with open(log, "a") as f:
             f.write(json.dumps(rec) + "\n")
         if not quiet:
-            print(f"[{desc}] epoch {epoch + 1}/{cfg.epochs} " +
-                  " ".join(f"{k}={v:.4f}" for k, v in rec.items() if isinstance(v, float)), file=sys.stderr)
+            say(f"[{desc}] epoch {epoch + 1}/{cfg.epochs} " +
+                " ".join(f"{k}={v:.4f}" for k, v in rec.items() if isinstance(v, float)))
     return {"best": best, "history": history, "epochs_run": cfg.epochs - start}

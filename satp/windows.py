@@ -55,7 +55,6 @@ over rows, frames or samples.
 
 from __future__ import annotations
 
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -63,9 +62,9 @@ from typing import Any
 
 import numpy as np
 import polars as pl
-from tqdm import tqdm
 
 from satp import schemas
+from satp.console import progress
 from satp.agents import AGENT_GROUPS
 from satp.io import atomic_path, make_manifest, manifest_matches, read_json, tree_hash, write_json, write_parquet
 from satp.splits import SplitSpec
@@ -385,8 +384,8 @@ def _write_records(tmp: Path, files, counts, shapes, assignment, params) -> tupl
     recs, index_parts, sample_parts, hz_seen, sid = [], [], [], set(), 0
     writers = {k: _NpyAppender(tmp / f"{k}.npy", DTYPES[k], shapes[k]) for k in ARRAYS}
     try:
-        for (ds, rec, path), (n_s, _, n_empty) in tqdm(
-            list(zip(files, counts)), desc="build-windows", unit="record", file=sys.stderr, disable=None
+        for (ds, rec, path), (n_s, _, n_empty) in progress(
+            list(zip(files, counts)), desc="build-windows", unit="record", disable=None
         ):
             df = read_record(path)
             hz = infer_hz(df, path)

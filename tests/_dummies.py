@@ -29,7 +29,18 @@ def make_windows(
     splits: tuple[str, ...] = ("train", "val", "test"),
     radius: float = 15.0,
     max_hop: int = 2,
+    target_policy: str = "full",
 ) -> Path:
+    """Write the windows folder; returns its path.
+
+    ``target_policy="full"`` (default): targets are observed at every history
+    and future step. ``"t0"`` (as :func:`satp.windows.build_windows`): observed
+    at t0 and at least one future step, so targets with missing history steps
+    and futures cut short occur (about 20 % of agents each) and every masked
+    path runs. The random draws are the same for both policies.
+    """
+    if target_policy not in ("full", "t0"):
+        raise ValueError(f"target_policy must be 'full' or 't0', got {target_policy!r}")
     rng = np.random.default_rng(seed)
     T = T_h + T_f
     dt = 0.5
@@ -67,7 +78,10 @@ def make_windows(
     heading = np.where(hmask, np.angle(np.exp(1j * yaw[:, :, :T_h])), 0.0)
     features = np.stack([d[..., 0], d[..., 1], heading, hmask.astype(float)], axis=1)  # (S,4,V,T_h)
     features = features.transpose(0, 1, 3, 2).astype(np.float32)
-    target = present_t0 & fmask.all(-1) & hmask.all(-1)
+    if target_policy == "full":
+        target = present_t0 & fmask.all(-1) & hmask.all(-1)
+    else:
+        target = present_t0 & fmask.any(-1)
     grp_names = rng.choice(GROUPS, size=(S, V))
     group = np.where(present_t0, np.vectorize(AGENT_GROUPS.index)(grp_names), -1).astype(np.int8)
     arrays = {

@@ -131,34 +131,34 @@ def _row(m: pl.DataFrame, **kw) -> dict:
 
 
 def test_row_counts_per_table(metrics):
-    counts = dict(metrics.group_by("table").len().iter_rows())
+    counts = dict(metrics.group_by("paper_table").len().iter_rows())
     # I: sa default, sa src_val, mu_nmap, ae | II: 2 | III: 2 | IV: 2  (x 2 kinds x 2 datasets)
     assert counts == {"I": 16, "II": 8, "III": 8, "IV": 8, "V": 12, "VI": 16}
-    assert set(metrics.filter(pl.col("table") == "II")["variant"]) == {"concat-lstm-distance", "gf-none-distance"}
-    assert set(metrics.filter(pl.col("table") == "III")["variant"]) == {"concat-lstm-distance", "concat-lstm-velocity"}
-    assert set(metrics.filter(pl.col("table") == "IV")["variant"]) == {"concat-lstm-distance",
+    assert set(metrics.filter(pl.col("paper_table") == "II")["variant"]) == {"concat-lstm-distance", "gf-none-distance"}
+    assert set(metrics.filter(pl.col("paper_table") == "III")["variant"]) == {"concat-lstm-distance", "concat-lstm-velocity"}
+    assert set(metrics.filter(pl.col("paper_table") == "IV")["variant"]) == {"concat-lstm-distance",
                                                                      "concat-lstm-distance-joint"}
-    assert set(metrics.filter(pl.col("table") == "I")["variant"]) == {"concat-lstm-distance", "default",
+    assert set(metrics.filter(pl.col("paper_table") == "I")["variant"]) == {"concat-lstm-distance", "default",
                                                                     "concat-lstm-distance-src_val"}
     assert set(metrics["split"]) == {"test"}
     assert set(metrics["dataset"]) == {"sind", "interaction"}
 
 
 def test_groups_and_kinds(metrics):
-    vi = metrics.filter(pl.col("table") == "VI")
+    vi = metrics.filter(pl.col("paper_table") == "VI")
     assert set(vi["agent_group"]) == set(GROUPS)
     assert set(vi["error_kind"]) == {"ade", "fde"}
-    assert set(metrics.filter(pl.col("table") != "VI")["agent_group"]) == {"all"}
-    v = metrics.filter(pl.col("table") == "V")
+    assert set(metrics.filter(pl.col("paper_table") != "VI")["agent_group"]) == {"all"}
+    v = metrics.filter(pl.col("paper_table") == "V")
     assert sorted(set(v["error_kind"])) == [f"step{k}" for k in range(1, 7)]
     assert set(v["variant"]) == {"concat-lstm-distance"}
-    assert set(metrics.filter(pl.col("table").is_in(["I", "II", "III", "IV"]))["error_kind"]) == {"ade", "fde"}
+    assert set(metrics.filter(pl.col("paper_table").is_in(["I", "II", "III", "IV"]))["error_kind"]) == {"ade", "fde"}
 
 
 def test_schema_sorted_and_deterministic(metrics):
     load_schema("metrics").validate(metrics)
     assert metrics.columns == load_schema("metrics").names
-    keys = ["table", "method", "variant", "dataset", "split", "error_kind", "agent_group"]
+    keys = ["paper_table", "method", "variant", "dataset", "split", "error_kind", "agent_group"]
     assert metrics.equals(metrics.sort(keys))
     assert metrics.select(keys).is_unique().all()
 
@@ -168,7 +168,7 @@ def test_exact_sas_sa_default(metrics, fake, ds):
     mask = _test_mask(fake["agents"], ds)
     err, est = fake["err_pred"][mask], fake["est_sa"][mask]
     for kind, e, s in [("ade", err.mean(1), est.mean(1)), ("fde", err[:, -1], est[:, -1])]:
-        r = _row(metrics, table="I", variant="concat-lstm-distance", dataset=ds, error_kind=kind)
+        r = _row(metrics, paper_table="I", variant="concat-lstm-distance", dataset=ds, error_kind=kind)
         assert r["n"] == mask.sum()
         assert r["sas"] == pytest.approx(M.sas(e, s), abs=1e-12)
         assert r["aucoc"] == pytest.approx(M.aucoc(e, s), abs=1e-12)
@@ -179,7 +179,7 @@ def test_exact_sas_sa_default(metrics, fake, ds):
         key = ("sa", "concat-lstm-distance", ds, kind, "all")
         lo, hi = M.sas_bootstrap(e, s, n_boot=50, seed=_row_seed(0, key))
         assert (r["sas_lo"], r["sas_hi"]) == pytest.approx((lo, hi), abs=1e-12)
-        r2 = _row(metrics, table="II", variant="concat-lstm-distance", dataset=ds, error_kind=kind)
+        r2 = _row(metrics, paper_table="II", variant="concat-lstm-distance", dataset=ds, error_kind=kind)
         assert r2["sas"] == r["sas"]
 
 
@@ -187,13 +187,13 @@ def test_step_and_group_rows(metrics, fake):
     ag = fake["agents"]
     mask = _test_mask(ag, "sind")
     for k in range(1, 7):
-        r = _row(metrics, table="V", dataset="sind", error_kind=f"step{k}")
+        r = _row(metrics, paper_table="V", dataset="sind", error_kind=f"step{k}")
         e, s = fake["err_pred"][mask, k - 1], fake["est_sa"][mask, k - 1]
         assert r["sas"] == pytest.approx(M.sas(e, s), abs=1e-12)
         assert r["mean_error"] == pytest.approx(e.mean(), abs=1e-12)
     for g in GROUPS:
         gm = mask & (ag["agent_group"] == g).to_numpy()
-        r = _row(metrics, table="VI", dataset="sind", error_kind="ade", agent_group=g)
+        r = _row(metrics, paper_table="VI", dataset="sind", error_kind="ade", agent_group=g)
         e, s = fake["err_pred"][gm].mean(1), fake["est_sa"][gm].mean(1)
         assert r["n"] == gm.sum()
         assert r["sas"] == pytest.approx(M.sas(e, s), abs=1e-12)
@@ -202,13 +202,13 @@ def test_step_and_group_rows(metrics, fake):
 def test_perfect_constant_and_own_trajectory(metrics, fake):
     for ds in ("sind", "interaction"):
         for kind in ("ade", "fde"):
-            r = _row(metrics, table="II", variant="gf-none-distance", dataset=ds, error_kind=kind)
+            r = _row(metrics, paper_table="II", variant="gf-none-distance", dataset=ds, error_kind=kind)
             assert r["sas"] == 1.0
             assert r["aucoc"] == r["aucoc_optimal"]
         assert _row(metrics, method="ae", dataset=ds, error_kind="fde")["sas"] == pytest.approx(0.0, abs=1e-12)
     # joint and mu_nmap are scored against their own trajectories
     mask = _test_mask(fake["agents"], "interaction")
-    r = _row(metrics, table="IV", variant="concat-lstm-distance-joint", dataset="interaction", error_kind="fde")
+    r = _row(metrics, paper_table="IV", variant="concat-lstm-distance-joint", dataset="interaction", error_kind="fde")
     assert r["mean_error"] == pytest.approx(fake["err_joint"][mask, -1].mean(), abs=1e-12)
     assert r["sas"] == pytest.approx(M.sas(fake["err_joint"][mask, -1], fake["est_joint"][mask, -1]), abs=1e-12)
     r = _row(metrics, method="mu_nmap", dataset="interaction", error_kind="ade")
@@ -279,7 +279,7 @@ def test_headline_and_cli(run_dir, metrics):
     assert lines[0] == "SAS ADE / SAS FDE (test split)"
     assert lines[1].split() == ["method", "interaction", "sind"]
     assert lines[2].startswith("sa ")  # sa first
-    sa = _row(metrics, table="I", variant="concat-lstm-distance", dataset="sind", error_kind="ade")["sas"]
+    sa = _row(metrics, paper_table="I", variant="concat-lstm-distance", dataset="sind", error_kind="ade")["sas"]
     assert f"{sa:5.3f}" in lines[2]
     assert any(ln.startswith("sa[concat-lstm-distance-src_val]") for ln in lines)
     assert len(lines) == 2 + 4

@@ -84,9 +84,12 @@ def test_notebook_runs_as_a_script(run_path, tmp_path, monkeypatch):
     """runpy (what `python notebooks/errors_vs_estimates.py` does) gives the same summary."""
     monkeypatch.setenv("SATP_RUN", str(run_path))
     monkeypatch.delenv("SATP_NOTEBOOK_OUT", raising=False)
+    monkeypatch.chdir(tmp_path)
     ns = runpy.run_path(str(NB / "errors_vs_estimates.py"), run_name="__main__")
     plt.close("all")
     assert ns["summary"]
+    for name in ("fde_scatter.png", "error_per_step.png", "cutoff_fde.png"):  # saved by default
+        assert (tmp_path / "reports" / "notebook" / name).stat().st_size > 1000
     if not os.environ.get("SATP_TEST_RUN"):  # the fake module's estimates are informative
         assert all(0.5 < v["sas_fde"] <= 1.0 for v in ns["summary"].values())
 

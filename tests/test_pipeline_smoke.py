@@ -13,7 +13,6 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import polars as pl
 import pytest
@@ -34,15 +33,14 @@ def smoke_run(tmp_path_factory):
 
 def test_every_stage_ran_and_wrote_its_outputs(smoke_run):
     out, res = smoke_run
-    enabled = {k for k, v in res["status"].items() if v != "disabled"}
-    assert {res["status"][s] for s in enabled} == {"ran"}
+    assert set(res["status"].values()) == {"ran"}  # smoke.toml enables every stage
     run = out / "run"
     for f in ("metrics.parquet", "efficiency.parquet", "predictions/predictor__default.parquet",
               "diagnostics/sa__concat-lstm-distance.parquet"):
         assert (run / f).exists(), f
     assert (out / "report" / "index.html").exists()
     m = pl.read_parquet(run / "metrics.parquet")
-    t1 = m.filter(pl.col("table") == "I")
+    t1 = m.filter(pl.col("paper_table") == "I")
     assert set(t1["method"]) == {"sa", "mu_nmap", "mu_entropy", "mc_dropout", "ensemble", "ae"}
     assert set(t1["dataset"]) == {"sind", "interaction"}
     log = (out / "run.log").read_text()

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 import torch
 
 import satp.predictor as P
+from satp.contracts.paths import run_data_dir
 from satp.device import resolve
 from satp.io import git_commit, read_json
 from satp.models.base import GripAdapter, Predictor
@@ -99,7 +102,8 @@ def test_training_writes_checkpoints_with_provenance(data, trained):
     pdir = run / "predictor"
     for f in ("best.pt", "last.pt", "config.json", "train_log.jsonl", "manifest.json"):
         assert (pdir / f).exists(), f
-    assert read_json(run / "run.json")["data_dir"] == str(data)
+    assert read_json(run / "run.json")["data_dir"] == os.path.relpath(data, run)  # relative to the run folder
+    assert run_data_dir(run) == data
     ck = load_checkpoint(pdir / "best.pt")
     m = ck["meta"]
     assert m["grip_config"]["num_node"] == 12 and m["grip_config"]["max_hop"] == 2

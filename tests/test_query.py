@@ -139,7 +139,7 @@ def test_docs_queries_run_and_are_right(fake):
     want = p.group_by("agent_group", "step").agg(pl.col("err").mean().round(3), pl.len().alias("n")).sort("agent_group", "step")
     assert [(r["agent_group"], r["step"], r["n"]) for r in by_group] == list(zip(want["agent_group"], want["step"], want["n"]))
     np.testing.assert_allclose([r["mean_err_m"] for r in by_group], want["err"].to_numpy(), atol=1e-3 + 1e-9)
-    m = pl.read_parquet(fake / "run" / "metrics.parquet").filter((pl.col("table") == "I") & (pl.col("agent_group") == "all"))
+    m = pl.read_parquet(fake / "run" / "metrics.parquet").filter((pl.col("paper_table") == "I") & (pl.col("agent_group") == "all"))
     assert len(table1) == m.height
 
 

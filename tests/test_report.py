@@ -114,7 +114,7 @@ def test_every_metric_number_equals_the_metrics_table(built):
     t5 = [k for k in page.cells if k.startswith("V|")]
     assert all({"aucoc_random", "aucoc", "aucoc_optimal"} <= set(page.cells[k]) for k in t5)
     per_table = {"I": 6, "IV": 6, "V": 7, "II": 4, "III": 4, "VI": 4}  # fields shown per cell
-    assert n_checked == sum(per_table[r["table"]] for r in m.iter_rows(named=True))
+    assert n_checked == sum(per_table[r["paper_table"]] for r in m.iter_rows(named=True))
 
 
 def test_efficiency_numbers_equal_the_table(built):

@@ -12,7 +12,6 @@ import pytest
 from satp.synth import INTERACTION_SCENE, SIND_DT, SIND_SCENE, generate_record, synth_interaction, synth_sind
 from satp.synth.generate import VIOLATION_NONE, VIOLATION_RED, VIOLATION_YELLOW
 from satp.synth.population import SIND_TYPES
-from satp.synth.scene import RIGHT
 
 SIND_VEH = ("track_id,frame_id,timestamp_ms,agent_type,x,y,vx,vy,yaw_rad,heading_rad,length,width,"
             "ax,ay,v_lon,v_lat,a_lon,a_lat").split(",")

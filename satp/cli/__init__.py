@@ -3,28 +3,111 @@
 Each area keeps its commands in its own module (``satp/cli/<area>.py``) with a
 ``register(app)`` function; the logic lives in the library modules, which a
 notebook or a test calls directly.
+
+Errors a user can cause (a bad path, a bad config, a missing prerequisite
+stage, an unknown method, unusable input) are raised by the library as
+``ValueError`` (``ConfigError``, ``IngestError``, ...) or ``OSError``
+(``FileNotFoundError``, a full disk, a permission); every command turns them
+into one line ``error: ...`` on stderr and exit code 2. ``--verbose`` (before
+or after the command name) shows the traceback instead. Anything else is a bug
+and keeps its traceback.
 """
 
 from __future__ import annotations
 
+import functools
 import importlib
+import sys
+from typing import Callable, Optional
 
 import typer
+from typer.core import TyperGroup
+
+from satp import __version__
+
+USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, OSError)
+_state = {"verbose": False}
+
+#: ``satp --help`` lists the commands in the order a user runs them (others follow).
+COMMAND_ORDER = ("synth", "ingest", "resample", "build-windows", "train", "cache", "diagnose", "evaluate",
+                 "bench-inference", "report", "query", "status", "run", "demo")
+
+
+class _PipelineOrder(TyperGroup):
+    def list_commands(self, ctx) -> list[str]:
+        names = super().list_commands(ctx)
+        rank = {n: i for i, n in enumerate(COMMAND_ORDER)}
+        return sorted(names, key=lambda n: (rank.get(n, len(rank)), n))
+
 
 app = typer.Typer(
     name="satp",
+    cls=_PipelineOrder,
     help="Self-aware trajectory prediction: ingest SinD/INTERACTION, build windows, train the "
     "GRIP++-style predictor and the self-awareness module, evaluate (AUCOC, SAS) and report.\n\n"
+    "Commands are listed in pipeline order; `satp run` does all of them from one config.\n\n"
     "Example: satp demo --out runs/demo",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
 )
 
-_AREAS = ["ingest", "synth", "windows", "train", "evaluate", "report", "run"]
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"satp {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Optional[bool] = typer.Option(None, "--version", callback=_version, is_eager=True,
+                                           help="print the version and exit"),
+    verbose: bool = typer.Option(False, "--verbose", help="show tracebacks of errors"),
+) -> None:
+    """Self-aware trajectory prediction (see `satp COMMAND --help`)."""
+    _state["verbose"] = verbose
+
+
+def user_errors(fn: Callable) -> Callable:
+    """Wrap a command: a user error becomes ``error: <message>`` and exit code 2."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except USER_ERRORS as e:
+            if _state["verbose"] or kwargs.get("verbose") or "--verbose" in sys.argv[1:]:
+                raise
+            typer.echo(f"error: {_one_line(e)}", err=True)
+            raise typer.Exit(2) from None
+
+    return wrapper
+
+
+def _one_line(e: BaseException) -> str:
+    msg = str(e) or type(e).__name__
+    if isinstance(e, OSError) and e.filename and str(e.filename) not in msg:
+        msg = f"{e.filename}: {msg}"
+    if isinstance(e, OSError) and e.errno == 28:  # ENOSPC
+        msg += " (the disk is full: free space and re-run; finished stages are kept)"
+    return " ".join(msg.split())
+
+
+_AREAS = ["run", "synth", "ingest", "windows", "train", "evaluate", "report"]
 
 for _area in _AREAS:
     importlib.import_module(f"satp.cli.{_area}").register(app)
+
+
+def _wrap_all(typer_app: typer.Typer) -> None:
+    for cmd in typer_app.registered_commands:
+        cmd.callback = user_errors(cmd.callback)
+    for grp in typer_app.registered_groups:
+        _wrap_all(grp.typer_instance)
+
+
+_wrap_all(app)
 
 
 def main() -> None:

@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 
 ingest_app = typer.Typer(help="Ingest raw SinD / INTERACTION CSVs into the canonical tables.\n\n"
-                         "Example: satp ingest sind ../shared/data/sind --out data", no_args_is_help=True)
+                         "Example: satp ingest sind runs/raw/sind --out runs/data", no_args_is_help=True)
 
 
 def _run(fn, *args, **kw) -> None:
@@ -30,7 +30,9 @@ def sind(
 ) -> None:
     """Ingest SinD tracks, metadata and traffic lights into DATA_DIR.
 
-    Example: satp ingest sind ../shared/data/sind --out data
+    RAW_DIR may be your SinD download; `satp synth sind runs/raw/sind` writes one.
+
+    Example: satp ingest sind runs/raw/sind --out runs/data
     """
     from satp.ingest import ingest_sind
 
@@ -45,7 +47,9 @@ def interaction(
 ) -> None:
     """Ingest INTERACTION vehicle/pedestrian track files into DATA_DIR.
 
-    Example: satp ingest interaction ../shared/data/interaction --out data
+    RAW_DIR may be your INTERACTION download; `satp synth interaction runs/raw/interaction` writes one.
+
+    Example: satp ingest interaction runs/raw/interaction --out runs/data
     """
     from satp.ingest import ingest_interaction
 
@@ -60,7 +64,7 @@ def resample_cmd(
 ) -> None:
     """Resample DATA_DIR/tracks onto a t = k / hz grid into DATA_DIR/tracks_2hz.
 
-    Example: satp resample data --hz 2 --max-gap 0.5
+    Example: satp resample runs/data --hz 2 --max-gap 0.5
     """
     from satp.resample import resample
 
@@ -70,5 +74,5 @@ def resample_cmd(
 def register(app: typer.Typer) -> None:
     """Add this area's commands to the top-level app."""
     app.add_typer(ingest_app, name="ingest", help="Ingest raw SinD / INTERACTION CSVs (sind, interaction).\n\n"
-                   "Example: satp ingest sind ../shared/data/sind --out data")
+                   "Example: satp ingest sind runs/raw/sind --out runs/data")
     app.command("resample", help=None)(resample_cmd)

@@ -31,7 +31,7 @@ def query(
 ) -> None:
     """Run DuckDB SQL over the Parquet tables a run has written.
 
-    Example: satp query runs/demo "SELECT method, error_kind, sas FROM metrics WHERE \"table\" = 'I'"
+    Example: satp query runs/demo "SELECT method, error_kind, round(sas, 3) AS sas FROM metrics WHERE paper_table = 'I'"
     """
     from satp.query import query as run_query
     from satp.query import schema

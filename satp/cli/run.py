@@ -12,48 +12,58 @@ from satp.pipeline import PIPELINE_DIR, STAGE_NAMES
 _STAGES = ", ".join(STAGE_NAMES)
 
 
+def _finish(res: dict, out: Path) -> None:
+    """Print the headline SAS table (when evaluated) and the report's path (when written)."""
+    from satp.evaluate import headline, read_metrics
+
+    metrics = read_metrics(out / "run" / "metrics.parquet")
+    if metrics is not None and res["status"].get("evaluate") in ("ran", "skipped"):
+        typer.echo(headline(metrics))
+    report = Path(res["report"])
+    typer.echo(f"report: {report}" if report.exists() else f"done: {out} (no report stage in this config)")
+
+
 def register(app: typer.Typer) -> None:
     @app.command("run")
     def run_cmd(
-        config: Path = typer.Argument(..., help="pipeline TOML, e.g. pipeline/demo.toml"),
+        config: Path = typer.Argument(..., help="pipeline TOML, e.g. pipeline/demo.toml (or a bare name: demo)"),
         out: Optional[Path] = typer.Option(None, "--out", help="folder for everything the run writes (default runs/<config name>)"),
         from_stage: Optional[str] = typer.Option(None, "--from", help=f"first stage to run ({_STAGES})"),
         until: Optional[str] = typer.Option(None, "--until", help="last stage to run"),
         force: list[str] = typer.Option([], "--force", help="re-run this stage and everything downstream (repeatable)"),
+        set_: list[str] = typer.Option([], "--set", help="override a config value, TABLE.KEY=VALUE, the value read as "
+                                       "TOML (a bare path needs no quotes); repeatable"),
         report_dir: Optional[Path] = typer.Option(None, "--report-dir", help="where the HTML report goes (default OUT/report)"),
-        quiet: bool = typer.Option(False, "--quiet", help="only errors on the terminal (the log file keeps everything)"),
-        verbose: bool = typer.Option(False, "--verbose", help="debug messages too"),
+        quiet: bool = typer.Option(False, "--quiet", help="only errors on the terminal (run.log keeps everything)"),
+        verbose: bool = typer.Option(False, "--verbose", help="debug messages, and tracebacks of errors"),
     ) -> None:
         """Run the stages of a pipeline config; unchanged stages are skipped, killed runs resume.
 
-        Example: satp run pipeline/smoke.toml --out runs/smoke --force sa
+        Ends by printing the headline SAS table and the report's path.
+
+        Example: satp run pipeline/smoke.toml --out runs/smoke --set predictor.epochs=3 --force sa
         """
         from satp.pipeline import run_pipeline
 
-        res = run_pipeline(config, out or Path("runs") / config.stem, from_stage, until, force, quiet, verbose,
-                           report_dir)
-        typer.echo(f"stages: {res['status']}")
+        out = out or Path("runs") / config.stem
+        res = run_pipeline(config, out, from_stage, until, force, quiet, verbose, report_dir, overrides=set_)
+        _finish(res, out)
 
     @app.command("demo")
     def demo_cmd(
         out: Path = typer.Option(Path("runs/demo"), "--out", help="folder for everything the demo writes"),
         report_dir: Optional[Path] = typer.Option(None, "--report-dir", help="where the HTML report goes (default OUT/report)"),
+        config: Path = typer.Option(PIPELINE_DIR / "demo.toml", "--config", help="the pipeline config to run"),
+        set_: list[str] = typer.Option([], "--set", help="override a config value, TABLE.KEY=VALUE"),
         quiet: bool = typer.Option(False, "--quiet", help="only errors on the terminal"),
     ) -> None:
         """Run pipeline/demo.toml (synthetic SinD- and INTERACTION-format data, every method of Table I).
 
-        Ends by printing the report's path and the headline SAS table.
+        Ends by printing the headline SAS table and the report's path.
 
         Example: satp demo --out runs/demo
         """
         from satp.pipeline import run_pipeline
 
-        res = run_pipeline(PIPELINE_DIR / "demo.toml", out, quiet=quiet, report_dir=report_dir)
-        metrics = out / "run" / "metrics.parquet"
-        if metrics.exists():
-            import polars as pl
-
-            from satp.evaluate import headline
-
-            typer.echo(headline(pl.read_parquet(metrics)))
-        typer.echo(f"report: {res['report']}")
+        res = run_pipeline(config, out, quiet=quiet, report_dir=report_dir, overrides=set_)
+        _finish(res, out)

@@ -7,7 +7,8 @@ from typing import Optional
 
 import typer
 
-synth_app = typer.Typer(help="Generate synthetic intersection traffic in raw SinD / INTERACTION layouts.", no_args_is_help=True)
+synth_app = typer.Typer(help="Generate synthetic intersection traffic in raw SinD / INTERACTION layouts.\n\n"
+                        "Example: satp synth sind runs/raw/sind --records 4 --minutes 1", no_args_is_help=True)
 
 
 @synth_app.command("sind")
@@ -22,7 +23,7 @@ def sind(
 ) -> None:
     """Write synthetic SinD-layout records (tracks, metas, traffic lights at 9.99 Hz).
 
-    Example: satp synth sind raw/sind --records 8 --minutes 3 --seed 0 --plot raw/sind.png
+    Example: satp synth sind runs/raw/sind --records 8 --minutes 3 --seed 0 --plot runs/raw/sind.png
     """
     from satp.synth import SIND_SCENE, synth_sind
     from satp.synth.plot import plot_sind_record
@@ -45,7 +46,7 @@ def interaction(
 ) -> None:
     """Write a synthetic INTERACTION-layout scenario (10 Hz, other geometry and speeds).
 
-    Example: satp synth interaction raw/interaction --scenario SYN_Intersection_VA --minutes 3 --seed 0
+    Example: satp synth interaction runs/raw/interaction --scenario SYN_Intersection_VA --minutes 3 --seed 0
     """
     from satp.synth import INTERACTION_SCENE, synth_interaction
     from satp.synth.plot import plot_interaction

@@ -9,7 +9,9 @@ import importlib
 
 import typer
 
-train_app = typer.Typer(help="Train the predictor, the self-awareness module or a baseline.", no_args_is_help=True)
+train_app = typer.Typer(help="Train the predictor, the self-awareness module or a baseline.\n\n"
+                        "Example: satp train predictor runs/demo/data --run runs/demo/run --epochs 10",
+                        no_args_is_help=True)
 
 
 def register(app: typer.Typer) -> None:

@@ -3,24 +3,28 @@
 from __future__ import annotations
 
 import json
-from enum import Enum
 from pathlib import Path
 from typing import List, Optional
 
 import typer
 
 
-class Baseline(str, Enum):
-    mu = "mu"
-    mc_dropout = "mc-dropout"
-    ensemble = "ensemble"
-    ae = "ae"
+BASELINES = ("mu", "mc_dropout", "ensemble", "ae")
+
+
+def _baseline_name(value: str) -> str:
+    """Canonical baseline name; ``mc-dropout`` is accepted as an alias of ``mc_dropout``."""
+    name = value.strip().lower().replace("-", "_")
+    if name not in BASELINES:
+        raise typer.BadParameter(f"{value!r}: expected one of {', '.join(BASELINES)}")
+    return name
 
 
 def train_baseline_cmd(
-    name: Baseline = typer.Argument(..., help="Baseline to train: mu, mc-dropout, ensemble or ae."),
+    name: str = typer.Argument(..., callback=_baseline_name,
+                               help="Baseline to train: mu, mc_dropout (alias mc-dropout), ensemble or ae."),
     data_dir: Path = typer.Argument(..., help="DATA_DIR with windows/."),
-    run: Path = typer.Option(..., "--run", help="RUN_DIR (with predictor/ for mc-dropout and ae)."),
+    run: Path = typer.Option(..., "--run", help="RUN_DIR (with predictor/ for mc_dropout and ae)."),
     epochs: Optional[int] = typer.Option(None, help="Epochs (default: the stage-1 predictor's)."),
     batch_size: Optional[int] = typer.Option(None, "--batch-size", help="Samples per batch (default: predictor's)."),
     lr: Optional[float] = typer.Option(None, help="Adam learning rate (default: predictor's)."),
@@ -36,14 +40,15 @@ def train_baseline_cmd(
     """
     from satp.baselines import train_baseline
 
-    res = train_baseline(name.value, data_dir, run, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
+    res = train_baseline(name, data_dir, run, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
                          device=device, members=members, modes=modes, force=force)
     typer.echo(json.dumps(res, indent=2, default=str))
 
 
 def diagnose_cmd(
     run_dir: Path = typer.Argument(..., help="RUN_DIR with the trained baseline."),
-    method: str = typer.Option(..., "--method", help="mu (= mu_nmap + mu_entropy), mc_dropout, ensemble or ae."),
+    method: str = typer.Option(..., "--method", help="mu (= mu_nmap + mu_entropy), mc_dropout (alias mc-dropout), "
+                               "ensemble or ae."),
     split: Optional[List[str]] = typer.Option(None, "--split", help="Splits to diagnose (repeatable; default all)."),
     device: str = typer.Option("auto", help="auto (CUDA if available, else CPU), cpu or cuda."),
     batch_size: int = typer.Option(64, "--batch-size", help="Samples per forward pass."),

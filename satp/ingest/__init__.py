@@ -13,14 +13,13 @@ policy: :mod:`satp.ingest.base`.
 
 from __future__ import annotations
 
-import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import polars as pl
-from tqdm import tqdm
 
 from satp import schemas
+from satp.console import progress, say
 from satp.ingest.base import Adapter, IngestError, RawRecord
 from satp.ingest.interaction import InteractionAdapter
 from satp.ingest.report import REPORT_NAME, FileReport, merge_report
@@ -60,6 +59,8 @@ def run_ingest(adapter: Adapter, raw_dir: str | Path, data_dir: str | Path, forc
     """
     raw_dir, data_dir = Path(raw_dir).resolve(), Path(data_dir)
     records = adapter.discover(raw_dir)
+    for h in hidden_folders(raw_dir) if raw_dir.is_dir() else []:
+        say(f"note: skipped hidden folder {h}")
     paths = [f.path for r in records for f in r.files]
     params = {"dataset": adapter.dataset, "schemas": {t: schemas.load(t).version for t in TABLES}}
     mpath = _manifest_path(data_dir, adapter.dataset)
@@ -88,7 +89,7 @@ def run_ingest(adapter: Adapter, raw_dir: str | Path, data_dir: str | Path, forc
 def _ingest_records(adapter, records: list[RawRecord], raw_dir: Path, hashes: dict, stage: Stage):
     reports: list[FileReport] = []
     rec_info: dict[str, dict] = {}
-    for rec in tqdm(records, desc=f"ingest {adapter.dataset}", unit="record", file=sys.stderr, disable=len(records) < 2):
+    for rec in progress(records, desc=f"ingest {adapter.dataset}", unit="record", disable=len(records) < 2):
         parts: dict[str, list[pl.DataFrame]] = {}
         sources: dict[str, list[dict]] = {}
         for f in rec.files:
@@ -104,10 +105,26 @@ def _ingest_records(adapter, records: list[RawRecord], raw_dir: Path, hashes: di
             meta = {"sources": [{"path": r.path, "sha256": r.sha256} for r in sources[table]],
                     "satp_version": code_version(), "location": rec.location}
             stage.write(table, rec.record, df, meta)
+        _tell(adapter.dataset, rec, sorted(parts))
         rec_info[rec.record] = {"location": rec.location, "files": [_rel(f.path, raw_dir) for f in rec.files],
                                 "missing": rec.missing, "ignored_files": rec.ignored,
                                 "tables": sorted(parts)}
     return reports, rec_info
+
+
+def _tell(dataset: str, rec: RawRecord, tables: list[str]) -> None:
+    """Say on the terminal what a record lacks (the report has it too)."""
+    if "tracks" not in tables:
+        say(f"warning: {dataset} record {rec.record}: no tracks written (tables: {', '.join(tables) or 'none'}); "
+            f"missing: {', '.join(rec.missing) or 'nothing'}")
+    elif rec.missing:
+        say(f"note: {dataset} record {rec.record}: missing {', '.join(rec.missing)}; ingested {', '.join(tables)}")
+
+
+def hidden_folders(raw_dir: Path) -> list[Path]:
+    """Hidden folders (name starting with '.') under ``raw_dir`` that discovery skips, outermost only."""
+    found = sorted(p for p in raw_dir.rglob(".*") if p.is_dir())
+    return [p for p in found if not any(q in p.parents for q in found)]
 
 
 def _outputs_exist(data_dir: Path, mpath: Path) -> bool:

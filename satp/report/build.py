@@ -19,6 +19,7 @@ import numpy as np
 import polars as pl
 
 import satp
+from satp.evaluate import read_metrics
 from satp.io import atomic_path, file_hash, git_commit, make_manifest, tree_hash, write_json
 from satp.report import figures, paper
 from satp.report.data import (
@@ -36,7 +37,7 @@ N_CASES = 2  # per selection rule: flagged most, flagged least, largest true err
 def primary_sa_variant(metrics: pl.DataFrame | None, scores: pl.DataFrame | None) -> str | None:
     """The self-awareness variant shown in Table I and the figures."""
     if metrics is not None:
-        v = metrics.filter((pl.col("table") == "I") & (pl.col("method") == "sa"))["variant"].unique().sort()
+        v = metrics.filter((pl.col("paper_table") == "I") & (pl.col("method") == "sa"))["variant"].unique().sort()
         if len(v):
             return DEFAULT_SA if DEFAULT_SA in v.to_list() else v[0]
     if scores is not None:
@@ -49,8 +50,8 @@ def primary_sa_variant(metrics: pl.DataFrame | None, scores: pl.DataFrame | None
 def curve_methods(metrics: pl.DataFrame | None, scores: pl.DataFrame, sa_variant: str | None) -> list[tuple[str, str]]:
     """(method, variant) pairs drawn in the cutoff figures: Table I's rows, the self-awareness module first."""
     have = set(scores.select("method", "variant").unique().rows())
-    if metrics is not None and metrics.filter(pl.col("table") == "I").height:
-        pairs = set(metrics.filter(pl.col("table") == "I").select("method", "variant").unique().rows()) & have
+    if metrics is not None and metrics.filter(pl.col("paper_table") == "I").height:
+        pairs = set(metrics.filter(pl.col("paper_table") == "I").select("method", "variant").unique().rows()) & have
     else:
         pairs = {(m, v) for m, v in have if m != "sa" or v == sa_variant}
     return sorted(pairs, key=lambda p: (p[0] != "sa", method_rank(p[0]), p[1]))
@@ -222,7 +223,7 @@ def build_report(run_dir: str | Path, out_dir: str | Path) -> Path:
         raise FileNotFoundError(f"{run_dir}: no such run directory")
     date = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M:%S")
     facts = run_facts(run_dir)
-    metrics = read_optional(run_dir / "metrics.parquet")
+    metrics = read_metrics(run_dir / "metrics.parquet")
     eff = read_optional(run_dir / "efficiency.parquet")
     scores = agent_scores(run_dir)
     sa_variant = primary_sa_variant(metrics, scores)

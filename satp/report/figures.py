@@ -91,7 +91,7 @@ def sas_step_figure(metrics: pl.DataFrame | None) -> str | None:
     """SAS (with 95 % CI) against the future horizon (s) for each dataset, Table V rows."""
     if metrics is None:
         return None
-    df = metrics.filter((pl.col("table") == "V") & pl.col("error_kind").str.starts_with("step"))
+    df = metrics.filter((pl.col("paper_table") == "V") & pl.col("error_kind").str.starts_with("step"))
     if df.height == 0:
         return None
     df = df.with_columns(pl.col("error_kind").str.slice(4).cast(pl.Int64).alias("k")).sort("k")
@@ -118,7 +118,7 @@ def sas_group_figure(metrics: pl.DataFrame | None) -> str | None:
     """Grouped bars of SAS (with 95 % CI) per agent group, for ADE and FDE per dataset (Table VI)."""
     if metrics is None:
         return None
-    df = metrics.filter((pl.col("table") == "VI") & (pl.col("agent_group") != "all") & pl.col("error_kind").is_in(["ade", "fde"]))
+    df = metrics.filter((pl.col("paper_table") == "VI") & (pl.col("agent_group") != "all") & pl.col("error_kind").is_in(["ade", "fde"]))
     if df.height == 0:
         return None
     groups = [g for g in GROUP_DISPLAY if g in set(df["agent_group"])]

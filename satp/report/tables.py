@@ -25,7 +25,7 @@ TITLES = {
     "V": "Table V. Results per future step: AUCOC_random / AUCOC_self-awareness / AUCOC_optimal (m) / SAS",
     "VI": "Table VI. SAS for different types of traffic participants",
 }
-KEY = ("table", "method", "variant", "dataset", "split", "error_kind", "agent_group")
+KEY = ("paper_table", "method", "variant", "dataset", "split", "error_kind", "agent_group")
 NOT_COMPUTED = '<p class="note">Not computed in this run.</p>'
 
 
@@ -121,7 +121,7 @@ def render_table(metrics: pl.DataFrame | None, table: str) -> str:
     """HTML of one of this run's Tables I-VI, or a 'not computed' note."""
     if metrics is None:
         return NOT_COMPUTED
-    df = metrics.filter(pl.col("table") == table)
+    df = metrics.filter(pl.col("paper_table") == table)
     if table != "VI":
         df = df.filter(pl.col("agent_group") == "all") if (df["agent_group"] == "all").any() else df
     if table != "V":

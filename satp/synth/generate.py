@@ -6,8 +6,8 @@ import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
-from tqdm import tqdm
 
+from satp.console import progress
 from satp.synth.kinematics import Tracks, measure
 from satp.synth.motion import SimRows, simulate
 from satp.synth.paths import PathSet, pedestrian_paths, vehicle_paths
@@ -91,7 +91,7 @@ def generate_record(
     )
     veh_pop = _subset(pop, pop.kind != 2)
     ped_pop = _subset(pop, pop.kind == 2)
-    with tqdm(total=2 * (n_frames - k0), desc=f"synth {label}".strip(), unit="step", leave=False) as bar:
+    with progress(total=2 * (n_frames - k0), desc=f"synth {label}".strip(), unit="step", leave=False) as bar:
         veh_sim = simulate(veh_pop, vpaths, scene, dt, k0, n_frames, follow=True, progress=bar)
         ped_sim = simulate(ped_pop, ppaths, scene, dt, k0, n_frames, follow=False, progress=bar)
     veh = measure(veh_sim, veh_pop, vpaths, dt, rng, noise_m)

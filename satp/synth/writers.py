@@ -54,7 +54,7 @@ def write_sind_record(rec: RecordData, folder: Path, record: str, record_no: int
     vt, pt = rec.veh, rec.ped
     _, vnum = _ids(vt)
     _, pnum = _ids(pt)
-    vp, pp = rec.veh_pop, rec.ped_pop
+    vp = rec.veh_pop
     # vehicle rows must be sorted by written track id then frame
     vo = np.lexsort((vt.k, vnum[vt.agent])) if vt.agent.size else np.zeros(0, dtype=np.int64)
     po = np.lexsort((pt.k, pnum[pt.agent])) if pt.agent.size else np.zeros(0, dtype=np.int64)
@@ -143,7 +143,7 @@ def write_interaction(rec: RecordData, folder: Path) -> None:
     Cyclists and pedestrians go to the pedestrian file as ``pedestrian/bicycle``.
     Frames start at 1; timestamp_ms = frame * 100.
     """
-    vt, pt, vp, pp = rec.veh, rec.ped, rec.veh_pop, rec.ped_pop
+    vt, pt, vp = rec.veh, rec.ped, rec.veh_pop
     motor = vp.kind[vt.agent] == 0
     _, vnum = _ids(_mask(vt, motor))
     bike = _mask(vt, ~motor)

@@ -1,0 +1,5 @@
+"""``python -m satp`` = the ``satp`` command."""
+
+from satp.cli import main
+
+main()

@@ -1,0 +1,1 @@
+"""Evaluation of guarantees and alarms: conformal error bounds and failure-detection metrics."""

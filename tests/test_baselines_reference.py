@@ -1,0 +1,352 @@
+"""Values of every baseline runner's trajectory and score against an independent computation.
+
+A run folder is assembled from seeded, untrained tiny checkpoints (no
+training: a few milliseconds) over windows with partly observed targets.
+For every runner the reference is recomputed in the test from the
+checkpoint's weights: the graph feature by the model's encoder (shared by all
+methods and pinned by the predictor tests), everything after it (GRIP++'s
+Seq2Seq decoders, the MU classifier, the AE's GRU, cumulative positions,
+mode choice, NMaP, the predictive entropy, averaging, masks) by the plain
+transcriptions of :mod:`tests._reference`. The written tables of ``diagnose``
+are checked against the same references (APE = mean_t H_t, FPE = H_{T_f}).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+import torch
+
+import satp.baselines as B
+import satp.predictor as P
+from satp.graph import fixed_graph
+from satp.models.ae import AEConfig, HistoryDecoder
+from satp.models.grip import GripConfig, GripPredictor
+from satp.models.mu import MUConfig, MUPredictor
+from satp.training import TrainConfig, save_checkpoint
+from satp.window_store import WindowStore
+from tests import _reference as R
+from tests._dummies import make_windows
+
+torch.set_num_threads(1)
+V, T_H, T_F, RADIUS, MAX_HOP = 8, 6, 6, 15.0, 2
+GCFG = GripConfig(num_node=V, max_hop=MAX_HOP, channels=8, hidden=6, n_blocks=1, dropout=0.5, future=T_F)
+MCFG = MUConfig(grip=GCFG, modes=3, cls_hidden=8, history=T_H)
+ACFG = AEConfig(feature_dim=8, hidden=5, layers=2)
+MEMBERS = 3
+S_MC = B.N_SAMPLES
+
+
+def _save(path: Path, model: torch.nn.Module, meta: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(path, {"model": model.state_dict(), "meta": meta, "epoch": 1, "metrics": {},
+                           "train_config": TrainConfig().to_dict()})
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = tmp_path_factory.mktemp("blref")
+    data, run = root / "data", root / "run"
+    make_windows(data / "windows", n_samples=6, V=V, seed=11, radius=RADIUS, max_hop=MAX_HOP, target_policy="t0")
+    P.write_run_json(run, data)
+    geo = {"radius": RADIUS, "max_hop": MAX_HOP}
+    torch.manual_seed(0)
+    _save(run / "predictor" / "best.pt", GripPredictor(GCFG), {"grip_config": GCFG.to_dict(), **geo})
+    mu = MUPredictor(MCFG)
+    with torch.no_grad():
+        mu.classifier[3].weight.mul_(6.0)  # clearly different mode probabilities
+    _save(run / "baselines" / "mu" / "best.pt", mu, {"mu_config": MCFG.to_dict(), **geo})
+    for k in range(MEMBERS):
+        torch.manual_seed(100 + k)
+        _save(run / "baselines" / "ensemble" / f"member_{k}" / "best.pt", GripPredictor(GCFG),
+              {"grip_config": GCFG.to_dict(), **geo})
+    torch.manual_seed(7)
+    _save(run / "baselines" / "ae" / "best.pt", HistoryDecoder(ACFG), {"ae_config": ACFG.to_dict()})
+    (run / "baselines" / "mc_dropout").mkdir(parents=True)
+    (run / "baselines" / "mc_dropout" / "config.json").write_text("{}")
+    store = WindowStore(data / "windows")
+    batch = P.gather_batch(store, np.sort(store.sample_ids()))
+    return data, run, batch
+
+
+# -- independent pieces ------------------------------------------------------------------------------
+def targets(batch: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(b, v) of the target agents in flat slot order b * V + v."""
+    b, v = np.nonzero(batch["target"].numpy())
+    return b, v
+
+
+def graph_feature(model: GripPredictor, batch: dict) -> torch.Tensor:
+    """(N, T_h, C) float64 graph feature of the targets: the model's encoder on the fixed graph."""
+    x = batch["features"].float()
+    pos = batch["hist_xy"][:, :, -1, :].float().transpose(1, 2)
+    A = fixed_graph(pos, batch["present"].bool(), RADIUS, MAX_HOP)
+    with torch.no_grad():
+        g = model.eval().encode(x, A)  # (B, C, T_h, V)
+    b, v = targets(batch)
+    return g[b, :, :, v].transpose(1, 2).double()  # fancy index puts the (b, v) axis first: (N, C, T_h)
+
+
+def last_disp(batch: dict) -> torch.Tensor:
+    """(N, 2) the targets' last observed displacement (input channels dx, dy at t0)."""
+    b, v = targets(batch)
+    return batch["features"][b, :2, -1, v].double()
+
+
+def mean_decoders(sd: dict, feat: torch.Tensor, last: torch.Tensor, out: int) -> torch.Tensor:
+    """The average of the decoders' Seq2Seq outputs (N, T_f, out): per-step displacements."""
+    n = len({k.split(".")[1] for k in sd if k.startswith("decoders.")})
+    outs = [R.seq2seq(feat, last, T_F, sd, f"decoders.{d}.", GCFG.rnn_layers, GCFG.hidden) for d in range(n)]
+    assert outs[0].shape[-1] == out
+    return sum(outs) / n
+
+
+def predictor_positions(model: GripPredictor, batch: dict) -> np.ndarray:
+    """(N, T_f, 2) positions relative to the last observed one: cumulative sum of the mean decoder steps."""
+    sd = {k: v.double() for k, v in model.state_dict().items()}
+    disp = mean_decoders(sd, graph_feature(model, batch), last_disp(batch), 2)
+    return np.cumsum(disp.numpy(), axis=1)
+
+
+def load(path: Path, model: torch.nn.Module) -> torch.nn.Module:
+    model.load_state_dict(torch.load(path, weights_only=False)["model"])
+    return model.eval()
+
+
+def mu_reference(run: Path, batch: dict) -> dict:
+    """Mode trajectories (N, K, T_f, 2), probabilities (N, K), most probable mode's trajectory, NMaP, H."""
+    model = load(run / "baselines" / "mu" / "best.pt", MUPredictor(MCFG))
+    sd = {k: v.double() for k, v in model.state_dict().items()}
+    feat = graph_feature(model, batch)
+    K = MCFG.modes
+    disp = mean_decoders(sd, feat, last_disp(batch).repeat(1, K), 2 * K).numpy()  # (N, T_f, 2K): mode k = [2k, 2k+1]
+    modes = np.stack([np.cumsum(disp[:, :, 2 * k:2 * k + 2], axis=1) for k in range(K)], 1)
+    hid = R.relu(R.linear(feat.reshape(len(feat), -1), sd["classifier.1.weight"], sd["classifier.1.bias"]))
+    logits = R.linear(hid, sd["classifier.3.weight"], sd["classifier.3.bias"]).numpy()
+    prob = np.exp(logits - logits.max(1, keepdims=True))
+    prob /= prob.sum(1, keepdims=True)
+    best = prob.argmax(1)
+    return {"modes": modes, "prob": prob, "best": best, "pred": modes[np.arange(len(best)), best],
+            "nmap": -prob.max(1), "ent": R.entropy_ref(modes, prob)}
+
+
+def ensemble_reference(run: Path, batch: dict) -> dict:
+    pos = np.stack([predictor_positions(load(run / "baselines" / "ensemble" / f"member_{k}" / "best.pt",
+                                             GripPredictor(GCFG)), batch) for k in range(MEMBERS)], 1)
+    return {"pos": pos, "pred": pos.mean(1), "ent": R.entropy_ref(pos)}
+
+
+def ae_reference(run: Path, batch: dict) -> dict:
+    pred_model = load(run / "predictor" / "best.pt", GripPredictor(GCFG))
+    feat = graph_feature(pred_model, batch)
+    dec = load(run / "baselines" / "ae" / "best.pt", HistoryDecoder(ACFG))
+    sd = {k: v.double() for k, v in dec.state_dict().items()}
+    o, _ = R.gru(feat, sd, "gru.", ACFG.layers, ACFG.hidden)
+    recon = R.linear(o, sd["out.weight"], sd["out.bias"]).numpy()  # (N, T_h, 2)
+    b, v = targets(batch)
+    hist = batch["hist_xy"].numpy()[b, :, :, v].transpose(0, 2, 1)  # (N, T_h, 2)
+    hist = hist - hist[:, -1:]
+    obs = batch["features"].numpy()[b, 3, :, v] > 0.5  # (N, T_h)
+    err = np.zeros(len(b))
+    for n in range(len(b)):
+        d = [math.hypot(*(recon[n, t] - hist[n, t])) for t in range(T_H) if obs[n, t]]
+        err[n] = sum(d) / len(d)
+    return {"recon": err, "obs": obs, "hist": hist, "pred": predictor_positions(pred_model, batch)}
+
+
+def flat_idx(batch: dict) -> np.ndarray:
+    b, v = targets(batch)
+    return b * V + v
+
+
+def close(a, b, tol=1e-4):
+    np.testing.assert_allclose(np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64), rtol=tol, atol=tol)
+
+
+# -- hand values -------------------------------------------------------------------------------------
+def test_entropy_hand_values_with_cross_term():
+    # samples (0, 0) and (0.2, 0.2): Sigma / sigma0^2 = [[1, 1], [1, 1]] -> det(I + .) = 2 * 2 - 1 = 3
+    pos = torch.tensor([[[[0.0, 0.0]], [[0.2, 0.2]]]], dtype=torch.float64)  # (N=1, S=2, T=1, 2)
+    assert B.gaussian_entropy(pos)[0, 0].item() == pytest.approx(0.5 * math.log(3.0), abs=1e-12)
+    # anti-correlated: (0.2, 0) and (0, 0.2) -> [[1, -1], [-1, 1]]: det 3 as well (b enters squared)
+    pos2 = torch.tensor([[[[0.2, 0.0]], [[0.0, 0.2]]]], dtype=torch.float64)
+    assert B.gaussian_entropy(pos2)[0, 0].item() == pytest.approx(0.5 * math.log(3.0), abs=1e-12)
+    # weights 3:1 on (0, 0), (0.2, 0.4): d = (0.05, 0.1), (-0.15, -0.3) -> Sigma = 0.1875 * [[0.04, 0.08], [0.08, 0.16]]
+    # / 0.01 = [[0.75, 1.5], [1.5, 3]] -> det [[1.75, 1.5], [1.5, 4]] = 7 - 2.25 = 4.75
+    pos3 = torch.tensor([[[[0.0, 0.0]], [[0.2, 0.4]]]], dtype=torch.float64)
+    h = B.gaussian_entropy(pos3, torch.tensor([[3.0, 1.0]]))
+    assert h[0, 0].item() == pytest.approx(0.5 * math.log(4.75), abs=1e-12)
+    # the same by the loop reference, and on random samples with correlated spread
+    assert R.entropy_ref(pos3.numpy(), np.array([[3.0, 1.0]]))[0, 0] == pytest.approx(0.5 * math.log(4.75))
+    g = np.random.default_rng(0)
+    base = g.normal(size=(4, 5, 3, 1))
+    rnd = np.concatenate([base, 0.7 * base + 0.1 * g.normal(size=base.shape)], -1) * 0.3
+    w = g.uniform(0.1, 2.0, size=(4, 5))
+    close(B.gaussian_entropy(torch.from_numpy(rnd), torch.from_numpy(w)).numpy(), R.entropy_ref(rnd, w), 1e-10)
+    close(B.gaussian_entropy(torch.from_numpy(rnd)).numpy(), R.entropy_ref(rnd), 1e-10)
+
+
+# -- runners -----------------------------------------------------------------------------------------
+def test_fixture_has_partly_observed_targets(tiny):
+    _, _, batch = tiny
+    b, v = targets(batch)
+    hmask = batch["features"].numpy()[b, 3, :, v] > 0.5
+    fmask = batch["fut_mask"].numpy()[b, :, v]
+    assert (~hmask.all(1)).sum() >= 2 and (~fmask.all(1)).sum() >= 2 and hmask.all(1).sum() >= 2
+
+
+def test_predictor_runner_trajectory(tiny):
+    _, run, batch = tiny
+    out = B.predictor_runner(run, "cpu").fn(batch, "target")
+    assert out["idx"].tolist() == flat_idx(batch).tolist()
+    close(out["pred_rel"], predictor_positions(load(run / "predictor" / "best.pt", GripPredictor(GCFG)), batch))
+
+
+def test_mu_runner_most_probable_mode_nmap_and_entropy(tiny):
+    _, run, batch = tiny
+    ref = mu_reference(run, batch)
+    # non-vacuous: the least probable mode differs from the most probable one, and its trajectory too
+    worst = ref["prob"].argmin(1)
+    assert (worst != ref["best"]).all() and len(set(ref["best"].tolist())) > 1
+    assert np.abs(ref["modes"][np.arange(len(worst)), worst] - ref["pred"]).max() > 0.05
+    out = B.mu_runner(run, "cpu").fn(batch, "target")
+    assert out["idx"].tolist() == flat_idx(batch).tolist()
+    close(out["pred_rel"], ref["pred"])
+    close(out["nmap"], ref["nmap"], 1e-6)
+    assert (ref["nmap"] < -1 / MCFG.modes).all() and (ref["nmap"] > -1).all()
+    close(out["ent"], ref["ent"])
+    assert np.median(ref["ent"]) > 0.1  # the modes spread: a zero-entropy fixture would pin nothing
+
+
+def test_mc_dropout_runner_is_mean_and_entropy_of_the_samples(tiny, monkeypatch):
+    """The runner's S = 5 stochastic passes are captured; trajectory = their mean, score = their entropy."""
+    _, run, batch = tiny
+    calls = []
+    real = P.load_predictor
+
+    def spy_load(*a, **k):
+        adapter, meta = real(*a, **k)
+        model = adapter.model
+        orig = model.decode_packed
+
+        def spy(feat, last):
+            out = orig(feat, last)
+            calls.append({"feat": feat.clone(), "last": last.clone(), "out": out.clone(),
+                          "drop": [(d.dropout.training, d.dropout.p) for d in model.decoders]})
+            return out
+
+        model.decode_packed = spy
+        return adapter, meta
+
+    monkeypatch.setattr(B, "load_predictor", spy_load)
+    runner = B.mc_dropout_runner(run, "cpu")
+    torch.manual_seed(0)
+    out = runner.fn(batch, "target")
+    assert len(calls) == 1
+    c = calls[0]
+    assert c["drop"] == [(True, 0.5)] * GCFG.n_decoders
+    N = len(flat_idx(batch))
+    assert c["out"].shape == (S_MC * N, T_F, 2)
+    # the S passes are sample-major repeats of the targets' own graph feature and last displacement
+    feat = graph_feature(load(run / "predictor" / "best.pt", GripPredictor(GCFG)), batch)
+    close(c["feat"], feat.repeat(S_MC, 1, 1), 1e-5)
+    close(c["last"][:, 0], last_disp(batch).repeat(S_MC, 1), 1e-6)
+    samples = np.stack([np.cumsum(c["out"][s * N:(s + 1) * N].double().numpy(), axis=1) for s in range(S_MC)], 1)
+    assert np.abs(samples[:, 0] - samples[:, 1]).max() > 0.05  # dropout active: the samples differ
+    assert out["idx"].tolist() == flat_idx(batch).tolist()
+    close(out["pred_rel"], samples.mean(1), 1e-5)
+    ref_ent = R.entropy_ref(samples)
+    close(out["ent"], ref_ent)
+    # the spread is correlated across x and y for some agents: the cross term of Sigma matters
+    d = samples - samples.mean(1, keepdims=True)
+    cross = np.abs((d[..., 0] * d[..., 1]).mean(1)) / 0.01
+    assert cross.max() > 0.1
+
+
+def test_ensemble_runner_mean_and_entropy(tiny):
+    _, run, batch = tiny
+    ref = ensemble_reference(run, batch)
+    assert np.abs(ref["pos"][:, 0] - ref["pred"]).max() > 0.05
+    r = B.ensemble_runner(run, "cpu")
+    assert r.params == MEMBERS * sum(p.numel() for p in GripPredictor(GCFG).parameters())
+    out = r.fn(batch, "target")
+    assert out["idx"].tolist() == flat_idx(batch).tolist()
+    close(out["pred_rel"], ref["pred"])
+    close(out["ent"], ref["ent"])
+
+
+def test_ae_runner_reconstruction_error_over_observed_history(tiny):
+    _, run, batch = tiny
+    ref = ae_reference(run, batch)
+    # at unobserved history steps the relative position is not 0, so the mask matters
+    assert np.abs(ref["hist"][~ref["obs"]]).max() > 1.0
+    out = B.ae_runner(run, "cpu").fn(batch, "target")
+    assert out["idx"].tolist() == flat_idx(batch).tolist()
+    close(out["pred_rel"], ref["pred"])
+    close(out["recon"], ref["recon"], 1e-5)
+
+
+# -- diagnose: the written tables -----------------------------------------------------------------------
+def _per_agent(df: pl.DataFrame, col: str) -> np.ndarray:
+    df = df.sort("sample_id", "slot", "step")
+    return df[col].to_numpy().reshape(-1, T_F)
+
+
+def _world(batch: dict, rel: np.ndarray) -> np.ndarray:
+    b, v = targets(batch)
+    origin = batch["origin"].numpy()[b][:, None]
+    last = batch["hist_xy"].numpy()[b, :, -1, v][:, None]
+    return origin + last + rel
+
+
+def test_diagnose_mu_tables(tiny):
+    data, run, batch = tiny
+    ref = mu_reference(run, batch)
+    B.diagnose(run, "mu", device="cpu", data_dir=data)
+    p = pl.read_parquet(run / "predictions" / "mu__default.parquet").sort("sample_id", "slot", "step")
+    b, v = targets(batch)
+    assert p.select("sample_id", "slot").unique(maintain_order=True).rows() == list(zip(b.tolist(), v.tolist()))
+    close(p.select("pred_x", "pred_y").to_numpy().reshape(-1, T_F, 2), _world(batch, ref["pred"]))
+    nm = pl.read_parquet(run / "diagnostics" / "mu_nmap__default.parquet")
+    for col in ("est", "score_ade", "score_fde"):
+        close(_per_agent(nm, col), np.repeat(ref["nmap"][:, None], T_F, 1), 1e-6)
+    en = pl.read_parquet(run / "diagnostics" / "mu_entropy__default.parquet")
+    assert set(en["pred_method"]) == {"mu"}
+    close(_per_agent(en, "est"), ref["ent"])
+    close(_per_agent(en, "score_ade")[:, 0], ref["ent"].mean(1))  # APE
+    close(_per_agent(en, "score_fde")[:, 0], ref["ent"][:, -1])  # FPE
+    assert np.abs(ref["ent"].mean(1) - ref["ent"][:, -1]).max() > 1e-2  # APE and FPE distinguishable
+
+
+def test_diagnose_ensemble_and_ae_tables(tiny):
+    data, run, batch = tiny
+    ref = ensemble_reference(run, batch)
+    B.diagnose(run, "ensemble", device="cpu", data_dir=data)
+    d = pl.read_parquet(run / "diagnostics" / "ensemble__default.parquet")
+    close(_per_agent(d, "est"), ref["ent"])
+    close(_per_agent(d, "score_ade")[:, 0], ref["ent"].mean(1))
+    close(_per_agent(d, "score_fde")[:, 0], ref["ent"][:, -1])
+    assert np.abs(ref["ent"].mean(1) - ref["ent"][:, -1]).max() > 1e-2
+    p = pl.read_parquet(run / "predictions" / "ensemble__default.parquet").sort("sample_id", "slot", "step")
+    close(p.select("pred_x", "pred_y").to_numpy().reshape(-1, T_F, 2), _world(batch, ref["pred"]))
+    ra = ae_reference(run, batch)
+    B.diagnose(run, "ae", device="cpu", data_dir=data)
+    a = pl.read_parquet(run / "diagnostics" / "ae__default.parquet")
+    assert set(a["pred_method"]) == {"predictor"}
+    for col in ("est", "score_ade", "score_fde"):
+        close(_per_agent(a, col), np.repeat(ra["recon"][:, None], T_F, 1), 1e-5)
+
+
+def test_diagnose_mc_dropout_scores_are_ape_fpe(tiny):
+    data, run, _ = tiny
+    torch.manual_seed(0)
+    B.diagnose(run, "mc_dropout", device="cpu", data_dir=data)
+    d = pl.read_parquet(run / "diagnostics" / "mc_dropout__default.parquet")
+    est = _per_agent(d, "est")
+    assert est.min() > 0
+    close(_per_agent(d, "score_ade")[:, 0], est.mean(1), 1e-12)
+    close(_per_agent(d, "score_fde")[:, 0], est[:, -1], 1e-12)
