@@ -40,7 +40,8 @@ from satp import console
 from satp.contracts.paths import record_path
 from satp.io import code_version, make_manifest, read_json, tree_hash, write_json
 
-PIPELINE_DIR = Path(__file__).resolve().parent.parent / "pipeline"
+#: The shipped configs (``pipeline/`` of the repository; a copy inside the installed package).
+PIPELINE_DIR = Path(__file__).resolve().parent / "_resources" / "pipeline"
 
 log = logging.getLogger("satp.pipeline")
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import polars as pl
 import pyarrow as pa
 
-SCHEMA_DIR = Path(os.environ.get("SATP_SCHEMAS", Path(__file__).resolve().parent.parent / "schemas"))
+SCHEMA_DIR = Path(os.environ.get("SATP_SCHEMAS", Path(__file__).resolve().parent / "_resources" / "schemas"))
 
 _PL = {
     "string": pl.String,

@@ -3,7 +3,10 @@
 Runs the real ``satp`` command in a subprocess from a temporary working
 folder that is not the repository, on ``pipeline/smoke.toml`` with a relative
 ``--out``; then queries and reports it, moves the whole folder elsewhere and
-queries and reports it again (issue 13).
+queries and reports it again (issue 13). The ``satp`` that runs is a
+*non-editable* install: a wheel built from this checkout, installed into a
+fresh virtual environment that borrows only the third-party packages of the
+test environment, so the package must find its own schemas and configs.
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ import os
 import shutil
 import subprocess
 import sys
+import sysconfig
 from pathlib import Path
 
 import pytest
@@ -21,9 +25,34 @@ from satp.contracts.paths import record_path, resolve_recorded, run_data_dir, wr
 from satp.pipeline import PIPELINE_DIR
 
 
+REPO = Path(__file__).resolve().parent.parent
+_PY: dict[str, str] = {}
+
+
+def installed_python(root: Path) -> str:
+    """A fresh venv under ``root`` with satp installed from a wheel of this checkout (built once)."""
+    if "py" not in _PY:
+        subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation",
+                        "-w", str(root / "wheel"), str(REPO)], check=True, capture_output=True)
+        venv = root / "venv"
+        subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
+        py = venv / "bin" / "python"
+        site = subprocess.run([py, "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                              check=True, capture_output=True, text=True).stdout.strip()
+        wheel = next((root / "wheel").glob("satp-*.whl"))
+        subprocess.run([sys.executable, "-m", "pip", "--python", str(py), "install", "-q", "--no-deps",
+                        str(wheel)], check=True, capture_output=True)
+        deps = Path(sysconfig.get_paths()["purelib"])  # polars, torch, ... (not satp: that one is editable)
+        (Path(site) / "zz_test_deps.pth").write_text(f"{deps}\n")
+        _PY["py"] = str(py)
+    return _PY["py"]
+
+
 def satp(*args: str, cwd: Path, check: bool = True) -> subprocess.CompletedProcess:
     env = {**os.environ, "OMP_NUM_THREADS": "2"}
-    p = subprocess.run([sys.executable, "-m", "satp", *args], cwd=cwd, env=env, capture_output=True, text=True)
+    env.pop("PYTHONPATH", None)
+    py = _PY.get("py", sys.executable)
+    p = subprocess.run([py, "-m", "satp", *args], cwd=cwd, env=env, capture_output=True, text=True)
     if check and p.returncode != 0:
         raise AssertionError(f"satp {' '.join(args)} exited {p.returncode}:\n{p.stderr[-3000:]}")
     return p
@@ -33,6 +62,10 @@ def satp(*args: str, cwd: Path, check: bool = True) -> subprocess.CompletedProce
 def user_dir(tmp_path_factory):
     """A working folder outside the repository holding a copy of the smoke config and a finished run."""
     cwd = tmp_path_factory.mktemp("user")
+    py = installed_python(tmp_path_factory.mktemp("install"))
+    where = subprocess.run([py, "-c", "import satp, satp.schemas as s; print(satp.__file__, s.SCHEMA_DIR)"],
+                           cwd=cwd, capture_output=True, text=True, check=True).stdout
+    assert str(REPO) not in where, where  # the installed copy, not this checkout
     shutil.copy(PIPELINE_DIR / "smoke.toml", cwd / "my.toml")
     p = satp("run", "my.toml", "--out", "runs/smoke", "--quiet", cwd=cwd)
     return cwd, p
