@@ -225,7 +225,7 @@ def main() -> None:
               f"({rows / (args.records * args.minutes * 120):.1f} agents/frame) in {time.perf_counter() - t:.1f} s")
         satp_bin = Path(sys.executable).with_name("satp")
         t = time.perf_counter()
-        subprocess.run([str(satp_bin), "build-windows", str(data), "--force"], check=True, stdout=subprocess.DEVNULL)
+        subprocess.run([str(satp_bin), "build-windows", str(data), "--force", "--allow-empty"], check=True, stdout=subprocess.DEVNULL)
         wall = time.perf_counter() - t
         ru = resource.getrusage(resource.RUSAGE_CHILDREN)
         peak, cpu = ru.ru_maxrss / 1024**2, ru.ru_utime + ru.ru_stime  # KiB -> GiB; s
@@ -241,7 +241,7 @@ def main() -> None:
         dst = one / src.relative_to(data)
         dst.parent.mkdir(parents=True)
         shutil.copy(src, dst)
-        t_e2e = best_of(3, lambda: build_windows(one, force=True))
+        t_e2e = best_of(3, lambda: build_windows(one, force=True, require_splits=()))  # one record: no val split
         t_core = best_of(3, lambda: core_windows(src))
         t_loop = best_of(2, lambda: loop_windows(src))
         t_grip = best_of(1, lambda: grip_windows(src))

@@ -10,15 +10,17 @@ windows and writes the ``predictions`` / ``diagnostics`` tables;
 
 Diagnostics (higher = larger expected error):
 
-* ``mu_nmap``: NMaP = -max_k softmax(logits)_k, one score per agent in
-  [-1, -1/K]; est_t = NMaP at every step, score_ade = score_fde = NMaP.
+* ``mu_nmap``: NMaP = -max_k softmax(logits)_k over the K = 4 semantic
+  maneuvers (:mod:`satp.models.mu`), one score per agent in [-1, -1/K];
+  est_t = NMaP at every step, score_ade = score_fde = NMaP.
 * ``mu_entropy``, ``mc_dropout``, ``ensemble``: predictive entropy of the
   (weighted) sample positions at each step (:func:`gaussian_entropy`):
   est_t = H_t, score_ade = APE = mean_t H_t, score_fde = FPE = H_{T_f}.
 * ``ae``: reconstruction error of the history (mean Euclidean, m) as
   score_ade = score_fde = est_t.
 
-Trajectories: ``mu`` = the most probable mode; ``mc_dropout`` and
+Trajectories: ``mu`` = the most probable maneuver's (``mu_entropy``
+weights the K maneuvers' trajectories by their probabilities); ``mc_dropout`` and
 ``ensemble`` = the average of the 5 samples / members; ``ae`` diagnoses the
 plain predictor's trajectory.
 
@@ -46,7 +48,7 @@ from satp.io import file_hash, git_commit, make_manifest, manifest_matches, read
 from satp.models.ae import AEConfig, HistoryDecoder, recon_error
 from satp.models.base import GripAdapter, PredictorOutput
 from satp.models.grip import GripConfig, GripPredictor, count_parameters
-from satp.models.mu import MUConfig, MUPredictor, mu_loss
+from satp.models.mu import MUConfig, MUPredictor, maneuver_labels, mu_loss
 from satp.outputs import AGENT_COLUMNS, write_diagnostics, write_predictions
 from satp.predictor import (agent_rows, batch_loss, data_hash, evaluate, gather_batch,
                             grip_config_for, load_predictor, rel_targets, run_data_dir, split_ids, to_world,
@@ -206,7 +208,8 @@ def _load_grip_ckpt(path: Path, dev: torch.device, cls=GripPredictor) -> tuple[G
 
 
 def mu_runner(run_dir: str | Path, device: str = "auto") -> Runner:
-    """MU: most probable mode's trajectory, NMaP and the probability-weighted entropy of the K modes."""
+    """MU: the most probable maneuver's trajectory, NMaP and the probability-weighted entropy of the K maneuvers'
+    trajectories (all K decoded in one pass, :meth:`MUPredictor.forward_modes`)."""
     dev = resolve(device)
     adapter, meta = _load_grip_ckpt(_dir(run_dir, "mu") / "best.pt", dev, MUPredictor)
     model: MUPredictor = adapter.model
@@ -328,15 +331,16 @@ def load_runner(run_dir: str | Path, method: str, device: str = "auto") -> Runne
 
 
 # -- training ------------------------------------------------------------------------------
-def _budget(run_dir: Path, epochs, batch_size, lr, seed) -> TrainConfig:
-    """The stage-1 predictor's training budget unless overridden."""
+def _budget(run_dir: Path, epochs, batch_size, lr, seed, patience=None) -> TrainConfig:
+    """The stage-1 predictor's training budget (epoch cap, batch, lr, schedule, early stopping) unless overridden."""
     base = TrainConfig()
     p = run_dir / "predictor" / "best.pt"
     if p.exists():
         tc = load_checkpoint(p).get("train_config") or {}
         base = TrainConfig(**{k: v for k, v in tc.items() if k in TrainConfig.__dataclass_fields__})
     d = base.to_dict()
-    d.update({k: v for k, v in dict(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed).items() if v is not None})
+    d.update({k: v for k, v in dict(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
+                                    patience=patience).items() if v is not None})
     return TrainConfig(**d)
 
 
@@ -361,11 +365,23 @@ def _fit_adapter(adapter: GripAdapter, store: WindowStore, out_dir: Path, tcfg: 
                meta=meta, desc=desc, quiet=quiet)
 
 
-def _mu_batch_loss(adapter: GripAdapter, batch: dict) -> torch.Tensor:
-    x, A, _ = adapter.inputs(batch)
-    disp, logits, _, idx = adapter.model.forward_modes(x, A, batch["target"].to(x.device).bool())
+def mu_true_maneuvers(batch: dict, idx: torch.Tensor) -> torch.Tensor:
+    """(N,) true maneuver of the packed slots ``idx`` from the ground-truth future (:func:`maneuver_labels`):
+    heading at t0 = features channel 2, future positions relative to t0 and fut_mask."""
     gt, mask = rel_targets(batch, idx)
-    return mu_loss(disp, logits, gt.float(), mask, adapter.model.mu_cfg.ce_weight)
+    heading0 = agent_rows(batch["features"][:, 2, -1].to(idx.device), idx)
+    return maneuver_labels(heading0, gt, mask)
+
+
+def _mu_batch_loss(adapter: GripAdapter, batch: dict) -> torch.Tensor:
+    """Trajectory loss of the true maneuver's trajectory + CE on the true maneuver (:func:`mu_loss`)."""
+    x, A, _ = adapter.inputs(batch)
+    model: MUPredictor = adapter.model
+    feat, last, idx = model.encode_packed(x, A, batch["target"].to(x.device).bool())
+    gt, mask = rel_targets(batch, idx)
+    labels = mu_true_maneuvers(batch, idx)
+    disp = model.decode_maneuver(feat, last, labels.clamp(min=0))  # NO_LABEL rows: decoded, skipped by the loss
+    return mu_loss(disp, model.classifier(feat), labels, gt.float(), mask, model.mu_cfg.ce_weight)
 
 
 def _train_grip_like(kind: str, model: nn.Module, store: WindowStore, out_dir: Path, tcfg: TrainConfig,
@@ -418,12 +434,13 @@ class _Rows(Dataset):
 
 
 def _train_ae(run_dir: Path, store: WindowStore, out_dir: Path, tcfg: TrainConfig, dev: torch.device,
-              quiet: bool) -> dict:
+              quiet: bool, cfg: AEConfig) -> dict:
     """Train the history decoder on the frozen predictor's graph features of the train split."""
     adapter, pmeta = load_predictor(run_dir, str(dev))
+    if cfg.feature_dim != adapter.model.feature_dim:
+        raise ValueError(f"AE feature_dim {cfg.feature_dim} != the predictor's graph feature {adapter.model.feature_dim}")
     tr = _ae_arrays(adapter, store, "train")
     va = [t.to(dev) for t in _ae_arrays(adapter, store, "val")]
-    cfg = AEConfig(feature_dim=adapter.model.feature_dim)
     seed_everything(tcfg.seed)
     dec = HistoryDecoder(cfg).to(dev)
 
@@ -452,7 +469,7 @@ def train_baseline(
     seed: int = 0,
     device: str = "auto",
     members: int = N_SAMPLES,
-    modes: int = 4,
+    patience: int | None = None,
     force: bool = False,
     quiet: bool = False,
 ) -> dict:
@@ -462,8 +479,10 @@ def train_baseline(
     predictor's; ``mc_dropout`` trains nothing (it is the stage-1 predictor,
     trained with dropout 0.5 in its decoders) and records its config;
     ``ensemble`` trains ``members`` GripPredictors with seeds 1000 (k + 1) + seed
-    (initialisation and shuffle), none of them the stage-1 predictor; ``ae``
-    needs the stage-1 predictor (frozen).
+    (initialisation and shuffle), none of them the stage-1 predictor; ``mu``
+    trains the maneuver-based MU (:mod:`satp.models.mu`: K = 4 fixed semantic
+    maneuver classes labelled from the true future, so there is no number of
+    modes to choose); ``ae`` needs the stage-1 predictor (frozen).
 
     Returns {"name", "parameters" (total, predictor included), "skipped", ...}; prints the parameter count.
     """
@@ -473,7 +492,7 @@ def train_baseline(
     data_dir, run_dir = Path(data_dir), Path(run_dir)
     store = WindowStore(windows_path(data_dir))
     dev = resolve(device)
-    tcfg = _budget(run_dir, epochs, batch_size, lr, seed)
+    tcfg = _budget(run_dir, epochs, batch_size, lr, seed, patience)
     out = _dir(run_dir, n)
     out.mkdir(parents=True, exist_ok=True)
     dh = data_hash(store.path)
@@ -491,7 +510,7 @@ def train_baseline(
         result = {**res, "skipped": False}
     elif n == "mu":
         gcfg = _predictor_grip(run_dir, store.meta)
-        mcfg = MUConfig(grip=gcfg, modes=modes, history=int(store.meta["history"]))
+        mcfg = MUConfig(grip=gcfg, history=int(store.meta["history"]))
         man = make_manifest("baseline-mu", {"windows": dh}, {"mu": mcfg.to_dict(), "train": tcfg.to_dict()})
 
         def work():
@@ -523,8 +542,10 @@ def train_baseline(
     else:  # ae
         if phash is None:
             raise FileNotFoundError(f"{ppath}: the AE decodes the stage-1 predictor's feature; train it first")
-        man = make_manifest("baseline-ae", {"windows": dh, "predictor": phash}, {"train": tcfg.to_dict()})
-        result = _manifested(out, man, force, lambda: _train_ae(run_dir, store, out, tcfg, dev, quiet))
+        acfg = AEConfig(feature_dim=int(load_checkpoint(ppath)["meta"]["grip_config"]["channels"]))
+        man = make_manifest("baseline-ae", {"windows": dh, "predictor": phash},
+                            {"ae": acfg.to_dict(), "train": tcfg.to_dict()})
+        result = _manifested(out, man, force, lambda: _train_ae(run_dir, store, out, tcfg, dev, quiet, acfg))
     say(f"[baseline {n}] total parameters: {result['parameters']:,}")
     return {"name": n, **result}
 
@@ -557,11 +578,14 @@ def _agents(store: WindowStore, sample_id: np.ndarray, slot: np.ndarray) -> pl.D
 
 
 def diagnose(run_dir: str | Path, method: str, device: str = "auto", splits: tuple[str, ...] | None = None,
-             batch_size: int = 64, data_dir: str | Path | None = None) -> dict[str, str]:
+             batch_size: int = 64, data_dir: str | Path | None = None,
+             out_dir: str | Path | None = None) -> dict[str, str]:
     """Write a baseline's predictions and diagnostics tables for the target agents of ``splits`` (all by default).
 
     ``method``: mu (also mu_nmap / mu_entropy: writes predictions ``mu`` and both
     diagnostics), mc_dropout, ensemble or ae (see the module docstring).
+    ``data_dir``: whose windows (default: RUN_DIR/run.json's); ``out_dir``: the run
+    folder the tables go to (default ``run_dir``; the checkpoints are always read from ``run_dir``).
     Returns {table name: path}.
     """
     m = _canon(method)
@@ -576,28 +600,29 @@ def diagnose(run_dir: str | Path, method: str, device: str = "auto", splits: tup
     r = _collect(runner, store, ids, batch_size)
     index = _agents(store, r["sample_id"], r["slot"])
     T = r["pred_world"].shape[1]
+    dest = Path(out_dir) if out_dir is not None else run_dir
     meta = {"method": base, "checkpoints": runner.checkpoints, "data_hash": data_hash(store.path),
             "parameters": runner.params, "git_commit": git_commit(), "splits": list(splits or [])}
     if base != "ae":
         meta_p = {**meta, "sigma0_m": SIGMA0}
-        out = {f"predictions/{base}": str(write_predictions(run_dir, base, "default", index, r["pred_world"],
+        out = {f"predictions/{base}": str(write_predictions(dest, base, "default", index, r["pred_world"],
                                                              r["gt_world"], meta_p))}
     else:
         out = {}
     if base == "mu":
         nm = r["nmap"]
-        out["diagnostics/mu_nmap"] = str(write_diagnostics(run_dir, "mu_nmap", "default", "mu", "default", index,
+        out["diagnostics/mu_nmap"] = str(write_diagnostics(dest, "mu_nmap", "default", "mu", "default", index,
                                                            np.repeat(nm[:, None], T, 1), nm, nm, meta))
         ent = r["ent"]
-        out["diagnostics/mu_entropy"] = str(write_diagnostics(run_dir, "mu_entropy", "default", "mu", "default", index,
+        out["diagnostics/mu_entropy"] = str(write_diagnostics(dest, "mu_entropy", "default", "mu", "default", index,
                                                               ent, ent.mean(1), ent[:, -1], meta))
     elif base in ("mc_dropout", "ensemble"):
         ent = r["ent"]
-        out[f"diagnostics/{base}"] = str(write_diagnostics(run_dir, base, "default", base, "default", index,
+        out[f"diagnostics/{base}"] = str(write_diagnostics(dest, base, "default", base, "default", index,
                                                            ent, ent.mean(1), ent[:, -1], meta))
     else:
         rc = r["recon"]
-        out["diagnostics/ae"] = str(write_diagnostics(run_dir, "ae", "default", "predictor", "default", index,
+        out["diagnostics/ae"] = str(write_diagnostics(dest, "ae", "default", "predictor", "default", index,
                                                       np.repeat(rc[:, None], T, 1), rc, rc, meta))
     say(f"[diagnose {base}] {len(index)} agents, parameters {runner.params:,}")
     return out

@@ -16,6 +16,8 @@ then slot) it writes
 :func:`build_cache` does this for the trained GRIP++ predictor of a run
 (``method=predictor``) and writes the constant-velocity baseline's predictions
 (``method=cv``) beside it; a matching ``RUN_DIR/cache/manifest.json`` skips it.
+:func:`build_cache_for` does the same for another data folder, into another
+run folder (inference only: ``satp assess``).
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ from satp.io import make_manifest, manifest_matches, read_json, write_json
 from satp.models.base import Predictor
 from satp.models.cv import ConstantVelocity
 from satp.outputs import table_path, write_predictions
-from satp.predictor import agent_rows, data_hash, gather_batch, load_predictor, run_data_dir, to_world
+from satp.predictor import agent_rows, data_hash, gather_batch, load_predictor, packed_hist, run_data_dir, to_world
 from satp.window_store import WindowStore
 
 INDEX_COLUMNS = ("sample_id", "slot", "track_id", "dataset", "record", "agent_type", "agent_group", "split")
@@ -43,8 +45,6 @@ def _batch_arrays(predictor: Predictor, batch: dict) -> dict[str, np.ndarray]:
     idx = out.idx.cpu()
     V = batch["present"].shape[1]
     last = agent_rows(batch["hist_xy"].double()[:, :, -1:, :], idx)  # (N, 1, 2)
-    hist = agent_rows(batch["hist_xy"].double(), idx) - last
-    hmask = agent_rows(batch["features"][:, 3], idx) > 0  # (N, T_h)
     gt = agent_rows(batch["fut_xy"].double(), idx) - last
     pred = out.pred_rel.detach().cpu().float()
     pred_w, gt_w = to_world(batch, out)
@@ -52,7 +52,7 @@ def _batch_arrays(predictor: Predictor, batch: dict) -> dict[str, np.ndarray]:
         "graph_features": out.feature.detach().cpu().float().numpy(),
         "pred": pred.numpy(),
         "gt": gt.float().numpy(),
-        "hist": torch.where(hmask[..., None], hist, 0.0).float().numpy(),
+        "hist": packed_hist(batch, idx).numpy(),
         "err": torch.linalg.vector_norm(pred - gt.float(), dim=-1).numpy(),
         "sample_id": batch["sample_id"].numpy()[(idx // V).numpy()],
         "slot": (idx % V).numpy().astype(np.int16),
@@ -138,18 +138,30 @@ def build_cache(run_dir: str | Path, device: str = "auto", batch_size: int = 64,
     Returns {"skipped": bool, "predictor": cache_predictor(...) result, "cv": ..., "manifest": path}.
     """
     run_dir = Path(run_dir)
-    windows = run_data_dir(run_dir) / "windows"
+    return build_cache_for(run_dir, run_data_dir(run_dir), run_dir, device, batch_size, force, quiet)
+
+
+def build_cache_for(run_dir: str | Path, data_dir: str | Path, out_run_dir: str | Path, device: str = "auto",
+                    batch_size: int = 64, force: bool = False, quiet: bool = False) -> dict:
+    """Inference only: the frozen predictor of ``run_dir`` over ``data_dir/windows``, written to ``out_run_dir``.
+
+    Writes OUT_RUN_DIR/cache/ (with manifest.json) and OUT_RUN_DIR/predictions/{predictor,cv}__default.parquet
+    exactly as :func:`build_cache` does for a run's own data (which is this with data_dir = the run's
+    DATA_DIR and out_run_dir = run_dir); nothing in ``run_dir`` is written. Same return value.
+    """
+    run_dir, out_run_dir = Path(run_dir), Path(out_run_dir)
+    windows = Path(data_dir) / "windows"
     adapter, pmeta = load_predictor(run_dir, device)
-    cache_dir = run_dir / "cache"
+    cache_dir = out_run_dir / "cache"
     manifest = make_manifest("cache", {"windows": data_hash(windows), "predictor": pmeta["checkpoint_hash"]},
                              {"batch_size": batch_size, "device": adapter.device.type})
-    outputs = [table_path(run_dir, "predictions", m) for m in ("predictor", "cv")]
+    outputs = [table_path(out_run_dir, "predictions", m) for m in ("predictor", "cv")]
     if not force and manifest_matches(cache_dir / "manifest.json", manifest) and all(p.exists() for p in outputs):
         return {**read_json(cache_dir / "manifest.json").get("result", {}), "skipped": True}
     prov = {"predictor_checkpoint_hash": pmeta["checkpoint_hash"], "predictor_git_commit": pmeta.get("git_commit"),
             "predictor_epoch": pmeta.get("epoch"), "grip_config": pmeta["grip_config"]}
-    res = cache_predictor(adapter, windows, cache_dir, run_dir, "predictor", "default", batch_size, prov, quiet)
-    cv = cache_predictor(ConstantVelocity(int(pmeta["grip_config"]["future"])), windows, None, run_dir, "cv",
+    res = cache_predictor(adapter, windows, cache_dir, out_run_dir, "predictor", "default", batch_size, prov, quiet)
+    cv = cache_predictor(ConstantVelocity(int(pmeta["grip_config"]["future"])), windows, None, out_run_dir, "cv",
                          "default", batch_size, {"baseline": "constant velocity"}, quiet)
     manifest["result"] = {"predictor": res, "cv": cv}
     write_json(cache_dir / "manifest.json", manifest)

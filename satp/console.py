@@ -34,8 +34,9 @@ def is_quiet() -> bool:
 
 
 def progress(iterable: Iterable[T] | None = None, desc: str = "", disable: bool | None = False, **kw) -> tqdm:
-    """A tqdm bar on stderr, off when quiet (``disable=None``: off when stderr is not a terminal)."""
-    return tqdm(iterable, desc=desc, disable=True if _state["quiet"] else disable, file=sys.stderr, **kw)
+    """A tqdm bar on stderr; off when quiet or when ``disable``, and when stderr is not a terminal
+    (a log file gets the :func:`say` lines, not thousands of bar redraws)."""
+    return tqdm(iterable, desc=desc, disable=True if (_state["quiet"] or disable) else None, file=sys.stderr, **kw)
 
 
 def say(msg: str) -> None:

@@ -47,7 +47,8 @@ ESTIMATORS = ("none", "mlp", "conv", "lstm")
 LABELS = ("velocity", "position", "distance")
 TABLE_II = frozenset(f"{f}-{e}-distance" for f in FUSIONS for e in ESTIMATORS)
 TABLE_III = frozenset(f"concat-lstm-{lab}" for lab in LABELS)
-METHOD_ORDER = ("sa", "mu_nmap", "mu_entropy", "mc_dropout", "ensemble", "ae")
+METHOD_ORDER = ("sa", "mu_nmap", "mu_entropy", "mc_dropout", "ensemble", "ae",
+                "floor_speed", "floor_accel", "floor_path", "floor_fitted")
 MANIFEST_NAME = "metrics.manifest.json"
 SPLIT = "test"
 _GROUP_KEYS = ["method", "variant", "dataset", "error_kind", "agent_group"]

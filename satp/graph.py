@@ -5,6 +5,15 @@ neighbours (self-loops included for present agents). Hop distances up to
 ``max_hop`` are computed from powers of that matrix; the adjacency of all
 reachable pairs is column-normalised (A D^-1, GRIP++'s ``normalize_adjacency``)
 and split by hop distance into ``max_hop + 1`` matrices.
+
+Empty slots. GRIP++'s ``layers/graph.py`` computes hop distances from
+``matrix_power(A, d)`` for d = 0 .. max_hop, and ``matrix_power(A, 0)`` is
+the identity: every slot, empty ones included, has hop distance 0 to itself,
+so an empty slot carries a self-loop of weight 1 in the hop-0 matrix. That
+self-loop reaches present agents through the learned edge importance (which
+is added to every hop matrix), so it changes the predictor's function.
+``empty_self_loops=True`` (default) reproduces GRIP++ exactly
+(``tests/test_grip_parity.py``); ``False`` gives empty slots no edge at all.
 """
 
 from __future__ import annotations
@@ -12,7 +21,8 @@ from __future__ import annotations
 import torch
 
 
-def fixed_graph(pos: torch.Tensor, present: torch.Tensor, radius: float, max_hop: int = 2) -> torch.Tensor:
+def fixed_graph(pos: torch.Tensor, present: torch.Tensor, radius: float, max_hop: int = 2,
+                empty_self_loops: bool = True) -> torch.Tensor:
     """Hop-split, normalised adjacency.
 
     Args:
@@ -20,6 +30,7 @@ def fixed_graph(pos: torch.Tensor, present: torch.Tensor, radius: float, max_hop
         present: (B, V) bool, agent observed at t0.
         radius: neighbour radius, metres.
         max_hop: number of hops kept.
+        empty_self_loops: give empty slots their hop-0 self-loop, as GRIP++ does.
 
     Returns:
         (B, max_hop + 1, V, V) float32: entry [b, k, i, j] = 1 / deg(j) when the
@@ -34,7 +45,7 @@ def fixed_graph(pos: torch.Tensor, present: torch.Tensor, radius: float, max_hop
     B, V, _ = a1.shape
     hop = torch.full((B, V, V), max_hop + 1, dtype=torch.long, device=pos.device)
     eye = torch.eye(V, dtype=torch.bool, device=pos.device).expand(B, V, V)
-    hop[eye & pair] = 0
+    hop[eye if empty_self_loops else eye & pair] = 0
     reach = a1 > 0
     power = a1
     for d in range(1, max_hop + 1):

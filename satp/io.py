@@ -9,6 +9,7 @@ whose manifest matches is not recomputed.
 from __future__ import annotations
 
 import contextlib
+import errno
 import functools
 import hashlib
 import json
@@ -34,7 +35,11 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary sibling path; on success rename it onto ``path``.
 
     Works for files and directories. An existing target is replaced. On an
-    exception the temporary path is removed and nothing is visible.
+    exception the temporary path is removed and nothing is visible. An OS
+    error that names no file is re-raised naming ``path``, and a full disk
+    that a library reports as another exception (polars' ``ComputeError``,
+    torch.save's ``RuntimeError``) becomes ``OSError(ENOSPC)`` naming ``path``,
+    so the command line says which file and why in one line (exit code 2).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -48,12 +53,45 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
+        named = _named_os_error(e, path, tmp)  # before the clean-up frees the space
         if tmp.is_dir():
             shutil.rmtree(tmp, ignore_errors=True)
         elif tmp.exists():
             tmp.unlink()
+        if named is not None:
+            raise named from e
         raise
+
+
+_NO_SPACE = ("no space left on device", "os error 28", "errno 28")
+
+
+def _free_bytes(folder: Path) -> int | None:
+    try:
+        return shutil.disk_usage(folder).free
+    except OSError:
+        return None
+
+
+def _named_os_error(e: BaseException, path: Path, tmp: Path) -> OSError | None:
+    """``e`` as an OSError naming ``path`` when it is an OS error without a file name (or naming a file
+    inside the temporary ``tmp``, which vanishes: then the same file under ``path``) or a full disk; else None."""
+    if isinstance(e, OSError):
+        if e.filename is None and e.errno is not None:
+            return OSError(e.errno, e.strerror or str(e), str(path))
+        if e.errno is not None and isinstance(e.filename, str) and e.filename.startswith(str(tmp)):
+            return OSError(e.errno, e.strerror or str(e), str(path) + e.filename[len(str(tmp)):])
+        return None
+    if not isinstance(e, Exception):
+        return None
+    msg = str(e).lower()
+    torch_writer = "inline_container" in msg or "pytorchstreamwriter" in msg
+    free = _free_bytes(path.parent)
+    if any(s in msg for s in _NO_SPACE) or (torch_writer and free is not None and free < 64 << 20):
+        return OSError(errno.ENOSPC, f"No space left on device ({type(e).__name__}: {' '.join(str(e).split())})",
+                       str(path))
+    return None
 
 
 def clean_stale_tmp(folder: str | os.PathLike) -> int:

@@ -7,8 +7,8 @@ an error naming the file, the table and the allowed keys.
 
 ``run_pipeline`` runs the enabled stages in order::
 
-    synth -> ingest -> resample -> windows -> predictor -> cache -> sa -> joint
-          -> mu -> mc_dropout -> ensemble -> ae -> evaluate -> bench -> report
+    synth -> ingest -> resample -> windows -> predictor -> cache -> sa -> floors -> joint
+          -> mu -> mc_dropout -> ensemble -> ae -> evaluate -> calibrate -> bench -> report
 
 Everything lives under ``--out DIR``: ``DIR/raw`` (synthetic raw CSVs),
 ``DIR/data`` (DATA_DIR), ``DIR/run`` (RUN_DIR), ``DIR/report``,
@@ -39,6 +39,7 @@ from typing import Any, Callable
 from satp import console
 from satp.contracts.paths import record_path
 from satp.io import code_version, make_manifest, read_json, tree_hash, write_json
+from satp.locks import data_folder, folder_lock
 
 #: The shipped configs (``pipeline/`` of the repository; a copy inside the installed package).
 PIPELINE_DIR = Path(__file__).resolve().parent / "_resources" / "pipeline"
@@ -179,8 +180,8 @@ def _baseline(name: str) -> Callable[[Ctx], None]:
 
         kw = {"seed": ctx.seed, **ctx.section("baselines").get(name, {})}
         baselines.train_baseline(name, ctx.data, ctx.run, device=ctx.device, **kw)
-        for method in _BASELINE_METHODS[name]:  # evaluation reads the test split only
-            baselines.diagnose(ctx.run, method, device=ctx.device, splits=["test"])
+        for method in _BASELINE_METHODS[name]:  # evaluation reads the test split, calibration the calib split
+            baselines.diagnose(ctx.run, method, device=ctx.device, splits=["calib", "test"])
 
     return body
 
@@ -197,6 +198,18 @@ def _evaluate(ctx: Ctx) -> None:
     from satp.evaluate import evaluate
 
     evaluate(ctx.run, **{"seed": ctx.seed, **_kw(ctx, "evaluate")})
+
+
+def _floors(ctx: Ctx) -> None:
+    from satp.floors import run_floors
+
+    run_floors(ctx.run, **{"seed": ctx.seed, **_kw(ctx, "floors")})
+
+
+def _calibrate(ctx: Ctx) -> None:
+    from satp.eval.calibrate import calibrate
+
+    calibrate(ctx.run, **{"seed": ctx.seed, **ctx.section("calibrate")})
 
 
 def _bench(ctx: Ctx) -> None:
@@ -235,6 +248,11 @@ STAGES: list[Stage] = [
           lambda c: [c.run / "cache", c.run / "predictions" / "predictor__default.parquet"],
           help="cache predictions and graph features"),
     Stage("sa", ("cache",), _sa, _has("sa"), lambda c: [c.run / "sa"], help="train the self-awareness module"),
+    Stage("floors", ("cache",), _floors, _has("floors"),
+          lambda c: [c.run / "floors.manifest.json", *[c.run / "diagnostics" / f"{m}__default.parquet"
+                                                         for m in ("floor_speed", "floor_accel", "floor_path",
+                                                                   "floor_fitted")]],
+          help="no-learning floors: kinematic scores and a fitted regression"),
     Stage("joint", ("windows",), _joint, _has("joint"), lambda c: [c.run / "joint"],
           help="single-stage predictor + module (Table IV)"),
     *[
@@ -242,11 +260,14 @@ STAGES: list[Stage] = [
               help=f"baseline {b}")
         for b in ("mu", "mc_dropout", "ensemble", "ae")
     ],
-    Stage("evaluate", ("cache", "sa", "joint", "mu", "mc_dropout", "ensemble", "ae"), _evaluate, _has("evaluate"),
+    Stage("evaluate", ("cache", "sa", "floors", "joint", "mu", "mc_dropout", "ensemble", "ae"), _evaluate, _has("evaluate"),
           lambda c: [c.run / "metrics.parquet"], help="cutoff curves, AUCOC, SAS"),
+    Stage("calibrate", ("cache", "sa", "floors", "joint", "mu", "mc_dropout", "ensemble", "ae", "evaluate"), _calibrate,
+          _has("calibrate"), lambda c: [c.run / f"{t}.parquet" for t in ("bounds", "coverage", "alarms", "slices")],
+          help="conformal error bounds, failure alarms, scenario slices"),
     Stage("bench", ("cache", "sa", "mu", "mc_dropout", "ensemble", "ae"), _bench, _has("bench"),
           lambda c: [c.run / "efficiency.parquet"], help="parameters and time per frame"),
-    Stage("report", ("evaluate", "bench"), _report, _has("report"), lambda c: [c.report_dir],
+    Stage("report", ("evaluate", "calibrate", "bench"), _report, _has("report"), lambda c: [c.report_dir],
           help="self-contained HTML report"),
 ]
 STAGE_NAMES = [s.name for s in STAGES]
@@ -280,7 +301,9 @@ def _targets() -> dict[str, tuple[str, str, int]]:
         "baselines.mc_dropout": ("satp.baselines", "train_baseline", 3),
         "baselines.ensemble": ("satp.baselines", "train_baseline", 3),
         "baselines.ae": ("satp.baselines", "train_baseline", 3),
+        "floors": ("satp.floors", "run_floors", 1),
         "evaluate": ("satp.evaluate", "evaluate", 1),
+        "calibrate": ("satp.eval.calibrate", "calibrate", 1),
         "bench": ("satp.bench_inference", "bench_inference", 1),
     }
 
@@ -303,17 +326,26 @@ def _check_keys(path: Path, where: str, got: dict, allowed: set[str] | None) -> 
         raise ConfigError(f"{path}: [{where}] unknown key(s) {unknown}; allowed: {sorted(allowed)}")
 
 
-def validate_config(path: Path, cfg: dict) -> None:
-    """Raise :class:`ConfigError` for unknown tables or keys (checked against the stage functions)."""
+def validate_config(path: Path, cfg: dict, origin: dict[str, dict[str, str]] | None = None) -> None:
+    """Raise :class:`ConfigError` for unknown tables or keys (checked against the stage functions) and for
+    values of the wrong type or out of range (:mod:`satp.config_check`: each value against its function's
+    annotation and ``RANGES``). ``origin``: table -> key -> the ``--set`` item that gave the value."""
     import importlib
 
-    known_tables = set(_TOP) | {"resample", "windows", "predictor", "cache", "sa", "joint", "evaluate", "bench"}
+    from satp.config_check import TOP_TYPES, check_table
+
+    origin = origin or {}
+
+    known_tables = set(_TOP) | {"resample", "windows", "predictor", "cache", "sa", "floors", "joint", "evaluate", "calibrate",
+                                   "bench"}
     _check_keys(path, "<top level>", cfg, known_tables)
     for table, keys in _TOP.items():
         if table in cfg:
             if not isinstance(cfg[table], dict):
                 raise ConfigError(f"{path}: [{table}] must be a table")
             _check_keys(path, table, cfg[table], keys)
+            check_table(path, table, {k: v for k, v in cfg[table].items() if k in TOP_TYPES.get(table, {})},
+                        types_=TOP_TYPES.get(table), origin=origin.get(table))
     bl = cfg.get("baselines", {}).get("methods", [])
     bad = sorted(set(bl) - set(_BASELINE_METHODS))
     if bad:
@@ -328,19 +360,23 @@ def validate_config(path: Path, cfg: dict) -> None:
         if node is None:
             continue
         try:
-            allowed = _allowed(getattr(importlib.import_module(mod), fn), skip)
+            target = getattr(importlib.import_module(mod), fn)
+            allowed = _allowed(target, skip)
         except (ImportError, AttributeError) as e:
             raise ConfigError(f"{path}: [{dotted}] needs {mod}.{fn}, which is not available: {e}") from e
         if allowed is not None:
             allowed = allowed - {"device"} | _EXTRA.get(dotted, set())
         items = node if isinstance(node, list) else [node]
-        for item in items:
+        for i, item in enumerate(items):
             if not isinstance(item, dict):
                 raise ConfigError(f"{path}: [{dotted}] must be a table")
             sub = {k: v for k, v in item.items() if not (isinstance(v, dict) and k not in _EXTRA.get(dotted, ()))}
             if dotted == "sa":
                 sub.pop("variants", None)
             _check_keys(path, dotted, sub, allowed)
+            check_table(path, f"{dotted}[{i}]" if isinstance(node, list) else dotted,
+                        {k: v for k, v in item.items() if not (dotted == "sa" and k == "variants")}, fn=target,
+                        origin=origin.get(dotted))
 
 
 def parse_override(item: str) -> tuple[list[str], Any]:
@@ -378,8 +414,8 @@ def apply_overrides(cfg: dict, overrides: list[str] | tuple[str, ...]) -> dict:
     return out
 
 
-def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> dict:
-    """Read and validate a pipeline TOML file (plus ``--set`` overrides); a bare name is looked up in ``pipeline/``."""
+def find_config(path: str | Path) -> Path:
+    """The config file ``path`` names: the path itself, else ``pipeline/<path>`` or ``pipeline/<path>.toml``."""
     path = Path(path)
     if not path.exists() and (PIPELINE_DIR / path).exists():
         path = PIPELINE_DIR / path
@@ -387,13 +423,23 @@ def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -
         path = PIPELINE_DIR / f"{path}.toml"
     if not path.exists():
         raise ConfigError(f"{path}: no such pipeline config")
+    return path
+
+
+def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> dict:
+    """Read and validate a pipeline TOML file (plus ``--set`` overrides); a bare name is looked up in ``pipeline/``."""
+    path = find_config(path)
     try:
         cfg = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: invalid TOML: {e}") from e
+    origin: dict[str, dict[str, str]] = {}
     if overrides:
         cfg = apply_overrides(cfg, overrides)
-    validate_config(path, cfg)
+        for item in overrides:
+            parts, _ = parse_override(item)
+            origin.setdefault(".".join(parts[:-1]), {})[parts[-1]] = item
+    validate_config(path, cfg, origin)
     return cfg
 
 
@@ -403,7 +449,7 @@ def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -
 def _setup_logging(out: Path, quiet: bool, verbose: bool) -> list[tuple[logging.Logger, logging.Handler]]:
     """Stage messages and Python warnings to ``out/run.log``; to stderr too unless ``quiet`` (errors always)."""
     out.mkdir(parents=True, exist_ok=True)
-    fh = logging.FileHandler(out / "run.log")
+    fh = _LogFile(out / "run.log")
     fh.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
     fh.setLevel(logging.DEBUG)
     sh = logging.StreamHandler(sys.stderr)
@@ -418,6 +464,13 @@ def _setup_logging(out: Path, quiet: bool, verbose: bool) -> list[tuple[logging.
             lg.addHandler(h)
             added.append((lg, h))
     return added
+
+
+class _LogFile(logging.FileHandler):
+    """run.log; a write that fails (a full disk) is dropped instead of printing a traceback per line."""
+
+    def handleError(self, record: logging.LogRecord) -> None:  # noqa: N802 (logging's name)
+        pass
 
 
 def _stage_key(ctx: Ctx, stage: Stage, keys: dict[str, str]) -> dict:
@@ -452,8 +505,37 @@ def run_pipeline(
     verbose: bool = False,
     report_dir: str | Path | None = None,
     overrides: list[str] | tuple[str, ...] = (),
+    wait: bool | float = False,
 ) -> dict:
-    """Run a pipeline config's stages under ``out``.
+    """Run a pipeline config's stages under ``out`` (see :func:`_run_pipeline` for the arguments).
+
+    The config (with ``overrides``) is validated first, every value against
+    its function's annotation and range (nothing runs on an error). Then the
+    run holds the locks of ``out`` and ``out/data`` (:mod:`satp.locks`) to the
+    end: another process writing either makes this raise
+    :class:`satp.locks.FolderBusy` ("DIR is being written by pid N (since
+    ...)") unless ``wait`` (True, or seconds) lets it wait.
+    """
+    for s in [from_stage, until, *force]:
+        if s is not None and s not in STAGE_NAMES:
+            raise ConfigError(f"unknown stage '{s}'; stages: {', '.join(STAGE_NAMES)}")
+    load_config(Path(config), overrides)
+    with folder_lock(Path(out), wait=wait), data_folder(Path(out) / "data", wait=wait):
+        return _run_pipeline(config, out, from_stage, until, force, quiet, verbose, report_dir, overrides)
+
+
+def _run_pipeline(
+    config: str | Path,
+    out: str | Path,
+    from_stage: str | None = None,
+    until: str | None = None,
+    force: tuple[str, ...] | list[str] = (),
+    quiet: bool = False,
+    verbose: bool = False,
+    report_dir: str | Path | None = None,
+    overrides: list[str] | tuple[str, ...] = (),
+) -> dict:
+    """Run a pipeline config's stages under ``out`` (holding its locks: :func:`run_pipeline`).
 
     ``overrides``: ``TABLE.KEY=VALUE`` strings applied on top of the file
     (:func:`apply_overrides`); they change the stage keys like an edit of the
@@ -492,13 +574,17 @@ def run_pipeline(
     for item in overrides:
         log.info(f"override: --set {item}")
     failed: tuple[str, BaseException] | None = None
+    run_rec = {"config": record_path(find_config(cfg_path).resolve(), man_dir), "overrides": list(overrides)}
+    current = STAGE_NAMES[0]
     try:
         for i, stage in enumerate(STAGES):
+            current = stage.name
             if not stage.enabled(ctx):
                 status[stage.name] = "disabled"
                 continue
             manifest = _stage_key(ctx, stage, keys)
             keys[stage.name] = manifest["key"]
+            manifest["run"] = run_rec  # which config made it: `satp status` recomputes the keys from it
             done_path = man_dir / f"{stage.name}.json"
             if not (lo <= i <= hi):
                 status[stage.name] = "out of range"
@@ -506,6 +592,7 @@ def run_pipeline(
             done = done_path.exists() and read_json(done_path).get("key") == manifest["key"]
             if done and stage.name not in forced:
                 status[stage.name] = "skipped"
+                (man_dir / f"{stage.name}.failed").unlink(missing_ok=True)  # e.g. an input unreadable last time
                 log.info(f"[{stage.name}] up to date, skipped")
                 continue
             started = man_dir / f"{stage.name}.started"
@@ -524,8 +611,11 @@ def run_pipeline(
             except BaseException as e:
                 failed = (stage.name, e)
                 status[stage.name] = "failed"
-                write_json(man_dir / f"{stage.name}.failed", {**manifest, "error": f"{type(e).__name__}: {e}"})
                 log.error(f"[{stage.name}] FAILED after {time.perf_counter() - t0:.1f} s: {type(e).__name__}: {e}")
+                try:  # on a full disk this may fail too: the stage's own error is the one to report
+                    write_json(man_dir / f"{stage.name}.failed", {**manifest, "error": f"{type(e).__name__}: {e}"})
+                except OSError as e2:
+                    log.error(f"[{stage.name}] could not record the failure in {man_dir}: {e2}")
                 raise
             timings[stage.name] = time.perf_counter() - t0
             manifest["seconds"] = round(timings[stage.name], 3)
@@ -534,6 +624,17 @@ def run_pipeline(
             started.unlink(missing_ok=True)
             status[stage.name] = "ran"
             log.info(f"[{stage.name}] done in {timings[stage.name]:.1f} s")
+    except BaseException as e:
+        if failed is None:  # outside a stage body: e.g. hashing the stage's raw inputs (an unreadable file)
+            failed = (current, e)
+            status[current] = "failed"
+            log.error(f"[{current}] FAILED before it started: {type(e).__name__}: {e}")
+            try:
+                write_json(man_dir / f"{current}.failed", {"stage": current, "run": run_rec,
+                                                            "error": f"{type(e).__name__}: {e}"})
+            except OSError as e2:
+                log.error(f"[{current}] could not record the failure in {man_dir}: {e2}")
+        raise
     finally:
         summary = ", ".join(f"{k}={v}" for k, v in status.items())
         if failed:
@@ -562,3 +663,11 @@ def _downstream(name: str) -> set[str]:
                 found.add(s.name)
                 changed = True
     return found
+
+
+def status(out: str | Path, config: str | Path | None = None, overrides: list[str] | None = None) -> dict:
+    """Every stage of the out folder ``out`` as done / stale / failed / running / interrupted / disabled /
+    not run, and the methods and variants its run holds: :func:`satp.run_status.status`."""
+    from satp.run_status import status as _status
+
+    return _status(out, config, overrides)

@@ -94,6 +94,16 @@ def agent_rows(t: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return t.reshape(-1).index_select(0, idx)
 
 
+def packed_hist(batch: dict, idx: torch.Tensor) -> torch.Tensor:
+    """(N, T_h, 2) float32 history positions of flat slots ``idx`` relative to their last observed
+    position (m; unobserved steps 0), computed in float64: the stage-1 cache's ``hist``."""
+    i = idx.cpu()
+    last = agent_rows(batch["hist_xy"].double()[:, :, -1:, :], i)
+    hist = agent_rows(batch["hist_xy"].double(), i) - last
+    hmask = agent_rows(batch["features"][:, 3], i) > 0
+    return torch.where(hmask[..., None], hist, 0.0).float().to(idx.device)
+
+
 def rel_targets(batch: dict, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """-> gt (N, T_f, 2) true future positions relative to the last observed one (m), mask (N, T_f) bool."""
     dev = idx.device
@@ -180,6 +190,7 @@ def train_predictor(
     step_size: int = 10,
     gamma: float = 0.5,
     grad_clip: float | None = 5.0,
+    patience: int | None = None,
     force: bool = False,
     quiet: bool = False,
 ) -> dict:
@@ -193,7 +204,7 @@ def train_predictor(
     wm = store.meta
     cfg = grip_config_for(wm, config)
     tcfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, step_size=step_size, gamma=gamma,
-                       grad_clip=grad_clip, seed=seed)
+                       grad_clip=grad_clip, seed=seed, patience=patience)
     dhash = data_hash(store.path)
     radius, max_hop = float(wm["neighbor_radius"]), int(wm["max_hop"])
     pdir = run_dir / "predictor"

@@ -11,10 +11,14 @@
   which sees both.
 
 Views (only those whose files exist): ``tracks``, ``tracks_2hz`` (hive
-partitions ``dataset`` / ``record`` as strings), ``windows`` (=
+partitions ``dataset`` / ``record`` as strings, exactly the names ingested:
+the folder values are percent-encoded where a path cannot hold a character,
+see :mod:`satp.tables`, and DuckDB's hive reader percent-decodes them, so no
+second decoding is applied here), ``windows`` (=
 ``windows/index.parquet``), ``samples`` (``windows/samples.parquet``),
 ``predictions``, ``diagnostics`` (all ``<method>__<variant>.parquet`` files,
-columns unioned by name), ``metrics``, ``efficiency``. Units are those of the
+columns unioned by name), ``metrics``, ``efficiency``, and the tables of
+``satp calibrate``: ``bounds``, ``coverage``, ``alarms``, ``slices``. Units are those of the
 schemas in ``schemas/*.json`` (metres, seconds, ms).
 
 Example::
@@ -36,7 +40,8 @@ from satp.contracts.paths import run_data_dir
 __all__ = ["resolve", "connect", "views", "query", "schema", "VIEWS"]
 
 #: Every view name, in the order ``--schema`` lists them.
-VIEWS = ("tracks", "tracks_2hz", "windows", "samples", "predictions", "diagnostics", "metrics", "efficiency")
+VIEWS = ("tracks", "tracks_2hz", "windows", "samples", "predictions", "diagnostics", "metrics", "efficiency",
+         "bounds", "coverage", "alarms", "slices")
 
 
 def _is_run_dir(p: Path) -> bool:
@@ -95,7 +100,7 @@ def _view_sources(data: Path | None, run: Path | None) -> dict[str, str]:
         for name in ("predictions", "diagnostics"):
             if any((run / name).glob("*.parquet")):
                 src[name] = f"read_parquet({_sql_str(run / name / '*.parquet')}, union_by_name=1)"
-        for name in ("metrics", "efficiency"):
+        for name in ("metrics", "efficiency", "bounds", "coverage", "alarms", "slices"):  # satp calibrate: the last 4
             if (run / f"{name}.parquet").exists():
                 src[name] = f"read_parquet({_sql_str(run / f'{name}.parquet')})"
         if "metrics" in src and "table" in pq.read_schema(run / "metrics.parquet").names:  # before paper_table

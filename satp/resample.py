@@ -10,7 +10,8 @@ neighbours are more than ``max_gap`` seconds apart is dropped (no
 interpolation across gaps). A grid time equal to a raw time takes that
 sample's values. Output: ``DATA_DIR/tracks_2hz/dataset=<d>/record=<r>/part-0.parquet``
 in the tracks schema with frame = k and t = k / hz, written as one atomic
-folder swap with ``tracks_2hz/manifest.json``.
+folder swap with ``tracks_2hz/manifest.json``, holding the data folder's lock
+(:mod:`satp.locks`).
 
 Columnar: per record one polars ``join_asof`` backward and one forward; no
 Python loop over rows or frames.
@@ -26,7 +27,8 @@ from satp import schemas
 from satp.console import progress
 from satp.io import atomic_path, code_version, make_manifest, manifest_matches, tree_hash, write_json, write_parquet
 from satp.ingest.stage import to_arrow
-from satp.tables import partition_path
+from satp.locks import data_folder
+from satp.tables import partition_path, partition_values
 
 OUT_TABLE = "tracks_2hz"
 CARRY = ["location", "agent_type", "raw_agent_type", "agent_group", "length", "width"]
@@ -74,16 +76,27 @@ def resample_frame(df: pl.DataFrame, hz: float = 2.0, max_gap: float = 0.5) -> p
     return schemas.load("tracks").conform(out, exclude_partitions=True).sort(["track_id", "frame"])
 
 
-def resample(data_dir: str | Path, hz: float = 2.0, max_gap: float = 0.5, force: bool = False) -> dict:
+def resample(data_dir: str | Path, hz: float = 2.0, max_gap: float = 0.5, force: bool = False,
+             wait: bool | float = False) -> dict:
     """Resample ``DATA_DIR/tracks`` to ``DATA_DIR/tracks_2hz`` (hz in Hz, max_gap in s).
 
     Returns {records, rows_in, rows_out, hz, max_gap, skipped}. Skips when
     ``tracks_2hz/manifest.json`` matches the input tracks' hash and parameters.
+    ``wait``: when another process is writing ``data_dir``, wait for it (True,
+    or at most that many seconds) instead of raising
+    :class:`satp.locks.FolderBusy`.
     """
     data_dir = Path(data_dir)
-    src, dst = data_dir / "tracks", data_dir / OUT_TABLE
     if hz <= 0 or max_gap <= 0:
         raise ValueError(f"hz ({hz}) and max_gap ({max_gap}) must be positive")
+    if not (data_dir / "tracks").is_dir():
+        raise FileNotFoundError(f"{data_dir / 'tracks'}: no tracks partitions; run `satp ingest` first")
+    with data_folder(data_dir, wait=wait):
+        return _resample(data_dir, hz, max_gap, force)
+
+
+def _resample(data_dir: Path, hz: float, max_gap: float, force: bool) -> dict:
+    src, dst = data_dir / "tracks", data_dir / OUT_TABLE
     files = sorted(src.glob("dataset=*/record=*/part-0.parquet"))
     if not files:
         raise FileNotFoundError(f"{src}: no tracks partitions; run `satp ingest` first")
@@ -94,7 +107,7 @@ def resample(data_dir: str | Path, hz: float = 2.0, max_gap: float = 0.5, force:
     summary = {"records": 0, "rows_in": 0, "rows_out": 0, "hz": hz, "max_gap": max_gap}
     with atomic_path(dst) as tmp:
         for f in progress(files, desc="resample", unit="record", disable=len(files) < 2):
-            ds, rec = (seg.split("=", 1)[1] for seg in f.relative_to(src).parts[:2])
+            ds, rec = partition_values(f.parent, src).values()  # decoded; partition_path encodes again
             df = pl.read_parquet(f, hive_partitioning=False)
             out = resample_frame(df, hz, max_gap)
             arrow = to_arrow(out, schemas.load("tracks").arrow_schema(exclude_partitions=True))

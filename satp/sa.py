@@ -19,10 +19,14 @@ Rows a variant learns from (``source``):
 
 * ``train`` (the paper's): cache rows of split train; validation loss and the
   best checkpoint on split val.
-* ``val``: cache rows of split val, whose samples are divided (seeded
-  permutation of sample ids) into 80 % for fitting and 20 % held out for the
-  validation loss / best checkpoint. The predictor chose its best epoch on
-  val, so these errors are out-of-sample for the weights, not for that choice.
+* ``val``: cache rows of split val, divided in time: the last 20 % of every
+  val record's samples (by t0) are held out for the validation loss / best
+  checkpoint, and fitting uses only the samples whose window ends at least
+  one window length (history + future, 6 s) before the first held-out
+  window starts, so no fitted window overlaps or touches a held-out one
+  (never a sample-level split: windows of stride 1 overlap in time and
+  would leak). The predictor chose its best epoch on val, so these errors
+  are out-of-sample for the weights, not for that choice.
 * ``kfold``: not implemented (it needs k predictors on k-1 folds of the
   training records, and their graph-feature spaces differ from the deployed
   predictor's, so the module would be trained on features it never sees at
@@ -40,6 +44,7 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+import polars as pl
 import torch
 from torch import nn
 
@@ -50,38 +55,46 @@ from satp.io import file_hash, git_commit, make_manifest, manifest_matches, para
 from satp.models.sa import (SAConfig, SAModule, count_parameters, make_label, sa_loss, scores,
                             step_estimates)
 from satp.models.base import PredictorOutput, slot_mask
-from satp.models.grip import GripPredictor, fused_seq2seq
+from satp.models.grip import GripConfig, GripPredictor, fused_seq2seq
 from satp.outputs import write_diagnostics
 from satp.training import (IndexDataset, TrainConfig, checkpoint_stale, clear_checkpoints, fit, load_checkpoint,
                             seed_everything)
 
 SOURCES = ("train", "val", "kfold")
 NORM_ROWS = 100_000  # rows sampled to fit the normalisation buffers
+NORM_SAMPLES = 2_000  # joint: window samples whose target agents refit the buffers before each epoch
 VAL_HOLDOUT = 0.2  # source=val: fraction of val samples held out for the validation loss
 
 
 # -- names and folders --------------------------------------------------------------------
 def variant_name(fusion: str = "concat", estimator: str = "lstm", label: str = "distance",
-                 source: str = "train", joint: bool = False) -> str:
-    """``concat-lstm-distance`` [``-src_val`` | ``-src_kfold``] [``-joint``]."""
-    SAConfig(fusion=fusion, estimator=estimator, label=label)  # validates
+                 source: str = "train", joint: bool = False, frame: str = "world", kinematics: bool = False) -> str:
+    """``concat-lstm-distance`` [``-agent``] [``-kin``] [``-src_val`` | ``-src_kfold``] [``-joint``]."""
+    SAConfig(fusion=fusion, estimator=estimator, label=label, frame=frame, kinematics=kinematics)  # validates
     if source not in SOURCES:
         raise ValueError(f"source {source!r}; expected one of {SOURCES}")
     name = f"{fusion}-{estimator}-{label}"
+    name += "-agent" if frame == "agent" else ""
+    name += "-kin" if kinematics else ""
     if source != "train":
         name += f"-src_{source}"
     return name + ("-joint" if joint else "")
 
 
 def parse_variant(variant: str) -> dict:
-    """Inverse of :func:`variant_name` -> {fusion, estimator, label, source, joint}."""
+    """Inverse of :func:`variant_name` -> {fusion, estimator, label, source, joint, frame, kinematics}."""
     parts = variant.split("-")
     if len(parts) < 3:
         raise ValueError(f"SA variant {variant!r}: expected <fusion>-<estimator>-<label>[-src_X][-joint]")
-    out = {"fusion": parts[0], "estimator": parts[1], "label": parts[2], "source": "train", "joint": False}
+    out = {"fusion": parts[0], "estimator": parts[1], "label": parts[2], "source": "train", "joint": False,
+           "frame": "world", "kinematics": False}
     for p in parts[3:]:
         if p == "joint":
             out["joint"] = True
+        elif p == "agent":
+            out["frame"] = "agent"
+        elif p == "kin":
+            out["kinematics"] = True
         elif p.startswith("src_"):
             out["source"] = p[4:]
         else:
@@ -101,16 +114,41 @@ def cache_hash(cache_dir: str | Path) -> str:
 
 # -- data ---------------------------------------------------------------------------------
 def gather_rows(store: CacheStore, rows, label: str, device: torch.device | str = "cpu") -> dict:
-    """-> feature (N,T_h,F), pred, gt (N,T_f,2), err (N,T_f), label (N,T_f,D) float32 tensors on ``device``."""
+    """-> feature (N,T_h,F), pred, gt (N,T_f,2), hist (N,T_h,2), err (N,T_f), label (N,T_f,D) float32
+    tensors on ``device``."""
     r = np.asarray(rows.cpu() if isinstance(rows, torch.Tensor) else rows, dtype=np.int64)
     t = {k: torch.from_numpy(np.ascontiguousarray(store.array(a)[r], dtype=np.float32)).to(device)
-         for k, a in (("feature", "graph_features"), ("pred", "pred"), ("gt", "gt"), ("err", "err"))}
+         for k, a in (("feature", "graph_features"), ("pred", "pred"), ("gt", "gt"), ("hist", "hist"),
+                      ("err", "err"))}
     t["label"] = t["err"][..., None] if label == "distance" else make_label(t["pred"], t["gt"], label)
     return t
 
 
-def source_rows(store: CacheStore, source: str, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """-> (fit rows, validation rows) of the cache for a stage-2 ``source`` (module docstring)."""
+def time_block_holdout(samples: pl.DataFrame, frac: float, hz: float, history: int, future: int) -> pl.DataFrame:
+    """Per record: the last ``frac`` of the samples (by t0, s) held out, the fitted ones ending a window earlier.
+
+    ``samples``: columns sample_id, record, t0. Returns sample_id, part ("fit" | "hold" | "gap").
+    A window spans [t0 - (history - 1) / hz, t0 + future / hz]; a fitted window ends at least
+    W = (history + future) / hz seconds before the first held-out window starts.
+    """
+    W = (history + future) / hz
+    span_before, span_after = (history - 1) / hz, future / hz
+    cut = (samples.group_by("record").agg(pl.col("t0").sort().get(
+        (pl.len() * (1 - frac)).floor().cast(pl.Int64).clip(0, pl.len() - 1)).alias("cut")))
+    return samples.join(cut, on="record").select(
+        "sample_id",
+        pl.when(pl.col("t0") >= pl.col("cut")).then(pl.lit("hold"))
+        .when(pl.col("t0") + span_after + W <= pl.col("cut") - span_before).then(pl.lit("fit"))
+        .otherwise(pl.lit("gap")).alias("part"))
+
+
+def source_rows(store: CacheStore, source: str, seed: int = 0,
+                samples: pl.DataFrame | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """-> (fit rows, validation rows) of the cache for a stage-2 ``source`` (module docstring).
+
+    ``samples`` (source=val): the windows' samples table (sample_id, record, t0) for the time blocks;
+    by default read from the run's windows (the cache's parent run).
+    """
     idx = store.index
     where = store.path / "index.parquet"
     if source == "kfold":
@@ -128,10 +166,17 @@ def source_rows(store: CacheStore, source: str, seed: int = 0) -> tuple[np.ndarr
         sids = np.unique(idx["sample_id"].to_numpy()[v])
         if len(sids) < 2:
             raise ValueError(f"{where}: source=val needs >= 2 val samples (column split), found {len(sids)}")
-        perm = np.random.default_rng(seed).permutation(sids)
-        hold = set(perm[: max(1, int(round(VAL_HOLDOUT * len(sids))))].tolist())
-        held = np.isin(idx["sample_id"].to_numpy(), list(hold))
-        fit_rows, val_rows = rows[v & ~held], rows[v & held]
+        meta = store.meta
+        if samples is None:
+            from satp.contracts.paths import run_data_dir
+
+            samples = pl.read_parquet(run_data_dir(store.path.parent) / "windows" / "samples.parquet")
+        hz = float(meta["hz"])  # the windows rate, recorded in the cache meta.json
+        parts = time_block_holdout(samples.filter(pl.col("sample_id").is_in(sids.tolist()))
+                                   .select("sample_id", "record", "t0"), VAL_HOLDOUT, hz,
+                                   int(meta["history"]), int(meta["future"]))
+        part = idx.select("sample_id").join(parts, on="sample_id", how="left")["part"].to_numpy()
+        fit_rows, val_rows = rows[v & (part == "fit")], rows[v & (part == "hold")]
     for name, r in (("fit", fit_rows), ("validation", val_rows)):
         if len(r) == 0:
             raise ValueError(f"{where}: no cache rows for the {name} set of source={source} (column split)")
@@ -149,7 +194,8 @@ def estimate(module: SAModule, store: CacheStore, rows: np.ndarray | None = None
     outs = []
     for s in progress(range(0, len(rows), batch_size), desc="sa estimate", disable=quiet):
         b = gather_rows(store, rows[s:s + batch_size], "distance", dev)
-        outs.append(step_estimates(module(b["feature"], b["pred"]), module.cfg.label).double().cpu().numpy())
+        outs.append(step_estimates(module(b["feature"], b["pred"], b["hist"]), module.cfg.label)
+                    .double().cpu().numpy())
     return np.concatenate(outs) if outs else np.zeros((0, store.array("err").shape[1]))
 
 
@@ -160,7 +206,7 @@ def mean_loss(module: SAModule, store: CacheStore, rows: np.ndarray, batch_size:
     tot = 0.0
     for s in range(0, len(rows), batch_size):
         b = gather_rows(store, rows[s:s + batch_size], module.cfg.label, dev)
-        tot += float(sa_loss(module(b["feature"], b["pred"]), b["label"])) * len(b["err"])
+        tot += float(sa_loss(module(b["feature"], b["pred"], b["hist"]), b["label"])) * len(b["err"])
     return tot / max(len(rows), 1)
 
 
@@ -247,10 +293,13 @@ def predict_with_sa(adapter, module: SAModule, batch: dict, slots: str = "target
     ``module(out.feature, out.pred_rel)`` after ``adapter.predict`` (tested). Any
     other predictor runs the two calls one after the other.
     """
+    from satp.predictor import packed_hist
+
     model = getattr(adapter, "model", None)
     if torch.is_grad_enabled() or not _fusable(model, module):
         out = adapter.predict(batch, slots)
-        return out, module(out.feature, out.pred_rel)
+        hist = packed_hist(batch, out.idx) if module.cfg.needs_hist else None
+        return out, module(out.feature, out.pred_rel, hist)
     x, A, _ = adapter.inputs(batch)
     idx = slot_mask(batch, slots).to(x.device).reshape(-1).nonzero(as_tuple=False).squeeze(1)
     g = model.encode(x, A)
@@ -260,7 +309,8 @@ def predict_with_sa(adapter, module: SAModule, batch: dict, slots: str = "target
     lasts = torch.cat([last.expand(D, *last.shape), last.new_zeros((1, *last.shape))])
     outs = fused_seq2seq([*model.decoders, module.gf], xs, lasts, model.cfg.future)
     pred_rel = outs[:D].mean(0).cumsum(1)
-    return PredictorOutput(pred_rel, feat, idx), module.estimate(outs[D], pred_rel)
+    hist = packed_hist(batch, idx) if module.cfg.needs_hist else None
+    return PredictorOutput(pred_rel, feat, idx), module.estimate(outs[D], pred_rel, hist)
 
 
 def sa_frame_fn(predictor_model, predictor_meta: dict | None, sa_module: SAModule,
@@ -301,6 +351,9 @@ def train_sa(
     gamma: float = 0.5,
     config: SAConfig | None = None,
     select: str = "sas",
+    frame: str = "world",
+    kinematics: bool = False,
+    patience: int | None = None,
     force: bool = False,
     quiet: bool = False,
 ) -> dict:
@@ -320,15 +373,16 @@ def train_sa(
     "diagnostics" (path), "summary" ({split: sas_ade, sas_fde, est/err per step}), "manifest"}.
     """
     run_dir = Path(run_dir)
-    variant = variant_name(fusion, estimator, label, source)
+    variant = variant_name(fusion, estimator, label, source, frame=frame, kinematics=kinematics)
     store = CacheStore(run_dir / "cache")
     shp = store.meta.get("shapes", {})
     T_h, F = (shp.get("graph_features") or list(store.array("graph_features").shape))[1:]
     base = (config or SAConfig()).to_dict()
     base.update(fusion=fusion, estimator=estimator, label=label, feature_dim=int(F), history=int(T_h),
-                future=int(store.array("err").shape[1]))
+                future=int(store.array("err").shape[1]), frame=frame, kinematics=kinematics)
     cfg = SAConfig(**base)
-    tcfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, step_size=step_size, gamma=gamma, seed=seed)
+    tcfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, step_size=step_size, gamma=gamma, seed=seed,
+                       patience=patience)
     chash = cache_hash(store.path)
     out = sa_dir(run_dir, variant)
     if select not in ("sas", "loss"):
@@ -362,7 +416,7 @@ def train_sa(
 
     def loss_fn(m: SAModule, rows) -> torch.Tensor:
         b = gather_rows(store, rows, label, dev)
-        return sa_loss(m(b["feature"], b["pred"]), b["label"])
+        return sa_loss(m(b["feature"], b["pred"], b["hist"]), b["label"])
 
     def val_fn(m: SAModule) -> dict:
         rec = {"val_loss": mean_loss(m, store, val_rows)}
@@ -397,11 +451,48 @@ def diagnose_sa(run_dir: str | Path, variant: str = "concat-lstm-distance", devi
     run_dir = Path(run_dir)
     joint = parse_variant(variant)["joint"]
     cdir = run_dir / "joint" / "cache" if joint else run_dir / "cache"
+    return diagnose_cache(run_dir, variant, cdir, run_dir, device)
+
+
+def diagnose_cache(run_dir: str | Path, variant: str, cache_dir: str | Path, out_run_dir: str | Path,
+                   device: str = "auto") -> dict:
+    """Inference only: a trained variant of ``run_dir`` on any stage-1 cache, nothing trained or written in run_dir.
+
+    Loads the variant's best checkpoint (RUN_DIR/sa/<variant>/ or, for ``-joint``, RUN_DIR/joint/),
+    estimates the error (m) at every future step of every row of ``cache_dir`` and writes
+    OUT_RUN_DIR/diagnostics/sa__<variant>.parquet (pred_method / pred_variant from the cache's meta).
+    :func:`diagnose_sa` is this with the run's own cache and out_run_dir = run_dir.
+    Returns {"diagnostics": path, "summary": {split: sas_ade, sas_fde, est/err per step}}.
+    """
+    run_dir, cdir = Path(run_dir), Path(cache_dir)
+    joint = parse_variant(variant)["joint"]
     ckdir = run_dir / "joint" if joint else sa_dir(run_dir, variant)
     store = CacheStore(cdir)
     seed = load_checkpoint(ckdir / "best.pt")["train_config"]["seed"] if (ckdir / "best.pt").exists() else 0
-    return _write_diag(load_sa(run_dir, variant, device), store, run_dir, variant,
+    return _write_diag(load_sa(run_dir, variant, device), store, Path(out_run_dir), variant,
                        "joint" if joint else "predictor", _prov(variant, cache_hash(cdir), ckdir, seed))
+
+
+def load_joint_adapter(run_dir: str | Path, device: str = "auto"):
+    """The predictor half of RUN_DIR/joint/best.pt as a frozen GripAdapter in eval mode.
+
+    Returns (adapter, meta): meta is the checkpoint's (grip_config, sa_config, lambda, radius (m),
+    max_hop, variant, ...) plus checkpoint_hash. Its SA half is :func:`load_sa` of the ``-joint`` variant.
+    """
+    from satp.predictor import build_adapter
+
+    path = Path(run_dir) / "joint" / "best.pt"
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no joint checkpoint; run `satp train joint DATA_DIR --run {run_dir}`")
+    dev = resolve(device)
+    ck = load_checkpoint(path, map_location=dev)
+    meta = {**ck["meta"], "checkpoint_hash": file_hash(path)}
+    adapter = build_adapter(GripConfig(**meta["grip_config"]), meta["radius"], meta["max_hop"])
+    adapter.load_state_dict({k[len("adapter."):]: v for k, v in ck["model"].items() if k.startswith("adapter.")})
+    adapter.to(dev).eval()
+    for p in adapter.parameters():
+        p.requires_grad_(False)
+    return adapter, meta
 
 
 def remove_sa(run_dir: str | Path, variant: str) -> None:
@@ -430,22 +521,6 @@ class JointModel(nn.Module):
         return l_tp, sa_loss(est, err.detach()[..., None], mask)
 
 
-def _joint_scales(store, ids: np.ndarray) -> tuple[float, float]:
-    """-> (RMS of the targets' true future positions relative to the last observed one,
-    mean constant-velocity error of the targets), both metres, over samples ``ids``."""
-    from satp.models.cv import cv_rel
-
-    tgt = np.asarray(store.array("target")[ids])  # (S, V)
-    fut = np.asarray(store.array("fut_xy")[ids])  # (S, 2, T_f, V)
-    last = np.asarray(store.array("hist_xy")[ids])[:, :, -1:, :]
-    rel = (fut - last).transpose(0, 3, 2, 1)[tgt]  # (N, T_f, 2)
-    if not rel.size:
-        return 1.0, 1.0
-    disp = np.asarray(store.array("features")[ids])[:, :2, -1, :].transpose(0, 2, 1)[tgt]  # (N, 2)
-    cv_err = np.linalg.norm(cv_rel(disp, rel.shape[1]) - rel, axis=-1).mean()
-    return float(np.sqrt((rel ** 2).mean())), float(cv_err)
-
-
 def train_joint(
     data_dir: str | Path,
     run_dir: str | Path,
@@ -459,6 +534,7 @@ def train_joint(
     gamma: float = 0.5,
     grip_config=None,
     sa_config: SAConfig | None = None,
+    patience: int | None = None,
     force: bool = False,
     quiet: bool = False,
 ) -> dict:
@@ -466,9 +542,11 @@ def train_joint(
 
     The SA label is the live predictor's per-step error, detached; L_sa's gradient does reach
     the predictor through its feature and trajectory (that is what the paper compares). The
-    SA module's feature normalisation is the identity (the predictor changes while training),
-    pos_scale the RMS of the training targets' relative future positions and out_scale their
-    mean constant-velocity error (m), a predictor-independent error scale.
+    SA module's input normalisation is the two-stage module's, fitted the same way
+    (:meth:`SAModule.fit_normalisation` on the predictor's features, predictions and errors of
+    training rows: up to :data:`NORM_ROWS` agents), refitted before every epoch because the
+    predictor changes while it trains; the checkpoints hold the buffers of their epoch. So
+    Table IV compares the training processes and nothing else.
     Best checkpoint: lowest val L_tp + lam * L_sa. Writes RUN_DIR/joint/ (best.pt, last.pt,
     train_log.jsonl, manifest.json, cache/), predictions/joint__default.parquet (world metres)
     and diagnostics/sa__<fusion>-<estimator>-<label>-joint.parquet (pred_method joint).
@@ -486,7 +564,8 @@ def train_joint(
     base.update(feature_dim=gcfg.channels, history=int(wm["history"]), future=int(wm["future"]))
     scfg = SAConfig(**base)
     variant = variant_name(scfg.fusion, scfg.estimator, scfg.label, joint=True)
-    tcfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, step_size=step_size, gamma=gamma, seed=seed)
+    tcfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, step_size=step_size, gamma=gamma, seed=seed,
+                       patience=patience)
     dhash = data_hash(store.path)
     radius, max_hop = float(wm["neighbor_radius"]), int(wm["max_hop"])
     out = run_dir / "joint"
@@ -507,10 +586,24 @@ def train_joint(
     seed_everything(seed)
     train_ids, val_ids = split_ids(store, "train"), split_ids(store, "val")
     sa = SAModule(scfg)
-    pos_scale, cv_err = _joint_scales(store, train_ids)
-    sa.pos_scale.fill_(max(pos_scale, 1e-3))
-    sa.out_scale.fill_(max(cv_err, 1e-3))
     joint = JointModel(build_adapter(gcfg, radius, max_hop), sa).to(dev)
+    norm_ids = np.sort(np.random.default_rng(seed).permutation(train_ids)[:NORM_SAMPLES])
+
+    @torch.no_grad()
+    def refit_normalisation(m: JointModel, epoch: int) -> None:
+        """The two-stage module's normalisation, on the current predictor (eval mode: no BN update)."""
+        from satp.predictor import masked_errors
+
+        m.eval()
+        feats, preds, errs = [], [], []
+        for s in range(0, len(norm_ids), 256):
+            b = gather_batch(store, norm_ids[s:s + 256])
+            out = m.adapter.predict(b, "target")
+            err, mask = masked_errors(out, b)
+            keep = mask.all(1)
+            feats.append(out.feature[keep]), preds.append(out.pred_rel[keep]), errs.append(err[keep])
+        label = torch.cat(errs)[:NORM_ROWS, :, None].expand(-1, -1, scfg.out_dim)  # L_sa's label: the live error
+        m.sa.fit_normalisation(torch.cat(feats)[:NORM_ROWS], torch.cat(preds)[:NORM_ROWS], label)
 
     def loss_fn(m: JointModel, ids) -> torch.Tensor:
         l_tp, l_sa = m.losses(gather_batch(store, ids))
@@ -526,7 +619,7 @@ def train_joint(
         return {"val_loss": tp + lam * sa_l, "val_tp": tp, "val_sa": sa_l}
 
     res = fit(joint, IndexDataset(train_ids), loss_fn, val_fn, out, tcfg, metric="val_loss", meta=meta,
-              desc="joint", quiet=quiet)
+              desc="joint", quiet=quiet, on_epoch_start=refit_normalisation)
     joint.load_state_dict(load_checkpoint(out / "best.pt", map_location=dev)["model"])
     joint.eval()
     ck_hash = file_hash(out / "best.pt")

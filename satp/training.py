@@ -1,12 +1,19 @@
 """A small, resumable training loop shared by every model (Adam + StepLR, Sec. III-D).
 
-``fit`` trains for ``epochs`` epochs, evaluates a validation metric after each,
-keeps the best checkpoint (``best.pt``) and the last completed epoch
+``fit`` trains for at most ``epochs`` epochs, evaluates a validation metric
+after each, stops early when it has not improved for ``patience`` epochs
+(``patience=None``: never), keeps the best checkpoint (``best.pt``) and the
+last completed epoch
 (``last.pt``: model, optimiser, scheduler, RNG states, history), and resumes
 from ``last.pt`` after an interruption. The shuffle order of epoch e is drawn
 from a generator seeded with (seed, e), and all RNG states are restored on
 resume, so an interrupted-and-resumed run reproduces an uninterrupted one on
 the CPU.
+
+The budget a model got is part of its result and of ``last.pt``: epochs run,
+the best epoch, optimiser steps, samples per epoch, wall seconds and whether
+it stopped early (:func:`budget`), so a report can show that methods were
+compared on fair, converged training.
 """
 
 from __future__ import annotations
@@ -14,7 +21,7 @@ from __future__ import annotations
 import json
 import random
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -24,7 +31,7 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset, RandomSampler
 
 from satp.console import progress, say
-from satp.io import atomic_path
+from satp.io import atomic_path, write_json
 
 
 @dataclass
@@ -38,7 +45,17 @@ class TrainConfig:
     grad_clip: float | None = 5.0
     seed: int = 0
     num_workers: int = 0
-    extra: dict = field(default_factory=dict)
+    patience: int | None = None  # early stopping: epochs without improvement of the validation metric
+
+    def __post_init__(self) -> None:
+        for name in ("epochs", "batch_size"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} = {v!r}: must be an integer >= 1")
+        if not (isinstance(self.lr, (int, float)) and self.lr > 0):
+            raise ValueError(f"lr = {self.lr!r}: must be a number > 0")
+        if self.patience is not None and (not isinstance(self.patience, int) or self.patience < 1):
+            raise ValueError(f"patience = {self.patience!r}: must be an integer >= 1, or None (no early stopping)")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -83,7 +100,7 @@ class IndexDataset(Dataset):
         return int(self.ids[i])
 
 
-CHECKPOINT_FILES = ("best.pt", "last.pt", "train_log.jsonl", "manifest.json", "config.json")
+CHECKPOINT_FILES = ("best.pt", "last.pt", "train_log.jsonl", "manifest.json", "config.json", "budget.json")
 
 
 def clear_checkpoints(out_dir: Path) -> None:
@@ -127,6 +144,7 @@ def fit(
     meta: dict[str, Any] | None = None,
     desc: str = "train",
     quiet: bool = False,
+    on_epoch_start: Callable[[nn.Module, int], None] | None = None,
 ) -> dict:
     """Train ``model`` and keep the best checkpoint by ``val_fn(model)[metric]`` (lower is better).
 
@@ -135,8 +153,11 @@ def fit(
         val_fn: evaluates the model (it should switch to eval mode and back is done here).
         params: parameters to optimise (default: all with requires_grad).
         meta: stored in both checkpoints (config, data hash, git commit, ...).
+        on_epoch_start: called as (model, epoch) before each epoch's first batch (e.g. to refit
+            normalisation buffers, which the checkpoints then hold).
 
-    Returns: {"best": {...metrics of the best epoch}, "history": [...], "epochs_run": int}.
+    Returns: {"best": {...metrics of the best epoch}, "history": [...], "epochs_run": int
+    (in this call), "budget": :func:`budget` of the whole training}.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -145,7 +166,7 @@ def fit(
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=max(1, cfg.step_size), gamma=cfg.gamma)
     history: list[dict] = []
     best: dict | None = None
-    start = 0
+    start, stopped = 0, False
     last_path = out / "last.pt"
     if last_path.exists():
         ck = load_checkpoint(last_path)
@@ -155,12 +176,17 @@ def fit(
             sched.load_state_dict(ck["scheduler"])
             _set_rng_state(ck["rng"])
             history, best, start = ck["history"], ck["best"], ck["epoch"] + 1
+            stopped = bool(ck.get("stopped_early", False))
             if not quiet:
                 say(f"[{desc}] resuming after epoch {start} of {cfg.epochs}")
     if start == 0:
         seed_everything(cfg.seed)
     log = out / "train_log.jsonl"
     for epoch in range(start, cfg.epochs):
+        if stopped:
+            break
+        if on_epoch_start is not None:
+            on_epoch_start(model, epoch)
         model.train()
         loader = make_loader(train_set, cfg, epoch)
         t0 = time.perf_counter()
@@ -181,19 +207,48 @@ def fit(
         with torch.no_grad():
             val = val_fn(model)
         rec = {"epoch": epoch + 1, "train_loss": total / max(n, 1), **val,
-               "seconds": time.perf_counter() - t0, "samples": len(train_set)}
+               "seconds": time.perf_counter() - t0, "samples": len(train_set), "steps": n}
         history.append(rec)
-        if best is None or val[metric] < best[metric]:
+        improved = best is None or val[metric] < best[metric]
+        stopped = (not improved and cfg.patience is not None
+                   and epoch + 1 - int(best["epoch"]) >= cfg.patience)
+        if improved:
             best = dict(rec)
             save_checkpoint(out / "best.pt", {"model": model.state_dict(), "epoch": epoch + 1, "metrics": rec,
                                               "meta": meta or {}, "train_config": cfg.to_dict()})
         save_checkpoint(last_path, {"model": model.state_dict(), "optimizer": opt.state_dict(),
                                     "scheduler": sched.state_dict(), "rng": _rng_state(), "epoch": epoch,
                                     "history": history, "best": best, "meta": meta or {},
-                                    "train_config": cfg.to_dict()})
+                                    "train_config": cfg.to_dict(), "stopped_early": stopped})
         with open(log, "a") as f:
             f.write(json.dumps(rec) + "\n")
         if not quiet:
             say(f"[{desc}] epoch {epoch + 1}/{cfg.epochs} " +
                 " ".join(f"{k}={v:.4f}" for k, v in rec.items() if isinstance(v, float)))
-    return {"best": best, "history": history, "epochs_run": cfg.epochs - start}
+        write_json(out / "budget.json", {"desc": desc, "metric": metric,
+                                         **budget(history, best, cfg, stopped, metric)})
+        if stopped:
+            say(f"[{desc}] stopped early after epoch {epoch + 1}: no improvement of {metric} for "
+                f"{cfg.patience} epochs (best epoch {best['epoch']})")
+    return {"best": best, "history": history, "epochs_run": len(history) - start,
+            "budget": budget(history, best, cfg, stopped, metric)}
+
+
+def budget(history: list[dict], best: dict | None, cfg: TrainConfig, stopped_early: bool,
+           metric: str = "val_loss") -> dict:
+    """What a training got: epochs run (of the ``max_epochs`` cap), best epoch, optimiser steps, wall seconds.
+
+    ``converged``: the best epoch is not the last one (the validation metric
+    stopped improving), or ``metric`` moved by less than 1 % of its level over
+    the last five epochs (a flat curve).
+    """
+    epochs = len(history)
+    best_epoch = int(best["epoch"]) if best else 0
+    vals = [h.get(metric) for h in history[-5:]]
+    flat = (len(vals) == 5 and all(v is not None for v in vals)
+            and max(vals) - min(vals) <= 0.01 * max(abs(v) for v in vals))
+    return {"epochs": epochs, "max_epochs": cfg.epochs, "best_epoch": best_epoch,
+            "steps": int(sum(h.get("steps", 0) for h in history)), "samples_per_epoch": int(history[-1]["samples"])
+            if history else 0, "seconds": round(float(sum(h["seconds"] for h in history)), 3),
+            "batch_size": cfg.batch_size, "lr": cfg.lr, "patience": cfg.patience, "stopped_early": stopped_early,
+            "converged": bool(best_epoch < epochs or flat)}

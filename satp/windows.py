@@ -15,6 +15,13 @@ scene centre (mean position of all agents observed at t0) are kept, slots
 ordered by that distance (ties by sorted track_id), the rest counted per sample
 (``n_dropped``) and in the report.
 
+Splits. Every sample gets the split of its record (record-level, the default)
+or of the time block its whole window lies in (``mode = "time_block"``; windows
+crossing a change of split or its gap of one window length are dropped and
+counted as ``gap_dropped``): see :mod:`satp.splits`. Splits are train, val,
+calib (held out from both training stages, for ``satp calibrate``) and test.
+An empty train or val split is refused (``require_splits``).
+
 Reference. ``origin`` = mean position of the *kept* agents at t0, world metres;
 positions are stored relative to it (world = origin + relative). Translation
 only, no rotation: a scene holds many agents with different headings, so no
@@ -67,7 +74,8 @@ from satp import schemas
 from satp.console import progress
 from satp.agents import AGENT_GROUPS
 from satp.io import atomic_path, make_manifest, manifest_matches, read_json, tree_hash, write_json, write_parquet
-from satp.splits import SplitSpec
+from satp.splits import SPLITS, TRAINING_SPLITS, SplitPlan, SplitSpec
+from satp.tables import partition_values
 from satp.window_store import ARRAYS, CHANNELS, DTYPES
 
 DEFAULT_NEIGHBOR_RADIUS = 20.0
@@ -115,7 +123,7 @@ def record_files(data_dir: str | Path) -> list[tuple[str, str, Path]]:
         raise FileNotFoundError(f"{root}: no dataset=<d>/record=<r>/*.parquet files; run the resampler first")
     out: dict[tuple[str, str], Path] = {}
     for f in files:
-        ds, rec = f.parent.parent.name.split("=", 1)[1], f.parent.name.split("=", 1)[1]
+        ds, rec = partition_values(f.parent, root).values()  # decoded folder values (satp.tables)
         if (ds, rec) in out:
             raise ValueError(f"{f}: more than one parquet file for dataset={ds} record={rec}")
         out[(ds, rec)] = f
@@ -252,19 +260,21 @@ def gather(d: DenseRecord, fr0: np.ndarray, history: int, future: int, target_po
     return out
 
 
-def _index_rows(d: DenseRecord, arrays: dict, fr0: np.ndarray, sid0: int, split: str) -> tuple[pl.DataFrame, pl.DataFrame]:
+def _index_rows(d: DenseRecord, arrays: dict, fr0: np.ndarray, sid0: int, split: np.ndarray) -> tuple[pl.DataFrame, pl.DataFrame]:
+    """Index and samples rows of one record's windows; ``split`` (S,) names each window's split."""
     s, v = np.nonzero(arrays["present"])
     a = d.slots[fr0][s, v]
     t0 = (fr0 + d.frame0) / d.hz
+    split = np.asarray(split, dtype=object)
     index = d.agents[a].select(
         pl.Series("sample_id", (s + sid0).astype(np.int64)), pl.lit(d.dataset).alias("dataset"),
-        pl.lit(d.record).alias("record"), pl.Series("t0", t0[s]), pl.lit(split).alias("split"),
+        pl.lit(d.record).alias("record"), pl.Series("t0", t0[s]), pl.Series("split", split[s], dtype=pl.String),
         pl.Series("slot", v.astype(np.int16)), "track_id", "agent_type", "agent_group",
         pl.Series("is_target", arrays["target"][s, v]),
     )
     samples = pl.DataFrame({
         "sample_id": np.arange(sid0, sid0 + len(fr0), dtype=np.int64), "dataset": d.dataset,
-        "location": d.location, "record": d.record, "t0": t0, "split": split,
+        "location": d.location, "record": d.record, "t0": t0, "split": pl.Series(split, dtype=pl.String),
         "n_agents": arrays["present"].sum(1).astype(np.int64), "n_targets": arrays["target"].sum(1).astype(np.int64),
         "n_dropped": d.n_dropped[fr0].astype(np.int64),
     })
@@ -301,17 +311,28 @@ def _shapes(S: int, history: int, future: int, V: int) -> dict[str, tuple[int, .
     }
 
 
-def _count_samples(path: Path, history: int, future: int, stride: int) -> tuple[int, int, int]:
-    """(n_samples, n_frames, n_empty_t0) of a record from its frame column only."""
-    fr = pl.read_parquet(path, columns=["frame"])["frame"].to_numpy()
+def _scan_record(path: Path) -> tuple[int, int, np.ndarray, float]:
+    """(first frame, n_frames, agents per frame (F,), hz) of a record from its frame and t columns only."""
+    df = pl.read_parquet(path, columns=["frame", "t"])
+    fr = df["frame"].to_numpy()
     if not len(fr):
-        return 0, 0, 0
-    fi = fr - fr.min()
+        return 0, 0, np.zeros(0, dtype=np.int64), 2.0
+    f0 = int(fr.min())
+    fi = fr - f0
     F = int(fi.max()) + 1
-    cnt = np.bincount(fi, minlength=F)
+    return f0, F, np.bincount(fi, minlength=F), infer_hz(df, path)
+
+
+def _count_samples(scan: tuple[int, int, np.ndarray, float], key: tuple[str, str], plan: SplitPlan,
+                   history: int, future: int, stride: int) -> tuple[int, int, int, dict[str, int], int]:
+    """(n_samples, n_frames, n_empty_t0, samples per split, n dropped in split gaps) of a scanned record."""
+    _, F, cnt, _ = scan
     n_all = len(np.arange(history - 1, F - future, stride)) if F >= history + future else 0
-    n = len(t0_frames(F, cnt, history, future, stride))
-    return n, F, n_all - n
+    fr0 = t0_frames(F, cnt, history, future, stride)
+    sp = plan.window_splits(*key, fr0, history, future)
+    kept = sp[sp != ""]
+    per = {s: int((kept == s).sum()) for s in SPLITS}
+    return len(kept), F, n_all - len(fr0), per, len(fr0) - len(kept)
 
 
 def build_windows(
@@ -325,6 +346,7 @@ def build_windows(
     splits: SplitSpec | dict | str | Path | None = None,
     target_policy: str = "full",
     force: bool = False,
+    require_splits: tuple[str, ...] | list[str] = TRAINING_SPLITS,
 ) -> dict[str, Any]:
     """Build ``DATA_DIR/windows/`` from ``DATA_DIR/tracks_2hz/``; return the build report.
 
@@ -335,9 +357,13 @@ def build_windows(
         max_agents: V, agent slots per sample.
         neighbor_radius: fixed-graph radius in metres (stored in meta.json).
         max_hop: fixed-graph hops (stored in meta.json).
-        splits: a :class:`SplitSpec`, dict, TOML/JSON path or None (defaults).
+        splits: a :class:`SplitSpec`, dict, TOML/JSON path or None (defaults): record-level or
+            time-block splits into train / val / calib / test (:mod:`satp.splits`).
         target_policy: ``"full"`` or ``"t0"`` (see module docstring).
         force: rebuild even when ``windows/manifest.json`` matches.
+        require_splits: splits that must get at least one sample (default train and val, which
+            training needs); an empty one raises ValueError naming the fractions and records.
+            ``()`` for test-only data.
 
     Skips the work (report ``skipped: true``) when the manifest (input hash of
     tracks_2hz + parameters) matches.
@@ -351,20 +377,33 @@ def build_windows(
     out_dir = data_dir / "windows"
     files = record_files(data_dir)
     spec = SplitSpec.from_obj(splits)
-    assignment = spec.assign((d, r) for d, r, _ in files)
+    bad_req = sorted(set(require_splits) - set(SPLITS))
+    if bad_req:
+        raise ValueError(f"require_splits: unknown split(s) {bad_req}; expected some of {list(SPLITS)}")
+    scans = [_scan_record(p) for _, _, p in files]
+    hzs = sorted({sc[3] for sc in scans if sc[1]})
+    if len(hzs) > 1:
+        raise ValueError(f"{data_dir / 'tracks_2hz'}: records on different grid rates {hzs} Hz")
+    plan = spec.plan([(d, r, sc[0], sc[1]) for (d, r, _), sc in zip(files, scans)], hzs[0] if hzs else 2.0,
+                     history + future)
+    assignment = plan.records
     params = {
         "history": history, "future": future, "stride": stride, "max_agents": max_agents,
         "neighbor_radius": float(neighbor_radius), "max_hop": max_hop, "target_policy": target_policy,
         "splits": spec.to_dict(), "assignment": {f"{d}/{r}": s for (d, r), s in sorted(assignment.items())},
     }
+    if spec.mode == "time_block":
+        params["blocks"] = plan.block_table()
+        params["gap_frames"] = plan.gap
     manifest = make_manifest("windows", {"tracks_2hz": tree_hash(data_dir / "tracks_2hz")}, params)
     if not force and manifest_matches(out_dir / "manifest.json", manifest) and (out_dir / "build_report.json").exists():
         return {**read_json(out_dir / "build_report.json"), "skipped": True}
-    counts = [_count_samples(p, history, future, stride) for _, _, p in files]
+    counts = [_count_samples(sc, (d, r), plan, history, future, stride) for (d, r, _), sc in zip(files, scans)]
+    _require(spec, files, counts, assignment, require_splits)
     shapes = _shapes(sum(c[0] for c in counts), history, future, max_agents)
     with atomic_path(out_dir) as tmp:
         tmp.mkdir(parents=True)
-        recs, index, samples, hz = _write_records(tmp, files, counts, shapes, assignment, params)
+        recs, index, samples, hz = _write_records(tmp, files, counts, shapes, plan, params)
         prov = {"manifest_key": manifest["key"], "inputs": manifest["inputs"], "params": params}
         write_parquet(index.to_arrow(), tmp / "index.parquet", metadata=prov)
         write_parquet(samples.to_arrow(), tmp / "samples.parquet", metadata=prov)
@@ -375,7 +414,53 @@ def build_windows(
     return {**report, "skipped": False}
 
 
-def _write_records(tmp: Path, files, counts, shapes, assignment, params) -> tuple[list, pl.DataFrame, pl.DataFrame, float]:
+def _require(spec: SplitSpec, files, counts, assignment, require_splits) -> None:
+    """Refuse a build whose required splits (train, val) get no sample, naming the fractions and records."""
+    per = {s: sum(c[3][s] for c in counts) for s in SPLITS}
+    empty = [s for s in require_splits if per[s] == 0]
+    if not empty:
+        return
+    datasets = sorted({d for d, _, _ in files})
+    fr = {d: spec.fractions_for(d) for d in datasets}
+    recs = {f"{d}/{r}": s for (d, r), s in sorted(assignment.items())}
+    raise ValueError(
+        f"build-windows: the {' and '.join(empty)} split{'s are' if len(empty) > 1 else ' is'} empty "
+        f"(samples per split {per}); split mode {spec.mode}, fractions {fr}, test_only {list(spec.test_only)}, "
+        f"records -> split {recs}. Give more records, other fractions, explicit [records], or a time-block "
+        f"split (mode = \"time_block\", see satp.splits)")
+
+
+def check_finite(d: DenseRecord, arrays: dict[str, np.ndarray], fr0: np.ndarray, history: int,
+                 source: str | Path = "<table>") -> None:
+    """Refuse to write non-finite window tensors: ValueError naming the record, the track and the time.
+
+    Checks ``origin``, ``hist_xy``, ``fut_xy`` and ``features`` of one
+    record's windows (``gather``'s output for the t0 frames ``fr0``); the first
+    non-finite value names its track and time t (s) on the record's clock.
+    """
+    for k in ("origin", "hist_xy", "fut_xy", "features"):  # a non-finite origin spoils every slot: name it first
+        bad = ~np.isfinite(arrays[k])
+        if not bad.any():
+            continue
+        idx = np.argwhere(bad)[0]
+        s = int(idx[0])
+        if k == "origin":  # the scene mean: name the present agent with the largest coordinates at t0
+            frame = int(fr0[s])
+            ag = d.slots[frame][arrays["present"][s]]
+            mag = np.nan_to_num(np.abs(d.xyh[:2, frame, ag]), nan=0.0, posinf=np.inf).max(0)
+            agent = int(ag[np.argmax(mag)])
+        else:
+            t = int(idx[2])
+            frame = int(fr0[s]) - (history - 1) + t if k != "fut_xy" else int(fr0[s]) + 1 + t
+            agent = int(d.slots[fr0[s], idx[3]])
+        x, y, h = d.xyh[:, frame, agent]
+        raise ValueError(
+            f"{source}: record {d.dataset}/{d.record}, track {d.agents['track_id'][agent]}, t = {(frame + d.frame0) / d.hz:g} s: "
+            f"window tensor {k} would hold a non-finite value (x = {x:g}, y = {y:g}, heading = {h:g}); "
+            "nothing written. Positions this large are outside the ingest's plausibility bounds (satp.ingest.bounds)")
+
+
+def _write_records(tmp: Path, files, counts, shapes, plan: SplitPlan, params) -> tuple[list, pl.DataFrame, pl.DataFrame, float]:
     """Process the records in order, appending their arrays to the .npy files in ``tmp``.
 
     Returns (per-record reports, index, samples, hz).
@@ -384,7 +469,7 @@ def _write_records(tmp: Path, files, counts, shapes, assignment, params) -> tupl
     recs, index_parts, sample_parts, hz_seen, sid = [], [], [], set(), 0
     writers = {k: _NpyAppender(tmp / f"{k}.npy", DTYPES[k], shapes[k]) for k in ARRAYS}
     try:
-        for (ds, rec, path), (n_s, _, n_empty) in progress(
+        for (ds, rec, path), (n_s, _, n_empty, _, n_gap) in progress(
             list(zip(files, counts)), desc="build-windows", unit="record", disable=None
         ):
             df = read_record(path)
@@ -394,15 +479,18 @@ def _write_records(tmp: Path, files, counts, shapes, assignment, params) -> tupl
                 raise ValueError(f"{path}: grid rate {hz} Hz differs from other records ({sorted(hz_seen)})")
             d = densify(df, ds, rec, V, hz, path)
             fr0 = t0_frames(d.n_frames, d.n_present, H, Fu, params["stride"])
+            split = plan.window_splits(ds, rec, fr0, H, Fu)
+            fr0, split = fr0[split != ""], split[split != ""]
             if len(fr0) != n_s:
                 raise RuntimeError(f"{path}: {len(fr0)} samples, the counting pass found {n_s}")
             arrays = gather(d, fr0, H, Fu, params["target_policy"])
+            check_finite(d, arrays, fr0, H, path)
             for k in ARRAYS:
                 writers[k].append(arrays[k])
-            idx, smp = _index_rows(d, arrays, fr0, sid, assignment[(ds, rec)])
+            idx, smp = _index_rows(d, arrays, fr0, sid, split)
             index_parts.append(idx)
             sample_parts.append(smp)
-            recs.append(_record_report(d, fr0, arrays, assignment[(ds, rec)], n_empty, H + Fu))
+            recs.append(_record_report(d, fr0, arrays, plan.records[(ds, rec)], n_empty, H + Fu, split, n_gap))
             sid += len(fr0)
     finally:
         for w in writers.values():
@@ -421,6 +509,7 @@ def _meta(params: dict, hz: float, shapes: dict, report: dict) -> dict[str, Any]
         "shapes": {k: list(v) for k, v in shapes.items()}, "dtypes": {k: np.dtype(v).name for k, v in DTYPES.items()},
         "groups": list(AGENT_GROUPS), "origin": "world metres = origin + relative position (translation only)",
         "samples_per_split": report["samples_per_split"], "assignment": params["assignment"],
+        **({"blocks": params["blocks"], "gap_frames": params["gap_frames"]} if "blocks" in params else {}),
     }
 
 
@@ -439,20 +528,23 @@ def _empty_samples() -> pl.DataFrame:
     })
 
 
-def _record_report(d: DenseRecord, fr0, arrays, split: str, n_empty: int, window: int) -> dict[str, Any]:
+def _record_report(d: DenseRecord, fr0, arrays, split: str, n_empty: int, window: int, sample_split: np.ndarray,
+                   n_gap: int) -> dict[str, Any]:
     return {
         "dataset": d.dataset, "record": d.record, "split": split, "n_frames": d.n_frames, "n_tracks": d.n_agents,
-        "n_samples": len(fr0), "too_short": bool(d.n_frames < window), "empty_t0": int(n_empty),
+        "n_samples": len(fr0), "samples_per_split": {s: int((sample_split == s).sum()) for s in SPLITS},
+        "gap_dropped": int(n_gap), "too_short": bool(d.n_frames < window), "empty_t0": int(n_empty),
         "agents_kept": int(arrays["present"].sum()), "agents_dropped": int(d.n_dropped[fr0].sum()),
         "samples_with_dropped": int((d.n_dropped[fr0] > 0).sum()), "targets": int(arrays["target"].sum()),
     }
 
 
 def _report(recs: list[dict], samples: pl.DataFrame, params: dict, seconds: float) -> dict[str, Any]:
-    per_split = {s: int((samples["split"] == s).sum()) for s in ("train", "val", "test")}
+    per_split = {s: int((samples["split"] == s).sum()) for s in SPLITS}
     return {
         "n_records": len(recs), "n_samples": samples.height, "samples_per_split": per_split,
-        "records_per_split": {s: sum(r["split"] == s for r in recs) for s in ("train", "val", "test")},
+        "records_per_split": {s: sum(r["split"] == s for r in recs) for s in (*SPLITS, "time_block")},
+        "gap_dropped": sum(r["gap_dropped"] for r in recs),
         "agents_kept": sum(r["agents_kept"] for r in recs), "agents_dropped": sum(r["agents_dropped"] for r in recs),
         "samples_with_dropped": sum(r["samples_with_dropped"] for r in recs),
         "max_dropped_in_sample": int(samples["n_dropped"].max() or 0) if samples.height else 0,

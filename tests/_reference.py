@@ -216,3 +216,35 @@ def entropy_ref(pos: np.ndarray, weights: np.ndarray | None = None, sigma0: floa
             cov = sum(w[s] * np.outer(p[s] - mu, p[s] - mu) for s in range(S))
             H[n, t] = 0.5 * math.log(np.linalg.det(np.eye(2) + cov / sigma0**2))
     return H
+
+
+def maneuver_ref(heading0: np.ndarray, fut: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """MU's maneuver label (N,) by loops, from the rules documented in :mod:`satp.models.mu`.
+
+    heading0 (N,) rad; fut (N, T, 2) positions relative to t0; mask (N, T) observed. Classes 0 straight,
+    1 left, 2 right, 3 U-turn or stationary, -1 no observed future. The points are t0 (origin) and the
+    observed future positions in order; L = the last one's step. Stationary when the polyline through
+    them is shorter than 1.5 m x L / T. Otherwise delta = the direction from the latest earlier point at
+    least 0.5 m from p_L (the origin when none) to p_L, minus heading0, wrapped to [-180, 180) degrees:
+    |delta| >= 150 U-turn, delta >= 30 left, delta <= -30 right, else straight.
+    """
+    N, T, _ = fut.shape
+    out = np.full(N, -1, dtype=np.int64)
+    for n in range(N):
+        pts = [(0, (0.0, 0.0))] + [(j + 1, (float(fut[n, j, 0]), float(fut[n, j, 1]))) for j in range(T) if mask[n, j]]
+        if len(pts) == 1:
+            continue
+        L, pL = pts[-1]
+        path = sum(math.dist(pts[i][1], pts[i - 1][1]) for i in range(1, len(pts)))
+        if path < 1.5 * L / T:
+            out[n] = 3
+            continue
+        start = (0.0, 0.0)
+        for _, p in reversed(pts[:-1]):
+            if math.dist(p, pL) >= 0.5:
+                start = p
+                break
+        psi = math.atan2(pL[1] - start[1], pL[0] - start[0])
+        delta = (math.degrees(psi - float(heading0[n])) + 180.0) % 360.0 - 180.0
+        out[n] = 3 if abs(delta) >= 150.0 else 1 if delta >= 30.0 else 2 if delta <= -30.0 else 0
+    return out

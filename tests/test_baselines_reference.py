@@ -5,8 +5,10 @@ training: a few milliseconds) over windows with partly observed targets.
 For every runner the reference is recomputed in the test from the
 checkpoint's weights: the graph feature by the model's encoder (shared by all
 methods and pinned by the predictor tests), everything after it (GRIP++'s
-Seq2Seq decoders, the MU classifier, the AE's GRU, cumulative positions,
-mode choice, NMaP, the predictive entropy, averaging, masks) by the plain
+Seq2Seq decoders, MU's maneuver conditioning (the one-hot code
+concatenated to the graph feature) and classifier, the AE's GRU, cumulative
+positions, the most probable maneuver, NMaP, the predictive entropy,
+averaging, masks, MU's maneuver labels and training loss) by the plain
 transcriptions of :mod:`tests._reference`. The written tables of ``diagnose``
 are checked against the same references (APE = mean_t H_t, FPE = H_{T_f}).
 """
@@ -26,7 +28,8 @@ import satp.predictor as P
 from satp.graph import fixed_graph
 from satp.models.ae import AEConfig, HistoryDecoder
 from satp.models.grip import GripConfig, GripPredictor
-from satp.models.mu import MUConfig, MUPredictor
+from satp.models.base import GripAdapter
+from satp.models.mu import MANEUVERS, MUConfig, MUPredictor
 from satp.training import TrainConfig, save_checkpoint
 from satp.window_store import WindowStore
 from tests import _reference as R
@@ -35,7 +38,8 @@ from tests._dummies import make_windows
 torch.set_num_threads(1)
 V, T_H, T_F, RADIUS, MAX_HOP = 8, 6, 6, 15.0, 2
 GCFG = GripConfig(num_node=V, max_hop=MAX_HOP, channels=8, hidden=6, n_blocks=1, dropout=0.5, future=T_F)
-MCFG = MUConfig(grip=GCFG, modes=3, cls_hidden=8, history=T_H)
+MCFG = MUConfig(grip=GCFG, cls_hidden=8, history=T_H)
+K = 4  # MU's maneuvers: straight, left, right, uturn_or_stationary
 ACFG = AEConfig(feature_dim=8, hidden=5, layers=2)
 MEMBERS = 3
 S_MC = B.N_SAMPLES
@@ -58,7 +62,9 @@ def tiny(tmp_path_factory):
     _save(run / "predictor" / "best.pt", GripPredictor(GCFG), {"grip_config": GCFG.to_dict(), **geo})
     mu = MUPredictor(MCFG)
     with torch.no_grad():
-        mu.classifier[3].weight.mul_(6.0)  # clearly different mode probabilities
+        mu.classifier[3].weight.mul_(6.0)  # clearly different maneuver probabilities
+        for d in mu.decoders:  # a clearly different trajectory per maneuver
+            d.encoder.weight_ih_l0[:, -K:].mul_(8.0)
     _save(run / "baselines" / "mu" / "best.pt", mu, {"mu_config": MCFG.to_dict(), **geo})
     for k in range(MEMBERS):
         torch.manual_seed(100 + k)
@@ -97,18 +103,18 @@ def last_disp(batch: dict) -> torch.Tensor:
     return batch["features"][b, :2, -1, v].double()
 
 
-def mean_decoders(sd: dict, feat: torch.Tensor, last: torch.Tensor, out: int) -> torch.Tensor:
-    """The average of the decoders' Seq2Seq outputs (N, T_f, out): per-step displacements."""
+def mean_decoders(sd: dict, feat: torch.Tensor, last: torch.Tensor) -> torch.Tensor:
+    """The average of the decoders' Seq2Seq outputs (N, T_f, 2): per-step displacements."""
     n = len({k.split(".")[1] for k in sd if k.startswith("decoders.")})
     outs = [R.seq2seq(feat, last, T_F, sd, f"decoders.{d}.", GCFG.rnn_layers, GCFG.hidden) for d in range(n)]
-    assert outs[0].shape[-1] == out
+    assert outs[0].shape[-1] == 2
     return sum(outs) / n
 
 
 def predictor_positions(model: GripPredictor, batch: dict) -> np.ndarray:
     """(N, T_f, 2) positions relative to the last observed one: cumulative sum of the mean decoder steps."""
     sd = {k: v.double() for k, v in model.state_dict().items()}
-    disp = mean_decoders(sd, graph_feature(model, batch), last_disp(batch), 2)
+    disp = mean_decoders(sd, graph_feature(model, batch), last_disp(batch))
     return np.cumsum(disp.numpy(), axis=1)
 
 
@@ -118,20 +124,38 @@ def load(path: Path, model: torch.nn.Module) -> torch.nn.Module:
 
 
 def mu_reference(run: Path, batch: dict) -> dict:
-    """Mode trajectories (N, K, T_f, 2), probabilities (N, K), most probable mode's trajectory, NMaP, H."""
+    """Maneuver trajectories (N, K, T_f, 2), logits and probabilities (N, K), the most probable maneuver's
+    trajectory, NMaP and the probability-weighted entropy H (N, T_f).
+
+    Maneuver k's trajectory: the decoders read the graph feature with the one-hot code of k appended at
+    every history step (N, T_h, C + K); positions = cumulative sum of their mean per-step displacements.
+    """
     model = load(run / "baselines" / "mu" / "best.pt", MUPredictor(MCFG))
     sd = {k: v.double() for k, v in model.state_dict().items()}
     feat = graph_feature(model, batch)
-    K = MCFG.modes
-    disp = mean_decoders(sd, feat, last_disp(batch).repeat(1, K), 2 * K).numpy()  # (N, T_f, 2K): mode k = [2k, 2k+1]
-    modes = np.stack([np.cumsum(disp[:, :, 2 * k:2 * k + 2], axis=1) for k in range(K)], 1)
-    hid = R.relu(R.linear(feat.reshape(len(feat), -1), sd["classifier.1.weight"], sd["classifier.1.bias"]))
+    N = len(feat)
+    modes = []
+    for k in range(K):
+        code = torch.zeros(N, T_H, K, dtype=torch.float64)
+        code[:, :, k] = 1.0
+        disp = mean_decoders(sd, torch.cat([feat, code], -1), last_disp(batch)).numpy()
+        modes.append(np.cumsum(disp, axis=1))
+    modes = np.stack(modes, 1)
+    hid = R.relu(R.linear(feat.reshape(N, -1), sd["classifier.1.weight"], sd["classifier.1.bias"]))
     logits = R.linear(hid, sd["classifier.3.weight"], sd["classifier.3.bias"]).numpy()
     prob = np.exp(logits - logits.max(1, keepdims=True))
     prob /= prob.sum(1, keepdims=True)
     best = prob.argmax(1)
-    return {"modes": modes, "prob": prob, "best": best, "pred": modes[np.arange(len(best)), best],
+    return {"modes": modes, "logits": logits, "prob": prob, "best": best, "pred": modes[np.arange(N), best],
             "nmap": -prob.max(1), "ent": R.entropy_ref(modes, prob)}
+
+
+def true_future(batch: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Targets' heading at t0 (N,), true future relative to t0 (N, T_f, 2) and its mask (N, T_f)."""
+    b, v = targets(batch)
+    heading0 = batch["features"].numpy()[b, 2, -1, v]
+    fut = batch["fut_xy"].numpy()[b, :, :, v].transpose(0, 2, 1) - batch["hist_xy"].numpy()[b, :, -1, v][:, None]
+    return heading0, fut, batch["fut_mask"].numpy()[b, :, v] > 0
 
 
 def ensemble_reference(run: Path, batch: dict) -> dict:
@@ -206,10 +230,10 @@ def test_predictor_runner_trajectory(tiny):
     close(out["pred_rel"], predictor_positions(load(run / "predictor" / "best.pt", GripPredictor(GCFG)), batch))
 
 
-def test_mu_runner_most_probable_mode_nmap_and_entropy(tiny):
+def test_mu_runner_most_probable_maneuver_nmap_and_entropy(tiny):
     _, run, batch = tiny
     ref = mu_reference(run, batch)
-    # non-vacuous: the least probable mode differs from the most probable one, and its trajectory too
+    # non-vacuous: the least probable maneuver differs from the most probable one, and its trajectory too
     worst = ref["prob"].argmin(1)
     assert (worst != ref["best"]).all() and len(set(ref["best"].tolist())) > 1
     assert np.abs(ref["modes"][np.arange(len(worst)), worst] - ref["pred"]).max() > 0.05
@@ -217,9 +241,54 @@ def test_mu_runner_most_probable_mode_nmap_and_entropy(tiny):
     assert out["idx"].tolist() == flat_idx(batch).tolist()
     close(out["pred_rel"], ref["pred"])
     close(out["nmap"], ref["nmap"], 1e-6)
-    assert (ref["nmap"] < -1 / MCFG.modes).all() and (ref["nmap"] > -1).all()
+    assert (ref["nmap"] < -1 / K).all() and (ref["nmap"] > -1).all()
     close(out["ent"], ref["ent"])
-    assert np.median(ref["ent"]) > 0.1  # the modes spread: a zero-entropy fixture would pin nothing
+    assert np.median(ref["ent"]) > 0.1  # the maneuvers spread: a zero-entropy fixture would pin nothing
+
+
+def test_mu_model_forward_is_the_most_probable_maneuver(tiny):
+    """MUPredictor.forward (used for checkpoint selection) decodes only the argmax maneuver: the same trajectory."""
+    _, run, batch = tiny
+    ref = mu_reference(run, batch)
+    model = load(run / "baselines" / "mu" / "best.pt", MUPredictor(MCFG))
+    adapter = GripAdapter(model, RADIUS, MAX_HOP).eval()
+    with torch.no_grad():
+        out = adapter.predict(batch, "target")
+    close(out.pred_rel, ref["pred"])
+
+
+def test_mu_labels_on_partly_observed_targets(tiny):
+    _, _, batch = tiny
+    heading0, fut, fmask = true_future(batch)
+    want = R.maneuver_ref(heading0, fut, fmask)
+    got = B.mu_true_maneuvers(batch, torch.as_tensor(flat_idx(batch)))
+    assert got.tolist() == want.tolist()
+    assert len(set(want.tolist())) >= 3 and (want >= 0).all()
+    assert (~fmask.all(1)).sum() >= 2  # cut futures are labelled too
+    assert MANEUVERS == ("straight", "left", "right", "uturn_or_stationary")
+
+
+def test_mu_training_loss_is_true_maneuver_trajectory_plus_ce(tiny):
+    """The training objective by hand: masked mean error of the TRUE maneuver's trajectory + CE on it."""
+    _, run, batch = tiny
+    ref = mu_reference(run, batch)
+    heading0, fut, fmask = true_future(batch)
+    lab = R.maneuver_ref(heading0, fut, fmask)
+    # non-vacuous: for some agents the true maneuver is not the most probable one
+    assert (lab != ref["best"]).any()
+    errs, ces = [], []
+    for n in range(len(lab)):
+        for t in range(T_F):
+            if fmask[n, t]:
+                errs.append(math.hypot(*(ref["modes"][n, lab[n], t] - fut[n, t])))
+        lg = ref["logits"][n]
+        ces.append(math.log(sum(math.exp(x) for x in lg)) - lg[lab[n]])
+    want = sum(errs) / len(errs) + MCFG.ce_weight * sum(ces) / len(ces)
+    model = load(run / "baselines" / "mu" / "best.pt", MUPredictor(MCFG))  # eval: dropout off
+    adapter = GripAdapter(model, RADIUS, MAX_HOP).eval()
+    got = B._mu_batch_loss(adapter, batch)
+    assert got.requires_grad
+    assert got.item() == pytest.approx(want, rel=1e-4, abs=1e-4)
 
 
 def test_mc_dropout_runner_is_mean_and_entropy_of_the_samples(tiny, monkeypatch):

@@ -149,10 +149,14 @@ def test_graph_radius_is_exclusive():
 
 
 def test_graph_radius_exclusive_for_absent_and_chain():
-    # a chain exactly r apart has no edges at all; an absent agent on top of a present one gets none either
+    # a chain exactly r apart has no edges at all; an absent agent on top of a present one gets no edge
+    # either, only its own hop-0 self-loop (GRIP++'s matrix_power(A, 0) = identity), unless switched off
     pos = torch.tensor([[[0.0, 0.0], [2.0, 0.0], [4.0, 0.0], [0.0, 0.0]]])
     present = torch.tensor([[True, True, True, False]])
     A = fixed_graph(pos, present, radius=2.0, max_hop=2)[0].numpy()
+    np.testing.assert_allclose(A[0], np.diag([1.0, 1.0, 1.0, 1.0]))
+    assert not A[1:].any()
+    A = fixed_graph(pos, present, radius=2.0, max_hop=2, empty_self_loops=False)[0].numpy()
     np.testing.assert_allclose(A[0], np.diag([1.0, 1.0, 1.0, 0.0]))
     assert not A[1:].any()
 

@@ -36,9 +36,12 @@ def _views(path) -> list[str]:
         con.close()
 
 
+CAL = ("bounds", "coverage", "alarms", "slices")  # written by satp calibrate, which the fake run has not run
+
+
 def test_views_per_kind_of_path(fake, tmp_path):
-    assert _views(fake) == list(VIEWS)
-    assert _views(fake / "run") == list(VIEWS)  # sees its data via run.json's relative data_dir
+    assert _views(fake) == [v for v in VIEWS if v not in CAL]
+    assert _views(fake / "run") == [v for v in VIEWS if v not in CAL]  # sees its data via run.json's relative data_dir
     assert _views(fake / "data") == ["tracks", "tracks_2hz", "windows", "samples"]
     assert resolve(fake) == (fake / "data", fake / "run")
     # absolute data_dir; a run without run.json sees only its own tables
@@ -99,10 +102,23 @@ def test_formats(fake):
 def test_schema_lists_views_and_columns(fake):
     text = schema(fake)
     heads = [l[:-1] for l in text.splitlines() if not l.startswith(" ")]
-    assert heads == list(VIEWS)
+    assert heads == [v for v in VIEWS if v not in CAL]
     block = text.split("predictions:\n")[1].split("\ndiagnostics:")[0]
     cols = [l.split()[0] for l in block.splitlines()]
     assert cols == [c["name"] for c in json.loads((Path(__file__).resolve().parents[1] / "schemas" / "predictions.json").read_text())["columns"]]
+
+
+def test_calibrate_views(tmp_path):
+    from satp import schemas as S
+
+    run = tmp_path / "run"
+    run.mkdir()
+    write_json(run / "run.json", {"version": 2})  # a run without a data folder
+    for t in CAL:  # empty tables with the schemas satp calibrate writes
+        pl.DataFrame(schema=S.load(t).polars_schema()).write_parquet(run / f"{t}.parquet")
+    assert _views(run) == list(CAL)
+    cols = [l.split()[0] for l in schema(run).split("coverage:\n")[1].split("\nalarms:")[0].splitlines()]
+    assert cols == S.load("coverage").names
 
 
 def _doc_queries() -> list[str]:

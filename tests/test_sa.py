@@ -92,7 +92,8 @@ def test_variant_names_round_trip():
     assert S.variant_name("gf", "none", "velocity", "val") == "gf-none-velocity-src_val"
     assert S.variant_name(joint=True) == "concat-lstm-distance-joint"
     assert S.parse_variant("add-conv-position-src_val") == {
-        "fusion": "add", "estimator": "conv", "label": "position", "source": "val", "joint": False}
+        "fusion": "add", "estimator": "conv", "label": "position", "source": "val", "joint": False,
+        "frame": "world", "kinematics": False}
     with pytest.raises(ValueError):
         S.variant_name("sum", "lstm", "distance")
 
@@ -161,16 +162,23 @@ def test_unchanged_variant_is_skipped(run, trained):
     assert file_hash(run / "run" / "sa" / "concat-lstm-distance" / "best.pt") == h
 
 
-def test_val_source_learns_from_val_rows_only(run):
-    store = CacheStore(run / "run" / "cache")
+def test_val_source_learns_from_val_rows_only(tmp_path):
+    # val samples of the dummy are t0 = 0.5, 2, 3.5, ... s (every 1.5 s) of one record: enough for a time split
+    make_windows(tmp_path / "data" / "windows", n_samples=90, V=4, seed=2)
+    P.train_predictor(tmp_path / "data", tmp_path / "run", epochs=1, batch_size=16, device="cpu", config=TINY,
+                      quiet=True)
+    build_cache(tmp_path / "run", device="cpu", batch_size=32, quiet=True)
+    store = CacheStore(tmp_path / "run" / "cache")
     fit_rows, val_rows = S.source_rows(store, "val", seed=0)
     split = store.index["split"].to_numpy()
     assert set(split[fit_rows]) == {"val"} and set(split[val_rows]) == {"val"}
-    assert not set(fit_rows) & set(val_rows)
-    assert len(fit_rows) + len(val_rows) == (split == "val").sum()
+    assert not set(fit_rows) & set(val_rows) and len(fit_rows) > len(val_rows) > 0
     sid = store.index["sample_id"].to_numpy()
-    assert not set(sid[fit_rows]) & set(sid[val_rows])  # held out by sample
-    res = S.train_sa(run / "run", source="val", label="position", epochs=1, batch_size=8, device="cpu",
+    t0 = pl.read_parquet(tmp_path / "data" / "windows" / "samples.parquet").sort("sample_id")["t0"].to_numpy()
+    fit_t, hold_t = t0[np.unique(sid[fit_rows])], t0[np.unique(sid[val_rows])]
+    # held out in time, not by sample: every fitted window ends 6 s (one window) before a held-out one starts
+    assert (fit_t + 3.0 + 6.0).max() <= (hold_t - 2.5).min()
+    res = S.train_sa(tmp_path / "run", source="val", label="position", epochs=1, batch_size=8, device="cpu",
                      config=SMALL_SA, quiet=True)
     assert res["variant"] == "concat-lstm-position-src_val" and res["fit_rows"] == len(fit_rows)
     d = pl.read_parquet(res["diagnostics"])
@@ -203,7 +211,12 @@ def test_joint_training_writes_predictions_and_diagnostics(run):
     j = p.join(d, on=["sample_id", "slot", "step"], how="inner")
     assert j.height == p.height
     assert res["parameters"]["sa"] == count_parameters(SAModule(SAConfig(feature_dim=16, gf_hidden=8, hidden=8)))
-    assert isinstance(S.load_sa(r, "concat-lstm-distance-joint", "cpu"), SAModule)
+    sa = S.load_sa(r, "concat-lstm-distance-joint", "cpu")
+    assert isinstance(sa, SAModule)
+    # normalised like the two-stage module (fitted on the predictor's features, not the identity)
+    assert not torch.equal(sa.feat_std, torch.ones_like(sa.feat_std)) and float(sa.pos_scale) != 1.0
+    two_stage = S.load_sa(r, "concat-lstm-distance", "cpu") if (r / "sa" / "concat-lstm-distance").is_dir() else None
+    assert two_stage is None or set(dict(sa.named_buffers())) == set(dict(two_stage.named_buffers()))
 
 
 def test_cli_help_and_train(run):

@@ -86,7 +86,7 @@ def test_query_and_report_relative(user_dir):
     q = satp("query", "runs/smoke", "SELECT count(*) AS n FROM tracks", "--format", "json", cwd=cwd)
     assert json.loads(q.stdout)[0]["n"] > 0
     q = satp("query", "runs/smoke/run", "SELECT count(DISTINCT record) AS n FROM windows", "--format", "json", cwd=cwd)
-    assert json.loads(q.stdout)[0]["n"] == 5  # 4 SinD records + 1 INTERACTION file, via run.json's data_dir
+    assert json.loads(q.stdout)[0]["n"] == 6  # 5 SinD records + 1 INTERACTION file, via run.json's data_dir
     r = satp("report", "runs/smoke/run", "--out", "reports/mine", cwd=cwd)
     assert (cwd / "reports/mine/index.html").exists() and r.stdout.strip().endswith("index.html")
 

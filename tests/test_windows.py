@@ -62,7 +62,7 @@ def built(tmp_path_factory):
         df = random_record(rng, 25, 50, record=f"r{r}")
         write_record(d, df, record=f"r{r}")
         dfs[f"r{r}"] = df
-    rep = build_windows(d, max_agents=40)
+    rep = build_windows(d, max_agents=40, require_splits=())
     return d, dfs, rep
 
 
@@ -119,7 +119,7 @@ def test_heading_fallback_and_appear_leave(tmp_path):
         agent_rows("C", range(0, 8), 1.0, 1.0, vx=1.0, vy=0.0, heading=4.0),  # leaves at k=8, heading wrapped
     ])
     write_record(tmp_path, df)
-    rep = build_windows(tmp_path, max_agents=4)
+    rep = build_windows(tmp_path, max_agents=4, require_splits=())
     st = WindowStore(tmp_path / "windows")
     assert rep["n_samples"] == 1  # 12 frames -> one t0 at k=5
     slot = {r["track_id"]: r["slot"] for r in st.index.iter_rows(named=True)}
@@ -134,7 +134,7 @@ def test_heading_fallback_and_appear_leave(tmp_path):
     tgt = st.array("target")[0]
     assert tgt[slot["A"]] and not tgt[slot["B"]] and not tgt[slot["C"]]
     # policy t0: observed at t0 and some future observed
-    build_windows(tmp_path, max_agents=4, target_policy="t0")
+    build_windows(tmp_path, max_agents=4, target_policy="t0", require_splits=())
     tgt = WindowStore(tmp_path / "windows").array("target")[0]
     assert tgt[slot["A"]] and tgt[slot["B"]] and tgt[slot["C"]]
 
@@ -144,7 +144,7 @@ def test_more_agents_than_slots(tmp_path):
     pos = rng.uniform(-30, 30, size=(10, 2))
     df = pl.concat([agent_rows(f"A{i}", range(12), pos[i, 0], pos[i, 1], 0.0, 0.0) for i in range(10)])
     write_record(tmp_path, df)
-    rep = build_windows(tmp_path, max_agents=4)
+    rep = build_windows(tmp_path, max_agents=4, require_splits=())
     st = WindowStore(tmp_path / "windows")
     centre = pos.mean(0)
     nearest = np.argsort(np.linalg.norm(pos - centre, axis=1))[:4]
@@ -162,7 +162,7 @@ def test_short_record_and_empty_frames(tmp_path):
     fr = [k for k in range(16) if k not in (7, 9)]
     write_record(tmp_path, pl.concat([agent_rows("B", fr, np.array(fr, float), 0.0, record="gap"),
                                       agent_rows("C", fr, 0.0, np.array(fr, float), record="gap")]), record="gap")
-    rep = build_windows(tmp_path, splits={"records": {"short": "train", "gap": "train"}})
+    rep = build_windows(tmp_path, splits={"records": {"short": "train", "gap": "train"}}, require_splits=())
     assert rep["records_too_short"] == ["sind/short"]
     smp = WindowStore(tmp_path / "windows").samples
     assert smp["record"].unique().to_list() == ["gap"]
@@ -176,11 +176,11 @@ def test_short_record_and_empty_frames(tmp_path):
 
 def test_stride_and_manifest_skip(tmp_path):
     write_record(tmp_path, random_record(np.random.default_rng(5), 8, 40))
-    rep = build_windows(tmp_path, stride=4, max_agents=16)
+    rep = build_windows(tmp_path, stride=4, max_agents=16, require_splits=())
     t0 = WindowStore(tmp_path / "windows").samples["t0"].to_numpy()
     assert np.all(np.diff(t0 * 2) % 4 == 0)
-    assert build_windows(tmp_path, stride=4, max_agents=16)["skipped"] is True
-    rep2 = build_windows(tmp_path, stride=2, max_agents=16)
+    assert build_windows(tmp_path, stride=4, max_agents=16, require_splits=())["skipped"] is True
+    rep2 = build_windows(tmp_path, stride=2, max_agents=16, require_splits=())
     assert rep2["skipped"] is False and rep2["n_samples"] > rep["n_samples"]
     assert WindowStore(tmp_path / "windows").meta["stride"] == 2
 
@@ -189,12 +189,12 @@ def test_bad_input_named(tmp_path):
     df = agent_rows("A", [0, 1, 1, 2], 0.0, 0.0)
     path = write_record(tmp_path, df)
     with pytest.raises(ValueError, match=r"part-0.parquet: rows \[1, 2\].*duplicate"):
-        build_windows(tmp_path)
+        build_windows(tmp_path, require_splits=())
     df = agent_rows("A", range(12), 0.0, 0.0).with_columns(pl.when(pl.col("frame") == 4).then(9.0)
                                                             .otherwise(pl.col("t")).alias("t"))
     write_record(tmp_path, df)
     with pytest.raises(ValueError, match=r"rows \[4\]: column 't'"):
-        build_windows(tmp_path)
+        build_windows(tmp_path, require_splits=())
     assert path.exists()
 
 
@@ -238,7 +238,7 @@ def test_no_record_in_two_splits(tmp_path):
         write_record(tmp_path, random_record(rng, 6, 20, record=f"s{i}"), record=f"s{i}")
     write_record(tmp_path, random_record(rng, 6, 20, record="VA_000", dataset="interaction"),
                  dataset="interaction", record="VA_000")
-    rep = build_windows(tmp_path, max_agents=8)
+    rep = build_windows(tmp_path, max_agents=8, require_splits=())
     st = WindowStore(tmp_path / "windows")
     for tab in (st.samples, st.index):
         per = tab.group_by("dataset", "record").agg(pl.col("split").n_unique().alias("n"))
@@ -273,7 +273,7 @@ def test_cli_build_windows(tmp_path):
     write_record(tmp_path, random_record(np.random.default_rng(9), 5, 20))
     (tmp_path / "s.json").write_text(json.dumps({"records": {"r0": "val"}}))
     res = CliRunner().invoke(app, ["build-windows", str(tmp_path), "--max-agents", "8", "--neighbor-radius", "12.5",
-                                   "--splits", str(tmp_path / "s.json")])
+                                   "--splits", str(tmp_path / "s.json"), "--allow-empty"])
     assert res.exit_code == 0, res.output
     out = json.loads(res.output[res.output.index("{"):])
     st = WindowStore(tmp_path / "windows")
@@ -291,7 +291,7 @@ def test_deterministic_bytes(tmp_path):
         write_record(tmp_path, random_record(rng, 12, 30, record=f"r{r}"), record=f"r{r}")
     digests = []
     for _ in range(2):
-        build_windows(tmp_path, max_agents=8, force=True)
+        build_windows(tmp_path, max_agents=8, force=True, require_splits=())
         w = tmp_path / "windows"
         names = [f"{k}.npy" for k in ARRAYS] + ["index.parquet", "samples.parquet", "meta.json"]
         digests.append({n: hashlib.sha256((w / n).read_bytes()).hexdigest() for n in names})

@@ -12,14 +12,19 @@ import torch
 from satp.graph import fixed_graph
 
 
-def brute_graph(pos: np.ndarray, present: np.ndarray, radius: float, max_hop: int) -> np.ndarray:
-    """(K, V, V) with plain Python loops: neighbours by distance, BFS hops, 1/deg(column)."""
+def brute_graph(pos: np.ndarray, present: np.ndarray, radius: float, max_hop: int,
+                empty_self_loops: bool = True) -> np.ndarray:
+    """(K, V, V) with plain Python loops: neighbours by distance, BFS hops, 1/deg(column).
+
+    Every slot, empty or not, is at hop 0 from itself when ``empty_self_loops`` (GRIP++)."""
     V = len(pos)
     nbr = [[j for j in range(V) if present[i] and present[j]
             and math.dist(pos[i], pos[j]) < radius] for i in range(V)]
     hop = [[None] * V for _ in range(V)]
     for s in range(V):
         if not present[s]:
+            if empty_self_loops:
+                hop[s][s] = 0
             continue
         hop[s][s] = 0
         q = deque([s])
@@ -66,7 +71,8 @@ def test_fixed_graph_chain_hops():
     pos = torch.tensor([[[8.0 * i, 0.0] for i in range(5)]])
     present = torch.tensor([[True, True, True, True, False]])
     A = fixed_graph(pos, present, 10.0, max_hop=2)[0]
-    assert A[0].diagonal()[:4].gt(0).all() and A[:, 4].abs().sum() == 0 and A[:, :, 4].abs().sum() == 0
+    assert A[0].diagonal()[:4].gt(0).all() and A[:, 4, :4].abs().sum() == 0 and A[:, :4, 4].abs().sum() == 0
+    assert A[0, 4, 4] == 1 and A[1:, 4, 4].abs().sum() == 0  # the empty slot: only its own self-loop (GRIP++)
     assert A[1, 0, 1] > 0 and A[1, 0, 2] == 0 and A[2, 0, 2] > 0 and A[:, 0, 3].sum() == 0
     # column j: 1/deg(j); agent 1 reaches 0, 1, 2, 3 within 2 hops
     np.testing.assert_allclose(A[:, :, 1].sum(0)[:4].numpy(), [0.25] * 4, atol=1e-7)
@@ -78,7 +84,7 @@ def test_graph_from_built_windows_equals_brute_force_on_world_positions(tmp_path
     from tests.windows_helpers import random_record, write_record
 
     write_record(tmp_path, random_record(np.random.default_rng(2), 20, 16, scale=25.0))
-    build_windows(tmp_path, max_agents=24)
+    build_windows(tmp_path, max_agents=24, require_splits=())
     st = WindowStore(tmp_path / "windows")
     r, hop = st.meta["neighbor_radius"], st.meta["max_hop"]
     hist, present = np.array(st.array("hist_xy")), np.array(st.array("present"))

@@ -69,7 +69,7 @@ def test_raw_csv_to_windows_matches_interp(tmp_path):
     data = tmp_path / "data"
     ingest_sind(tmp_path / "raw", data)
     resample(data)
-    rep = build_windows(data, splits={"records": {"8_9_1": "test"}})
+    rep = build_windows(data, splits={"records": {"8_9_1": "test"}}, require_splits=())
     st = WindowStore(data / "windows")
     smp, idx = st.samples, st.index
     # grid: k = 0 .. floor(13.9139 * 2) = 27; t0 k in 5 .. 21

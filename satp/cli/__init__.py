@@ -30,7 +30,7 @@ _state = {"verbose": False}
 
 #: ``satp --help`` lists the commands in the order a user runs them (others follow).
 COMMAND_ORDER = ("synth", "ingest", "resample", "build-windows", "train", "cache", "diagnose", "evaluate",
-                 "bench-inference", "report", "query", "status", "run", "demo")
+                 "calibrate", "bench-inference", "report", "assess", "query", "status", "run", "demo")
 
 
 class _PipelineOrder(TyperGroup):
@@ -89,12 +89,12 @@ def _one_line(e: BaseException) -> str:
     msg = str(e) or type(e).__name__
     if isinstance(e, OSError) and e.filename and str(e.filename) not in msg:
         msg = f"{e.filename}: {msg}"
-    if isinstance(e, OSError) and e.errno == 28:  # ENOSPC
+    if isinstance(e, OSError) and (e.errno == 28 or "no space left on device" in msg.lower()):  # ENOSPC
         msg += " (the disk is full: free space and re-run; finished stages are kept)"
     return " ".join(msg.split())
 
 
-_AREAS = ["run", "synth", "ingest", "windows", "train", "evaluate", "report"]
+_AREAS = ["run", "synth", "ingest", "windows", "train", "evaluate", "calibrate", "report", "assess", "status"]
 
 for _area in _AREAS:
     importlib.import_module(f"satp.cli.{_area}").register(app)

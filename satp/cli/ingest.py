@@ -27,16 +27,22 @@ def sind(
     raw_dir: Path = typer.Argument(..., help="SinD download: city folders of record folders, or one record folder"),
     out: Path = typer.Option(..., "--out", help="DATA_DIR to write tables and ingest_report.json into"),
     force: bool = typer.Option(False, help="re-ingest even when the manifest matches"),
+    strict: bool = typer.Option(False, "--strict", help="stop (exit 2) at the first unusable record instead of "
+                                "skipping it and ingesting the others"),
+    wait: bool = typer.Option(False, "--wait", help="when another process is writing DATA_DIR, wait for it "
+                              "(default: exit 2 at once, naming its pid)"),
 ) -> None:
     """Ingest SinD tracks, metadata and traffic lights into DATA_DIR.
 
-    RAW_DIR may be your SinD download; `satp synth sind runs/raw/sind` writes one.
+    RAW_DIR may be your SinD download; `satp synth sind runs/raw/sind` writes one. A record
+    that cannot be read (missing column, unparseable file) is skipped, said here and in
+    DATA_DIR/ingest_report.json, unless --strict; exit code 2 when nothing could be ingested.
 
     Example: satp ingest sind runs/raw/sind --out runs/data
     """
     from satp.ingest import ingest_sind
 
-    _run(ingest_sind, raw_dir, out, force=force)
+    _run(ingest_sind, raw_dir, out, force=force, strict=strict, wait=wait)
 
 
 @ingest_app.command("interaction")
@@ -44,16 +50,22 @@ def interaction(
     raw_dir: Path = typer.Argument(..., help="INTERACTION root, recorded_trackfiles/ or one scenario folder"),
     out: Path = typer.Option(..., "--out", help="DATA_DIR to write tables and ingest_report.json into"),
     force: bool = typer.Option(False, help="re-ingest even when the manifest matches"),
+    strict: bool = typer.Option(False, "--strict", help="stop (exit 2) at the first unusable record instead of "
+                                "skipping it and ingesting the others"),
+    wait: bool = typer.Option(False, "--wait", help="when another process is writing DATA_DIR, wait for it "
+                              "(default: exit 2 at once, naming its pid)"),
 ) -> None:
     """Ingest INTERACTION vehicle/pedestrian track files into DATA_DIR.
 
     RAW_DIR may be your INTERACTION download; `satp synth interaction runs/raw/interaction` writes one.
+    A scenario file that cannot be read is skipped and reported, unless --strict; files
+    without agent_type get 'unknown' (counted).
 
     Example: satp ingest interaction runs/raw/interaction --out runs/data
     """
     from satp.ingest import ingest_interaction
 
-    _run(ingest_interaction, raw_dir, out, force=force)
+    _run(ingest_interaction, raw_dir, out, force=force, strict=strict, wait=wait)
 
 
 def resample_cmd(
@@ -61,6 +73,8 @@ def resample_cmd(
     hz: float = typer.Option(2.0, "--hz", help="grid rate in Hz (t = k / hz)"),
     max_gap: float = typer.Option(0.5, "--max-gap", help="no interpolation across raw gaps longer than this (s)"),
     force: bool = typer.Option(False, help="recompute even when the manifest matches"),
+    wait: bool = typer.Option(False, "--wait", help="when another process is writing DATA_DIR, wait for it "
+                              "(default: exit 2 at once, naming its pid)"),
 ) -> None:
     """Resample DATA_DIR/tracks onto a t = k / hz grid into DATA_DIR/tracks_2hz.
 
@@ -68,7 +82,7 @@ def resample_cmd(
     """
     from satp.resample import resample
 
-    _run(resample, data_dir, hz=hz, max_gap=max_gap, force=force)
+    _run(resample, data_dir, hz=hz, max_gap=max_gap, force=force, wait=wait)
 
 
 def register(app: typer.Typer) -> None:

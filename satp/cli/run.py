@@ -36,17 +36,21 @@ def register(app: typer.Typer) -> None:
         report_dir: Optional[Path] = typer.Option(None, "--report-dir", help="where the HTML report goes (default OUT/report)"),
         quiet: bool = typer.Option(False, "--quiet", help="only errors on the terminal (run.log keeps everything)"),
         verbose: bool = typer.Option(False, "--verbose", help="debug messages, and tracebacks of errors"),
+        wait: bool = typer.Option(False, "--wait", help="when another process is writing OUT (or OUT/data), wait "
+                                  "for it (default: exit 2 at once, naming its pid)"),
     ) -> None:
         """Run the stages of a pipeline config; unchanged stages are skipped, killed runs resume.
 
-        Ends by printing the headline SAS table and the report's path.
+        Ends by printing the headline SAS table and the report's path. Every config value is
+        checked (type and range) before the first stage; one run at a time writes OUT (another
+        one exits 2 naming its pid, or waits with --wait). `satp status OUT` shows where it stands.
 
         Example: satp run pipeline/smoke.toml --out runs/smoke --set predictor.epochs=3 --force sa
         """
         from satp.pipeline import run_pipeline
 
         out = out or Path("runs") / config.stem
-        res = run_pipeline(config, out, from_stage, until, force, quiet, verbose, report_dir, overrides=set_)
+        res = run_pipeline(config, out, from_stage, until, force, quiet, verbose, report_dir, overrides=set_, wait=wait)
         _finish(res, out)
 
     @app.command("demo")

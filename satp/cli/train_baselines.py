@@ -30,18 +30,19 @@ def train_baseline_cmd(
     lr: Optional[float] = typer.Option(None, help="Adam learning rate (default: predictor's)."),
     seed: int = typer.Option(0, help="Base seed (ensemble member k uses 1000 (k + 1) + seed)."),
     members: int = typer.Option(5, help="Ensemble members."),
-    modes: int = typer.Option(4, help="MU: number of learned maneuver modes K."),
     device: str = typer.Option("auto", help="auto (CUDA if available, else CPU), cpu or cuda."),
     force: bool = typer.Option(False, "--force", help="Retrain even when the manifest matches."),
 ) -> None:
     """Train a baseline of Sec. IV-C into RUN_DIR/baselines/<name>/ and print its parameter count.
+
+    mu classifies K = 4 fixed maneuvers (straight, left, right, U-turn or stationary) labelled from the true future.
 
     Example: satp train baseline ensemble runs/demo/data --run runs/demo/run --epochs 10
     """
     from satp.baselines import train_baseline
 
     res = train_baseline(name, data_dir, run, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
-                         device=device, members=members, modes=modes, force=force)
+                         device=device, members=members, force=force)
     typer.echo(json.dumps(res, indent=2, default=str))
 
 

@@ -15,7 +15,8 @@ def _summary(res: dict) -> str:
 def train_predictor_cmd(
     data_dir: Path = typer.Argument(..., help="DATA_DIR with windows/ (from `satp build-windows`)."),
     run: Path = typer.Option(..., "--run", help="RUN_DIR to write predictor/ and run.json into."),
-    epochs: int = typer.Option(10, help="Training epochs."),
+    epochs: int = typer.Option(10, help="Training epochs (the cap when --patience is given)."),
+    patience: int = typer.Option(None, help="Early stopping: epochs without val ADE improvement (default: none)."),
     batch_size: int = typer.Option(32, "--batch-size", help="Samples per batch."),
     lr: float = typer.Option(1e-3, help="Adam learning rate."),
     seed: int = typer.Option(0, help="Seed of the initialisation, shuffling and dropout."),
@@ -31,7 +32,7 @@ def train_predictor_cmd(
     from satp.predictor import train_predictor
 
     res = train_predictor(data_dir, run, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
-                          device=device, step_size=step_size, gamma=gamma, force=force)
+                          device=device, step_size=step_size, gamma=gamma, patience=patience, force=force)
     res.pop("history", None)
     typer.echo(_summary(res))
 

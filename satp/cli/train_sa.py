@@ -27,6 +27,9 @@ def train_sa_cmd(
     seed: int = typer.Option(0, help="Seed of the initialisation and shuffling."),
     device: str = typer.Option("auto", help="auto (CUDA if available, else CPU), cpu or cuda."),
     select: str = typer.Option("sas", help="Best checkpoint by validation sas (default) or loss (Eq. 2)."),
+    frame: str = typer.Option("world", help="Beyond the paper: 'agent' rotates the inputs into the agent's heading frame."),
+    kinematics: bool = typer.Option(False, "--kinematics", help="Beyond the paper: the agent's own history as an input."),
+    patience: int = typer.Option(None, help="Early stopping: epochs without improvement (default: none)."),
     force: bool = typer.Option(False, "--force", help="Retrain even when the manifest matches."),
 ) -> None:
     """Train the self-awareness module on the frozen predictor's cache; write its diagnostics.
@@ -37,7 +40,7 @@ def train_sa_cmd(
 
     _echo(train_sa(run_dir, fusion=fusion, estimator=estimator, label=label, source=source, epochs=epochs,
                    batch_size=batch_size, lr=lr, step_size=step_size, gamma=gamma, seed=seed, device=device,
-                   select=select, force=force))
+                   select=select, frame=frame, kinematics=kinematics, patience=patience, force=force))
 
 
 def train_joint_cmd(

@@ -26,18 +26,31 @@ def register(app: typer.Typer) -> None:
         splits: Optional[Path] = typer.Option(None, help="split config, TOML or JSON (see satp.splits)"),
         target_policy: str = typer.Option("full", help="'full' (whole history and future observed) or 't0'"),
         force: bool = typer.Option(False, help="rebuild even when the manifest matches"),
+        allow_empty: bool = typer.Option(False, "--allow-empty",
+                                         help="build even when the train or val split gets no sample (test-only data)"),
+        wait: bool = typer.Option(False, "--wait", help="when another process is writing DATA_DIR, wait for it "
+                                  "(default: exit 2 at once, naming its pid)"),
     ) -> None:
-        """Cut the 2 Hz tracks into 6 s window samples (DATA_DIR/windows/) with record-level splits.
+        """Cut the 2 Hz tracks into 6 s window samples (DATA_DIR/windows/) with train/val/calib/test splits.
+
+        Splits are by record (default) or by time block (mode = "time_block" in the --splits file);
+        an empty train or val split is refused unless --allow-empty. One process at a time writes
+        DATA_DIR: another one's build or ingest makes this exit 2 (or wait, with --wait).
 
         Example: satp build-windows runs/demo/data --neighbor-radius 20 --splits splits.toml
         """
+        import contextlib
+
+        from satp.locks import data_folder
         from satp.windows import build_windows
 
-        rep = build_windows(
-            data_dir, history=history, future=future, stride=stride, max_agents=max_agents,
-            neighbor_radius=neighbor_radius, max_hop=max_hop, splits=splits, target_policy=target_policy,
-            force=force,
-        )
+        # one writer of DATA_DIR at a time (a missing folder: build_windows says so itself)
+        with data_folder(data_dir, wait=wait) if data_dir.is_dir() else contextlib.nullcontext():
+            rep = build_windows(
+                data_dir, history=history, future=future, stride=stride, max_agents=max_agents,
+                neighbor_radius=neighbor_radius, max_hop=max_hop, splits=splits, target_policy=target_policy,
+                force=force, require_splits=() if allow_empty else ("train", "val"),
+            )
         keys = ("skipped", "n_records", "n_samples", "samples_per_split", "agents_kept", "agents_dropped",
                 "targets", "records_too_short", "seconds")
         typer.echo(json.dumps({k: rep.get(k) for k in keys}, indent=2))

@@ -6,13 +6,26 @@ tracks, vehicle_meta, ped_meta, traffic_lights and recording_meta (schemas in
 ``schemas/``), merge this dataset's entries into ``DATA_DIR/ingest_report.json``
 and write ``DATA_DIR/ingest_<dataset>.manifest.json``. Each run replaces the
 dataset's partitions as a whole (records no longer in RAW_DIR disappear) and
-leaves the other dataset's alone; the swap is atomic per table
-(:mod:`satp.ingest.stage`). Same input -> byte-identical Parquet. Bad-input
-policy: :mod:`satp.ingest.base`.
+leaves the other dataset's alone. The tables, the report and the manifest of
+a dataset change together at one commit point (a journal replayed to the end
+after a kill, :mod:`satp.ingest.stage`), and one process at a time writes a
+data folder (its lock, :mod:`satp.locks`: a second ingest into the same folder
+waits with ``wait=True`` / ``--wait`` or fails at once, exit code 2). Same
+input -> byte-identical Parquet. Bad-input policy: :mod:`satp.ingest.base`.
+
+A record one of whose files raises :class:`IngestError` (a missing required
+column, an unparseable file) is skipped: nothing of it is written, the report
+says why (``records.<d>/<r>.skipped`` / ``error``, its files' rows under
+``record_skipped``), the terminal says it, and the other records are ingested.
+With ``strict=True`` the first such error stops the ingest instead; it also
+stops when no record at all could be ingested. Either way nothing is
+committed on an error.
 """
 
 from __future__ import annotations
 
+import os
+import re
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -22,25 +35,37 @@ from satp import schemas
 from satp.console import progress, say
 from satp.ingest.base import Adapter, IngestError, RawRecord
 from satp.ingest.interaction import InteractionAdapter
-from satp.ingest.report import REPORT_NAME, FileReport, merge_report
+from satp.ingest.report import REPORT_NAME, FileReport, merged_report
 from satp.ingest.sind import SindAdapter
 from satp.ingest.stage import TABLES, Stage
-from satp.io import code_version, file_hash, make_manifest, manifest_matches, write_json
+from satp.io import code_version, file_hash, make_manifest, manifest_matches
+from satp.locks import data_folder
 
 __all__ = ["IngestError", "ingest_sind", "ingest_interaction", "run_ingest", "SindAdapter", "InteractionAdapter"]
 
-def ingest_sind(raw_dir: str | Path, data_dir: str | Path, force: bool = False) -> dict:
+def ingest_sind(raw_dir: str | Path, data_dir: str | Path, force: bool = False, strict: bool = False,
+                wait: bool | float = False) -> dict:
     """Ingest a SinD download (city/record folders, or one record folder) into ``data_dir``.
 
     Returns a summary dict (records, rows_read/written/rejected/repaired,
-    report path, skipped). Raises :class:`IngestError` on unrecoverable input.
+    records_skipped, report path, skipped). Raises :class:`IngestError` on
+    unrecoverable input: always when no record can be ingested; for any
+    unusable record when ``strict`` (otherwise that record is skipped and
+    reported). ``wait``: when another process is writing ``data_dir``, wait
+    for it (True, or at most that many seconds) instead of raising
+    :class:`satp.locks.FolderBusy` at once.
     """
-    return run_ingest(SindAdapter(), raw_dir, data_dir, force)
+    return run_ingest(SindAdapter(), raw_dir, data_dir, force, strict, wait)
 
 
-def ingest_interaction(raw_dir: str | Path, data_dir: str | Path, force: bool = False) -> dict:
-    """Ingest INTERACTION ``recorded_trackfiles`` (or one scenario folder) into ``data_dir``."""
-    return run_ingest(InteractionAdapter(), raw_dir, data_dir, force)
+def ingest_interaction(raw_dir: str | Path, data_dir: str | Path, force: bool = False, strict: bool = False,
+                       wait: bool | float = False) -> dict:
+    """Ingest INTERACTION ``recorded_trackfiles`` (or one scenario folder) into ``data_dir``.
+
+    ``strict``: stop at the first unusable record (scenario file number)
+    instead of skipping it; see :func:`ingest_sind` for the summary and ``wait``.
+    """
+    return run_ingest(InteractionAdapter(), raw_dir, data_dir, force, strict, wait)
 
 
 def _manifest_path(data_dir: Path, dataset: str) -> Path:
@@ -51,13 +76,22 @@ def _rel(path: Path, raw_dir: Path) -> str:
     return path.relative_to(raw_dir).as_posix() if path != raw_dir else path.name
 
 
-def run_ingest(adapter: Adapter, raw_dir: str | Path, data_dir: str | Path, force: bool = False) -> dict:
+def run_ingest(adapter: Adapter, raw_dir: str | Path, data_dir: str | Path, force: bool = False,
+               strict: bool = False, wait: bool | float = False) -> dict:
     """Discover, read, check and write every record of ``raw_dir`` with ``adapter``.
 
     Skips the work (``skipped: True``) when the manifest (input SHA-256s,
-    schema versions, code version) matches and every partition exists.
+    schema versions, code version) matches and every partition exists (not
+    when ``strict`` and the last run skipped a record: then it re-runs, and
+    stops at that record). Holds ``data_dir``'s lock throughout (``wait``:
+    see :func:`ingest_sind`) and first finishes a commit a killed run left.
     """
     raw_dir, data_dir = Path(raw_dir).resolve(), Path(data_dir)
+    with data_folder(data_dir, wait=wait):
+        return _run_ingest(adapter, raw_dir, data_dir, force, strict)
+
+
+def _run_ingest(adapter: Adapter, raw_dir: Path, data_dir: Path, force: bool, strict: bool) -> dict:
     records = adapter.discover(raw_dir)
     for h in hidden_folders(raw_dir) if raw_dir.is_dir() else []:
         say(f"note: skipped hidden folder {h}")
@@ -70,34 +104,87 @@ def run_ingest(adapter: Adapter, raw_dir: str | Path, data_dir: str | Path, forc
             manifest = make_manifest("ingest", {_rel(p, raw_dir): h.result() for p, h in hashes.items()}, params)
             old = manifest_matches(mpath, manifest) and _outputs_exist(data_dir, mpath)
             if old and (data_dir / REPORT_NAME).exists():
-                return {**_summary(adapter.dataset, data_dir), "skipped": True}
+                summary = _summary(adapter.dataset, data_dir)
+                if not (strict and summary["records_skipped"]):
+                    for r in summary["records_skipped"]:
+                        say(f"note: {adapter.dataset} record {r} was skipped (unchanged input; see {REPORT_NAME})")
+                    return {**summary, "skipped": True}
         stage = Stage(data_dir, adapter.dataset)
         try:
-            reports, rec_info = _ingest_records(adapter, records, raw_dir, hashes, stage)
-            stage.commit()
+            reports, rec_info = _ingest_records(adapter, records, raw_dir, hashes, stage, strict)
+            inputs = {_rel(p, raw_dir): h.result() for p, h in hashes.items()}
+            manifest = make_manifest("ingest", inputs, params)
+            manifest["outputs"] = stage.written
+            # tables, report and manifest become current together (one commit point)
+            stage.commit({REPORT_NAME: merged_report(data_dir, adapter.dataset, reports, rec_info),
+                          mpath.name: manifest})
         except BaseException:
             stage.abort()
             raise
-        inputs = {_rel(p, raw_dir): h.result() for p, h in hashes.items()}
-    merge_report(data_dir, adapter.dataset, reports, rec_info)
-    manifest = make_manifest("ingest", inputs, params)
-    manifest["outputs"] = stage.written
-    write_json(mpath, manifest)
     return {**_summary(adapter.dataset, data_dir), "skipped": False}
 
 
-def _ingest_records(adapter, records: list[RawRecord], raw_dir: Path, hashes: dict, stage: Stage):
+def _read_record(adapter, rec: RawRecord, raw_dir: Path, strict: bool):
+    """Read every file of ``rec``: (file reports, table -> frames, table -> reports, error or None).
+
+    On an :class:`IngestError` (re-raised when ``strict``) the record is
+    unusable: the files read so far and the failing one are marked skipped,
+    the rest are listed unread.
+    """
+    reps: list[FileReport] = []
+    parts: dict[str, list[pl.DataFrame]] = {}
+    sources: dict[str, list[FileReport]] = {}
+    for i, f in enumerate(rec.files):
+        rep = FileReport(adapter.dataset, rec.record, f.kind, _rel(f.path, raw_dir))
+        reps.append(rep)
+        try:
+            try:
+                for table, df in adapter.read(rec, f, rep):
+                    parts.setdefault(table, []).append(df)
+                    sources.setdefault(table, []).append(rep)
+            except OSError as e:  # unreadable, a link loop, ...: fatal (exit 2), naming the whole path
+                raise _named(e, f.path) from e
+        except IngestError as e:
+            if strict:
+                raise
+            rep.rows_read = 0  # the file could not be read through
+            for r in reps:
+                r.skip(str(e) if r is rep else None)
+            for g in rec.files[i + 1:]:
+                other = FileReport(adapter.dataset, rec.record, g.kind, _rel(g.path, raw_dir))
+                other.skip(f"not read: record skipped because of {rep.path}")
+                reps.append(other)
+            return reps, {}, {}, e
+    return reps, parts, sources, None
+
+
+def _named(e: OSError, path: Path) -> OSError:
+    """``e`` naming ``path`` in full (polars gives no errno and cuts long paths: "... (os error 13): ...ab.csv")."""
+    if e.filename is not None and e.errno is not None:
+        return e
+    code = e.errno
+    if code is None and (m := re.search(r"os error (\d+)", str(e))):
+        code = int(m.group(1))
+    if code is None:
+        return OSError(f"{path}: {e}")
+    return OSError(code, os.strerror(code), str(path))
+
+
+def _ingest_records(adapter, records: list[RawRecord], raw_dir: Path, hashes: dict, stage: Stage, strict: bool = False):
     reports: list[FileReport] = []
     rec_info: dict[str, dict] = {}
+    errors: list[IngestError] = []
     for rec in progress(records, desc=f"ingest {adapter.dataset}", unit="record", disable=len(records) < 2):
-        parts: dict[str, list[pl.DataFrame]] = {}
-        sources: dict[str, list[dict]] = {}
-        for f in rec.files:
-            rep = FileReport(adapter.dataset, rec.record, f.kind, _rel(f.path, raw_dir))
-            for table, df in adapter.read(rec, f, rep):
-                parts.setdefault(table, []).append(df)
-                sources.setdefault(table, []).append(rep)
-            reports.append(rep)
+        reps, parts, sources, err = _read_record(adapter, rec, raw_dir, strict)
+        reports.extend(reps)
+        if err is not None:
+            errors.append(err)
+            for r in reps:
+                r.sha256 = hashes[raw_dir / r.path].result()
+            rec_info[rec.record] = {"location": rec.location, "files": [_rel(f.path, raw_dir) for f in rec.files],
+                                    "missing": rec.missing, "ignored_files": rec.ignored, "tables": [],
+                                    "skipped": True, "error": str(err)}
+            continue
         for table, dfs in parts.items():
             df = pl.concat(dfs) if len(dfs) > 1 else dfs[0]  # e.g. SinD vehicles, then pedestrians
             for r in sources[table]:
@@ -109,6 +196,13 @@ def _ingest_records(adapter, records: list[RawRecord], raw_dir: Path, hashes: di
         rec_info[rec.record] = {"location": rec.location, "files": [_rel(f.path, raw_dir) for f in rec.files],
                                 "missing": rec.missing, "ignored_files": rec.ignored,
                                 "tables": sorted(parts)}
+    if errors and len(errors) == len(records):  # nothing usable: a fatal error (exit code 2), nothing committed
+        raise errors[0] if len(errors) == 1 else IngestError(
+            f"no {adapter.dataset} record could be ingested ({len(errors)} records); first: {errors[0]}")
+    for r, info in rec_info.items():
+        if info.get("skipped"):
+            say(f"warning: {adapter.dataset} record {r} skipped (nothing written; --strict stops instead): "
+                f"{info['error']}")
     return reports, rec_info
 
 
@@ -138,5 +232,8 @@ def _summary(dataset: str, data_dir: Path) -> dict:
 
     rep = read_json(data_dir / REPORT_NAME)
     tot = rep["totals"].get(dataset, {})
-    n_rec = sum(1 for v in rep["records"].values() if v["dataset"] == dataset)
-    return {"dataset": dataset, "records": n_rec, **tot, "report": str(data_dir / REPORT_NAME)}
+    mine = {k.split("/", 1)[1]: v for k, v in rep["records"].items() if v["dataset"] == dataset}
+    skipped = sorted(r for r, v in mine.items() if v.get("skipped"))
+    tot = {k: v for k, v in tot.items() if k != "records_skipped"}
+    return {"dataset": dataset, "records": len(mine) - len(skipped), **tot, "records_skipped": skipped,
+            "report": str(data_dir / REPORT_NAME)}

@@ -5,8 +5,11 @@ RAW_DIR may be the release root (holding ``recorded_trackfiles/``), the
 scenario folders (``.TestScenarioForScripts``, the official toy scenario) are
 skipped unless given directly. record = ``<scenario>_<NNN>`` (leading dots
 stripped), location = scenario. Heading = psi_rad for vehicles, null for
-pedestrians (whose files have no psi_rad / length / width). Bad-input policy:
-:mod:`satp.ingest.base`.
+pedestrians (whose files have no psi_rad / length / width). ``agent_type`` is
+optional (older releases and many copies lack it): without it every row gets
+agent_type 'unknown' with an empty ``raw_agent_type``, the file lists it in
+``missing_optional_columns`` and its rows count as the repair
+``missing_agent_type_column``. Bad-input policy: :mod:`satp.ingest.base`.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from satp.ingest.tracks import BASE_DTYPES, canonical_tracks
 FILE_RE = re.compile(r"^(vehicle|pedestrian)_tracks_(\d+)\.csv$")
 VEH_COLS = ["track_id", "frame_id", "timestamp_ms", "agent_type", "x", "y", "vx", "vy", "psi_rad", "length", "width"]
 PED_COLS = ["track_id", "frame_id", "timestamp_ms", "agent_type", "x", "y", "vx", "vy"]
+OPTIONAL = ["agent_type"]
 
 
 def _scenario_dirs(raw_dir: Path) -> list[Path]:
@@ -61,8 +65,9 @@ class InteractionAdapter(Adapter):
         vehicle = f.kind == "vehicle_tracks"
         dtypes = {**BASE_DTYPES, "psi_rad": pl.Float64} if vehicle else dict(BASE_DTYPES)
         cols = VEH_COLS if vehicle else PED_COLS
-        df = read_csv_checked(f.path, rep, dtypes, cols, cols)
+        df = read_csv_checked(f.path, rep, dtypes, [c for c in cols if c not in OPTIONAL], cols)
         if df is None:
             yield "tracks", _empty("tracks")
             return
+        rep.missing_optional_columns = [c for c in OPTIONAL if c not in df.columns]
         yield "tracks", canonical_tracks(df, rep, rec.location, ["psi_rad"] if vehicle else [])

@@ -2,7 +2,8 @@
 
 Files read per record (names matched case-insensitively): ``Veh_smoothed_tracks.csv``
 and ``Ped_smoothed_tracks.csv`` (-> tracks), ``Veh_tracks_meta.csv``
-(-> vehicle_meta, CrossType and Signal_Violation_Behavior kept),
+(-> vehicle_meta, CrossType and Signal_Violation_Behavior kept: stripped, raw, and
+as the enums ``crossing`` / ``violation`` of :mod:`satp.scenario`),
 ``Ped_tracks_meta.csv`` (-> ped_meta), the traffic-light file
 (``Traffic_Lights.csv`` / ``TrafficLight_*.csv`` -> traffic_lights, long
 format) and ``recording_metas.csv`` (-> recording_meta). Files a record lacks
@@ -37,6 +38,7 @@ from satp.ingest.base import (
     RawFile,
     RawRecord,
     apply_rejects,
+    count_empty,
     count_repairs,
     ensure_columns,
     map_agent_type,
@@ -45,7 +47,8 @@ from satp.ingest.base import (
     reject_duplicates,
 )
 from satp.ingest.report import FileReport
-from satp.ingest.tracks import BASE_DTYPES, canonical_tracks
+from satp.ingest.tracks import ACCEL_DTYPES, BASE_DTYPES, canonical_tracks
+from satp.scenario import crossing_expr, violation_expr
 
 F64, I64, STR = pl.Float64, pl.Int64, pl.String
 
@@ -131,10 +134,11 @@ def _empty(table: str) -> pl.DataFrame:
 def read_tracks(path: Path, rep: FileReport, location: str, vehicle: bool) -> pl.DataFrame:
     """A SinD Veh_/Ped_smoothed_tracks.csv -> canonical tracks rows."""
     heading = ["heading_rad", "yaw_rad"] if vehicle else []
-    dtypes = {**BASE_DTYPES, **{c: F64 for c in heading}}
+    dtypes = {**BASE_DTYPES, **{c: F64 for c in heading}, **ACCEL_DTYPES}
     required = ["track_id", "frame_id", "timestamp_ms", "agent_type", "x", "y", "vx", "vy"]
     required += ["length", "width"] if vehicle else []
-    df = read_csv_checked(path, rep, dtypes, required, VEH_KNOWN if vehicle else PED_KNOWN)
+    unused = {c: F64 for c in ("v_lon", "v_lat", "a_lon", "a_lat")} if vehicle else {}  # read, not kept
+    df = read_csv_checked(path, rep, dtypes, required, VEH_KNOWN if vehicle else PED_KNOWN, unused)
     if df is None:
         return _empty("tracks")
     rep.missing_optional_columns = [c for c in heading if c not in df.columns]
@@ -154,10 +158,15 @@ def read_meta(path: Path, rep: FileReport, location: str, table: str) -> pl.Data
     if df is None:
         return _empty(table)
     rep.missing_optional_columns = [c for c in dtypes if c not in df.columns]
+    had_num = [c for c in dtypes if dtypes[c] != STR and c in df.columns]
     df = ensure_columns(df, dtypes)
     df = apply_rejects(df, rep, [("missing_track_id", pl.col("trackId").is_null() | (pl.col("trackId").str.strip_chars() == ""))])
+    if table == "vehicle_meta":  # the raw strings as in the file, before stripping (e.g. "yellow-light running ")
+        df = df.with_columns(pl.col("CrossType").alias("cross_type_raw"),
+                             pl.col("Signal_Violation_Behavior").alias("signal_violation_raw"))
     df = _strip(df, ["trackId"] + [c for c in ("CrossType", "Signal_Violation_Behavior") if c in dtypes])
     df = reject_duplicates(df, rep, ["trackId"])
+    df = count_empty(df, had_num, "empty_number_to_null")
     raw_c, typ, grp = map_agent_type(df, "class")
     bad_num = [c for c in dtypes if dtypes[c] != STR]
     df = df.with_columns(
@@ -165,7 +174,8 @@ def read_meta(path: Path, rep: FileReport, location: str, table: str) -> pl.Data
         pl.col("initialFrame").alias("initial_frame"), pl.col("finalFrame").alias("final_frame"),
         pl.col("Frame_nums").alias("frame_nums"), (typ == "unknown").alias("__rep_unknown_agent_type"),
         pl.any_horizontal([pl.col(f"__invalid_{c}") for c in bad_num]).alias("__rep_invalid_number_to_null"),
-        *([pl.col("CrossType").alias("cross_type"), pl.col("Signal_Violation_Behavior").alias("signal_violation_behavior")]
+        *([pl.col("CrossType").alias("cross_type"), pl.col("Signal_Violation_Behavior").alias("signal_violation_behavior"),
+           crossing_expr("CrossType").alias("crossing"), violation_expr("Signal_Violation_Behavior").alias("violation")]
           if table == "vehicle_meta" else []),
     )
     df = count_repairs(df, rep)
@@ -221,7 +231,10 @@ def read_recording(path: Path, rep: FileReport, location: str) -> pl.DataFrame:
     if df is None:
         return _empty("recording_meta")
     rep.missing_optional_columns = [c for c in dtypes if c not in df.columns]
+    had_num = [c for c in dtypes if c in df.columns and (dtypes[c] != STR or c == "Record duration")]
     df = ensure_columns(df, dtypes)
+    df = apply_rejects(df, rep, [])
+    df = count_empty(df, had_num, "empty_number_to_null")
     dur = pl.col("Record duration").str.strip_chars().str.strip_suffix("s").cast(F64, strict=False)
     df = df.with_columns(
         (pl.col("Record duration").is_not_null() & dur.is_null()).alias("__rep_invalid_duration_to_null"),

@@ -46,6 +46,23 @@ Normalisation buffers (not parameters, fitted on the stage-2 training rows by
 :meth:`SAModule.fit_normalisation`): per-channel feature mean/std, a scalar
 ``pos_scale`` (RMS of pred, m) and ``out_scale`` (mean label per output value, m).
 
+Variants beyond the paper (``SAConfig.frame`` / ``kinematics``; the paper's
+configuration stays the reference row):
+
+* ``frame="agent"``: the predicted trajectory (and the history, below) enter
+  rotated into the agent's heading frame, the x axis along its last observed
+  displacement (from ``hist``; when it moved less than :data:`MIN_MOVE` m in
+  the last step, the direction of its whole history; when that is also
+  shorter, no rotation). Roads that point in different directions in two
+  scenes then look alike to the module. Only with ``label="distance"``, which
+  is rotation invariant.
+* ``kinematics=True``: the agent's own history positions ``hist`` (N, T_h, 2,
+  relative to the last observed position, divided by ``pos_scale``),
+  flattened, are concatenated to the fused input of every future step (2 T_h
+  more inputs to the error estimator's encoder).
+
+Both need ``hist`` in :meth:`SAModule.forward` (the stage-1 cache holds it).
+
 Parameter count with the paper's configuration (concat-lstm-distance, F = 64):
 Seq2Seq 78,242 + encoder 250 + LSTM 40,800 + decoder 51 = **119,343**, which with
 the 496,302-parameter GRIP++ predictor gives Table I's 615,645.
@@ -64,6 +81,8 @@ FUSIONS = ("concat", "add", "gf")
 ESTIMATORS = ("lstm", "mlp", "conv", "none")
 LABELS = ("distance", "position", "velocity")
 LABEL_DIM = {"distance": 1, "position": 2, "velocity": 2}
+FRAMES = ("world", "agent")
+MIN_MOVE = 0.05  # m: below this the last step gives no heading (0.1 m/s at 2 Hz)
 
 
 @dataclass
@@ -80,11 +99,20 @@ class SAConfig:
     layers: int = 2
     conv_kernel: int = 3
     dropout: float = 0.0
+    frame: str = "world"  # beyond the paper: "agent" rotates inputs into the heading frame
+    kinematics: bool = False  # beyond the paper: the agent's own history as an input
 
     def __post_init__(self):
-        for name, allowed in (("fusion", FUSIONS), ("estimator", ESTIMATORS), ("label", LABELS)):
+        for name, allowed in (("fusion", FUSIONS), ("estimator", ESTIMATORS), ("label", LABELS),
+                              ("frame", FRAMES)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"SAConfig.{name} = {getattr(self, name)!r}; expected one of {allowed}")
+        if self.frame == "agent" and self.label != "distance":
+            raise ValueError(f"SAConfig.frame = 'agent' needs label 'distance' (rotation invariant), got {self.label!r}")
+
+    @property
+    def needs_hist(self) -> bool:
+        return self.frame == "agent" or self.kinematics
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -95,7 +123,7 @@ class SAConfig:
 
     @property
     def fused_dim(self) -> int:
-        return 4 if self.fusion == "concat" else 2
+        return (4 if self.fusion == "concat" else 2) + (2 * self.history if self.kinematics else 0)
 
 
 class _PerStepMLP(nn.Module):
@@ -169,25 +197,54 @@ class SAModule(nn.Module):
         zero = x.new_zeros((x.shape[0], 1, 2))
         return self.gf(x, zero, self.cfg.future)
 
-    def fuse(self, g: torch.Tensor, pred: torch.Tensor) -> torch.Tensor:
+    def fuse(self, g: torch.Tensor, pred: torch.Tensor, hist: torch.Tensor | None = None) -> torch.Tensor:
+        if self.cfg.needs_hist and hist is None:
+            raise ValueError(f"SA variant frame={self.cfg.frame} kinematics={self.cfg.kinematics} needs hist")
+        if self.cfg.frame == "agent":
+            rot = heading_rotation(hist)
+            pred, hist = pred @ rot, hist @ rot
         p = pred / self.pos_scale
         if self.cfg.fusion == "concat":
-            return torch.cat([g, p], dim=-1)
-        if self.cfg.fusion == "add":
-            return g + p
-        return g
+            out = torch.cat([g, p], dim=-1)
+        elif self.cfg.fusion == "add":
+            out = g + p
+        else:
+            out = g
+        if self.cfg.kinematics:
+            k = (hist / self.pos_scale).flatten(1)[:, None].expand(-1, out.shape[1], -1)
+            out = torch.cat([out, k.to(out.dtype)], dim=-1)
+        return out
 
     def normalise(self, feature: torch.Tensor) -> torch.Tensor:
         """The graph-feature Seq2Seq's input: (feature - mean) / std, (N, T_h, F)."""
         return (feature - self.feat_mean) / self.feat_std
 
-    def estimate(self, g: torch.Tensor, pred: torch.Tensor) -> torch.Tensor:
-        """Fusion + error estimation on the processed feature g (N, T_f, 2) -> (N, T_f, D)."""
-        h = self.temporal(self.encoder(self.fuse(g, pred.to(g.dtype))))
+    def estimate(self, g: torch.Tensor, pred: torch.Tensor, hist: torch.Tensor | None = None) -> torch.Tensor:
+        """Fusion + error estimation on the processed feature g (N, T_f, 2) -> (N, T_f, D).
+
+        ``hist`` (N, T_h, 2): history positions relative to the last observed one (m), for the
+        ``frame="agent"`` and ``kinematics`` variants (ignored by the paper's)."""
+        hist = hist.to(g.dtype) if hist is not None else None
+        h = self.temporal(self.encoder(self.fuse(g, pred.to(g.dtype), hist)))
         return torch.relu(self.decoder(h)) * self.out_scale
 
-    def forward(self, feature: torch.Tensor, pred: torch.Tensor) -> torch.Tensor:
-        return self.estimate(self.process_feature(feature), pred)
+    def forward(self, feature: torch.Tensor, pred: torch.Tensor, hist: torch.Tensor | None = None) -> torch.Tensor:
+        return self.estimate(self.process_feature(feature), pred, hist)
+
+
+def heading_rotation(hist: torch.Tensor) -> torch.Tensor:
+    """(N, T_h, 2) history relative to the last observed position -> (N, 2, 2) rotations R with
+    ``x @ R`` = x in the agent's heading frame (x axis along the heading; see the module docstring)."""
+    last = -hist[:, -2]  # p(t0) - p(t0 - dt), as p(t0) = 0
+    whole = -hist[:, 0]
+    use_last = torch.linalg.vector_norm(last, dim=-1, keepdim=True) >= MIN_MOVE
+    d = torch.where(use_last, last, whole)
+    n = torch.linalg.vector_norm(d, dim=-1, keepdim=True)
+    moving = n >= MIN_MOVE
+    c = torch.where(moving, d[:, :1] / n.clamp(min=1e-9), torch.ones_like(n))
+    s = torch.where(moving, d[:, 1:] / n.clamp(min=1e-9), torch.zeros_like(n))
+    # row vectors: [x, y] @ [[c, -s], [s, c]] = [x c + y s, -x s + y c] (rotation by -heading)
+    return torch.stack([torch.cat([c, -s], -1), torch.cat([s, c], -1)], dim=1)
 
 
 # -- labels and estimates -----------------------------------------------------------------

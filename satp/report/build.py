@@ -4,7 +4,9 @@ The page (``out_dir/index.html``, inline CSS, figures as base64 PNG, no
 network) shows the run's data and configuration, Tables I-VI computed from
 ``metrics.parquet`` with the paper's values beside them, the cutoff curves
 (Fig. 4), SAS per future step and per agent group, a Fig. 5-like qualitative
-figure, and parameters and time per frame from ``efficiency.parquet``.
+figure, parameters and time per frame from ``efficiency.parquet``, and the
+conformal bounds, failure alarms and scenario slices of ``satp calibrate``
+(section "Guarantees and alarms", :mod:`satp.report.guarantees`).
 Anything the run did not produce is shown as "not computed in this run".
 ``out_dir/manifest.json`` records the input hashes.
 """
@@ -22,6 +24,8 @@ import satp
 from satp.evaluate import read_metrics
 from satp.io import atomic_path, file_hash, git_commit, make_manifest, tree_hash, write_json
 from satp.report import figures, paper
+from satp.report.guarantees import guarantees_section
+from satp.report.budget import render_budgets, training_budgets
 from satp.report.data import (
     DATASET_DISPLAY, METHOD_ORDER, agent_scores, agent_steps, dataset_rank, display, method_rank, read_optional,
     run_facts,
@@ -91,7 +95,7 @@ def _run_section(run_dir: Path, facts: dict, date: str) -> str:
     return section("The run", "".join(out), "run")
 
 
-def _tables_section(metrics: pl.DataFrame | None) -> str:
+def _tables_section(metrics: pl.DataFrame | None, budgets: pl.DataFrame | None = None) -> str:
     parts = []
     for t in TABLES:
         ours = render_table(metrics, t)
@@ -99,6 +103,8 @@ def _tables_section(metrics: pl.DataFrame | None) -> str:
             f"<h3>{escape(TITLES[t])}</h3><div class='pair'><div><p class='lbl'>This run</p>{ours}</div>"
             f"<div class='paperbox'><p class='lbl'>{paper.LABEL} (SinD / VA test sets)</p>{render_paper(t)}</div></div>"
         )
+        if t == "I":
+            parts.append(f"<h3>Training budgets of the methods in Table I</h3>{render_budgets(budgets)}")
     cap = ("<p class='cap'>Cells of this run: AUCOC (m) / SAS as in the paper, then the bootstrap 95% CI of SAS, "
            "the mean error of the method's own trajectories and the number of agents. The paper's values were "
            "measured on the real SinD and INTERACTION VA data and are shown for reference only.</p>")
@@ -200,13 +206,14 @@ def _figures_section(run_dir: Path, facts: dict, metrics, scores, sa_variant) ->
 
 def _manifest(run_dir: Path) -> dict:
     inputs = {}
-    for name in ("metrics.parquet", "efficiency.parquet", "run.json"):
+    for name in ("metrics.parquet", "efficiency.parquet", "run.json", "coverage.parquet", "alarms.parquet",
+                 "slices.parquet"):
         if (run_dir / name).exists():
             inputs[name] = file_hash(run_dir / name)
     for name in ("predictions", "diagnostics"):
         if (run_dir / name).is_dir():
             inputs[name] = tree_hash(run_dir / name)
-    return make_manifest("report", inputs, {"run_dir": str(run_dir.resolve()), "n_cases": N_CASES})
+    return make_manifest("report", inputs, {"n_cases": N_CASES})
 
 
 def build_report(run_dir: str | Path, out_dir: str | Path) -> Path:
@@ -227,8 +234,8 @@ def build_report(run_dir: str | Path, out_dir: str | Path) -> Path:
     eff = read_optional(run_dir / "efficiency.parquet")
     scores = agent_scores(run_dir)
     sa_variant = primary_sa_variant(metrics, scores)
-    body = (_run_section(run_dir, facts, date) + _tables_section(metrics) + _efficiency_section(eff)
-            + _figures_section(run_dir, facts, metrics, scores, sa_variant))
+    body = (_run_section(run_dir, facts, date) + _tables_section(metrics, training_budgets(run_dir)) + _efficiency_section(eff)
+            + _figures_section(run_dir, facts, metrics, scores, sa_variant) + guarantees_section(run_dir, sa_variant))
     meta = (f"Run <code>{escape(str(run_dir))}</code> · satp {escape(satp.__version__)} · commit "
             f"{escape(git_commit()[:12])} · {date} UTC · self-contained, opens from disk")
     html = page("Self-aware trajectory prediction: run report", meta, body)

@@ -26,9 +26,14 @@ DISPLAY = {
     "joint": "Single-stage (weighting)",
     "mu": "MU predictor",
     "cv": "Constant velocity",
+    "floor_speed": "Floor: last-step speed (no learning, beyond the paper)",
+    "floor_accel": "Floor: last-step acceleration (no learning, beyond the paper)",
+    "floor_path": "Floor: predicted path length (no learning, beyond the paper)",
+    "floor_fitted": "Floor: gradient-boosted kinematic regression (beyond the paper)",
 }
 #: Row order of Table I (others follow alphabetically).
-METHOD_ORDER = ("mu_nmap", "mu_entropy", "mc_dropout", "ensemble", "ae", "sa", "joint")
+METHOD_ORDER = ("mu_nmap", "mu_entropy", "mc_dropout", "ensemble", "ae", "sa", "joint",
+                "floor_speed", "floor_accel", "floor_path", "floor_fitted")
 GROUP_DISPLAY = {
     "small_vehicle": "Small vehicle",
     "big_vehicle": "Big vehicle",
