@@ -49,11 +49,12 @@ from satp.models.ae import AEConfig, HistoryDecoder, recon_error
 from satp.models.base import GripAdapter, PredictorOutput
 from satp.models.grip import GripConfig, GripPredictor, count_parameters
 from satp.models.mu import MUConfig, MUPredictor, maneuver_labels, mu_loss
-from satp.outputs import AGENT_COLUMNS, write_diagnostics, write_predictions
+from satp.outputs import AGENT_COLUMNS, table_path, write_diagnostics, write_predictions
 from satp.predictor import (agent_rows, batch_loss, data_hash, evaluate, gather_batch,
-                            grip_config_for, load_predictor, rel_targets, run_data_dir, split_ids, to_world,
-                            windows_path)
-from satp.training import IndexDataset, TrainConfig, fit, load_checkpoint, seed_everything
+                            grip_config_for, load_predictor, predictor_outputs, rel_targets, run_data_dir,
+                            split_ids, to_world, windows_path)
+from satp.training import (IndexDataset, TrainConfig, begin_staging, checkpoint_stale, commit_staging, fit,
+                            load_checkpoint, seed_everything)
 from satp.window_store import WindowStore
 
 TRAINABLE = ("mu", "mc_dropout", "ensemble", "ae")  # "mc-dropout" is accepted too
@@ -308,7 +309,7 @@ def available_methods(run_dir: str | Path) -> list[str]:
     """Methods with what they need in RUN_DIR (predictor first; sa variants as ``sa:<variant>``)."""
     run = Path(run_dir)
     out = ["predictor"] if (run / "predictor" / "best.pt").exists() else []
-    out += [f"sa:{p.parent.name}" for p in sorted((run / "sa").glob("*/best.pt"))]
+    out += [f"sa:{p.parent.name}" for p in sorted((run / "sa").glob("*/best.pt")) if not p.parent.name.startswith(".")]
     if (_dir(run, "mu") / "best.pt").exists():
         out.append("mu")
     if out and out[0] == "predictor" and (_dir(run, "mc_dropout") / "config.json").exists():
@@ -395,15 +396,29 @@ def _train_grip_like(kind: str, model: nn.Module, store: WindowStore, out_dir: P
     return {"best": res["best"], "parameters": count_parameters(model), "epochs_run": res["epochs_run"]}
 
 
-def _manifested(out_dir: Path, manifest: dict, force: bool, work: Callable[[], dict]) -> dict:
-    """Run ``work`` unless out_dir/manifest.json matches; record its result in the manifest."""
+def _manifested(out_dir: Path, manifest: dict, force: bool, work: Callable[[Path], dict],
+                tcfg: TrainConfig | None = None, stale_outputs: Callable[[], list] = list) -> dict:
+    """Run ``work(folder)`` unless out_dir/manifest.json matches; record its result in the manifest.
+
+    ``work`` trains into the hidden sibling ``.<name>.new/`` (resumed after a kill when it was
+    started for the same manifest key and ``tcfg``), which replaces ``out_dir`` only when done,
+    removing the old model's ``stale_outputs()`` (its predictions / diagnostics) in the same step.
+    """
     if not force and manifest_matches(out_dir / "manifest.json", manifest):
         return {**read_json(out_dir / "manifest.json").get("result", {}), "skipped": True}
-    if force:
-        for n in ("best.pt", "last.pt", "train_log.jsonl"):
-            (out_dir / n).unlink(missing_ok=True)
-    result = work()
-    write_json(out_dir / "manifest.json", {**manifest, "result": result})
+
+    def stale(d: Path) -> bool:
+        pending = d / "pending.json"
+        if pending.exists() and read_json(pending).get("key") != manifest["key"]:
+            return True
+        return tcfg is not None and checkpoint_stale(d, tcfg, {}, ())
+
+    stage = begin_staging(out_dir, force, stale)
+    write_json(stage / "pending.json", {"key": manifest["key"]})
+    result = work(stage)
+    write_json(stage / "manifest.json", {**manifest, "result": result})
+    (stage / "pending.json").unlink()
+    commit_staging(stage, out_dir, stale_outputs())
     return {**result, "skipped": False}
 
 
@@ -513,12 +528,12 @@ def train_baseline(
         mcfg = MUConfig(grip=gcfg, history=int(store.meta["history"]))
         man = make_manifest("baseline-mu", {"windows": dh}, {"mu": mcfg.to_dict(), "train": tcfg.to_dict()})
 
-        def work():
+        def work(folder):
             seed_everything(tcfg.seed)
-            return _train_grip_like("mu", MUPredictor(mcfg), store, out, tcfg, {"mu_config": mcfg.to_dict()},
+            return _train_grip_like("mu", MUPredictor(mcfg), store, folder, tcfg, {"mu_config": mcfg.to_dict()},
                                     _mu_batch_loss, dev, quiet)
 
-        result = _manifested(out, man, force, work)
+        result = _manifested(out, man, force, work, tcfg, lambda: predictor_outputs(run_dir, "mu"))
     elif n == "ensemble":
         gcfg = _predictor_grip(run_dir, store.meta)
         for stale in out.glob("member_*"):
@@ -528,15 +543,15 @@ def train_baseline(
         for k in range(members):
             kcfg = TrainConfig(**{**tcfg.to_dict(), "seed": 1000 * (k + 1) + seed})
             mdir = out / f"member_{k}"
-            mdir.mkdir(parents=True, exist_ok=True)
             man = make_manifest("baseline-ensemble", {"windows": dh}, {"grip": gcfg.to_dict(), "train": kcfg.to_dict()})
 
-            def work(kcfg=kcfg, mdir=mdir):
+            def work(folder, kcfg=kcfg):
                 seed_everything(kcfg.seed)
-                return _train_grip_like("ensemble", GripPredictor(gcfg), store, mdir, kcfg, {"member_seed": kcfg.seed},
-                                        batch_loss, dev, quiet)
+                return _train_grip_like("ensemble", GripPredictor(gcfg), store, folder, kcfg,
+                                        {"member_seed": kcfg.seed}, batch_loss, dev, quiet)
 
-            result["members"].append(_manifested(mdir, man, force, work))
+            result["members"].append(_manifested(mdir, man, force, work, kcfg,
+                                                 lambda: predictor_outputs(run_dir, "ensemble")))
         result["parameters"] = sum(m["parameters"] for m in result["members"])
         result["skipped"] = all(m["skipped"] for m in result["members"])
     else:  # ae
@@ -545,7 +560,8 @@ def train_baseline(
         acfg = AEConfig(feature_dim=int(load_checkpoint(ppath)["meta"]["grip_config"]["channels"]))
         man = make_manifest("baseline-ae", {"windows": dh, "predictor": phash},
                             {"ae": acfg.to_dict(), "train": tcfg.to_dict()})
-        result = _manifested(out, man, force, lambda: _train_ae(run_dir, store, out, tcfg, dev, quiet, acfg))
+        result = _manifested(out, man, force, lambda folder: _train_ae(run_dir, store, folder, tcfg, dev, quiet, acfg),
+                             tcfg, lambda: [table_path(run_dir, "diagnostics", "ae", "default")])
     say(f"[baseline {n}] total parameters: {result['parameters']:,}")
     return {"name": n, **result}
 

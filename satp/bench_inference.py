@@ -48,13 +48,26 @@ def _devices(device: str) -> list[torch.device]:
     return [dev]
 
 
-def _label(method: str, methods: list[str]) -> str:
-    """'sa:<variant>' -> 'sa' for the paper's variant (or the only/first one), else kept."""
-    if not method.startswith("sa:"):
-        return method
-    sas = [m for m in methods if m.startswith("sa:")]
-    main = f"sa:{PAPER_SA_VARIANT}" if f"sa:{PAPER_SA_VARIANT}" in sas else sas[0]
-    return "sa" if method == main else method
+def _label(method: str, sa_variant: str = PAPER_SA_VARIANT) -> str:
+    """'sa:<sa_variant>' -> 'sa' (exactly the named variant; never another one), else kept."""
+    return "sa" if method == f"sa:{sa_variant}" else method
+
+
+def _methods(run_dir: Path, methods: list[str] | None, sa_variant: str) -> list[str]:
+    """The methods to time: ``methods`` (``sa`` = ``sa:<sa_variant>``) or all trained ones; every one must be there."""
+    have = available_methods(run_dir)
+    if methods is None:
+        sas = [m for m in have if m.startswith("sa:")]
+        if sas and f"sa:{sa_variant}" not in sas:
+            raise ValueError(f"{run_dir}: SA variant sa:{sa_variant} is not trained (no "
+                             f"{run_dir / 'sa' / sa_variant / 'best.pt'}; trained: {', '.join(sas)}); train it or "
+                             "name the variants to time")
+        return have
+    names = [f"sa:{sa_variant}" if m == "sa" else m for m in methods]
+    missing = [m for m in names if m not in have]
+    if missing:
+        raise ValueError(f"{run_dir}: not trained: {', '.join(missing)} (trained: {', '.join(have) or 'nothing'})")
+    return names
 
 
 def _frames(store: WindowStore, n: int) -> np.ndarray:
@@ -80,7 +93,8 @@ def _time_device(runners: dict[str, Runner], batches: list[dict], dev: torch.dev
 
 
 def bench_inference(run_dir: str | Path, frames: int = 200, threads: int = 2, device: str = "auto",
-                    warmup: int = 20, methods: list[str] | None = None, quiet: bool = False) -> pl.DataFrame:
+                    warmup: int = 20, methods: list[str] | None = None, quiet: bool = False,
+                    sa_variant: str = PAPER_SA_VARIANT) -> pl.DataFrame:
     """Time every method present in RUN_DIR (or ``methods``); write RUN_DIR/efficiency.parquet.
 
     Args:
@@ -88,12 +102,16 @@ def bench_inference(run_dir: str | Path, frames: int = 200, threads: int = 2, de
         threads: torch intra-op threads for the CPU runs.
         device: auto (CPU, plus CUDA when present), cpu or cuda.
         warmup: untimed frames first.
+        methods: the methods to time (``sa`` = ``sa:<sa_variant>``); default: every trained one. A named
+            method or variant that is not trained raises ValueError (no other one is timed in its place).
+        sa_variant: the SA variant labelled ``sa`` (the paper's by default); when the run has SA variants
+            but not this one, the default method list raises ValueError naming it.
 
     Returns: the efficiency table (method, params, ms_per_frame, ms_p90, device, threads, agents_per_frame).
     """
     run_dir = Path(run_dir)
     store = WindowStore(windows_path(run_data_dir(run_dir)))
-    names = methods or available_methods(run_dir)
+    names = _methods(run_dir, methods, sa_variant)
     if "predictor" not in names:
         raise FileNotFoundError(f"{run_dir / 'predictor' / 'best.pt'}: the predictor is needed as the reference")
     ids = _frames(store, frames + warmup)
@@ -108,7 +126,7 @@ def bench_inference(run_dir: str | Path, frames: int = 200, threads: int = 2, de
             times = _time_device(runners, cpu_batches, dev, warmup)
             dname = "cpu" if dev.type == "cpu" else f"cuda:{torch.cuda.get_device_name(dev)}"
             for m, t in times.items():
-                rows.append({"method": _label(m, names), "params": runners[m].params,
+                rows.append({"method": _label(m, sa_variant), "params": runners[m].params,
                              "ms_per_frame": float(np.median(t)), "ms_p90": float(np.percentile(t, 90)),
                              "device": dname, "threads": threads, "agents_per_frame": agents})
     finally:

@@ -33,8 +33,8 @@ from satp.device import resolve
 from satp.io import file_hash, git_commit, make_manifest, manifest_matches, read_json, tree_hash, write_json
 from satp.models.base import GripAdapter, PredictorOutput, last_observed
 from satp.models.grip import GripConfig, GripPredictor, count_parameters
-from satp.training import (IndexDataset, TrainConfig, checkpoint_stale, clear_checkpoints, fit, load_checkpoint,
-                            seed_everything)
+from satp.training import (IndexDataset, TrainConfig, begin_staging, checkpoint_stale, clear_checkpoints,  # noqa: F401
+                            commit_staging, fit, load_checkpoint, seed_everything)
 from satp.window_store import WindowStore
 
 BATCH_KEYS = ("features", "hist_xy", "fut_xy", "fut_mask", "present", "target", "origin", "group")
@@ -200,28 +200,28 @@ def train_predictor(
     "history": [...], "parameters": int, "manifest": path, "samples_per_s": float}.
     """
     data_dir, run_dir = Path(data_dir), Path(run_dir)
+    # every argument is checked before anything in RUN_DIR is touched
+    dev = resolve(device)
+    tcfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, step_size=step_size, gamma=gamma,
+                       grad_clip=grad_clip, seed=seed, patience=patience)
     store = WindowStore(windows_path(data_dir))
     wm = store.meta
     cfg = grip_config_for(wm, config)
-    tcfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, step_size=step_size, gamma=gamma,
-                       grad_clip=grad_clip, seed=seed, patience=patience)
     dhash = data_hash(store.path)
     radius, max_hop = float(wm["neighbor_radius"]), int(wm["max_hop"])
     pdir = run_dir / "predictor"
     manifest = make_manifest("predictor", {"windows": dhash},
                              {"grip": cfg.to_dict(), "train": tcfg.to_dict(), "radius": radius})
-    write_run_json(run_dir, data_dir)
     if not force and manifest_matches(pdir / "manifest.json", manifest) and (pdir / "best.pt").exists():
+        write_run_json(run_dir, data_dir)
         old = read_json(pdir / "manifest.json")
         return {**old.get("result", {}), "skipped": True, "manifest": str(pdir / "manifest.json")}
     meta = {"grip_config": cfg.to_dict(), "train_config": tcfg.to_dict(), "data_hash": dhash,
             "git_commit": git_commit(), "radius": radius, "max_hop": max_hop, "windows_meta": wm,
             "data_dir": record_path(data_dir, pdir)}
-    pdir.mkdir(parents=True, exist_ok=True)
-    if force or checkpoint_stale(pdir, tcfg, meta, ("grip_config", "data_hash")):
-        clear_checkpoints(pdir)
-    write_json(pdir / "config.json", {k: v for k, v in meta.items() if k != "git_commit"})
-    dev = resolve(device)
+    write_run_json(run_dir, data_dir)
+    # train beside the old model (RUN_DIR/.predictor.new/, resumable); it replaces predictor/ when done
+    work = begin_staging(pdir, force, lambda d: checkpoint_stale(d, tcfg, meta, ("grip_config", "data_hash")))
     seed_everything(seed)
     adapter = build_adapter(cfg, radius, max_hop).to(dev)
     train_ids, val_ids = split_ids(store, "train"), split_ids(store, "val")
@@ -234,17 +234,36 @@ def train_predictor(
         return {"val_ade": r["ade"], "val_fde": r["fde"]}
 
     t0 = time.perf_counter()
-    res = fit(adapter.model, IndexDataset(train_ids), loss_fn, val_fn, pdir, tcfg, metric="val_ade",
+    res = fit(adapter.model, IndexDataset(train_ids), loss_fn, val_fn, work, tcfg, metric="val_ade",
               meta=meta, desc="predictor", quiet=quiet)
     wall = time.perf_counter() - t0
     train_s = sum(h["seconds"] for h in res["history"][-res["epochs_run"]:]) if res["epochs_run"] else 0.0
     result = {"best": res["best"], "history": res["history"], "parameters": count_parameters(adapter.model),
               "epochs_run": res["epochs_run"], "wall_s": wall,
               "samples_per_s": res["epochs_run"] * len(train_ids) / train_s if train_s else None,
-              "best_checkpoint_hash": file_hash(pdir / "best.pt")}
+              "best_checkpoint_hash": file_hash(work / "best.pt")}
     manifest["result"] = result
-    write_json(pdir / "manifest.json", manifest)
+    write_json(work / "config.json", {k: v for k, v in meta.items() if k != "git_commit"})
+    write_json(work / "manifest.json", manifest)
+    commit_staging(work, pdir, [*predictor_outputs(run_dir), *predictor_outputs(run_dir, "mc_dropout")])
     return {**result, "skipped": False, "manifest": str(pdir / "manifest.json")}
+
+
+def predictor_outputs(run_dir: str | Path, method: str = "predictor") -> list[Path]:
+    """The tables made from ``method``'s trajectories: predictions/<method>__*.parquet and every
+    diagnostics table whose pred_method is ``method`` (they go when that model is replaced)."""
+    import pyarrow.parquet as pq
+
+    run_dir = Path(run_dir)
+    out = sorted((run_dir / "predictions").glob(f"{method}__*.parquet"))
+    for p in sorted((run_dir / "diagnostics").glob("*.parquet")):
+        try:
+            pm = set(pq.read_table(p, columns=["pred_method"]).column("pred_method").to_pylist())
+        except Exception:  # unreadable: leave it to `satp evaluate` to report
+            continue
+        if method in pm:
+            out.append(p)
+    return out
 
 
 def load_predictor(run_dir: str | Path, device: str = "auto", which: str = "best") -> tuple[GripAdapter, dict]:

@@ -57,8 +57,9 @@ from satp.models.sa import (SAConfig, SAModule, count_parameters, make_label, sa
 from satp.models.base import PredictorOutput, slot_mask
 from satp.models.grip import GripConfig, GripPredictor, fused_seq2seq
 from satp.outputs import write_diagnostics
-from satp.training import (IndexDataset, TrainConfig, checkpoint_stale, clear_checkpoints, fit, load_checkpoint,
-                            seed_everything)
+from satp.training import (IndexDataset, TrainConfig, begin_staging, checkpoint_stale, clear_checkpoints,  # noqa: F401
+                            commit_staging, fit, load_checkpoint, remove_outputs, seed_everything)
+from satp.outputs import table_path
 
 SOURCES = ("train", "val", "kfold")
 NORM_ROWS = 100_000  # rows sampled to fit the normalisation buffers
@@ -240,10 +241,11 @@ def summarise(est: np.ndarray, err: np.ndarray, split: np.ndarray) -> dict:
     return out
 
 
-def _write_diag(module: SAModule, store: CacheStore, run_dir: Path, variant: str, pred_method: str,
-                metadata: dict) -> dict:
-    """Diagnose every cache row; pred_method/pred_variant from the cache meta (method/variant) when recorded."""
-    est = estimate(module, store)
+def _write_diag(module: SAModule | None, store: CacheStore, run_dir: Path, variant: str, pred_method: str,
+                metadata: dict, est: np.ndarray | None = None) -> dict:
+    """Diagnose every cache row (or write the estimates ``est`` of all of them, in row order);
+    pred_method/pred_variant from the cache meta (method/variant) when recorded."""
+    est = estimate(module, store) if est is None else est
     sa, sf = scores(torch.from_numpy(est))
     index = store.index.sort("row")
     pm, pv = store.meta.get("method", pred_method), store.meta.get("variant", "default")
@@ -255,10 +257,13 @@ def _write_diag(module: SAModule, store: CacheStore, run_dir: Path, variant: str
 
 # -- load / save --------------------------------------------------------------------------
 def load_sa(run_dir: str | Path, variant: str = "concat-lstm-distance", device: str = "auto",
-            which: str = "best") -> SAModule:
-    """A trained module in eval mode with frozen parameters (joint variants: the SA half of RUN_DIR/joint)."""
+            which: str = "best", folder: str | Path | None = None) -> SAModule:
+    """A trained module in eval mode with frozen parameters (joint variants: the SA half of RUN_DIR/joint).
+
+    ``folder``: read the checkpoint from there instead (a staging folder being committed)."""
     joint = parse_variant(variant)["joint"]
-    path = (Path(run_dir) / "joint" if joint else sa_dir(run_dir, variant)) / f"{which}.pt"
+    ckdir = Path(folder) if folder is not None else (Path(run_dir) / "joint" if joint else sa_dir(run_dir, variant))
+    path = ckdir / f"{which}.pt"
     if not path.exists():
         cmd = "satp train joint DATA_DIR --run RUN_DIR" if joint else f"satp train sa {run_dir}"
         raise FileNotFoundError(f"{path}: no SA checkpoint for variant {variant}; run `{cmd}`")
@@ -373,6 +378,12 @@ def train_sa(
     "diagnostics" (path), "summary" ({split: sas_ade, sas_fde, est/err per step}), "manifest"}.
     """
     run_dir = Path(run_dir)
+    # every argument is checked before anything in RUN_DIR is touched
+    dev = resolve(device)
+    tcfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, step_size=step_size, gamma=gamma, seed=seed,
+                       patience=patience)
+    if select not in ("sas", "loss"):
+        raise ValueError(f"select {select!r}; expected 'sas' or 'loss'")
     variant = variant_name(fusion, estimator, label, source, frame=frame, kinematics=kinematics)
     store = CacheStore(run_dir / "cache")
     shp = store.meta.get("shapes", {})
@@ -381,12 +392,8 @@ def train_sa(
     base.update(fusion=fusion, estimator=estimator, label=label, feature_dim=int(F), history=int(T_h),
                 future=int(store.array("err").shape[1]), frame=frame, kinematics=kinematics)
     cfg = SAConfig(**base)
-    tcfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, step_size=step_size, gamma=gamma, seed=seed,
-                       patience=patience)
     chash = cache_hash(store.path)
     out = sa_dir(run_dir, variant)
-    if select not in ("sas", "loss"):
-        raise ValueError(f"select {select!r}; expected 'sas' or 'loss'")
     manifest = make_manifest("sa", {"cache": chash}, {"variant": variant, "source": source, "sa": cfg.to_dict(),
                                                       "train": tcfg.to_dict(), "select": select})
     if not force and manifest_matches(out / "manifest.json", manifest) and (out / "best.pt").exists():
@@ -397,13 +404,11 @@ def train_sa(
         return {**res, "skipped": True, "manifest": str(out / "manifest.json")}
     meta = {"sa_config": cfg.to_dict(), "variant": variant, "source": source, "cache_hash": chash, "select": select,
             "cache_meta": store.meta, "git_commit": git_commit()}
-    out.mkdir(parents=True, exist_ok=True)
-    if force or checkpoint_stale(out, tcfg, meta, ("sa_config", "cache_hash", "source", "select")):
-        clear_checkpoints(out)
-    write_json(out / "config.json", {k: v for k, v in meta.items() if k != "git_commit"})
-    dev = resolve(device)
+    # train beside the old module (RUN_DIR/sa/.<variant>.new/, resumable); it replaces sa/<variant>/ when done
     seed_everything(seed)
-    fit_rows, val_rows = source_rows(store, source, seed)
+    fit_rows, val_rows = source_rows(store, source, seed)  # raises for source kfold: before anything is touched
+    work = begin_staging(out, force,
+                         lambda d: checkpoint_stale(d, tcfg, meta, ("sa_config", "cache_hash", "source", "select")))
     module = SAModule(cfg)
     norm_rows = np.sort(np.random.default_rng(seed).permutation(fit_rows)[:NORM_ROWS])
     nb = gather_rows(store, norm_rows, label)
@@ -424,16 +429,24 @@ def train_sa(
             rec["val_neg_sas"] = -_val_sas(m, store, val_rows)
         return rec
 
-    res = fit(module, IndexDataset(fit_rows), loss_fn, val_fn, out, tcfg,
+    res = fit(module, IndexDataset(fit_rows), loss_fn, val_fn, work, tcfg,
               metric="val_neg_sas" if select == "sas" else "val_loss",
               params=list(module.parameters()), meta=meta, desc=f"sa {variant}", quiet=quiet)
-    best = load_sa(run_dir, variant, device)
+    best = load_sa(run_dir, variant, device, folder=work)
+    est = estimate(best, store)
+    diag = table_path(run_dir, "diagnostics", "sa", variant)
     result = {"variant": variant, "parameters": n_params, "best": res["best"], "history": res["history"],
               "epochs_run": res["epochs_run"], "fit_rows": int(len(fit_rows)), "val_rows": int(len(val_rows)),
-              "best_checkpoint_hash": file_hash(out / "best.pt")}
-    result.update(_write_diag(best, store, run_dir, variant, "predictor", _prov(variant, chash, out, seed)))
+              "best_checkpoint_hash": file_hash(work / "best.pt"), "diagnostics": str(diag),
+              "summary": summarise(est, np.asarray(store.array("err"), dtype=np.float64),
+                                   store.index.sort("row")["split"].to_numpy())}
     manifest["result"] = result
-    write_json(out / "manifest.json", manifest)
+    write_json(work / "config.json", {k: v for k, v in meta.items() if k != "git_commit"})
+    write_json(work / "manifest.json", manifest)
+    # the old module's diagnostics go in the same step; the new ones are written from the committed checkpoint
+    # (killed before that, a rerun finds the manifest matching and the diagnostics missing, and writes them)
+    commit_staging(work, out, [diag])
+    result.update(_write_diag(None, store, run_dir, variant, "predictor", _prov(variant, chash, out, seed), est=est))
     return {**result, "skipped": False, "manifest": str(out / "manifest.json")}
 
 
@@ -557,6 +570,10 @@ def train_joint(
     from satp.window_store import WindowStore
 
     data_dir, run_dir = Path(data_dir), Path(run_dir)
+    # every argument is checked before anything in RUN_DIR is touched
+    dev = resolve(device)
+    tcfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, step_size=step_size, gamma=gamma, seed=seed,
+                       patience=patience)
     store = WindowStore(windows_path(data_dir))
     wm = store.meta
     gcfg = grip_config_for(wm, grip_config)
@@ -564,25 +581,41 @@ def train_joint(
     base.update(feature_dim=gcfg.channels, history=int(wm["history"]), future=int(wm["future"]))
     scfg = SAConfig(**base)
     variant = variant_name(scfg.fusion, scfg.estimator, scfg.label, joint=True)
-    tcfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, step_size=step_size, gamma=gamma, seed=seed,
-                       patience=patience)
     dhash = data_hash(store.path)
     radius, max_hop = float(wm["neighbor_radius"]), int(wm["max_hop"])
     out = run_dir / "joint"
     manifest = make_manifest("joint", {"windows": dhash}, {"grip": gcfg.to_dict(), "sa": scfg.to_dict(),
                                                            "train": tcfg.to_dict(), "lambda": lam, "radius": radius})
-    write_run_json(run_dir, data_dir)
     diag_path = run_dir / "diagnostics" / f"sa__{variant}.parquet"
-    if (not force and manifest_matches(out / "manifest.json", manifest) and (out / "best.pt").exists()
-            and diag_path.exists()):
-        return {**read_json(out / "manifest.json").get("result", {}), "skipped": True}
+    pred_path = table_path(run_dir, "predictions", "joint", "default")
+
+    def write_outputs(joint: JointModel, result: dict) -> dict:
+        """The committed joint model's cache, predictions and diagnostics; the manifest's full result."""
+        ck_hash = file_hash(out / "best.pt")
+        cres = cache_predictor(joint.adapter, store.path, out / "cache", run_dir, "joint", "default",
+                               meta={"joint_checkpoint_hash": ck_hash, "lambda": lam}, quiet=quiet)
+        diag = diagnose_sa(run_dir, variant, device)
+        result = {**result, "predictions": cres["predictions"], "metrics": cres["metrics"],
+                  "best_checkpoint_hash": ck_hash, **diag, "outputs_written": True}
+        write_json(out / "manifest.json", {**manifest, "result": result})
+        return result
+
+    if not force and manifest_matches(out / "manifest.json", manifest) and (out / "best.pt").exists():
+        write_run_json(run_dir, data_dir)
+        res = read_json(out / "manifest.json").get("result", {})
+        if not (res.get("outputs_written") and diag_path.exists() and pred_path.exists()):
+            # killed between the swap and the outputs: write them from the committed model
+            joint = JointModel(build_adapter(gcfg, radius, max_hop), SAModule(scfg)).to(dev)
+            joint.load_state_dict(load_checkpoint(out / "best.pt", map_location=dev)["model"])
+            res = write_outputs(joint.eval(), res)
+        return {**res, "skipped": True}
     meta = {"grip_config": gcfg.to_dict(), "sa_config": scfg.to_dict(), "train_config": tcfg.to_dict(),
             "data_hash": dhash, "lambda": lam, "radius": radius, "max_hop": max_hop, "variant": variant,
             "git_commit": git_commit()}
-    out.mkdir(parents=True, exist_ok=True)
-    if force or checkpoint_stale(out, tcfg, meta, ("grip_config", "sa_config", "data_hash", "lambda")):
-        clear_checkpoints(out)
-    dev = resolve(device)
+    write_run_json(run_dir, data_dir)
+    # train beside the old model (RUN_DIR/.joint.new/, resumable); it replaces joint/ when done
+    work = begin_staging(out, force, lambda d: checkpoint_stale(d, tcfg, meta,
+                                                                ("grip_config", "sa_config", "data_hash", "lambda")))
     seed_everything(seed)
     train_ids, val_ids = split_ids(store, "train"), split_ids(store, "val")
     sa = SAModule(scfg)
@@ -618,18 +651,17 @@ def train_joint(
         tp, sa_l = tp / len(val_ids), sa_l / len(val_ids)
         return {"val_loss": tp + lam * sa_l, "val_tp": tp, "val_sa": sa_l}
 
-    res = fit(joint, IndexDataset(train_ids), loss_fn, val_fn, out, tcfg, metric="val_loss", meta=meta,
+    res = fit(joint, IndexDataset(train_ids), loss_fn, val_fn, work, tcfg, metric="val_loss", meta=meta,
               desc="joint", quiet=quiet, on_epoch_start=refit_normalisation)
-    joint.load_state_dict(load_checkpoint(out / "best.pt", map_location=dev)["model"])
+    joint.load_state_dict(load_checkpoint(work / "best.pt", map_location=dev)["model"])
     joint.eval()
-    ck_hash = file_hash(out / "best.pt")
-    cres = cache_predictor(joint.adapter, store.path, out / "cache", run_dir, "joint", "default",
-                           meta={"joint_checkpoint_hash": ck_hash, "lambda": lam}, quiet=quiet)
-    diag = diagnose_sa(run_dir, variant, device)
     result = {"variant": variant, "best": res["best"], "history": res["history"], "epochs_run": res["epochs_run"],
               "parameters": {"predictor": count_parameters(joint.adapter), "sa": count_parameters(sa)},
-              "predictions": cres["predictions"], "metrics": cres["metrics"], "best_checkpoint_hash": ck_hash,
-              **diag}
-    manifest["result"] = result
-    write_json(out / "manifest.json", manifest)
+              "best_checkpoint_hash": file_hash(work / "best.pt")}
+    write_json(work / "manifest.json", {**manifest, "result": result})
+    # the old joint model's predictions and diagnostics go in the same step as the swap
+    from satp.predictor import predictor_outputs
+    stale = [*predictor_outputs(run_dir, "joint"), *sorted((run_dir / "diagnostics").glob("sa__*-joint.parquet"))]
+    commit_staging(work, out, stale)
+    result = write_outputs(joint, result)
     return {**result, "skipped": False, "manifest": str(out / "manifest.json")}

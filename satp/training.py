@@ -20,10 +20,12 @@ from __future__ import annotations
 
 import json
 import random
+import shutil
 import time
+import uuid
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 import torch
@@ -121,6 +123,61 @@ def checkpoint_stale(out_dir: Path, cfg: TrainConfig, meta: dict, keys: tuple[st
     ck = load_checkpoint(last)
     old = ck.get("meta", {})
     return ck.get("train_config") != cfg.to_dict() or any(old.get(k) != meta[k] for k in keys)
+
+
+def staging_dir(final: str | Path) -> Path:
+    """The hidden sibling ``PARENT/.<name>.new/`` a (re)training writes into before it replaces ``final``."""
+    final = Path(final)
+    return final.parent / f".{final.name}.new"
+
+
+def begin_staging(final: str | Path, force: bool, stale: Callable[[Path], bool]) -> Path:
+    """The staging folder to train ``final``'s replacement in (created; resumable).
+
+    A staging folder left by a killed run is resumed unless ``force`` or ``stale(staging)``
+    (another config's training state), in which case it is emptied. A ``final`` folder that
+    holds an unfinished training of the old in-place layout (``last.pt`` but no manifest)
+    is moved there to be resumed. ``final`` itself is never touched here.
+    """
+    final = Path(final)
+    work = staging_dir(final)
+    if work.exists() and (force or stale(work)):
+        shutil.rmtree(work)
+    if (not work.exists() and not force and (final / "last.pt").exists()
+            and not (final / "manifest.json").exists() and not stale(final)):
+        final.rename(work)
+    work.mkdir(parents=True, exist_ok=True)
+    return work
+
+
+def remove_outputs(paths: Iterable[str | Path]) -> None:
+    """Delete files or folders (the outputs of a model that is being replaced)."""
+    for p in paths:
+        p = Path(p)
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        else:
+            p.unlink(missing_ok=True)
+
+
+def commit_staging(work: str | Path, final: str | Path, stale_outputs: Iterable[str | Path] = ()) -> Path:
+    """Replace ``final`` by the finished staging folder ``work``, removing ``stale_outputs`` first.
+
+    The old model's predictions / diagnostics (``stale_outputs``) go before the swap, so
+    they never sit beside the new model; the swap is two renames, so a kill leaves either
+    the old or the new folder visible (never a half-written one).
+    """
+    work, final = Path(work), Path(final)
+    remove_outputs(stale_outputs)
+    if final.exists():
+        old = final.parent / f".{final.name}.tmp-{uuid.uuid4().hex[:8]}"
+        final.rename(old)
+        work.rename(final)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        final.parent.mkdir(parents=True, exist_ok=True)
+        work.rename(final)
+    return final
 
 
 def make_loader(dataset: Dataset, cfg: TrainConfig, epoch: int, shuffle: bool = True) -> DataLoader:

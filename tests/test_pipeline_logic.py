@@ -155,7 +155,7 @@ def test_unknown_keys_and_stages_are_clear_errors(tmp_path, stubbed):
 
 
 def test_shipped_configs_validate_against_the_stage_functions():
-    for name in ("smoke", "demo", "sind_interaction"):
+    for name in ("smoke", "demo", "ablations", "sind_interaction"):
         cfg = pipeline.load_config(pipeline.PIPELINE_DIR / f"{name}.toml")
         assert "run" in cfg and "windows" in cfg
 

@@ -87,7 +87,7 @@ def test_kill_during_training_then_rerun_matches_uninterrupted(smoke_run, tmp_pa
     # same intra-op thread count as this process (float reductions depend on it)
     env = {**os.environ, "OMP_NUM_THREADS": str(torch.get_num_threads())}
     proc = subprocess.Popen(cmd, env=env)
-    last = out / "run" / "predictor" / "last.pt"
+    last = out / "run" / ".predictor.new" / "last.pt"  # training writes beside predictor/ until it finishes
     deadline = time.time() + 300
     while not last.exists() and time.time() < deadline and proc.poll() is None:
         time.sleep(0.05)

@@ -151,8 +151,8 @@ def test_interrupted_training_resumes_to_identical_weights(data, trained, tmp_pa
     monkeypatch.setattr(P, "batch_loss", dying)
     with pytest.raises(KeyboardInterrupt):
         P.train_predictor(data, tmp_path, epochs=2, batch_size=4, seed=0, device="cpu", quiet=True)
-    assert load_checkpoint(tmp_path / "predictor" / "last.pt")["epoch"] == 0
-    assert not (tmp_path / "predictor" / "manifest.json").exists()
+    assert load_checkpoint(tmp_path / ".predictor.new" / "last.pt")["epoch"] == 0
+    assert not (tmp_path / "predictor").exists()  # training writes beside it until it finishes
     monkeypatch.setattr(P, "batch_loss", real)
     res = P.train_predictor(data, tmp_path, epochs=2, batch_size=4, seed=0, device="cpu", quiet=True)
     assert res["epochs_run"] == 1

@@ -183,3 +183,36 @@ def test_missing_data_dir_names_what_run_json_says(tmp_path):
     write_run_json(tmp_path / "run", tmp_path / "data")
     with pytest.raises(FileNotFoundError, match=r"run.json: data_dir '../data' does not exist"):
         run_data_dir(tmp_path / "run")
+
+
+def test_ingest_says_on_the_terminal_what_a_record_lacks(tmp_path, capsys):
+    """Missing files, a record that yields no tracks and a skipped hidden folder are said, not only reported."""
+    from satp.ingest import ingest_sind
+    from satp.synth import synth_sind
+
+    raw = tmp_path / "raw"
+    folders = synth_sind(raw, records=3, minutes=0.2, seed=4)
+    (folders[1] / "Ped_smoothed_tracks.csv").unlink()  # some files missing
+    for f in ("Veh_smoothed_tracks.csv", "Ped_smoothed_tracks.csv"):  # metadata only
+        (folders[2] / f).unlink()
+    hidden = folders[0].parent / ".backup"
+    shutil.copytree(folders[0], hidden / folders[0].name)
+    ingest_sind(raw, tmp_path / "data")
+    err = capsys.readouterr().err
+    assert f"note: sind record {folders[1].name}: missing Ped_smoothed_tracks.csv" in err
+    assert f"warning: sind record {folders[2].name}: no tracks written" in err
+    assert f"note: skipped hidden folder {hidden}" in err
+
+
+def test_assess_with_relative_paths_and_a_moved_result(user_dir, tmp_path):
+    """`satp assess` from another working folder with relative paths; the result folder moves and still opens."""
+    cwd, _ = user_dir
+    satp("synth", "interaction", "newraw", "--scenario", "SYN_Other", "--minutes", "1", "--seed", "7", cwd=cwd)
+    p = satp("assess", "runs/smoke", "newraw", "--dataset", "interaction", "--out", "assessed", cwd=cwd)
+    assert (cwd / "assessed" / "report" / "index.html").exists(), p.stdout
+    moved = tmp_path / "moved"
+    shutil.copytree(cwd / "assessed", moved)
+    q = satp("query", str(moved), "SELECT DISTINCT record FROM predictions", "--format", "json", cwd=tmp_path)
+    assert {r["record"] for r in json.loads(q.stdout)} == {"SYN_Other_000"}
+    satp("report", str(moved / "run"), "--out", "rep2", cwd=tmp_path)
+    assert (tmp_path / "rep2" / "index.html").exists()

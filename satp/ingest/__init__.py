@@ -87,12 +87,13 @@ def run_ingest(adapter: Adapter, raw_dir: str | Path, data_dir: str | Path, forc
     see :func:`ingest_sind`) and first finishes a commit a killed run left.
     """
     raw_dir, data_dir = Path(raw_dir).resolve(), Path(data_dir)
+    records = adapter.discover(raw_dir)  # a bad RAW_DIR fails before DATA_DIR is touched
     with data_folder(data_dir, wait=wait):
-        return _run_ingest(adapter, raw_dir, data_dir, force, strict)
+        return _run_ingest(adapter, records, raw_dir, data_dir, force, strict)
 
 
-def _run_ingest(adapter: Adapter, raw_dir: Path, data_dir: Path, force: bool, strict: bool) -> dict:
-    records = adapter.discover(raw_dir)
+def _run_ingest(adapter: Adapter, records: list[RawRecord], raw_dir: Path, data_dir: Path, force: bool,
+                strict: bool) -> dict:
     for h in hidden_folders(raw_dir) if raw_dir.is_dir() else []:
         say(f"note: skipped hidden folder {h}")
     paths = [f.path for r in records for f in r.files]
