@@ -62,6 +62,8 @@ over rows, frames or samples.
 
 from __future__ import annotations
 
+import functools
+
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -335,6 +337,23 @@ def _count_samples(scan: tuple[int, int, np.ndarray, float], key: tuple[str, str
     return len(kept), F, n_all - len(fr0), per, len(fr0) - len(kept)
 
 
+def _holding_the_data_lock(fn):
+    """Run ``fn(data_dir, ...)`` holding DATA_DIR's writer lock (:func:`satp.locks.data_folder`; re-entrant,
+    so the CLI and ``satp run``, which already hold it, do not deadlock)."""
+
+    @functools.wraps(fn)
+    def wrapper(data_dir, *args, **kwargs):
+        from satp.locks import data_folder
+
+        if not Path(data_dir).is_dir():
+            return fn(data_dir, *args, **kwargs)  # fn names the missing folder
+        with data_folder(data_dir):
+            return fn(data_dir, *args, **kwargs)
+
+    return wrapper
+
+
+@_holding_the_data_lock
 def build_windows(
     data_dir: str | Path,
     history: int = 6,
