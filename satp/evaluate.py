@@ -78,6 +78,11 @@ def _files(run_dir: Path, sub: str) -> list[Path]:
     return files
 
 
+def scan_tables(run_dir: Path, sub: str, schema_name: str) -> pl.LazyFrame:
+    """Every ``RUN_DIR/<sub>/*.parquet`` (predictions or diagnostics), validated against its schema and conformed."""
+    return _scan_valid(_files(run_dir, sub), schema_name)
+
+
 def _scan_valid(files: list[Path], schema_name: str) -> pl.LazyFrame:
     schema = load_schema(schema_name)
     frames = []
@@ -98,13 +103,13 @@ def load_joined(run_dir: str | Path) -> pl.DataFrame:
     """
     run_dir = Path(run_dir)
     diag = (
-        _scan_valid(_files(run_dir, "diagnostics"), "diagnostics")
+        scan_tables(run_dir, "diagnostics", "diagnostics")
         .filter(pl.col("split") == SPLIT)
         .select("method", "variant", "pred_method", "pred_variant", "dataset", *_JOIN,
                 "agent_group", "est", "score_ade", "score_fde")
     )
     pred = (
-        _scan_valid(_files(run_dir, "predictions"), "predictions")
+        scan_tables(run_dir, "predictions", "predictions")
         .filter(pl.col("split") == SPLIT)
         .select(pl.col("method").alias("pred_method"), pl.col("variant").alias("pred_variant"),
                 *_JOIN, "err", "ade", "fde")

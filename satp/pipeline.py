@@ -519,13 +519,14 @@ def run_pipeline(
     for s in [from_stage, until, *force]:
         if s is not None and s not in STAGE_NAMES:
             raise ConfigError(f"unknown stage '{s}'; stages: {', '.join(STAGE_NAMES)}")
-    load_config(Path(config), overrides)
+    cfg = load_config(Path(config), overrides)
     with folder_lock(Path(out), wait=wait), data_folder(Path(out) / "data", wait=wait):
-        return _run_pipeline(config, out, from_stage, until, force, quiet, verbose, report_dir, overrides)
+        return _run_pipeline(config, cfg, out, from_stage, until, force, quiet, verbose, report_dir, overrides)
 
 
 def _run_pipeline(
     config: str | Path,
+    cfg: dict,
     out: str | Path,
     from_stage: str | None = None,
     until: str | None = None,
@@ -546,13 +547,9 @@ def _run_pipeline(
     Returns {"status": {stage: 'ran'|'skipped'|'disabled'|'out of range'|'failed'},
     "timings", "out", "report"}. A failing stage is logged (``run.log`` names it
     and its error, ``manifests/<stage>.failed`` records it) and its exception
-    is re-raised.
+    is re-raised. ``cfg``: the config as :func:`load_config` read and validated it.
     """
-    for s in [from_stage, until, *force]:
-        if s is not None and s not in STAGE_NAMES:
-            raise ConfigError(f"unknown stage '{s}'; stages: {', '.join(STAGE_NAMES)}")
     cfg_path = Path(config)
-    cfg = load_config(cfg_path, overrides)
     out = Path(out)
     run_cfg = cfg.get("run", {})
     ctx = Ctx(config_path=cfg_path, config=cfg, out=out,

@@ -84,6 +84,7 @@ from satp.agents import AGENT_GROUPS
 from satp.contracts.paths import run_data_dir
 from satp.eval import alarms as A
 from satp.eval import conformal as C
+from satp.evaluate import scan_tables
 from satp.eval.slices import SLICE_KINDS, sas_cluster_bootstrap, slice_labels
 from satp.io import file_hash, make_manifest, manifest_matches, read_json, tree_hash, write_json, write_parquet
 from satp.schemas import load as load_schema
@@ -184,19 +185,6 @@ def check_calibration_rows(run_dir: str | Path, calib_agents: pl.DataFrame, cali
 # ---------------------------------------------------------------- loading
 
 
-def _scan(run_dir: Path, sub: str, schema_name: str) -> pl.LazyFrame:
-    files = sorted((run_dir / sub).glob("*.parquet"))
-    if not files:
-        raise FileNotFoundError(f"{run_dir / sub}: no parquet files (expected {sub}/<method>__<variant>.parquet)")
-    schema = load_schema(schema_name)
-    frames = []
-    for f in files:
-        lf = pl.scan_parquet(f)
-        schema.validate(lf, source=str(f))
-        frames.append(schema.conform(lf))
-    return pl.concat(frames)
-
-
 def load_rows(run_dir: str | Path, splits: tuple[str, ...]) -> pl.DataFrame:
     """Per-step rows of ``splits`` for every diagnostic and the constant-radius floor of every trajectory.
 
@@ -206,7 +194,7 @@ def load_rows(run_dir: str | Path, splits: tuple[str, ...]) -> pl.DataFrame:
     """
     run = Path(run_dir)
     keep = pl.col("split").is_in(list(splits))
-    pred = (_scan(run, "predictions", "predictions").filter(keep)
+    pred = (scan_tables(run, "predictions", "predictions").filter(keep)
             .select(pl.col("method").alias("pred_method"), pl.col("variant").alias("pred_variant"), "split",
                     "dataset", "record", "track_id", *_JOIN, "agent_group", "err", "fde")).collect()
     pkeys = ["pred_method", "pred_variant", *_JOIN]
@@ -214,7 +202,7 @@ def load_rows(run_dir: str | Path, splits: tuple[str, ...]) -> pl.DataFrame:
     if dup.height:
         raise ValueError(f"{run / 'predictions'}: {dup.height} duplicated (method, variant, sample_id, slot, step) "
                          f"key(s), first: {dup.sort(pkeys).row(0)[:-1]}")
-    diag = (_scan(run, "diagnostics", "diagnostics").filter(keep)
+    diag = (scan_tables(run, "diagnostics", "diagnostics").filter(keep)
             .select("method", "variant", "pred_method", "pred_variant", *_JOIN, "est", "score_fde")).collect()
     joined = diag.join(pred, on=pkeys, how="left")
     missing = joined.filter(pl.col("err").is_null())
