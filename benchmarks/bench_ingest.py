@@ -5,7 +5,7 @@ columns, random but well-formed values), then times in the same run, each in
 its own subprocess (wall time inside the child, peak RSS from
 ``resource.getrusage(RUSAGE_SELF).ru_maxrss``):
 
-(a) ``satp.ingest.ingest_sind`` of the record folder (every check and repair),
+(a) ``satp.data.ingest.ingest_sind`` of the record folder (every check and repair),
 (b) the floor: ``pl.scan_csv(f).sink_parquet(out)``,
 (c) naive ``pandas.read_csv(f).to_parquet(out)``.
 
@@ -26,7 +26,7 @@ import numpy as np
 import polars as pl
 
 CHILD = {
-    "a_satp_ingest": "from satp.ingest import ingest_sind; ingest_sind(RAW, OUT + '/data', force=True)",
+    "a_satp_ingest": "from satp.data.ingest import ingest_sind; ingest_sind(RAW, OUT + '/data', force=True)",
     "b_polars_floor": "import polars as pl; pl.scan_csv(CSV).sink_parquet(OUT + '/floor.parquet')",
     "c_pandas_naive": "import pandas as pd; pd.read_csv(CSV).to_parquet(OUT + '/pandas.parquet')",
 }

@@ -1,4 +1,4 @@
-"""Time satp.metrics against a plain numpy argsort of the same scores (baseline, same run).
+"""Time satp.eval.metrics against a plain numpy argsort of the same scores (baseline, same run).
 
 Usage: .venv/bin/python benchmarks/bench_metrics.py [--max-n 10000000]
 Prints seconds and the ratio to one ``np.argsort`` of N float64 scores.
@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-from satp import metrics as M
+from satp.eval import metrics as M
 
 
 def _t(fn, *a, **k) -> float:

@@ -28,8 +28,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from satp.device import resolve  # noqa: E402
 from satp.models.grip import GripConfig, count_parameters  # noqa: E402
-from satp.predictor import build_adapter, gather_batch, masked_errors, predictor_frame_fn  # noqa: E402
-from satp.window_store import WindowStore, write_windows  # noqa: E402
+from satp.stages.predictor import build_adapter, gather_batch, masked_errors, predictor_frame_fn  # noqa: E402
+from satp.contracts.window_store import WindowStore, write_windows  # noqa: E402
 from tests._dummies import make_windows  # noqa: E402
 
 GRIPPP_TRAIN_SPS = 47.0  # GRIP++'s own code on this CPU (issue 6), samples/s, 2 threads

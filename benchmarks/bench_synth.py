@@ -14,7 +14,7 @@ from pathlib import Path
 
 import psutil
 
-from satp.synth import synth_sind
+from satp.data.synth import synth_sind
 
 
 def _run(out: Path, minutes: float, density: float) -> dict:

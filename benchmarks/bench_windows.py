@@ -9,8 +9,8 @@ record the time of a straightforward per-frame Python loop (the way GRIP's
 each window step, a dictionary lookup) against ``build_windows`` on the same
 record, in the same run. Targets: whole load <= 60 s, peak <= 4 GB, >= 20x.
 
-With ``--source synth`` the load is made by ``satp.synth`` (SinD-layout CSVs at
-10 Hz) -> ``satp.ingest`` -> ``satp.resample`` instead (slower to set up).
+With ``--source synth`` the load is made by ``satp.data.synth`` (SinD-layout CSVs at
+10 Hz) -> ``satp.data.ingest`` -> ``satp.data.resample`` instead (slower to set up).
 
 Usage: .venv/bin/python benchmarks/bench_windows.py [--records 23] [--minutes 15] [--agents 50]
        [--source randomwalk|synth] [--density 2.5]
@@ -33,13 +33,13 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from satp import schemas
-from satp.agents import TYPE_TO_GROUP
+from satp.contracts import schemas
+from satp.contracts.agents import TYPE_TO_GROUP
 from satp.io import write_parquet
-from satp.tables import partition_path
-from satp.window_store import WindowStore
-from satp import windows as W
-from satp.windows import build_windows
+from satp.contracts.tables import partition_path
+from satp.contracts.window_store import WindowStore
+from satp.data import windows as W
+from satp.data.windows import build_windows
 
 HZ = 2.0
 TYPES = np.array(["car", "car", "car", "pedestrian", "bicycle", "motorcycle", "bus", "truck", "tricycle"])
@@ -89,10 +89,10 @@ def write_load(data_dir: Path, records: int, minutes: float, agents: int, seed: 
 
 
 def write_synth_load(work: Path, records: int, minutes: float, density: float, seed: int = 0) -> Path:
-    """satp.synth SinD-layout CSVs -> satp.ingest -> satp.resample; returns the record-00 equivalent's DATA_DIR."""
-    from satp.ingest import ingest_sind
-    from satp.resample import resample
-    from satp.synth import synth_sind
+    """satp.data.synth SinD-layout CSVs -> satp.data.ingest -> satp.data.resample; returns the record-00 equivalent's DATA_DIR."""
+    from satp.data.ingest import ingest_sind
+    from satp.data.resample import resample
+    from satp.data.synth import synth_sind
 
     synth_sind(work / "raw", records=records, minutes=minutes, seed=seed, density=density)
     ingest_sind(work / "raw", work / "data")
@@ -208,7 +208,7 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, default=15.0)
     ap.add_argument("--agents", type=int, default=50, help="agents present per frame (mean)")
     ap.add_argument("--source", choices=["randomwalk", "synth"], default="randomwalk",
-                    help="randomwalk: tracks_2hz written directly; synth: satp.synth CSVs -> ingest -> resample")
+                    help="randomwalk: tracks_2hz written directly; synth: satp.data.synth CSVs -> ingest -> resample")
     ap.add_argument("--density", type=float, default=2.5, help="synth: x Tianjin arrival rates")
     ap.add_argument("--out", type=Path, default=None, help="work folder (default: a temp folder, removed)")
     args = ap.parse_args()

@@ -37,7 +37,7 @@ if not os.environ.get("MPLBACKEND"):
 import matplotlib.pyplot as plt
 import numpy as np
 
-from satp.metrics import cutoff_curve, sas
+from satp.eval.metrics import cutoff_curve, sas
 from satp.query import connect
 
 RUN = Path(os.environ.get("SATP_RUN", "runs/demo"))

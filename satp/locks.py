@@ -211,9 +211,9 @@ def folder_lock(folder: str | os.PathLike, wait: bool | float = False) -> Iterat
 @contextlib.contextmanager
 def data_folder(data_dir: str | os.PathLike, wait: bool | float = False) -> Iterator[Path]:
     """Write access to a DATA_DIR: its lock (:func:`folder_lock`), then any ingest commit a killed
-    process left half done is finished (:func:`satp.ingest.stage.recover`), so the tables are consistent."""
+    process left half done is finished (:func:`satp.data.ingest.stage.recover`), so the tables are consistent."""
     with folder_lock(data_dir, wait=wait) as folder:
-        from satp.ingest.stage import recover
+        from satp.data.ingest.stage import recover
 
         recover(folder)
         yield folder

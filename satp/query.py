@@ -13,7 +13,7 @@
 Views (only those whose files exist): ``tracks``, ``tracks_2hz`` (hive
 partitions ``dataset`` / ``record`` as strings, exactly the names ingested:
 the folder values are percent-encoded where a path cannot hold a character,
-see :mod:`satp.tables`, and DuckDB's hive reader percent-decodes them, so no
+see :mod:`satp.contracts.tables`, and DuckDB's hive reader percent-decodes them, so no
 second decoding is applied here), ``windows`` (=
 ``windows/index.parquet``), ``samples`` (``windows/samples.parquet``),
 ``predictions``, ``diagnostics`` (all ``<method>__<variant>.parquet`` files,

@@ -1,7 +1,7 @@
 """Tiny synthetic fixtures that exercise whole stages without real data or a download.
 
 ``make_windows`` writes a windows folder in the exact on-disk format of
-:mod:`satp.window_store` from agents that move with constant velocity plus a
+:mod:`satp.contracts.window_store` from agents that move with constant velocity plus a
 constant turn rate, so a learned predictor has something to learn.
 """
 
@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from satp.agents import AGENT_GROUPS
-from satp.window_store import write_windows
+from satp.contracts.agents import AGENT_GROUPS
+from satp.contracts.window_store import write_windows
 
 GROUPS = ["small_vehicle", "big_vehicle", "pedestrian", "two_wheeler"]
 TYPES = {"small_vehicle": "car", "big_vehicle": "bus", "pedestrian": "pedestrian", "two_wheeler": "bicycle"}
@@ -34,7 +34,7 @@ def make_windows(
     """Write the windows folder; returns its path.
 
     ``target_policy="full"`` (default): targets are observed at every history
-    and future step. ``"t0"`` (as :func:`satp.windows.build_windows`): observed
+    and future step. ``"t0"`` (as :func:`satp.data.windows.build_windows`): observed
     at t0 and at least one future step, so targets with missing history steps
     and futures cut short occur (about 20 % of agents each) and every masked
     path runs. The random draws are the same for both policies.

@@ -3,8 +3,8 @@
 ``make_fake_run(out)`` writes ``out/data`` (windows via ``tests._dummies.make_windows``,
 with the odd test samples relabelled as an ``interaction`` shift set, plus tiny
 hive ``tracks`` and ``tracks_2hz`` tables) and ``out/run`` (run.json, configs,
-schema-conformant predictions and diagnostics written by ``satp.outputs``,
-metrics for Tables I-VI computed with ``satp.metrics``, and efficiency).
+schema-conformant predictions and diagnostics written by ``satp.contracts.outputs``,
+metrics for Tables I-VI computed with ``satp.eval.metrics``, and efficiency).
 Predictions are the truth plus a random walk whose size varies per agent;
 diagnostics estimate the true error with method-specific noise, so SAS is
 positive and differs between methods.
@@ -18,12 +18,12 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from satp import metrics as M
-from satp import schemas
+from satp.eval import metrics as M
+from satp.contracts import schemas
 from satp.io import write_json, write_parquet
-from satp.outputs import AGENT_COLUMNS, write_diagnostics, write_predictions
-from satp.tables import partition_path
-from satp.window_store import WindowStore
+from satp.contracts.outputs import AGENT_COLUMNS, write_diagnostics, write_predictions
+from satp.contracts.tables import partition_path
+from satp.contracts.window_store import WindowStore
 from tests._dummies import make_windows
 
 SA = "concat-lstm-distance"
@@ -164,7 +164,7 @@ def make_fake_run(out: str | Path, n_samples: int = 48, V: int = 8, seed: int = 
             est = _est(*traj[pm], rng, noise)
             write_diagnostics(run, m, var, pm, pv, index, est, est.mean(1), est[:, -1], metadata=meta)
             rows += _metric_rows("I", m, var, _per_agent(index, *traj[pm], est), ("ade", "fde"), seed=seed)
-        # the single-stage variant, as satp.evaluate names it: sa / concat-lstm-distance-joint
+        # the single-stage variant, as satp.eval.evaluate names it: sa / concat-lstm-distance-joint
         est = _est(*traj["joint"], rng, 0.3)
         write_diagnostics(run, "sa", JOINT, "joint", SA, index, est, est.mean(1), est[:, -1], metadata=meta)
         rows += _metric_rows("IV", "sa", JOINT, _per_agent(index, *traj["joint"], est), ("ade", "fde"), seed=seed)

@@ -17,7 +17,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import polars as pl  # noqa: E402
 import pytest  # noqa: E402
 
-from satp import metrics as M  # noqa: E402
+from satp.eval import metrics as M  # noqa: E402
 from tests._report_fake import SA, make_fake_run  # noqa: E402
 
 NB = Path(__file__).resolve().parents[1] / "notebooks"

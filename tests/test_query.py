@@ -14,7 +14,7 @@ import polars as pl
 import pytest
 from typer.testing import CliRunner
 
-from satp import metrics as M
+from satp.eval import metrics as M
 from satp.cli import app
 from satp.io import write_json
 from satp.query import VIEWS, connect, query, resolve, schema, views
@@ -109,7 +109,7 @@ def test_schema_lists_views_and_columns(fake):
 
 
 def test_calibrate_views(tmp_path):
-    from satp import schemas as S
+    from satp.contracts import schemas as S
 
     run = tmp_path / "run"
     run.mkdir()
@@ -139,7 +139,7 @@ def test_docs_queries_run_and_are_right(fake):
     assert len(top) == 20
     assert [(r["sample_id"], r["slot"]) for r in top] == list(zip(a["sample_id"], a["slot"]))
     np.testing.assert_allclose([r["est_fde_m"] for r in top], a["score_fde"].round(3).to_numpy())
-    # SAS per record in SQL == satp.metrics.sas
+    # SAS per record in SQL == satp.eval.metrics.sas
     ag = _agents(fake)
     assert len(per_record) == ag["record"].n_unique()
     for r in per_record:
@@ -160,7 +160,7 @@ def test_docs_queries_run_and_are_right(fake):
 
 
 def test_sql_sas_handles_tied_scores(tmp_path):
-    """The docs' per-record SQL equals satp.metrics on scores with many ties (ReLU zeros)."""
+    """The docs' per-record SQL equals satp.eval.metrics on scores with many ties (ReLU zeros)."""
     import duckdb
 
     rng = np.random.default_rng(3)

@@ -12,7 +12,7 @@ from pathlib import Path
 import polars as pl
 import pytest
 
-from satp.pipeline import PIPELINE_DIR, run_pipeline
+from satp.pipeline.runner import PIPELINE_DIR, run_pipeline
 from satp.query import connect, views
 
 REPO = Path(__file__).resolve().parent.parent

@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from satp import schemas
-from satp.agents import TYPE_TO_GROUP
+from satp.contracts import schemas
+from satp.contracts.agents import TYPE_TO_GROUP
 from satp.io import write_parquet
-from satp.tables import partition_path
+from satp.contracts.tables import partition_path
 
 
 def agent_rows(track_id: str, frames, x, y, vx=None, vy=None, heading=None, agent_type: str = "car",

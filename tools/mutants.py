@@ -32,11 +32,11 @@ import tempfile
 import time
 from pathlib import Path
 
-SA_REF = "tests/test_sa_reference.py"
-BL_REF = "tests/test_baselines_reference.py"
-MASKED = "tests/test_masked_boundaries.py"
-GRAPH = "tests/test_windows_graph.py"
-BL = "tests/test_baselines.py"
+SA_REF = "tests/models/test_sa_reference.py"
+BL_REF = "tests/models/test_baselines_reference.py"
+MASKED = "tests/stages/test_masked_boundaries.py"
+GRAPH = "tests/data/test_windows_graph.py"
+BL = "tests/stages/test_baselines.py"
 
 # (name, file, exact original snippet, replacement, test files). Names marked "issue 21" are the bugs
 # that survived the suite before the reference tests existed.
@@ -53,25 +53,25 @@ MUTANTS: list[tuple[str, str, str, str, tuple[str, ...]]] = [
      "        return out[..., 0]\n", "        return 2 * out[..., 0]\n", (SA_REF,)),
     ("sa-loss-ignores-mask (issue 21)", "satp/models/sa.py",
      "return (d * m).sum() / m.sum().clamp(min=1.0)", "return d.mean()", (SA_REF, MASKED)),
-    ("cache-unobserved-history-kept (issue 21)", "satp/predictor.py",
+    ("cache-unobserved-history-kept (issue 21)", "satp/stages/predictor.py",
      "return torch.where(hmask[..., None], hist, 0.0).float().to(idx.device)", "return hist.float().to(idx.device)",
      (MASKED,)),
-    ("entropy-determinant-plus-b2 (issue 21)", "satp/baselines.py",
+    ("entropy-determinant-plus-b2 (issue 21)", "satp/stages/baselines.py",
      "det = (1 + a) * (1 + c) - b**2", "det = (1 + a) * (1 + c) + b**2", (BL_REF,)),
-    ("mc-dropout-first-sample (issue 21)", "satp/baselines.py",
+    ("mc-dropout-first-sample (issue 21)", "satp/stages/baselines.py",
      'return {"pred_rel": pos.mean(1), "idx": idx, "ent": gaussian_entropy(pos)}',
      'return {"pred_rel": pos[:, 0], "idx": idx, "ent": gaussian_entropy(pos)}', (BL_REF,)),
-    ("mu-least-probable-mode (issue 21)", "satp/baselines.py",
+    ("mu-least-probable-mode (issue 21)", "satp/stages/baselines.py",
      "best = prob.argmax(1)", "best = prob.argmin(1)", (BL_REF,)),
-    ("mu-entropy-ape-fpe-swapped (issue 21)", "satp/baselines.py",
+    ("mu-entropy-ape-fpe-swapped (issue 21)", "satp/stages/baselines.py",
      '"mu", "default", index,\n' + " " * 62 + "ent, ent.mean(1), ent[:, -1], meta))",
      '"mu", "default", index,\n' + " " * 62 + "ent, ent[:, -1], ent.mean(1), meta))", (BL_REF,)),
-    ("graph-radius-inclusive (issue 21)", "satp/graph.py",
+    ("graph-radius-inclusive (issue 21)", "satp/data/graph.py",
      "a1 = ((dist < radius) & pair).float()", "a1 = ((dist <= radius) & pair).float()", (MASKED,)),
-    ("ingest-complete-last-line-truncated (issue 21)", "satp/ingest/base.py",
+    ("ingest-complete-last-line-truncated (issue 21)", "satp/data/ingest/base.py",
      "if code.size and not recs.newline_end and code[-1] == 3:", "if code.size and not recs.newline_end:",
      (MASKED,)),
-    ("splits-override-precedence-swapped (issue 21)", "satp/splits.py",
+    ("splits-override-precedence-swapped (issue 21)", "satp/data/splits.py",
      'explicit = self.records.get(f"{ds}/{rec}", self.records.get(rec))',
      'explicit = self.records.get(rec, self.records.get(f"{ds}/{rec}"))', (MASKED,)),
     # -- self-awareness module ------------------------------------------------------------------
@@ -93,27 +93,27 @@ MUTANTS: list[tuple[str, str, str, str, tuple[str, ...]]] = [
      "return est.mean(1), est[:, -1]", "return est.mean(1), est[:, 0]", (SA_REF,)),
     ("sa-velocity-label-first-step-zero", "satp/models/sa.py",
      "prepend=torch.zeros_like(p[:, :1])", "prepend=p[:, :1]", (SA_REF,)),
-    ("sa-estimate-ignores-label", "satp/sa.py",
+    ("sa-estimate-ignores-label", "satp/stages/sa.py",
      'b["hist"]), module.cfg.label)', 'b["hist"]), "distance")',
      (SA_REF,)),
-    ("joint-sa-loss-unmasked", "satp/sa.py",
+    ("joint-sa-loss-unmasked", "satp/stages/sa.py",
      'sa_loss(est, err.detach()[..., None], mask)', 'sa_loss(est, err.detach()[..., None])', (MASKED,)),
     # -- baselines ------------------------------------------------------------------------------
-    ("entropy-weights-unnormalised", "satp/baselines.py",
+    ("entropy-weights-unnormalised", "satp/stages/baselines.py",
      "else weights.double() / weights.double().sum(1, keepdim=True))", "else weights.double())", (BL_REF,)),
-    ("mu-displacements-as-positions", "satp/baselines.py",
+    ("mu-displacements-as-positions", "satp/stages/baselines.py",
      "pos = disp.cumsum(2)  # (N, K, T, 2)", "pos = disp  # (N, K, T, 2)", (BL_REF,)),
-    ("mu-entropy-unweighted", "satp/baselines.py",
+    ("mu-entropy-unweighted", "satp/stages/baselines.py",
      '"ent": gaussian_entropy(pos, prob)}', '"ent": gaussian_entropy(pos)}', (BL_REF,)),
-    ("mu-nmap-sign", "satp/baselines.py",
+    ("mu-nmap-sign", "satp/stages/baselines.py",
      '"nmap": -prob.max(1).values.double()', '"nmap": prob.max(1).values.double()', (BL_REF,)),
-    ("mc-dropout-samples-agent-major", "satp/baselines.py",
+    ("mc-dropout-samples-agent-major", "satp/stages/baselines.py",
      "pos = disp.view(samples, N, T, 2).cumsum(2).transpose(0, 1)", "pos = disp.view(N, samples, T, 2).cumsum(2)",
      (BL_REF,)),
-    ("ensemble-first-member", "satp/baselines.py",
+    ("ensemble-first-member", "satp/stages/baselines.py",
      'return {"pred_rel": pos.mean(1), "idx": outs[0][2]', 'return {"pred_rel": pos[:, 0], "idx": outs[0][2]',
      (BL_REF,)),
-    ("ensemble-mc-ape-fpe-swapped", "satp/baselines.py",
+    ("ensemble-mc-ape-fpe-swapped", "satp/stages/baselines.py",
      'base, "default", index,\n' + " " * 59 + "ent, ent.mean(1), ent[:, -1], meta))",
      'base, "default", index,\n' + " " * 59 + "ent, ent[:, -1], ent.mean(1), meta))", (BL_REF,)),
     # -- MU: semantic maneuvers (issue 15) -------------------------------------------------------
@@ -144,32 +144,32 @@ MUTANTS: list[tuple[str, str, str, str, tuple[str, ...]]] = [
      "reg = (err[keep] * mk).sum() / mk.sum()", "reg = err[keep].mean()", (BL, BL_REF)),
     ("mu-cls-hidden-not-paper-size", "satp/models/mu.py",
      "cls_hidden: int = 192", "cls_hidden: int = 64", (BL,)),
-    ("mu-train-on-predicted-maneuver", "satp/baselines.py",
+    ("mu-train-on-predicted-maneuver", "satp/stages/baselines.py",
      "disp = model.decode_maneuver(feat, last, labels.clamp(min=0))",
      "disp = model.decode_maneuver(feat, last, model.classifier(feat).argmax(1))", (BL, BL_REF)),
-    ("mu-heading-from-first-history-step", "satp/baselines.py",
+    ("mu-heading-from-first-history-step", "satp/stages/baselines.py",
      'heading0 = agent_rows(batch["features"][:, 2, -1].to(idx.device), idx)',
      'heading0 = agent_rows(batch["features"][:, 2, 0].to(idx.device), idx)', (BL, BL_REF)),
     # -- AE --------------------------------------------------------------------------------------
     ("ae-hidden-not-paper-size", "satp/models/ae.py",
      "hidden: int = 104", "hidden: int = 60", (BL,)),
-    ("ae-history-not-relative", "satp/baselines.py",
+    ("ae-history-not-relative", "satp/stages/baselines.py",
      "return h - h[:, -1:], mask", "return h, mask", (BL_REF,)),
-    ("ae-history-mask-all-observed", "satp/baselines.py",
+    ("ae-history-mask-all-observed", "satp/stages/baselines.py",
      'mask = agent_rows(batch["features"][:, 3].to(dev), idx) > 0.5',
      'mask = agent_rows(batch["features"][:, 3].to(dev), idx) >= 0.0', (BL_REF,)),
     ("ae-recon-error-ignores-mask", "satp/models/ae.py",
      "return (d * m).sum(1) / m.sum(1).clamp(min=1.0)", "return d.mean(1)", (BL_REF,)),
     # -- masks, boundaries ----------------------------------------------------------------------
-    ("predictor-loss-unmasked", "satp/predictor.py",
+    ("predictor-loss-unmasked", "satp/stages/predictor.py",
      "return (err * m).sum() / m.sum().clamp(min=1.0)", "return err.mean()", (MASKED,)),
-    ("evaluate-fde-over-cut-futures", "satp/predictor.py",
+    ("evaluate-fde-over-cut-futures", "satp/stages/predictor.py",
      "last_ok = m[:, -1] > 0", "last_ok = m[:, -1] >= 0", (MASKED,)),
-    ("graph-row-normalised", "satp/graph.py",
+    ("graph-row-normalised", "satp/data/graph.py",
      "ad = within.float() * inv[:, None, :]", "ad = within.float() * inv[:, :, None]", (MASKED, GRAPH)),
-    ("graph-absent-agents-paired", "satp/graph.py",
+    ("graph-absent-agents-paired", "satp/data/graph.py",
      "pair = pres[:, :, None] & pres[:, None, :]", "pair = pres[:, :, None] | pres[:, None, :]", (MASKED,)),
-    ("splits-test-only-beats-explicit", "satp/splits.py",
+    ("splits-test-only-beats-explicit", "satp/data/splits.py",
      "            if explicit is not None:\n                out[(ds, rec)] = explicit\n"
      "            elif ds in self.test_only:\n                out[(ds, rec)] = \"test\"\n",
      "            if ds in self.test_only:\n                out[(ds, rec)] = \"test\"\n"

@@ -34,8 +34,8 @@ def assess_cmd(
 
     Example: satp assess runs/demo DR_DEU_Roundabout_OF --dataset interaction --out runs/assess_of
     """
-    from satp.assess import assess
-    from satp.evaluate import headline, read_metrics
+    from satp.stages.assess import assess
+    from satp.eval.evaluate import headline, read_metrics
 
     res = assess(run, raw, dataset, out, overrides=set_, name=name, device=device, force=force, quiet=quiet)
     for note in res["notes"]:

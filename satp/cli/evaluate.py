@@ -23,7 +23,7 @@ def evaluate_cmd(
 
     Example: satp evaluate runs/demo/run --n-boot 200 --seed 0
     """
-    from satp.evaluate import evaluate, headline
+    from satp.eval.evaluate import evaluate, headline
 
     df = evaluate(run_dir, n_boot=n_boot, seed=seed)
     typer.echo(headline(df))

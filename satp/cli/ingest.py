@@ -12,7 +12,7 @@ ingest_app = typer.Typer(help="Ingest raw SinD / INTERACTION CSVs into the canon
 
 
 def _run(fn, *args, **kw) -> None:
-    from satp.ingest import IngestError
+    from satp.data.ingest import IngestError
 
     try:
         out = fn(*args, **kw)
@@ -40,7 +40,7 @@ def sind(
 
     Example: satp ingest sind runs/raw/sind --out runs/data
     """
-    from satp.ingest import ingest_sind
+    from satp.data.ingest import ingest_sind
 
     _run(ingest_sind, raw_dir, out, force=force, strict=strict, wait=wait)
 
@@ -63,7 +63,7 @@ def interaction(
 
     Example: satp ingest interaction runs/raw/interaction --out runs/data
     """
-    from satp.ingest import ingest_interaction
+    from satp.data.ingest import ingest_interaction
 
     _run(ingest_interaction, raw_dir, out, force=force, strict=strict, wait=wait)
 
@@ -80,7 +80,7 @@ def resample_cmd(
 
     Example: satp resample runs/data --hz 2 --max-gap 0.5
     """
-    from satp.resample import resample
+    from satp.data.resample import resample
 
     _run(resample, data_dir, hz=hz, max_gap=max_gap, force=force, wait=wait)
 

@@ -7,14 +7,14 @@ from typing import Optional
 
 import typer
 
-from satp.pipeline import PIPELINE_DIR, STAGE_NAMES
+from satp.pipeline.runner import PIPELINE_DIR, STAGE_NAMES
 
 _STAGES = ", ".join(STAGE_NAMES)
 
 
 def _finish(res: dict, out: Path) -> None:
     """Print the headline SAS table (when evaluated) and the report's path (when written)."""
-    from satp.evaluate import headline, read_metrics
+    from satp.eval.evaluate import headline, read_metrics
 
     metrics = read_metrics(out / "run" / "metrics.parquet")
     if metrics is not None and res["status"].get("evaluate") in ("ran", "skipped"):
@@ -47,7 +47,7 @@ def register(app: typer.Typer) -> None:
 
         Example: satp run pipeline/smoke.toml --out runs/smoke --set predictor.epochs=3 --force sa
         """
-        from satp.pipeline import run_pipeline
+        from satp.pipeline.runner import run_pipeline
 
         out = out or Path("runs") / config.stem
         res = run_pipeline(config, out, from_stage, until, force, quiet, verbose, report_dir, overrides=set_, wait=wait)
@@ -67,7 +67,7 @@ def register(app: typer.Typer) -> None:
 
         Example: satp demo --out runs/demo
         """
-        from satp.pipeline import run_pipeline
+        from satp.pipeline.runner import run_pipeline
 
         res = run_pipeline(config, out, quiet=quiet, report_dir=report_dir, overrides=set_)
         _finish(res, out)

@@ -1,4 +1,4 @@
-"""``satp status``: where a pipeline out folder stands (logic: :func:`satp.run_status.status`)."""
+"""``satp status``: where a pipeline out folder stands (logic: :func:`satp.pipeline.status.status`)."""
 
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ def register(app: typer.Typer) -> None:
 
         Example: satp status runs/smoke --config pipeline/smoke.toml
         """
-        from satp.run_status import format_status, status
+        from satp.pipeline.status import format_status, status
 
         st = status(out, config, set_ if (config is not None or set_) else None)
         typer.echo(json.dumps(st, indent=2, default=str) if as_json else format_status(st))

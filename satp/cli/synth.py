@@ -25,8 +25,8 @@ def sind(
 
     Example: satp synth sind runs/raw/sind --records 8 --minutes 3 --seed 0 --plot runs/raw/sind.png
     """
-    from satp.synth import SIND_SCENE, synth_sind
-    from satp.synth.plot import plot_sind_record
+    from satp.data.synth import SIND_SCENE, synth_sind
+    from satp.data.synth.plot import plot_sind_record
 
     folders = synth_sind(out_dir, records=records, minutes=minutes, seed=seed, city=city, density=density)
     for f in folders:
@@ -48,8 +48,8 @@ def interaction(
 
     Example: satp synth interaction runs/raw/interaction --scenario SYN_Intersection_VA --minutes 3 --seed 0
     """
-    from satp.synth import INTERACTION_SCENE, synth_interaction
-    from satp.synth.plot import plot_interaction
+    from satp.data.synth import INTERACTION_SCENE, synth_interaction
+    from satp.data.synth.plot import plot_interaction
 
     folder = synth_interaction(out_dir, scenario=scenario, minutes=minutes, seed=seed, density=density)
     typer.echo(str(folder))

@@ -39,7 +39,7 @@ def train_baseline_cmd(
 
     Example: satp train baseline ensemble runs/demo/data --run runs/demo/run --epochs 10
     """
-    from satp.baselines import train_baseline
+    from satp.stages.baselines import train_baseline
 
     res = train_baseline(name, data_dir, run, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
                          device=device, members=members, force=force)
@@ -59,7 +59,7 @@ def diagnose_cmd(
 
     Example: satp diagnose runs/demo/run --method mc_dropout
     """
-    from satp.baselines import diagnose
+    from satp.stages.baselines import diagnose
 
     out = diagnose(run_dir, method, device=device, splits=tuple(split) if split else None,
                    batch_size=batch_size, data_dir=data)
@@ -77,7 +77,7 @@ def bench_inference_cmd(
 
     Example: satp bench-inference runs/demo/run --frames 200 --threads 2 --device auto
     """
-    from satp.bench_inference import bench_inference, format_ratios
+    from satp.eval.bench import bench_inference, format_ratios
 
     df = bench_inference(run_dir, frames=frames, threads=threads, device=device, warmup=warmup, quiet=True)
     typer.echo(format_ratios(df))

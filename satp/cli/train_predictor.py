@@ -29,7 +29,7 @@ def train_predictor_cmd(
 
     Example: satp train predictor runs/demo/data --run runs/demo/run --epochs 10 --batch-size 32
     """
-    from satp.predictor import train_predictor
+    from satp.stages.predictor import train_predictor
 
     res = train_predictor(data_dir, run, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
                           device=device, step_size=step_size, gamma=gamma, patience=patience, force=force)
@@ -47,7 +47,7 @@ def cache_cmd(
 
     Example: satp cache runs/demo/run --device auto
     """
-    from satp.cache import build_cache
+    from satp.stages.cache import build_cache
 
     res = build_cache(run_dir, device=device, batch_size=batch_size, force=force)
     short = {k: (v["metrics"] if isinstance(v, dict) and "metrics" in v else v) for k, v in res.items()}

@@ -36,7 +36,7 @@ def train_sa_cmd(
 
     Example: satp train sa runs/demo/run --fusion concat --estimator lstm --label distance --epochs 30
     """
-    from satp.sa import train_sa
+    from satp.stages.sa import train_sa
 
     _echo(train_sa(run_dir, fusion=fusion, estimator=estimator, label=label, source=source, epochs=epochs,
                    batch_size=batch_size, lr=lr, step_size=step_size, gamma=gamma, seed=seed, device=device,
@@ -58,7 +58,7 @@ def train_joint_cmd(
 
     Example: satp train joint runs/demo/data --run runs/demo/run --lambda 0.1 --epochs 10
     """
-    from satp.sa import train_joint
+    from satp.stages.sa import train_joint
 
     _echo(train_joint(data_dir, run, lam=lam, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
                       device=device, force=force))

@@ -8,7 +8,7 @@ from typing import Optional
 
 import typer
 
-from satp.windows import DEFAULT_NEIGHBOR_RADIUS
+from satp.data.windows import DEFAULT_NEIGHBOR_RADIUS
 
 
 def register(app: typer.Typer) -> None:
@@ -23,7 +23,7 @@ def register(app: typer.Typer) -> None:
         max_agents: int = typer.Option(120, help="V, agent slots per sample"),
         neighbor_radius: float = typer.Option(DEFAULT_NEIGHBOR_RADIUS, help="fixed-graph radius, metres"),
         max_hop: int = typer.Option(2, help="fixed-graph hops"),
-        splits: Optional[Path] = typer.Option(None, help="split config, TOML or JSON (see satp.splits)"),
+        splits: Optional[Path] = typer.Option(None, help="split config, TOML or JSON (see satp.data.splits)"),
         target_policy: str = typer.Option("full", help="'full' (whole history and future observed) or 't0'"),
         force: bool = typer.Option(False, help="rebuild even when the manifest matches"),
         allow_empty: bool = typer.Option(False, "--allow-empty",
@@ -42,7 +42,7 @@ def register(app: typer.Typer) -> None:
         import contextlib
 
         from satp.locks import data_folder
-        from satp.windows import build_windows
+        from satp.data.windows import build_windows
 
         # one writer of DATA_DIR at a time (a missing folder: build_windows says so itself)
         with data_folder(data_dir, wait=wait) if data_dir.is_dir() else contextlib.nullcontext():

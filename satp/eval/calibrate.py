@@ -79,16 +79,16 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from satp import metrics as M
-from satp.agents import AGENT_GROUPS
+from satp.eval import metrics as M
+from satp.contracts.agents import AGENT_GROUPS
 from satp.contracts.paths import run_data_dir
 from satp.eval import alarms as A
 from satp.eval import conformal as C
-from satp.evaluate import scan_tables
+from satp.eval.evaluate import scan_tables
 from satp.eval.slices import SLICE_KINDS, sas_cluster_bootstrap, slice_labels
 from satp.io import file_hash, make_manifest, manifest_matches, read_json, tree_hash, write_json, write_parquet
-from satp.schemas import load as load_schema
-from satp.splits import TRAINING_SPLITS, overlaps_splits
+from satp.contracts.schemas import load as load_schema
+from satp.data.splits import TRAINING_SPLITS, overlaps_splits
 
 __all__ = ["calibrate", "load_rows", "check_calib_split", "check_calibration_rows", "trainer_splits", "summary", "TABLES"]
 
@@ -111,7 +111,7 @@ def trainer_splits(run_dir: str | Path) -> dict[str, tuple[str, ...]]:
     run = Path(run_dir)
     out: dict[str, tuple[str, ...]] = {}
     if (run / "predictor").is_dir():
-        out["predictor"] = TRAINING_SPLITS  # fits on train, best epoch on val (satp.predictor)
+        out["predictor"] = TRAINING_SPLITS  # fits on train, best epoch on val (satp.stages.predictor)
     for cfg in sorted((run / "sa").glob("*/config.json")):
         source = read_json(cfg).get("source", "train")
         out[f"sa/{cfg.parent.name}"] = ("val",) if source == "val" else TRAINING_SPLITS

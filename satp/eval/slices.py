@@ -2,16 +2,16 @@
 
 :func:`slice_labels` gives every (sample_id, slot) agent of a windows folder
 its labels: ``crossing`` and ``violation`` of its track (SinD
-``vehicle_meta``, :mod:`satp.scenario`; null for agents without a vehicle
+``vehicle_meta``, :mod:`satp.data.scenario`; null for agents without a vehicle
 meta row: pedestrians, INTERACTION) and the window ``maneuver`` from its
-ground-truth future (:func:`satp.scenario.window_maneuver`).
+ground-truth future (:func:`satp.data.scenario.window_maneuver`).
 
-:func:`sas_cluster_bootstrap` is :func:`satp.metrics.sas_bootstrap` with
+:func:`sas_cluster_bootstrap` is :func:`satp.eval.metrics.sas_bootstrap` with
 clusters: whole tracks are resampled with replacement (the windows of one
 track are strongly dependent, so resampling agents would understate the
 uncertainty); every replicate has the agents of its drawn tracks, each as
 many times as its track was drawn. The AUCOC of a weighted resample has the
-closed form of :mod:`satp.metrics` with the replicate's own size ``N_b``.
+closed form of :mod:`satp.eval.metrics` with the replicate's own size ``N_b``.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from satp.scenario import crossing_expr, violation_expr, window_maneuver
+from satp.data.scenario import crossing_expr, violation_expr, window_maneuver
 
 __all__ = ["sas_cluster_bootstrap", "slice_labels", "SLICE_KINDS"]
 
@@ -128,7 +128,7 @@ def slice_labels(data_dir: str | Path | None, agents: pl.DataFrame) -> pl.DataFr
         out = out.with_columns(pl.lit(None, pl.String).alias("crossing"), pl.lit(None, pl.String).alias("violation"))
     wdir = Path(data_dir) / "windows" if data_dir is not None else None
     if wdir is not None and (wdir / "meta.json").exists() and out.height:
-        from satp.window_store import WindowStore
+        from satp.contracts.window_store import WindowStore
 
         st = WindowStore(wdir)
         s = out["sample_id"].to_numpy().astype(np.int64)

@@ -24,7 +24,7 @@ distance over the observed future steps) plus ``ce_weight`` x the
 cross-entropy of the classifier against the true maneuver. Inference: the
 prediction whose error is measured is the trajectory of the most probable
 maneuver; NMaP and the probability-weighted APE / FPE are computed from the
-K maneuvers' trajectories and probabilities by :mod:`satp.baselines`.
+K maneuvers' trajectories and probabilities by :mod:`satp.stages.baselines`.
 
 Parameters with GRIP++'s configuration (V = 120) and K = 4: encoder 261,576
 + decoders 3 x 78,962 = 236,886 (each 720 above GRIP++'s for the 4 one-hot

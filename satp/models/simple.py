@@ -10,10 +10,10 @@ displacements (residually, as GRIP++'s Seq2Seq); positions relative to the
 last observed position are their cumulative sum (metres).
 
 It implements :class:`satp.models.base.Predictor` (``feature_dim``,
-``predict(batch, slots)``), so :func:`satp.cache.cache_predictor` caches it and
-:func:`satp.sa.train_sa` trains the SA module on that cache unchanged.
+``predict(batch, slots)``), so :func:`satp.stages.cache.cache_predictor` caches it and
+:func:`satp.stages.sa.train_sa` trains the SA module on that cache unchanged.
 :func:`train_gru_predictor` trains it with the predictor's loss
-(:func:`satp.predictor.batch_loss`, mean Euclidean error of the targets).
+(:func:`satp.stages.predictor.batch_loss`, mean Euclidean error of the targets).
 """
 
 from __future__ import annotations
@@ -75,9 +75,9 @@ def train_gru_predictor(windows_dir: str | Path, out_dir: str | Path, epochs: in
     Returns (the best model in eval mode, fit's result dict).
     """
     from satp.device import resolve
-    from satp.predictor import batch_loss, evaluate, gather_batch, split_ids
-    from satp.training import IndexDataset, TrainConfig, fit, load_checkpoint, seed_everything
-    from satp.window_store import WindowStore
+    from satp.stages.predictor import batch_loss, evaluate, gather_batch, split_ids
+    from satp.engine.training import IndexDataset, TrainConfig, fit, load_checkpoint, seed_everything
+    from satp.contracts.window_store import WindowStore
 
     store = WindowStore(windows_dir)
     dev = resolve(device)

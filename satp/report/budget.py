@@ -1,6 +1,6 @@
 """The training budget of every learned method, shown beside Table I.
 
-Each training folder holds ``budget.json`` (written by ``satp.training.fit``):
+Each training folder holds ``budget.json`` (written by ``satp.engine.training.fit``):
 epochs run of the cap, best epoch, optimiser steps, batch size, learning
 rate, early-stopping patience, wall seconds, whether it stopped early and
 whether it converged (best epoch before the last, or a flat validation curve

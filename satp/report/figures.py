@@ -24,7 +24,7 @@ from matplotlib.collections import PatchCollection  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
 
-from satp.metrics import cutoff_curve  # noqa: E402
+from satp.eval.metrics import cutoff_curve  # noqa: E402
 from satp.report import paper  # noqa: E402
 from satp.report.data import DATASET_DISPLAY, GROUP_DISPLAY, display, split_rank  # noqa: E402
 

@@ -9,11 +9,11 @@ import polars as pl
 import pytest
 from typer.testing import CliRunner
 
-from satp import schemas
+from satp.contracts import schemas
 from satp.eval import alarms as A
 from satp.eval.calibrate import TABLES, calibrate
 from satp.io import write_json
-from satp.outputs import write_diagnostics, write_predictions
+from satp.contracts.outputs import write_diagnostics, write_predictions
 
 T = 6
 GROUPS = ["small_vehicle", "pedestrian", "two_wheeler", "big_vehicle"]

@@ -1,4 +1,4 @@
-"""Scenario labels (satp.scenario), the per-track bootstrap and the real Tianjin meta."""
+"""Scenario labels (satp.data.scenario), the per-track bootstrap and the real Tianjin meta."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import numpy as np
 import polars as pl
 import pytest
 
-from satp import metrics as M
+from satp.eval import metrics as M
 from satp.eval.slices import sas_cluster_bootstrap
-from satp.scenario import crossing_expr, violation_expr, window_maneuver
+from satp.data.scenario import crossing_expr, violation_expr, window_maneuver
 
 TIANJIN = Path(__file__).resolve().parents[3] / "shared" / "data" / "sind" / "Tianjin" / "8_2_1"
 
@@ -88,8 +88,8 @@ def test_cluster_bootstrap_edges():
 
 @pytest.mark.skipif(not (TIANJIN / "Veh_tracks_meta.csv").exists(), reason="real SinD sample not in ../shared/data")
 def test_tianjin_meta_crossing_and_violation(tmp_path):
-    from satp.ingest import ingest_sind
-    from satp.tables import scan
+    from satp.data.ingest import ingest_sind
+    from satp.contracts.tables import scan
 
     raw = tmp_path / "raw" / "Tianjin" / "8_2_1"  # a copy: nothing is ever written into ../shared/data
     raw.mkdir(parents=True)

@@ -1,0 +1,117 @@
+"""Writers of the long-format ``predictions`` and ``diagnostics`` tables.
+
+Both are one row per target agent and future step (schemas/predictions.json,
+schemas/diagnostics.json), written atomically to
+``RUN_DIR/predictions/<method>__<variant>.parquet`` and
+``RUN_DIR/diagnostics/<method>__<variant>.parquet`` with provenance in the
+Parquet key-value metadata.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+
+from satp.contracts import schemas
+from satp.io import write_parquet
+
+#: Per-agent columns every writer takes from the cache / windows index.
+AGENT_COLUMNS = ("sample_id", "slot", "track_id", "dataset", "record", "agent_type", "agent_group", "split")
+
+
+def table_path(run_dir: str | Path, kind: str, method: str, variant: str = "default") -> Path:
+    """``RUN_DIR/<kind>/<method>__<variant>.parquet`` (kind: predictions or diagnostics)."""
+    return Path(run_dir) / kind / f"{method}__{variant}.parquet"
+
+
+def _long(index: pl.DataFrame, T: int) -> pl.DataFrame:
+    """Repeat each agent row T times with step = 1..T (agent-major, step-minor)."""
+    M = index.height
+    rep = index.select(AGENT_COLUMNS).with_row_index("__r").select(pl.all().repeat_by(T).explode())
+    return rep.with_columns(pl.Series("step", np.tile(np.arange(1, T + 1, dtype=np.int8), M))).drop("__r")
+
+
+def write_predictions(
+    run_dir: str | Path,
+    method: str,
+    variant: str,
+    index: pl.DataFrame,
+    pred_world: np.ndarray,
+    gt_world: np.ndarray,
+    metadata: dict | None = None,
+) -> Path:
+    """Write a method's predicted trajectories.
+
+    Args:
+        index: M agent rows with :data:`AGENT_COLUMNS`.
+        pred_world, gt_world: (M, T_f, 2) world positions, metres.
+    """
+    pred = np.asarray(pred_world, dtype=np.float64)
+    gt = np.asarray(gt_world, dtype=np.float64)
+    M, T, _ = pred.shape
+    if gt.shape != pred.shape or index.height != M:
+        raise ValueError(f"predictions: index {index.height} rows, pred {pred.shape}, gt {gt.shape}")
+    err = np.linalg.norm(pred - gt, axis=-1)  # (M, T), Eq. 1
+    df = _long(index, T).with_columns(
+        pl.lit(method).alias("method"),
+        pl.lit(variant).alias("variant"),
+        pl.Series("pred_x", pred[..., 0].ravel()),
+        pl.Series("pred_y", pred[..., 1].ravel()),
+        pl.Series("gt_x", gt[..., 0].ravel()),
+        pl.Series("gt_y", gt[..., 1].ravel()),
+        pl.Series("err", err.ravel()),
+        pl.Series("ade", np.repeat(err.mean(1), T)),
+        pl.Series("fde", np.repeat(err[:, -1], T)),
+    )
+    sch = schemas.load("predictions")
+    df = sch.conform(df)
+    sch.validate(df, source=f"predictions {method}/{variant}")
+    path = table_path(run_dir, "predictions", method, variant)
+    write_parquet(df.to_arrow(), path, metadata=metadata)
+    return path
+
+
+def write_diagnostics(
+    run_dir: str | Path,
+    method: str,
+    variant: str,
+    pred_method: str,
+    pred_variant: str,
+    index: pl.DataFrame,
+    est: np.ndarray,
+    score_ade: np.ndarray,
+    score_fde: np.ndarray,
+    metadata: dict | None = None,
+) -> Path:
+    """Write a diagnostic method's output.
+
+    Args:
+        index: M agent rows with :data:`AGENT_COLUMNS`.
+        est: (M, T_f) estimated error (or per-step score) at each future step.
+        score_ade, score_fde: (M,) per-agent diagnostics used against ADE and FDE.
+    """
+    est = np.asarray(est, dtype=np.float64)
+    M, T = est.shape
+    score_ade = np.asarray(score_ade, dtype=np.float64).reshape(M)
+    score_fde = np.asarray(score_fde, dtype=np.float64).reshape(M)
+    if index.height != M:
+        raise ValueError(f"diagnostics: index {index.height} rows, est {est.shape}")
+    if not (np.isfinite(est).all() and np.isfinite(score_ade).all() and np.isfinite(score_fde).all()):
+        raise ValueError(f"diagnostics {method}/{variant}: non-finite estimates")
+    df = _long(index, T).with_columns(
+        pl.lit(method).alias("method"),
+        pl.lit(variant).alias("variant"),
+        pl.lit(pred_method).alias("pred_method"),
+        pl.lit(pred_variant).alias("pred_variant"),
+        pl.Series("est", est.ravel()),
+        pl.Series("score_ade", np.repeat(score_ade, T)),
+        pl.Series("score_fde", np.repeat(score_fde, T)),
+    )
+    sch = schemas.load("diagnostics")
+    df = sch.conform(df)
+    sch.validate(df, source=f"diagnostics {method}/{variant}")
+    path = table_path(run_dir, "diagnostics", method, variant)
+    write_parquet(df.to_arrow(), path, metadata=metadata)
+    return path

@@ -1,0 +1,240 @@
+"""Ingest raw SinD / INTERACTION CSVs into the canonical hive-partitioned tables.
+
+``ingest_sind(raw_dir, data_dir)`` and ``ingest_interaction(raw_dir, data_dir)``
+write ``DATA_DIR/<table>/dataset=<d>/record=<r>/part-0.parquet`` for the tables
+tracks, vehicle_meta, ped_meta, traffic_lights and recording_meta (schemas in
+``schemas/``), merge this dataset's entries into ``DATA_DIR/ingest_report.json``
+and write ``DATA_DIR/ingest_<dataset>.manifest.json``. Each run replaces the
+dataset's partitions as a whole (records no longer in RAW_DIR disappear) and
+leaves the other dataset's alone. The tables, the report and the manifest of
+a dataset change together at one commit point (a journal replayed to the end
+after a kill, :mod:`satp.data.ingest.stage`), and one process at a time writes a
+data folder (its lock, :mod:`satp.locks`: a second ingest into the same folder
+waits with ``wait=True`` / ``--wait`` or fails at once, exit code 2). Same
+input -> byte-identical Parquet. Bad-input policy: :mod:`satp.data.ingest.base`.
+
+A record one of whose files raises :class:`IngestError` (a missing required
+column, an unparseable file) is skipped: nothing of it is written, the report
+says why (``records.<d>/<r>.skipped`` / ``error``, its files' rows under
+``record_skipped``), the terminal says it, and the other records are ingested.
+With ``strict=True`` the first such error stops the ingest instead; it also
+stops when no record at all could be ingested. Either way nothing is
+committed on an error.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import polars as pl
+
+from satp.contracts import schemas
+from satp.console import progress, say
+from satp.data.ingest.base import Adapter, IngestError, RawRecord
+from satp.data.ingest.interaction import InteractionAdapter
+from satp.data.ingest.report import REPORT_NAME, FileReport, merged_report
+from satp.data.ingest.sind import SindAdapter
+from satp.data.ingest.stage import TABLES, Stage
+from satp.io import code_version, file_hash, make_manifest, manifest_matches
+from satp.locks import data_folder
+
+__all__ = ["IngestError", "ingest_sind", "ingest_interaction", "run_ingest", "SindAdapter", "InteractionAdapter"]
+
+def ingest_sind(raw_dir: str | Path, data_dir: str | Path, force: bool = False, strict: bool = False,
+                wait: bool | float = False) -> dict:
+    """Ingest a SinD download (city/record folders, or one record folder) into ``data_dir``.
+
+    Returns a summary dict (records, rows_read/written/rejected/repaired,
+    records_skipped, report path, skipped). Raises :class:`IngestError` on
+    unrecoverable input: always when no record can be ingested; for any
+    unusable record when ``strict`` (otherwise that record is skipped and
+    reported). ``wait``: when another process is writing ``data_dir``, wait
+    for it (True, or at most that many seconds) instead of raising
+    :class:`satp.locks.FolderBusy` at once.
+    """
+    return run_ingest(SindAdapter(), raw_dir, data_dir, force, strict, wait)
+
+
+def ingest_interaction(raw_dir: str | Path, data_dir: str | Path, force: bool = False, strict: bool = False,
+                       wait: bool | float = False) -> dict:
+    """Ingest INTERACTION ``recorded_trackfiles`` (or one scenario folder) into ``data_dir``.
+
+    ``strict``: stop at the first unusable record (scenario file number)
+    instead of skipping it; see :func:`ingest_sind` for the summary and ``wait``.
+    """
+    return run_ingest(InteractionAdapter(), raw_dir, data_dir, force, strict, wait)
+
+
+def _manifest_path(data_dir: Path, dataset: str) -> Path:
+    return data_dir / f"ingest_{dataset}.manifest.json"
+
+
+def _rel(path: Path, raw_dir: Path) -> str:
+    return path.relative_to(raw_dir).as_posix() if path != raw_dir else path.name
+
+
+def run_ingest(adapter: Adapter, raw_dir: str | Path, data_dir: str | Path, force: bool = False,
+               strict: bool = False, wait: bool | float = False) -> dict:
+    """Discover, read, check and write every record of ``raw_dir`` with ``adapter``.
+
+    Skips the work (``skipped: True``) when the manifest (input SHA-256s,
+    schema versions, code version) matches and every partition exists (not
+    when ``strict`` and the last run skipped a record: then it re-runs, and
+    stops at that record). Holds ``data_dir``'s lock throughout (``wait``:
+    see :func:`ingest_sind`) and first finishes a commit a killed run left.
+    """
+    raw_dir, data_dir = Path(raw_dir).resolve(), Path(data_dir)
+    records = adapter.discover(raw_dir)  # a bad RAW_DIR fails before DATA_DIR is touched
+    with data_folder(data_dir, wait=wait):
+        return _run_ingest(adapter, records, raw_dir, data_dir, force, strict)
+
+
+def _run_ingest(adapter: Adapter, records: list[RawRecord], raw_dir: Path, data_dir: Path, force: bool,
+                strict: bool) -> dict:
+    for h in hidden_folders(raw_dir) if raw_dir.is_dir() else []:
+        say(f"note: skipped hidden folder {h}")
+    paths = [f.path for r in records for f in r.files]
+    params = {"dataset": adapter.dataset, "schemas": {t: schemas.load(t).version for t in TABLES}}
+    mpath = _manifest_path(data_dir, adapter.dataset)
+    with ThreadPoolExecutor(1) as pool:
+        hashes = {p: pool.submit(file_hash, p) for p in paths}
+        if not force and mpath.exists():
+            manifest = make_manifest("ingest", {_rel(p, raw_dir): h.result() for p, h in hashes.items()}, params)
+            old = manifest_matches(mpath, manifest) and _outputs_exist(data_dir, mpath)
+            if old and (data_dir / REPORT_NAME).exists():
+                summary = _summary(adapter.dataset, data_dir)
+                if not (strict and summary["records_skipped"]):
+                    for r in summary["records_skipped"]:
+                        say(f"note: {adapter.dataset} record {r} was skipped (unchanged input; see {REPORT_NAME})")
+                    return {**summary, "skipped": True}
+        stage = Stage(data_dir, adapter.dataset)
+        try:
+            reports, rec_info = _ingest_records(adapter, records, raw_dir, hashes, stage, strict)
+            inputs = {_rel(p, raw_dir): h.result() for p, h in hashes.items()}
+            manifest = make_manifest("ingest", inputs, params)
+            manifest["outputs"] = stage.written
+            # tables, report and manifest become current together (one commit point)
+            stage.commit({REPORT_NAME: merged_report(data_dir, adapter.dataset, reports, rec_info),
+                          mpath.name: manifest})
+        except BaseException:
+            stage.abort()
+            raise
+    return {**_summary(adapter.dataset, data_dir), "skipped": False}
+
+
+def _read_record(adapter, rec: RawRecord, raw_dir: Path, strict: bool):
+    """Read every file of ``rec``: (file reports, table -> frames, table -> reports, error or None).
+
+    On an :class:`IngestError` (re-raised when ``strict``) the record is
+    unusable: the files read so far and the failing one are marked skipped,
+    the rest are listed unread.
+    """
+    reps: list[FileReport] = []
+    parts: dict[str, list[pl.DataFrame]] = {}
+    sources: dict[str, list[FileReport]] = {}
+    for i, f in enumerate(rec.files):
+        rep = FileReport(adapter.dataset, rec.record, f.kind, _rel(f.path, raw_dir))
+        reps.append(rep)
+        try:
+            try:
+                for table, df in adapter.read(rec, f, rep):
+                    parts.setdefault(table, []).append(df)
+                    sources.setdefault(table, []).append(rep)
+            except OSError as e:  # unreadable, a link loop, ...: fatal (exit 2), naming the whole path
+                raise _named(e, f.path) from e
+        except IngestError as e:
+            if strict:
+                raise
+            rep.rows_read = 0  # the file could not be read through
+            for r in reps:
+                r.skip(str(e) if r is rep else None)
+            for g in rec.files[i + 1:]:
+                other = FileReport(adapter.dataset, rec.record, g.kind, _rel(g.path, raw_dir))
+                other.skip(f"not read: record skipped because of {rep.path}")
+                reps.append(other)
+            return reps, {}, {}, e
+    return reps, parts, sources, None
+
+
+def _named(e: OSError, path: Path) -> OSError:
+    """``e`` naming ``path`` in full (polars gives no errno and cuts long paths: "... (os error 13): ...ab.csv")."""
+    if e.filename is not None and e.errno is not None:
+        return e
+    code = e.errno
+    if code is None and (m := re.search(r"os error (\d+)", str(e))):
+        code = int(m.group(1))
+    if code is None:
+        return OSError(f"{path}: {e}")
+    return OSError(code, os.strerror(code), str(path))
+
+
+def _ingest_records(adapter, records: list[RawRecord], raw_dir: Path, hashes: dict, stage: Stage, strict: bool = False):
+    reports: list[FileReport] = []
+    rec_info: dict[str, dict] = {}
+    errors: list[IngestError] = []
+    for rec in progress(records, desc=f"ingest {adapter.dataset}", unit="record", disable=len(records) < 2):
+        reps, parts, sources, err = _read_record(adapter, rec, raw_dir, strict)
+        reports.extend(reps)
+        if err is not None:
+            errors.append(err)
+            for r in reps:
+                r.sha256 = hashes[raw_dir / r.path].result()
+            rec_info[rec.record] = {"location": rec.location, "files": [_rel(f.path, raw_dir) for f in rec.files],
+                                    "missing": rec.missing, "ignored_files": rec.ignored, "tables": [],
+                                    "skipped": True, "error": str(err)}
+            continue
+        for table, dfs in parts.items():
+            df = pl.concat(dfs) if len(dfs) > 1 else dfs[0]  # e.g. SinD vehicles, then pedestrians
+            for r in sources[table]:
+                r.sha256 = hashes[raw_dir / r.path].result()
+            meta = {"sources": [{"path": r.path, "sha256": r.sha256} for r in sources[table]],
+                    "satp_version": code_version(), "location": rec.location}
+            stage.write(table, rec.record, df, meta)
+        _tell(adapter.dataset, rec, sorted(parts))
+        rec_info[rec.record] = {"location": rec.location, "files": [_rel(f.path, raw_dir) for f in rec.files],
+                                "missing": rec.missing, "ignored_files": rec.ignored,
+                                "tables": sorted(parts)}
+    if errors and len(errors) == len(records):  # nothing usable: a fatal error (exit code 2), nothing committed
+        raise errors[0] if len(errors) == 1 else IngestError(
+            f"no {adapter.dataset} record could be ingested ({len(errors)} records); first: {errors[0]}")
+    for r, info in rec_info.items():
+        if info.get("skipped"):
+            say(f"warning: {adapter.dataset} record {r} skipped (nothing written; --strict stops instead): "
+                f"{info['error']}")
+    return reports, rec_info
+
+
+def _tell(dataset: str, rec: RawRecord, tables: list[str]) -> None:
+    """Say on the terminal what a record lacks (the report has it too)."""
+    if "tracks" not in tables:
+        say(f"warning: {dataset} record {rec.record}: no tracks written (tables: {', '.join(tables) or 'none'}); "
+            f"missing: {', '.join(rec.missing) or 'nothing'}")
+    elif rec.missing:
+        say(f"note: {dataset} record {rec.record}: missing {', '.join(rec.missing)}; ingested {', '.join(tables)}")
+
+
+def hidden_folders(raw_dir: Path) -> list[Path]:
+    """Hidden folders (name starting with '.') under ``raw_dir`` that discovery skips, outermost only."""
+    found = sorted(p for p in raw_dir.rglob(".*") if p.is_dir())
+    return [p for p in found if not any(q in p.parents for q in found)]
+
+
+def _outputs_exist(data_dir: Path, mpath: Path) -> bool:
+    from satp.io import read_json
+
+    return all((data_dir / p).exists() for p in read_json(mpath).get("outputs", []))
+
+
+def _summary(dataset: str, data_dir: Path) -> dict:
+    from satp.io import read_json
+
+    rep = read_json(data_dir / REPORT_NAME)
+    tot = rep["totals"].get(dataset, {})
+    mine = {k.split("/", 1)[1]: v for k, v in rep["records"].items() if v["dataset"] == dataset}
+    skipped = sorted(r for r, v in mine.items() if v.get("skipped"))
+    tot = {k: v for k, v in tot.items() if k != "records_skipped"}
+    return {"dataset": dataset, "records": len(mine) - len(skipped), **tot, "records_skipped": skipped,
+            "report": str(data_dir / REPORT_NAME)}

@@ -1,0 +1,133 @@
+"""Raw track rows -> the canonical ``tracks`` table (schema ``schemas/tracks.json``).
+
+Shared by the SinD and INTERACTION adapters. Units: x, y, length, width in
+metres, vx, vy in m/s, heading in rad, t in seconds = ``timestamp_ms / 1000``
+in float64 (SinD's fractional milliseconds, 100.1001... ms steps, are kept as
+they are, never rounded). Plausibility bounds and time steps per dataset:
+:mod:`satp.data.ingest.bounds`. See :mod:`satp.data.ingest.base` for the bad-input policy.
+"""
+
+from __future__ import annotations
+
+import polars as pl
+
+from satp.contracts import schemas
+from satp.data.ingest.base import (
+    apply_rejects,
+    count_empty,
+    count_repairs,
+    ensure_columns,
+    finite,
+    map_agent_type,
+    null_invalid,
+    reject_duplicates,
+)
+from satp.data.ingest.bounds import bounds
+from satp.data.ingest.report import FileReport
+
+F64, I64, STR = pl.Float64, pl.Int64, pl.String
+BASE_DTYPES: dict[str, pl.DataType] = {
+    "track_id": STR, "frame_id": I64, "timestamp_ms": F64, "agent_type": STR, "x": F64, "y": F64,
+    "vx": F64, "vy": F64, "length": F64, "width": F64,
+}
+#: Checked against the bounds where a file has them, not kept (SinD only).
+ACCEL_DTYPES: dict[str, pl.DataType] = {"ax": F64, "ay": F64}
+#: Optional numeric columns set to null when empty / invalid (``empty_<col>_to_null`` / ``invalid_<col>_to_null``).
+NULLABLE = ["vx", "vy", "length", "width"]
+
+
+def bound_rules(dataset: str, present: set[str]) -> list[tuple[str, pl.Expr]]:
+    """Reject rules of :mod:`satp.data.ingest.bounds` for ``dataset`` (after the invalid_* rules).
+
+    Order: frame range, timestamp vs frame, then each column. A null or
+    non-finite optional value is not checked here (it becomes null, counted).
+    """
+    b = bounds(dataset)
+
+    def over(col: str, lim: float) -> pl.Expr:
+        v = pl.col(col)
+        return (v.is_finite() & (v.abs() > lim)).fill_null(False)
+
+    def dim(col: str, lim: float) -> pl.Expr:
+        v = pl.col(col)
+        return (v.is_finite() & ((v <= 0) | (v > lim))).fill_null(False)
+
+    vx = pl.when(pl.col("vx").is_finite()).then(pl.col("vx")).otherwise(0.0)
+    vy = pl.when(pl.col("vy").is_finite()).then(pl.col("vy")).otherwise(0.0)
+    expected = pl.col("frame_id").cast(F64) * b.step_ms
+    rules = [
+        ("out_of_bounds_frame", pl.col("frame_id").abs() > b.frame_max),
+        ("timestamp_frame_mismatch", (pl.col("timestamp_ms") - expected).abs() > b.step_tol * b.step_ms),
+        ("out_of_bounds_x", pl.col("x").abs() > b.xy_max_m),
+        ("out_of_bounds_y", pl.col("y").abs() > b.xy_max_m),
+        ("out_of_bounds_vx", over("vx", b.speed_max_mps)),
+        ("out_of_bounds_vy", over("vy", b.speed_max_mps)),
+        ("out_of_bounds_speed", ((vx * vx + vy * vy).sqrt() > b.speed_max_mps).fill_null(False)),
+    ]
+    rules += [(f"out_of_bounds_{c}", over(c, b.accel_max_mps2)) for c in ACCEL_DTYPES if c in present]
+    rules += [("out_of_bounds_length", dim("length", b.length_max_m)), ("out_of_bounds_width", dim("width", b.width_max_m))]
+    return rules
+
+
+def canonical_tracks(df: pl.DataFrame, rep: FileReport, location: str, heading_cols: list[str]) -> pl.DataFrame:
+    """Check, repair and canonicalise one raw track file (already read by ``read_csv_checked``).
+
+    ``heading_cols``: raw heading columns in priority order (first non-null
+    wins; a fallback value counts as the ``heading_from_<col>`` repair); [] for
+    pedestrians (heading null). Returns rows with
+    the tracks schema's non-partition columns, tracks in order of their
+    first row in the file, frames ascending within a track.
+    """
+    present = set(df.columns)
+    df = ensure_columns(df, {**BASE_DTYPES, **{c: F64 for c in heading_cols}})
+    df = apply_rejects(df, rep, [
+        ("missing_track_id", pl.col("track_id").is_null() | (pl.col("track_id").str.strip_chars() == "")),
+        ("invalid_frame", pl.col("frame_id").is_null()),
+        ("invalid_timestamp", ~finite("timestamp_ms")),
+        ("invalid_xy", ~finite("x") | ~finite("y")),
+        *bound_rules(rep.dataset, present),
+    ])
+    in_order = _in_track_order(df)  # then no (track, frame) can repeat
+    if not in_order:
+        df = reject_duplicates(df, rep, ["track_id", "frame_id"])
+    df = count_empty(df, [c for c in NULLABLE if c in present])
+    df = null_invalid(df, [*NULLABLE, *heading_cols])
+    raw_t, typ, grp = map_agent_type(df, "agent_type")
+    heading = pl.coalesce([pl.col(c) for c in heading_cols]) if heading_cols else pl.lit(None, F64)
+    order_flag = pl.lit(False) if in_order else (
+        pl.col("frame_id") < pl.col("frame_id").shift(1).over("track_id")).fill_null(False)
+    unknown = "unknown_agent_type" if "agent_type" in present else "missing_agent_type_column"
+    flags = [order_flag.alias("__rep_frames_out_of_order"), (typ == "unknown").alias(f"__rep_{unknown}")]
+    had = [c for c in heading_cols if c in present]
+    if had:  # heading null although the file has a heading column: every cell empty (invalid ones are counted)
+        none_invalid = ~pl.any_horizontal([pl.col(f"__rep_invalid_{c}_to_null") for c in had])
+        flags.append((heading.is_null() & none_invalid).alias("__rep_empty_heading_to_null"))
+    flags += [
+        (pl.col(heading_cols[0]).is_null() & pl.col(c).is_not_null()).alias(f"__rep_heading_from_{c}")
+        for c in heading_cols[1:]
+    ]
+    df = df.with_columns(flags)
+    df = df.with_columns(
+        pl.lit(location).alias("location"), raw_t, typ, grp,
+        pl.col("frame_id").alias("frame"), (pl.col("timestamp_ms") / 1000.0).alias("t"), heading.alias("heading"),
+    )
+    df = count_repairs(df, rep)
+    out = schemas.load("tracks").conform(df, exclude_partitions=True)
+    if not in_order:
+        first = pl.col("__row").min().over("track_id")
+        out = out.with_row_index("__row").sort([first, pl.col("frame")]).drop("__row")
+    rep.rows_written = out.height
+    rep.output_rows = out.height
+    return out
+
+
+def _in_track_order(df: pl.DataFrame) -> bool:
+    """True when every track's rows are contiguous with strictly increasing frames."""
+    if df.height < 2:
+        return True
+    same = pl.col("track_id") == pl.col("track_id").shift(1)
+    r = df.select(
+        (same & (pl.col("frame_id") <= pl.col("frame_id").shift(1))).any().alias("back"),
+        ((~same).fill_null(True).sum() == pl.col("track_id").n_unique()).alias("contiguous"),
+    ).row(0)
+    return (not r[0]) and bool(r[1])

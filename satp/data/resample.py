@@ -1,0 +1,131 @@
+"""Resample the canonical tracks onto a fixed time grid (default 2 Hz).
+
+Every track is sampled at t = k / hz seconds (k integer) of its record's clock
+by linear interpolation between the two neighbouring raw samples: x, y (m), vx,
+vy (m/s) linearly; heading (rad) along the shorter arc and wrapped to
+(-pi, pi]; length, width (m) and the agent labels carried from the earlier
+neighbour. Nothing is extrapolated: only grid times within
+[first raw t, last raw t] of a track are produced, and a grid time whose two
+neighbours are more than ``max_gap`` seconds apart is dropped (no
+interpolation across gaps). A grid time equal to a raw time takes that
+sample's values. Output: ``DATA_DIR/tracks_2hz/dataset=<d>/record=<r>/part-0.parquet``
+in the tracks schema with frame = k and t = k / hz, written as one atomic
+folder swap with ``tracks_2hz/manifest.json``, holding the data folder's lock
+(:mod:`satp.locks`).
+
+Columnar: per record one polars ``join_asof`` backward and one forward; no
+Python loop over rows or frames.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import polars as pl
+
+from satp.contracts import schemas
+from satp.console import progress
+from satp.io import atomic_path, code_version, make_manifest, manifest_matches, tree_hash, write_json, write_parquet
+from satp.data.ingest.stage import to_arrow
+from satp.locks import data_folder
+from satp.contracts.tables import partition_path, partition_values
+
+OUT_TABLE = "tracks_2hz"
+CARRY = ["location", "agent_type", "raw_agent_type", "agent_group", "length", "width"]
+LINEAR = ["x", "y", "vx", "vy"]
+STRINGS = ["location", "track_id", "agent_type", "raw_agent_type", "agent_group"]
+
+
+def _wrap(a: pl.Expr) -> pl.Expr:
+    """Angle wrapped to (-pi, pi]."""
+    return pl.arctan2(a.sin(), a.cos())
+
+
+def resample_frame(df: pl.DataFrame, hz: float = 2.0, max_gap: float = 0.5) -> pl.DataFrame:
+    """Resample one record's tracks rows (tracks schema, without partitions) to ``hz``.
+
+    ``df``: rows with track_id, t (s), x, y, vx, vy, heading and the carried
+    columns. Returns tracks-schema rows (frame = k, t = k / hz) sorted by
+    (track_id, frame).
+    """
+    cols = schemas.load("tracks").polars_schema(exclude_partitions=True)
+    if df.height == 0:
+        return pl.DataFrame(schema=cols)
+    raw = df.select("track_id", "t", *LINEAR, "heading", *CARRY).sort("t")
+    span = raw.group_by("track_id").agg(pl.col("t").min().alias("t0"), pl.col("t").max().alias("t1"))
+    grid = (
+        span.select("track_id", pl.int_ranges((pl.col("t0") * hz).ceil().cast(pl.Int64),
+                                             (pl.col("t1") * hz).floor().cast(pl.Int64) + 1).alias("frame"))
+        .explode("frame").drop_nulls("frame")
+        .with_columns((pl.col("frame") / hz).alias("t")).sort("t")
+    )
+    prev = raw.rename({c: f"{c}_0" for c in raw.columns if c != "track_id"}).with_columns(pl.col("t_0").alias("t"))
+    nxt = raw.select("track_id", "t", *LINEAR, "heading").rename({c: f"{c}_1" for c in ["t", *LINEAR, "heading"]})
+    nxt = nxt.with_columns(pl.col("t_1").alias("t"))
+    j = grid.join_asof(prev, on="t", by="track_id", strategy="backward", check_sortedness=False)
+    j = j.join_asof(nxt, on="t", by="track_id", strategy="forward", check_sortedness=False)
+    j = j.filter(pl.col("t_0").is_not_null() & pl.col("t_1").is_not_null() & (pl.col("t_1") - pl.col("t_0") <= max_gap + 1e-9))
+    dt = pl.col("t_1") - pl.col("t_0")
+    w = pl.when(dt > 0).then(((pl.col("t") - pl.col("t_0")) / dt).clip(0.0, 1.0)).otherwise(0.0)
+    dh = _wrap(pl.col("heading_1") - pl.col("heading_0"))
+    out = j.with_columns(
+        *[(pl.col(f"{c}_0") + w * (pl.col(f"{c}_1") - pl.col(f"{c}_0"))).alias(c) for c in LINEAR],
+        _wrap(pl.col("heading_0") + w * dh).alias("heading"),
+        *[pl.col(f"{c}_0").alias(c) for c in CARRY],
+    )
+    return schemas.load("tracks").conform(out, exclude_partitions=True).sort(["track_id", "frame"])
+
+
+def resample(data_dir: str | Path, hz: float = 2.0, max_gap: float = 0.5, force: bool = False,
+             wait: bool | float = False) -> dict:
+    """Resample ``DATA_DIR/tracks`` to ``DATA_DIR/tracks_2hz`` (hz in Hz, max_gap in s).
+
+    Returns {records, rows_in, rows_out, hz, max_gap, skipped}. Skips when
+    ``tracks_2hz/manifest.json`` matches the input tracks' hash and parameters.
+    ``wait``: when another process is writing ``data_dir``, wait for it (True,
+    or at most that many seconds) instead of raising
+    :class:`satp.locks.FolderBusy`.
+    """
+    data_dir = Path(data_dir)
+    if hz <= 0 or max_gap <= 0:
+        raise ValueError(f"hz ({hz}) and max_gap ({max_gap}) must be positive")
+    if not (data_dir / "tracks").is_dir():
+        raise FileNotFoundError(f"{data_dir / 'tracks'}: no tracks partitions; run `satp ingest` first")
+    with data_folder(data_dir, wait=wait):
+        return _resample(data_dir, hz, max_gap, force)
+
+
+def _resample(data_dir: Path, hz: float, max_gap: float, force: bool) -> dict:
+    src, dst = data_dir / "tracks", data_dir / OUT_TABLE
+    files = sorted(src.glob("dataset=*/record=*/part-0.parquet"))
+    if not files:
+        raise FileNotFoundError(f"{src}: no tracks partitions; run `satp ingest` first")
+    params = {"hz": hz, "max_gap": max_gap}
+    manifest = make_manifest("resample", {"tracks": tree_hash(src)}, params)
+    if not force and manifest_matches(dst / "manifest.json", manifest):
+        return {**_read_summary(dst), "skipped": True}
+    summary = {"records": 0, "rows_in": 0, "rows_out": 0, "hz": hz, "max_gap": max_gap}
+    with atomic_path(dst) as tmp:
+        for f in progress(files, desc="resample", unit="record", disable=len(files) < 2):
+            ds, rec = partition_values(f.parent, src).values()  # decoded; partition_path encodes again
+            df = pl.read_parquet(f, hive_partitioning=False)
+            out = resample_frame(df, hz, max_gap)
+            arrow = to_arrow(out, schemas.load("tracks").arrow_schema(exclude_partitions=True))
+            write_parquet(arrow, partition_path(tmp, dataset=ds, record=rec), use_dictionary=STRINGS,
+                          metadata={"satp_table": OUT_TABLE, "params": params, "satp_version": code_version(),
+                                    "source": f.relative_to(data_dir).as_posix()})
+            summary["records"] += 1
+            summary["rows_in"] += df.height
+            summary["rows_out"] += out.height
+        manifest["summary"] = summary
+        write_json(tmp / "manifest.json", manifest)
+    return {**summary, "skipped": False}
+
+
+def _read_summary(dst: Path) -> dict:
+    from satp.io import read_json
+
+    return read_json(dst / "manifest.json").get("summary", {})
+
+
+__all__ = ["resample", "resample_frame"]

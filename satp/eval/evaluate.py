@@ -1,0 +1,277 @@
+"""Evaluation: join predictions and diagnostics and compute the metrics of Tables I-VI.
+
+Reads ``RUN_DIR/predictions/*.parquet`` and ``RUN_DIR/diagnostics/*.parquet``
+(schemas ``predictions`` / ``diagnostics``), joins every diagnostics row
+``(method, variant)`` with the predictions of its ``(pred_method,
+pred_variant)`` on ``(sample_id, slot, step)``, keeps ``split == 'test'`` of
+every dataset present (the in-distribution test split and each test-only shift
+set) and writes ``RUN_DIR/metrics.parquet`` (schema ``metrics``) plus
+``RUN_DIR/metrics.manifest.json``.
+
+Rows (``agent_group = 'all'`` except Table VI):
+
+* I: every diagnostic method's default variant (``default``; for ``sa``
+  ``concat-lstm-distance``), plus every variant that matches no other table,
+  error kinds ``ade`` (error ADE vs ``score_ade``) and ``fde`` (FDE vs
+  ``score_fde``);
+* II: sa ``<fusion>-<estimator>-distance``, fusion in gf/add/concat,
+  estimator in none/mlp/conv/lstm;
+* III: sa ``concat-lstm-<label>``, label in velocity/position/distance;
+* IV: sa ``concat-lstm-distance`` (two-stage) and ``concat-lstm-distance-joint``;
+* V: sa default, ``step1..stepT``: the error at step k vs ``est`` at step k;
+* VI: sa default, ade and fde per ``agent_group`` (every group present).
+
+Errors are in metres; ``mean_error`` is the mean error of the method's own
+trajectories on those agents (equal to ``aucoc_random`` by definition).
+"""
+
+from __future__ import annotations
+
+import warnings
+import zlib
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+
+from satp.eval import metrics as M
+from satp.console import progress
+from satp.io import file_hash, make_manifest, manifest_matches, write_json, write_parquet
+from satp.contracts.schemas import load as load_schema
+
+SA = "sa"
+SA_DEFAULT = "concat-lstm-distance"
+SA_JOINT = "concat-lstm-distance-joint"
+FUSIONS = ("gf", "add", "concat")
+ESTIMATORS = ("none", "mlp", "conv", "lstm")
+LABELS = ("velocity", "position", "distance")
+TABLE_II = frozenset(f"{f}-{e}-distance" for f in FUSIONS for e in ESTIMATORS)
+TABLE_III = frozenset(f"concat-lstm-{lab}" for lab in LABELS)
+METHOD_ORDER = ("sa", "mu_nmap", "mu_entropy", "mc_dropout", "ensemble", "ae",
+                "floor_speed", "floor_accel", "floor_path", "floor_fitted")
+MANIFEST_NAME = "metrics.manifest.json"
+SPLIT = "test"
+_GROUP_KEYS = ["method", "variant", "dataset", "error_kind", "agent_group"]
+_JOIN = ["sample_id", "slot", "step"]
+
+
+def tables_for(method: str, variant: str) -> list[str]:
+    """The ADE/FDE tables (of I-IV) that a (method, variant) belongs to, for agent_group 'all'."""
+    if method != SA:
+        return ["I"]
+    out = []
+    if variant == SA_DEFAULT:
+        out.append("I")
+    if variant in TABLE_II:
+        out.append("II")
+    if variant in TABLE_III:
+        out.append("III")
+    if variant in (SA_DEFAULT, SA_JOINT):
+        out.append("IV")
+    return out or ["I"]
+
+
+def _files(run_dir: Path, sub: str) -> list[Path]:
+    files = sorted((run_dir / sub).glob("*.parquet"))
+    if not files:
+        raise FileNotFoundError(f"{run_dir / sub}: no parquet files (expected {sub}/<method>__<variant>.parquet)")
+    return files
+
+
+def scan_tables(run_dir: Path, sub: str, schema_name: str) -> pl.LazyFrame:
+    """Every ``RUN_DIR/<sub>/*.parquet`` (predictions or diagnostics), validated against its schema and conformed."""
+    return _scan_valid(_files(run_dir, sub), schema_name)
+
+
+def _scan_valid(files: list[Path], schema_name: str) -> pl.LazyFrame:
+    schema = load_schema(schema_name)
+    frames = []
+    for f in files:
+        lf = pl.scan_parquet(f)
+        schema.validate(lf, source=str(f))
+        frames.append(schema.conform(lf))
+    return pl.concat(frames)
+
+
+def load_joined(run_dir: str | Path) -> pl.DataFrame:
+    """Per-step test rows of every diagnostic with its trajectory's errors.
+
+    Columns: method, variant, dataset, sample_id, slot, step, agent_group,
+    est, score_ade, score_fde, err, ade, fde (errors in metres). Raises
+    ValueError naming the diagnostic when its trajectory rows are missing or
+    duplicated.
+    """
+    run_dir = Path(run_dir)
+    diag = (
+        scan_tables(run_dir, "diagnostics", "diagnostics")
+        .filter(pl.col("split") == SPLIT)
+        .select("method", "variant", "pred_method", "pred_variant", "dataset", *_JOIN,
+                "agent_group", "est", "score_ade", "score_fde")
+    )
+    pred = (
+        scan_tables(run_dir, "predictions", "predictions")
+        .filter(pl.col("split") == SPLIT)
+        .select(pl.col("method").alias("pred_method"), pl.col("variant").alias("pred_variant"),
+                *_JOIN, "err", "ade", "fde")
+    ).collect()
+    pkeys = ["pred_method", "pred_variant", *_JOIN]
+    dup = pred.group_by(pkeys).len().filter(pl.col("len") > 1)
+    if dup.height:
+        raise ValueError(f"{run_dir / 'predictions'}: {dup.height} duplicated (method, variant, sample_id, slot, "
+                         f"step) key(s), first: {dup.sort(pkeys).row(0)[:-1]}")
+    joined = diag.collect().join(pred, on=pkeys, how="left")
+    missing = joined.filter(pl.col("err").is_null())
+    if missing.height:
+        first = missing.sort(["method", "variant", *_JOIN]).row(0, named=True)
+        raise ValueError(
+            f"{run_dir / 'diagnostics'}: {missing.height} test row(s) have no trajectory in predictions; first: "
+            f"method={first['method']} variant={first['variant']} needs pred_method={first['pred_method']} "
+            f"pred_variant={first['pred_variant']} sample_id={first['sample_id']} slot={first['slot']} "
+            f"step={first['step']}"
+        )
+    return joined.drop("pred_method", "pred_variant")
+
+
+def _long_rows(joined: pl.DataFrame) -> pl.DataFrame:
+    """One row per (group key, agent or agent-step) with columns error, score; deterministic order."""
+    keys = ["method", "variant", "dataset", "sample_id", "slot"]
+    agents = joined.group_by(keys).agg(pl.col("agent_group", "ade", "fde", "score_ade", "score_fde").first())
+    kinds = [
+        agents.select(*keys, "agent_group", pl.lit(k).alias("error_kind"),
+                      pl.col(k).alias("error"), pl.col(f"score_{k}").alias("score"))
+        for k in ("ade", "fde")
+    ]
+    per_agent = pl.concat(kinds)
+    parts = [per_agent.with_columns(pl.lit("all").alias("agent_group"))]
+    is_def = (pl.col("method") == SA) & (pl.col("variant") == SA_DEFAULT)
+    parts.append(per_agent.filter(is_def))  # Table VI: real groups
+    steps = joined.filter(is_def).select(
+        *keys, pl.lit("all").alias("agent_group"),
+        pl.format("step{}", pl.col("step")).alias("error_kind"), pl.col("err").alias("error"),
+        pl.col("est").alias("score"),
+    )
+    parts.append(steps)
+    cols = [*_GROUP_KEYS, "sample_id", "slot", "error", "score"]
+    return pl.concat([p.select(cols) for p in parts]).sort([*_GROUP_KEYS, "sample_id", "slot"])
+
+
+def _row_seed(seed: int, key: tuple) -> int:
+    """A per-row bootstrap seed that depends only on the global seed and the row key."""
+    crc = zlib.crc32("|".join(map(str, key)).encode())
+    return int(np.random.SeedSequence([seed, crc]).generate_state(1)[0])
+
+
+def _metric_row(e: np.ndarray, s: np.ndarray, n_boot: int, seed: int) -> dict:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # undefined SAS is reported as null below
+        val = M.sas(e, s)
+        lo, hi = M.sas_bootstrap(e, s, n_boot=n_boot, seed=seed)
+    nan_none = lambda x: None if not np.isfinite(x) else float(x)  # noqa: E731
+    return {
+        "n": int(e.size),
+        "mean_error": float(np.mean(e)),
+        "aucoc_random": M.aucoc_random(e),
+        "aucoc": M.aucoc(e, s),
+        "aucoc_optimal": M.aucoc_optimal(e),
+        "sas": nan_none(val),
+        "sas_lo": nan_none(lo),
+        "sas_hi": nan_none(hi),
+    }
+
+
+def _tables_of_key(method: str, variant: str, kind: str, group: str) -> list[str]:
+    if group != "all":
+        return ["VI"]
+    if kind.startswith("step"):
+        return ["V"]
+    return tables_for(method, variant)
+
+
+def compute_metrics(joined: pl.DataFrame, n_boot: int = 200, seed: int = 0) -> pl.DataFrame:
+    """The metrics table (schema ``metrics``) from :func:`load_joined`'s frame, sorted rows.
+
+    SAS is null where it is undefined (all errors equal); ``sas_lo/hi`` are
+    null when ``n_boot == 0``.
+    """
+    long = _long_rows(joined)
+    groups = long.partition_by(_GROUP_KEYS, as_dict=True, maintain_order=True)
+    rows = []
+    for key, g in progress(groups.items(), desc="evaluate", unit="group", disable=None):
+        method, variant, dataset, kind, group = key
+        stats = _metric_row(g["error"].to_numpy(), g["score"].to_numpy(), n_boot, _row_seed(seed, key))
+        for table in _tables_of_key(method, variant, kind, group):
+            rows.append({"paper_table": table, "method": method, "variant": variant, "dataset": dataset,
+                         "split": SPLIT, "error_kind": kind, "agent_group": group, **stats})
+    schema = load_schema("metrics")
+    df = pl.DataFrame(rows, schema=schema.polars_schema())
+    df = df.sort(["paper_table", "method", "variant", "dataset", "split", "error_kind", "agent_group"])
+    schema.validate(df, source="metrics")
+    undefined = df.filter(pl.col("sas").is_null())
+    if undefined.height:
+        first = undefined.select(_GROUP_KEYS).row(0)
+        warnings.warn(f"{undefined.height} metric row(s) have undefined SAS (all errors equal, stored as null); "
+                      f"first: {first}", RuntimeWarning, stacklevel=2)
+    return df
+
+
+def _inputs(run_dir: Path) -> dict[str, str]:
+    files = _files(run_dir, "predictions") + _files(run_dir, "diagnostics")
+    return {str(f.relative_to(run_dir)): file_hash(f) for f in files}
+
+
+def evaluate(run_dir: str | Path, n_boot: int = 200, seed: int = 0) -> pl.DataFrame:
+    """Compute and write ``RUN_DIR/metrics.parquet``; return the metrics frame.
+
+    Skips the work when ``RUN_DIR/metrics.manifest.json`` matches the input
+    file hashes, ``n_boot`` and ``seed``. The Parquet key-value metadata
+    holds the same provenance (input hashes, n_boot, seed, manifest key).
+    """
+    run_dir = Path(run_dir)
+    out = run_dir / "metrics.parquet"
+    params = {"n_boot": int(n_boot), "seed": int(seed), "split": SPLIT}
+    manifest = make_manifest("evaluate", _inputs(run_dir), params)
+    if out.exists() and manifest_matches(run_dir / MANIFEST_NAME, manifest):
+        return read_metrics(out)
+    df = compute_metrics(load_joined(run_dir), n_boot=n_boot, seed=seed)
+    meta = {"stage": "evaluate", "inputs": manifest["inputs"], "params": params, "manifest_key": manifest["key"],
+            "code_version": manifest["code_version"]}
+    write_parquet(df.to_arrow().cast(load_schema("metrics").arrow_schema()), out, metadata=meta)
+    write_json(run_dir / MANIFEST_NAME, manifest)
+    return df
+
+
+def read_metrics(path: str | Path) -> pl.DataFrame | None:
+    """``metrics.parquet`` as a frame (None when absent); old runs' column ``table`` is read as ``paper_table``."""
+    path = Path(path)
+    if not path.exists():
+        return None
+    df = pl.read_parquet(path)
+    return df.rename({"table": "paper_table"}) if "table" in df.columns else df
+
+
+def _label(method: str, variant: str) -> str:
+    if variant == "default" or (method == SA and variant == SA_DEFAULT):
+        return method
+    return f"{method}[{variant}]"
+
+
+def headline(metrics_df: pl.DataFrame) -> str:
+    """Compact text table: Table I rows, method x dataset, cells 'SAS ADE / SAS FDE'."""
+    t = metrics_df.filter((pl.col("paper_table") == "I") & (pl.col("agent_group") == "all")
+                          & pl.col("error_kind").is_in(["ade", "fde"]))
+    if t.height == 0:
+        return "(no Table I rows)"
+    datasets = sorted(t["dataset"].unique().to_list())
+    fmt = lambda x: "   nan" if x is None else f"{0.0 if abs(x) < 5e-4 else x:6.3f}"  # noqa: E731
+    cells: dict[tuple[str, str], dict[str, dict[str, str]]] = {}
+    for r in t.iter_rows(named=True):  # a few dozen rows: presentation only
+        cells.setdefault((r["method"], r["variant"]), {}).setdefault(r["dataset"], {})[r["error_kind"]] = fmt(r["sas"])
+    order = lambda mv: (METHOD_ORDER.index(mv[0]) if mv[0] in METHOD_ORDER else len(METHOD_ORDER), mv)  # noqa: E731
+    keys = sorted(cells, key=order)
+    w = max(len("method"), *(len(_label(*k)) for k in keys))
+    lines = ["SAS ADE / SAS FDE (test split)", f"{'method':<{w}}  " + "  ".join(f"{d:>15}" for d in datasets)]
+    for k in keys:
+        vals = [cells[k].get(d, {}) for d in datasets]
+        lines.append(f"{_label(*k):<{w}}  " + "  ".join(
+            f"{v.get('ade', '-'):>6} / {v.get('fde', '-'):>6}" for v in vals))
+    return "\n".join(lines)

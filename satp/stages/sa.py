@@ -1,0 +1,667 @@
+"""Stage 2: train the self-awareness module on the frozen predictor's cache; the joint variant.
+
+``train_sa(RUN_DIR, fusion, estimator, label, source)`` reads only
+``RUN_DIR/cache`` (graph features, predicted and true future positions, Eq. 1
+errors: :mod:`satp.contracts.cache_store`); the predictor's weights are never loaded, so
+they stay frozen by construction (and the optimiser only sees the module's
+parameters). It writes
+
+``RUN_DIR/sa/<variant>/`` best.pt, last.pt (resumable), train_log.jsonl,
+config.json, manifest.json (cache hash + params; a matching one skips training)
+``RUN_DIR/diagnostics/sa__<variant>.parquet`` (schema diagnostics) for every cached agent.
+
+Variants (:func:`variant_name`): ``<fusion>-<estimator>-<label>`` (e.g. the
+paper's ``concat-lstm-distance``), with ``-src_val`` when the module learns
+from the validation split's (out-of-sample) errors instead of the training
+split's, and ``-joint`` for the single-stage model of :func:`train_joint`.
+
+Rows a variant learns from (``source``):
+
+* ``train`` (the paper's): cache rows of split train; validation loss and the
+  best checkpoint on split val.
+* ``val``: cache rows of split val, divided in time: the last 20 % of every
+  val record's samples (by t0) are held out for the validation loss / best
+  checkpoint, and fitting uses only the samples whose window ends at least
+  one window length (history + future, 6 s) before the first held-out
+  window starts, so no fitted window overlaps or touches a held-out one
+  (never a sample-level split: windows of stride 1 overlap in time and
+  would leak). The predictor chose its best epoch on val, so these errors
+  are out-of-sample for the weights, not for that choice.
+* ``kfold``: not implemented (it needs k predictors on k-1 folds of the
+  training records, and their graph-feature spaces differ from the deployed
+  predictor's, so the module would be trained on features it never sees at
+  test time); asking for it raises a clear error.
+
+Diagnostics: est_t = the module's per-step Euclidean error estimate (m,
+:func:`satp.models.sa.step_estimates`), score_ade = mean_t est_t, score_fde =
+est_{T_f}; pred_method/pred_variant = predictor/default (joint: joint/default).
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import polars as pl
+import torch
+from torch import nn
+
+from satp.console import progress, say
+from satp.contracts.cache_store import CacheStore
+from satp.device import resolve
+from satp.io import file_hash, git_commit, make_manifest, manifest_matches, params_hash, read_json, write_json
+from satp.models.sa import (SAConfig, SAModule, count_parameters, make_label, sa_loss, scores,
+                            step_estimates)
+from satp.models.base import PredictorOutput, slot_mask
+from satp.models.grip import GripConfig, GripPredictor, fused_seq2seq
+from satp.contracts.outputs import write_diagnostics
+from satp.engine.training import (IndexDataset, TrainConfig, begin_staging, checkpoint_stale, clear_checkpoints,  # noqa: F401
+                            commit_staging, fit, load_checkpoint, remove_outputs, seed_everything)
+from satp.contracts.outputs import table_path
+
+SOURCES = ("train", "val", "kfold")
+NORM_ROWS = 100_000  # rows sampled to fit the normalisation buffers
+NORM_SAMPLES = 2_000  # joint: window samples whose target agents refit the buffers before each epoch
+VAL_HOLDOUT = 0.2  # source=val: fraction of val samples held out for the validation loss
+
+
+# -- names and folders --------------------------------------------------------------------
+def variant_name(fusion: str = "concat", estimator: str = "lstm", label: str = "distance",
+                 source: str = "train", joint: bool = False, frame: str = "world", kinematics: bool = False) -> str:
+    """``concat-lstm-distance`` [``-agent``] [``-kin``] [``-src_val`` | ``-src_kfold``] [``-joint``]."""
+    SAConfig(fusion=fusion, estimator=estimator, label=label, frame=frame, kinematics=kinematics)  # validates
+    if source not in SOURCES:
+        raise ValueError(f"source {source!r}; expected one of {SOURCES}")
+    name = f"{fusion}-{estimator}-{label}"
+    name += "-agent" if frame == "agent" else ""
+    name += "-kin" if kinematics else ""
+    if source != "train":
+        name += f"-src_{source}"
+    return name + ("-joint" if joint else "")
+
+
+def parse_variant(variant: str) -> dict:
+    """Inverse of :func:`variant_name` -> {fusion, estimator, label, source, joint, frame, kinematics}."""
+    parts = variant.split("-")
+    if len(parts) < 3:
+        raise ValueError(f"SA variant {variant!r}: expected <fusion>-<estimator>-<label>[-src_X][-joint]")
+    out = {"fusion": parts[0], "estimator": parts[1], "label": parts[2], "source": "train", "joint": False,
+           "frame": "world", "kinematics": False}
+    for p in parts[3:]:
+        if p == "joint":
+            out["joint"] = True
+        elif p == "agent":
+            out["frame"] = "agent"
+        elif p == "kin":
+            out["kinematics"] = True
+        elif p.startswith("src_"):
+            out["source"] = p[4:]
+        else:
+            raise ValueError(f"SA variant {variant!r}: unknown suffix {p!r}")
+    return out
+
+
+def sa_dir(run_dir: str | Path, variant: str) -> Path:
+    return Path(run_dir) / "sa" / variant
+
+
+def cache_hash(cache_dir: str | Path) -> str:
+    """Hash of a cache: its meta.json (predictor checkpoint + windows hashes), err.npy and index."""
+    c = Path(cache_dir)
+    return params_hash({n: file_hash(c / n) for n in ("meta.json", "err.npy", "index.parquet")})
+
+
+# -- data ---------------------------------------------------------------------------------
+def gather_rows(store: CacheStore, rows, label: str, device: torch.device | str = "cpu") -> dict:
+    """-> feature (N,T_h,F), pred, gt (N,T_f,2), hist (N,T_h,2), err (N,T_f), label (N,T_f,D) float32
+    tensors on ``device``."""
+    r = np.asarray(rows.cpu() if isinstance(rows, torch.Tensor) else rows, dtype=np.int64)
+    t = {k: torch.from_numpy(np.ascontiguousarray(store.array(a)[r], dtype=np.float32)).to(device)
+         for k, a in (("feature", "graph_features"), ("pred", "pred"), ("gt", "gt"), ("hist", "hist"),
+                      ("err", "err"))}
+    t["label"] = t["err"][..., None] if label == "distance" else make_label(t["pred"], t["gt"], label)
+    return t
+
+
+def time_block_holdout(samples: pl.DataFrame, frac: float, hz: float, history: int, future: int) -> pl.DataFrame:
+    """Per record: the last ``frac`` of the samples (by t0, s) held out, the fitted ones ending a window earlier.
+
+    ``samples``: columns sample_id, record, t0. Returns sample_id, part ("fit" | "hold" | "gap").
+    A window spans [t0 - (history - 1) / hz, t0 + future / hz]; a fitted window ends at least
+    W = (history + future) / hz seconds before the first held-out window starts.
+    """
+    W = (history + future) / hz
+    span_before, span_after = (history - 1) / hz, future / hz
+    cut = (samples.group_by("record").agg(pl.col("t0").sort().get(
+        (pl.len() * (1 - frac)).floor().cast(pl.Int64).clip(0, pl.len() - 1)).alias("cut")))
+    return samples.join(cut, on="record").select(
+        "sample_id",
+        pl.when(pl.col("t0") >= pl.col("cut")).then(pl.lit("hold"))
+        .when(pl.col("t0") + span_after + W <= pl.col("cut") - span_before).then(pl.lit("fit"))
+        .otherwise(pl.lit("gap")).alias("part"))
+
+
+def source_rows(store: CacheStore, source: str, seed: int = 0,
+                samples: pl.DataFrame | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """-> (fit rows, validation rows) of the cache for a stage-2 ``source`` (module docstring).
+
+    ``samples`` (source=val): the windows' samples table (sample_id, record, t0) for the time blocks;
+    by default read from the run's windows (the cache's parent run).
+    """
+    idx = store.index
+    where = store.path / "index.parquet"
+    if source == "kfold":
+        raise NotImplementedError(
+            "source=kfold is not implemented: it needs k predictors trained on k-1 folds of the training "
+            "records, whose feature spaces differ from the deployed predictor's; use source=train or val")
+    if source not in SOURCES:
+        raise ValueError(f"source {source!r}; expected one of {SOURCES}")
+    split = idx["split"].to_numpy()
+    rows = idx["row"].to_numpy()
+    if source == "train":
+        fit_rows, val_rows = rows[split == "train"], rows[split == "val"]
+    else:
+        v = split == "val"
+        sids = np.unique(idx["sample_id"].to_numpy()[v])
+        if len(sids) < 2:
+            raise ValueError(f"{where}: source=val needs >= 2 val samples (column split), found {len(sids)}")
+        meta = store.meta
+        if samples is None:
+            from satp.contracts.paths import run_data_dir
+
+            samples = pl.read_parquet(run_data_dir(store.path.parent) / "windows" / "samples.parquet")
+        hz = float(meta["hz"])  # the windows rate, recorded in the cache meta.json
+        parts = time_block_holdout(samples.filter(pl.col("sample_id").is_in(sids.tolist()))
+                                   .select("sample_id", "record", "t0"), VAL_HOLDOUT, hz,
+                                   int(meta["history"]), int(meta["future"]))
+        part = idx.select("sample_id").join(parts, on="sample_id", how="left")["part"].to_numpy()
+        fit_rows, val_rows = rows[v & (part == "fit")], rows[v & (part == "hold")]
+    for name, r in (("fit", fit_rows), ("validation", val_rows)):
+        if len(r) == 0:
+            raise ValueError(f"{where}: no cache rows for the {name} set of source={source} (column split)")
+    return np.sort(fit_rows), np.sort(val_rows)
+
+
+# -- estimates ----------------------------------------------------------------------------
+@torch.no_grad()
+def estimate(module: SAModule, store: CacheStore, rows: np.ndarray | None = None, batch_size: int = 8192,
+             quiet: bool = True) -> np.ndarray:
+    """Per-step error estimates est (M, T_f) float64 (metres) of cache ``rows`` (all rows when None)."""
+    rows = np.arange(len(store)) if rows is None else np.asarray(rows)
+    dev = next(module.parameters()).device
+    module.eval()
+    outs = []
+    for s in progress(range(0, len(rows), batch_size), desc="sa estimate", disable=quiet):
+        b = gather_rows(store, rows[s:s + batch_size], "distance", dev)
+        outs.append(step_estimates(module(b["feature"], b["pred"], b["hist"]), module.cfg.label)
+                    .double().cpu().numpy())
+    return np.concatenate(outs) if outs else np.zeros((0, store.array("err").shape[1]))
+
+
+@torch.no_grad()
+def mean_loss(module: SAModule, store: CacheStore, rows: np.ndarray, batch_size: int = 8192) -> float:
+    """Eq. 2 averaged over ``rows`` (metres)."""
+    dev = next(module.parameters()).device
+    tot = 0.0
+    for s in range(0, len(rows), batch_size):
+        b = gather_rows(store, rows[s:s + batch_size], module.cfg.label, dev)
+        tot += float(sa_loss(module(b["feature"], b["pred"], b["hist"]), b["label"])) * len(b["err"])
+    return tot / max(len(rows), 1)
+
+
+def _val_sas(module: SAModule, store: CacheStore, rows: np.ndarray) -> float:
+    """Mean of the ADE and FDE SAS (Eq. 3) over cache ``rows``; 0 when undefined."""
+    from satp.eval.metrics import sas
+
+    est = estimate(module, store, rows)
+    err = np.asarray(store.array("err")[rows], dtype=np.float64)
+    v = 0.5 * (sas(err.mean(1), est.mean(1)) + sas(err[:, -1], est[:, -1]))
+    return float(v) if np.isfinite(v) else 0.0
+
+
+def summarise(est: np.ndarray, err: np.ndarray, split: np.ndarray) -> dict:
+    """Per split: SAS for ADE and FDE (satp.eval.metrics.sas) and the mean est / err per step (m)."""
+    try:
+        from satp.eval.metrics import sas
+    except ImportError:  # metrics area not present
+        sas = None
+    out = {}
+    for s in sorted(set(split.tolist())):
+        m = split == s
+        e, z = err[m], est[m]
+        sa, sf = scores(torch.from_numpy(z))
+        rec = {"n_agents": int(m.sum()), "est_step_mean": z.mean(0).round(4).tolist(),
+               "err_step_mean": e.mean(0).round(4).tolist()}
+        if sas is not None and m.sum() > 1:
+            rec["sas_ade"] = float(sas(e.mean(1), sa.numpy()))
+            rec["sas_fde"] = float(sas(e[:, -1], sf.numpy()))
+        out[s] = rec
+    return out
+
+
+def _write_diag(module: SAModule | None, store: CacheStore, run_dir: Path, variant: str, pred_method: str,
+                metadata: dict, est: np.ndarray | None = None) -> dict:
+    """Diagnose every cache row (or write the estimates ``est`` of all of them, in row order);
+    pred_method/pred_variant from the cache meta (method/variant) when recorded."""
+    est = estimate(module, store) if est is None else est
+    sa, sf = scores(torch.from_numpy(est))
+    index = store.index.sort("row")
+    pm, pv = store.meta.get("method", pred_method), store.meta.get("variant", "default")
+    path = write_diagnostics(run_dir, "sa", variant, pm, pv, index, est, sa.numpy(), sf.numpy(),
+                             metadata=metadata)
+    return {"diagnostics": str(path),
+            "summary": summarise(est, np.asarray(store.array("err"), dtype=np.float64), index["split"].to_numpy())}
+
+
+# -- load / save --------------------------------------------------------------------------
+def load_sa(run_dir: str | Path, variant: str = "concat-lstm-distance", device: str = "auto",
+            which: str = "best", folder: str | Path | None = None) -> SAModule:
+    """A trained module in eval mode with frozen parameters (joint variants: the SA half of RUN_DIR/joint).
+
+    ``folder``: read the checkpoint from there instead (a staging folder being committed)."""
+    joint = parse_variant(variant)["joint"]
+    ckdir = Path(folder) if folder is not None else (Path(run_dir) / "joint" if joint else sa_dir(run_dir, variant))
+    path = ckdir / f"{which}.pt"
+    if not path.exists():
+        cmd = "satp train joint DATA_DIR --run RUN_DIR" if joint else f"satp train sa {run_dir}"
+        raise FileNotFoundError(f"{path}: no SA checkpoint for variant {variant}; run `{cmd}`")
+    dev = resolve(device)
+    ck = load_checkpoint(path, map_location=dev)
+    module = SAModule(SAConfig(**ck["meta"]["sa_config"]))
+    state = ck["model"]
+    if joint:
+        state = {k[3:]: v for k, v in state.items() if k.startswith("sa.")}
+    module.load_state_dict(state)
+    module.to(dev).eval()
+    for p in module.parameters():
+        p.requires_grad_(False)
+    return module
+
+
+def _fusable(model, module: SAModule) -> bool:
+    """True when the module's graph-feature Seq2Seq has the predictor decoders' shapes."""
+    if not isinstance(model, GripPredictor):
+        return False
+    a, b = model.decoders[0], module.gf
+    return all(getattr(a.encoder, k) == getattr(b.encoder, k) for k in ("input_size", "hidden_size", "num_layers")) \
+        and a.linear.out_features == b.linear.out_features
+
+
+def predict_with_sa(adapter, module: SAModule, batch: dict, slots: str = "target") -> tuple[PredictorOutput, torch.Tensor]:
+    """Self-aware inference (no grad): the predictor's trajectories and the module's raw output (N, T_f, D).
+
+    For the GRIP++ predictor the module's graph-feature Seq2Seq runs fused with the
+    predictor's three decoders (:func:`satp.models.grip.fused_seq2seq`, one batched
+    pass; the two modules "work simultaneously", Fig. 3); the result equals
+    ``module(out.feature, out.pred_rel)`` after ``adapter.predict`` (tested). Any
+    other predictor runs the two calls one after the other.
+    """
+    from satp.stages.predictor import packed_hist
+
+    model = getattr(adapter, "model", None)
+    if torch.is_grad_enabled() or not _fusable(model, module):
+        out = adapter.predict(batch, slots)
+        hist = packed_hist(batch, out.idx) if module.cfg.needs_hist else None
+        return out, module(out.feature, out.pred_rel, hist)
+    x, A, _ = adapter.inputs(batch)
+    idx = slot_mask(batch, slots).to(x.device).reshape(-1).nonzero(as_tuple=False).squeeze(1)
+    g = model.encode(x, A)
+    feat, last = model.pack(g, idx), model.pack(x[:, :2, -1:], idx)
+    D = len(model.decoders)
+    xs = torch.cat([feat.expand(D, *feat.shape), module.normalise(feat)[None]])
+    lasts = torch.cat([last.expand(D, *last.shape), last.new_zeros((1, *last.shape))])
+    outs = fused_seq2seq([*model.decoders, module.gf], xs, lasts, model.cfg.future)
+    pred_rel = outs[:D].mean(0).cumsum(1)
+    hist = packed_hist(batch, idx) if module.cfg.needs_hist else None
+    return PredictorOutput(pred_rel, feat, idx), module.estimate(outs[D], pred_rel, hist)
+
+
+def sa_frame_fn(predictor_model, predictor_meta: dict | None, sa_module: SAModule,
+                device: str | torch.device = "auto") -> Callable[[dict], tuple]:
+    """callable(batch) -> (PredictorOutput of the present agents, est (N, T_f) m): predictor + SA per frame.
+
+    Eval mode, no grad, CUDA-synchronised, for the inference benchmark. ``predictor_meta`` is unused.
+    """
+    dev = resolve(device) if isinstance(device, str) else device
+    predictor_model = predictor_model.to(dev).eval()
+    sa_module = sa_module.to(dev).eval()
+    label = sa_module.cfg.label
+
+    def frame(batch: dict):
+        with torch.no_grad():
+            out, raw = predict_with_sa(predictor_model, sa_module, batch, "present")
+            est = step_estimates(raw, label)
+        if dev.type == "cuda":
+            torch.cuda.synchronize(dev)
+        return out, est
+
+    return frame
+
+
+# -- stage 2 ------------------------------------------------------------------------------
+def train_sa(
+    run_dir: str | Path,
+    fusion: str = "concat",
+    estimator: str = "lstm",
+    label: str = "distance",
+    source: str = "train",
+    epochs: int = 30,
+    batch_size: int = 256,
+    lr: float = 1e-3,
+    seed: int = 0,
+    device: str = "auto",
+    step_size: int = 10,
+    gamma: float = 0.5,
+    config: SAConfig | None = None,
+    select: str = "sas",
+    frame: str = "world",
+    kinematics: bool = False,
+    patience: int | None = None,
+    force: bool = False,
+    quiet: bool = False,
+) -> dict:
+    """Train one SA variant on RUN_DIR/cache and write its diagnostics (module docstring).
+
+    The Eq. 2 validation loss is logged every epoch; the best checkpoint is the epoch with
+    the highest mean validation SAS (ADE and FDE) when ``select="sas"`` (default), or the
+    lowest validation loss with ``select="loss"``. Measured on the smoke pipeline, the L1
+    loss favours a near-constant early epoch (test SAS ~0) while later epochs rank errors
+    well (test SAS 0.65), because the val errors' level differs from the in-sample train errors'.
+
+    Args:
+        config: module sizes (fusion/estimator/label and feature_dim/steps are set from the
+            other arguments and the cache); None = the paper's.
+
+    Returns {"variant", "skipped", "parameters", "best" (val_loss in m), "history",
+    "diagnostics" (path), "summary" ({split: sas_ade, sas_fde, est/err per step}), "manifest"}.
+    """
+    run_dir = Path(run_dir)
+    # every argument is checked before anything in RUN_DIR is touched
+    dev = resolve(device)
+    tcfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, step_size=step_size, gamma=gamma, seed=seed,
+                       patience=patience)
+    if select not in ("sas", "loss"):
+        raise ValueError(f"select {select!r}; expected 'sas' or 'loss'")
+    variant = variant_name(fusion, estimator, label, source, frame=frame, kinematics=kinematics)
+    store = CacheStore(run_dir / "cache")
+    shp = store.meta.get("shapes", {})
+    T_h, F = (shp.get("graph_features") or list(store.array("graph_features").shape))[1:]
+    base = (config or SAConfig()).to_dict()
+    base.update(fusion=fusion, estimator=estimator, label=label, feature_dim=int(F), history=int(T_h),
+                future=int(store.array("err").shape[1]), frame=frame, kinematics=kinematics)
+    cfg = SAConfig(**base)
+    chash = cache_hash(store.path)
+    out = sa_dir(run_dir, variant)
+    manifest = make_manifest("sa", {"cache": chash}, {"variant": variant, "source": source, "sa": cfg.to_dict(),
+                                                      "train": tcfg.to_dict(), "select": select})
+    if not force and manifest_matches(out / "manifest.json", manifest) and (out / "best.pt").exists():
+        res = read_json(out / "manifest.json").get("result", {})
+        if not Path(res.get("diagnostics", "")).exists():
+            res.update(_write_diag(load_sa(run_dir, variant, device), store, run_dir, variant, "predictor",
+                                   _prov(variant, chash, out, seed)))
+        return {**res, "skipped": True, "manifest": str(out / "manifest.json")}
+    meta = {"sa_config": cfg.to_dict(), "variant": variant, "source": source, "cache_hash": chash, "select": select,
+            "cache_meta": store.meta, "git_commit": git_commit()}
+    # train beside the old module (RUN_DIR/sa/.<variant>.new/, resumable); it replaces sa/<variant>/ when done
+    seed_everything(seed)
+    fit_rows, val_rows = source_rows(store, source, seed)  # raises for source kfold: before anything is touched
+    work = begin_staging(out, force,
+                         lambda d: checkpoint_stale(d, tcfg, meta, ("sa_config", "cache_hash", "source", "select")))
+    module = SAModule(cfg)
+    norm_rows = np.sort(np.random.default_rng(seed).permutation(fit_rows)[:NORM_ROWS])
+    nb = gather_rows(store, norm_rows, label)
+    module.fit_normalisation(nb["feature"], nb["pred"], nb["label"])
+    module.to(dev)
+    n_params = count_parameters(module)
+    if not quiet:
+        say(f"[sa {variant}] module parameters: {n_params:,}; fit rows {len(fit_rows)}, val rows "
+              f"{len(val_rows)}")
+
+    def loss_fn(m: SAModule, rows) -> torch.Tensor:
+        b = gather_rows(store, rows, label, dev)
+        return sa_loss(m(b["feature"], b["pred"], b["hist"]), b["label"])
+
+    def val_fn(m: SAModule) -> dict:
+        rec = {"val_loss": mean_loss(m, store, val_rows)}
+        if select == "sas":
+            rec["val_neg_sas"] = -_val_sas(m, store, val_rows)
+        return rec
+
+    res = fit(module, IndexDataset(fit_rows), loss_fn, val_fn, work, tcfg,
+              metric="val_neg_sas" if select == "sas" else "val_loss",
+              params=list(module.parameters()), meta=meta, desc=f"sa {variant}", quiet=quiet)
+    best = load_sa(run_dir, variant, device, folder=work)
+    est = estimate(best, store)
+    diag = table_path(run_dir, "diagnostics", "sa", variant)
+    result = {"variant": variant, "parameters": n_params, "best": res["best"], "history": res["history"],
+              "epochs_run": res["epochs_run"], "fit_rows": int(len(fit_rows)), "val_rows": int(len(val_rows)),
+              "best_checkpoint_hash": file_hash(work / "best.pt"), "diagnostics": str(diag),
+              "summary": summarise(est, np.asarray(store.array("err"), dtype=np.float64),
+                                   store.index.sort("row")["split"].to_numpy())}
+    manifest["result"] = result
+    write_json(work / "config.json", {k: v for k, v in meta.items() if k != "git_commit"})
+    write_json(work / "manifest.json", manifest)
+    # the old module's diagnostics go in the same step; the new ones are written from the committed checkpoint
+    # (killed before that, a rerun finds the manifest matching and the diagnostics missing, and writes them)
+    commit_staging(work, out, [diag])
+    result.update(_write_diag(None, store, run_dir, variant, "predictor", _prov(variant, chash, out, seed), est=est))
+    return {**result, "skipped": False, "manifest": str(out / "manifest.json")}
+
+
+def _prov(variant: str, chash: str, ckpt_dir: Path, seed: int) -> dict:
+    return {"variant": variant, "cache_hash": chash, "seed": seed,
+            "checkpoint_hash": file_hash(ckpt_dir / "best.pt"), "git_commit": git_commit()}
+
+
+def diagnose_sa(run_dir: str | Path, variant: str = "concat-lstm-distance", device: str = "auto") -> dict:
+    """(Re)write RUN_DIR/diagnostics/sa__<variant>.parquet from a trained variant's best checkpoint.
+
+    Two-stage variants read RUN_DIR/cache (pred_method predictor); joint ones RUN_DIR/joint/cache
+    (pred_method joint). Returns {"diagnostics": path, "summary": {split: ...}}.
+    """
+    run_dir = Path(run_dir)
+    joint = parse_variant(variant)["joint"]
+    cdir = run_dir / "joint" / "cache" if joint else run_dir / "cache"
+    return diagnose_cache(run_dir, variant, cdir, run_dir, device)
+
+
+def diagnose_cache(run_dir: str | Path, variant: str, cache_dir: str | Path, out_run_dir: str | Path,
+                   device: str = "auto") -> dict:
+    """Inference only: a trained variant of ``run_dir`` on any stage-1 cache, nothing trained or written in run_dir.
+
+    Loads the variant's best checkpoint (RUN_DIR/sa/<variant>/ or, for ``-joint``, RUN_DIR/joint/),
+    estimates the error (m) at every future step of every row of ``cache_dir`` and writes
+    OUT_RUN_DIR/diagnostics/sa__<variant>.parquet (pred_method / pred_variant from the cache's meta).
+    :func:`diagnose_sa` is this with the run's own cache and out_run_dir = run_dir.
+    Returns {"diagnostics": path, "summary": {split: sas_ade, sas_fde, est/err per step}}.
+    """
+    run_dir, cdir = Path(run_dir), Path(cache_dir)
+    joint = parse_variant(variant)["joint"]
+    ckdir = run_dir / "joint" if joint else sa_dir(run_dir, variant)
+    store = CacheStore(cdir)
+    seed = load_checkpoint(ckdir / "best.pt")["train_config"]["seed"] if (ckdir / "best.pt").exists() else 0
+    return _write_diag(load_sa(run_dir, variant, device), store, Path(out_run_dir), variant,
+                       "joint" if joint else "predictor", _prov(variant, cache_hash(cdir), ckdir, seed))
+
+
+def load_joint_adapter(run_dir: str | Path, device: str = "auto"):
+    """The predictor half of RUN_DIR/joint/best.pt as a frozen GripAdapter in eval mode.
+
+    Returns (adapter, meta): meta is the checkpoint's (grip_config, sa_config, lambda, radius (m),
+    max_hop, variant, ...) plus checkpoint_hash. Its SA half is :func:`load_sa` of the ``-joint`` variant.
+    """
+    from satp.stages.predictor import build_adapter
+
+    path = Path(run_dir) / "joint" / "best.pt"
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no joint checkpoint; run `satp train joint DATA_DIR --run {run_dir}`")
+    dev = resolve(device)
+    ck = load_checkpoint(path, map_location=dev)
+    meta = {**ck["meta"], "checkpoint_hash": file_hash(path)}
+    adapter = build_adapter(GripConfig(**meta["grip_config"]), meta["radius"], meta["max_hop"])
+    adapter.load_state_dict({k[len("adapter."):]: v for k, v in ck["model"].items() if k.startswith("adapter.")})
+    adapter.to(dev).eval()
+    for p in adapter.parameters():
+        p.requires_grad_(False)
+    return adapter, meta
+
+
+def remove_sa(run_dir: str | Path, variant: str) -> None:
+    """Delete RUN_DIR/sa/<variant> (tests and --force flows)."""
+    shutil.rmtree(sa_dir(run_dir, variant), ignore_errors=True)
+
+
+# -- single-stage (joint) training, Table IV ------------------------------------------------
+class JointModel(nn.Module):
+    """The GRIP++ adapter and an SA module trained together (Eq. 4)."""
+
+    def __init__(self, adapter: nn.Module, sa: SAModule):
+        super().__init__()
+        self.adapter = adapter
+        self.sa = sa
+
+    def losses(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> (L_tp: mean Euclidean error of the targets (m), L_sa: Eq. 2 against the detached live error)."""
+        from satp.stages.predictor import masked_errors
+
+        out = self.adapter.predict(batch, "target")
+        err, mask = masked_errors(out, batch)
+        m = mask.to(err.dtype)
+        l_tp = (err * m).sum() / m.sum().clamp(min=1.0)
+        est = self.sa(out.feature, out.pred_rel)
+        return l_tp, sa_loss(est, err.detach()[..., None], mask)
+
+
+def train_joint(
+    data_dir: str | Path,
+    run_dir: str | Path,
+    lam: float = 0.1,
+    epochs: int = 10,
+    batch_size: int = 32,
+    lr: float = 1e-3,
+    seed: int = 0,
+    device: str = "auto",
+    step_size: int = 10,
+    gamma: float = 0.5,
+    grip_config=None,
+    sa_config: SAConfig | None = None,
+    patience: int | None = None,
+    force: bool = False,
+    quiet: bool = False,
+) -> dict:
+    """Single-stage training (Table IV): GRIP++ + SA module with L = L_tp + lam * L_sa (Eq. 4).
+
+    The SA label is the live predictor's per-step error, detached; L_sa's gradient does reach
+    the predictor through its feature and trajectory (that is what the paper compares). The
+    SA module's input normalisation is the two-stage module's, fitted the same way
+    (:meth:`SAModule.fit_normalisation` on the predictor's features, predictions and errors of
+    training rows: up to :data:`NORM_ROWS` agents), refitted before every epoch because the
+    predictor changes while it trains; the checkpoints hold the buffers of their epoch. So
+    Table IV compares the training processes and nothing else.
+    Best checkpoint: lowest val L_tp + lam * L_sa. Writes RUN_DIR/joint/ (best.pt, last.pt,
+    train_log.jsonl, manifest.json, cache/), predictions/joint__default.parquet (world metres)
+    and diagnostics/sa__<fusion>-<estimator>-<label>-joint.parquet (pred_method joint).
+    """
+    from satp.stages.cache import cache_predictor
+    from satp.stages.predictor import (build_adapter, data_hash, gather_batch, grip_config_for,
+                                split_ids, windows_path, write_run_json)
+    from satp.contracts.window_store import WindowStore
+
+    data_dir, run_dir = Path(data_dir), Path(run_dir)
+    # every argument is checked before anything in RUN_DIR is touched
+    dev = resolve(device)
+    tcfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, step_size=step_size, gamma=gamma, seed=seed,
+                       patience=patience)
+    store = WindowStore(windows_path(data_dir))
+    wm = store.meta
+    gcfg = grip_config_for(wm, grip_config)
+    base = (sa_config or SAConfig()).to_dict()
+    base.update(feature_dim=gcfg.channels, history=int(wm["history"]), future=int(wm["future"]))
+    scfg = SAConfig(**base)
+    variant = variant_name(scfg.fusion, scfg.estimator, scfg.label, joint=True)
+    dhash = data_hash(store.path)
+    radius, max_hop = float(wm["neighbor_radius"]), int(wm["max_hop"])
+    out = run_dir / "joint"
+    manifest = make_manifest("joint", {"windows": dhash}, {"grip": gcfg.to_dict(), "sa": scfg.to_dict(),
+                                                           "train": tcfg.to_dict(), "lambda": lam, "radius": radius})
+    diag_path = run_dir / "diagnostics" / f"sa__{variant}.parquet"
+    pred_path = table_path(run_dir, "predictions", "joint", "default")
+
+    def write_outputs(joint: JointModel, result: dict) -> dict:
+        """The committed joint model's cache, predictions and diagnostics; the manifest's full result."""
+        ck_hash = file_hash(out / "best.pt")
+        cres = cache_predictor(joint.adapter, store.path, out / "cache", run_dir, "joint", "default",
+                               meta={"joint_checkpoint_hash": ck_hash, "lambda": lam}, quiet=quiet)
+        diag = diagnose_sa(run_dir, variant, device)
+        result = {**result, "predictions": cres["predictions"], "metrics": cres["metrics"],
+                  "best_checkpoint_hash": ck_hash, **diag, "outputs_written": True}
+        write_json(out / "manifest.json", {**manifest, "result": result})
+        return result
+
+    if not force and manifest_matches(out / "manifest.json", manifest) and (out / "best.pt").exists():
+        write_run_json(run_dir, data_dir)
+        res = read_json(out / "manifest.json").get("result", {})
+        if not (res.get("outputs_written") and diag_path.exists() and pred_path.exists()):
+            # killed between the swap and the outputs: write them from the committed model
+            joint = JointModel(build_adapter(gcfg, radius, max_hop), SAModule(scfg)).to(dev)
+            joint.load_state_dict(load_checkpoint(out / "best.pt", map_location=dev)["model"])
+            res = write_outputs(joint.eval(), res)
+        return {**res, "skipped": True}
+    meta = {"grip_config": gcfg.to_dict(), "sa_config": scfg.to_dict(), "train_config": tcfg.to_dict(),
+            "data_hash": dhash, "lambda": lam, "radius": radius, "max_hop": max_hop, "variant": variant,
+            "git_commit": git_commit()}
+    write_run_json(run_dir, data_dir)
+    # train beside the old model (RUN_DIR/.joint.new/, resumable); it replaces joint/ when done
+    work = begin_staging(out, force, lambda d: checkpoint_stale(d, tcfg, meta,
+                                                                ("grip_config", "sa_config", "data_hash", "lambda")))
+    seed_everything(seed)
+    train_ids, val_ids = split_ids(store, "train"), split_ids(store, "val")
+    sa = SAModule(scfg)
+    joint = JointModel(build_adapter(gcfg, radius, max_hop), sa).to(dev)
+    norm_ids = np.sort(np.random.default_rng(seed).permutation(train_ids)[:NORM_SAMPLES])
+
+    @torch.no_grad()
+    def refit_normalisation(m: JointModel, epoch: int) -> None:
+        """The two-stage module's normalisation, on the current predictor (eval mode: no BN update)."""
+        from satp.stages.predictor import masked_errors
+
+        m.eval()
+        feats, preds, errs = [], [], []
+        for s in range(0, len(norm_ids), 256):
+            b = gather_batch(store, norm_ids[s:s + 256])
+            out = m.adapter.predict(b, "target")
+            err, mask = masked_errors(out, b)
+            keep = mask.all(1)
+            feats.append(out.feature[keep]), preds.append(out.pred_rel[keep]), errs.append(err[keep])
+        label = torch.cat(errs)[:NORM_ROWS, :, None].expand(-1, -1, scfg.out_dim)  # L_sa's label: the live error
+        m.sa.fit_normalisation(torch.cat(feats)[:NORM_ROWS], torch.cat(preds)[:NORM_ROWS], label)
+
+    def loss_fn(m: JointModel, ids) -> torch.Tensor:
+        l_tp, l_sa = m.losses(gather_batch(store, ids))
+        return l_tp + lam * l_sa
+
+    def val_fn(m: JointModel) -> dict:
+        tp = sa_l = 0.0
+        for s in range(0, len(val_ids), max(64, batch_size)):
+            ids = val_ids[s:s + max(64, batch_size)]
+            a, b = m.losses(gather_batch(store, ids))
+            tp, sa_l = tp + float(a) * len(ids), sa_l + float(b) * len(ids)
+        tp, sa_l = tp / len(val_ids), sa_l / len(val_ids)
+        return {"val_loss": tp + lam * sa_l, "val_tp": tp, "val_sa": sa_l}
+
+    res = fit(joint, IndexDataset(train_ids), loss_fn, val_fn, work, tcfg, metric="val_loss", meta=meta,
+              desc="joint", quiet=quiet, on_epoch_start=refit_normalisation)
+    joint.load_state_dict(load_checkpoint(work / "best.pt", map_location=dev)["model"])
+    joint.eval()
+    result = {"variant": variant, "best": res["best"], "history": res["history"], "epochs_run": res["epochs_run"],
+              "parameters": {"predictor": count_parameters(joint.adapter), "sa": count_parameters(sa)},
+              "best_checkpoint_hash": file_hash(work / "best.pt")}
+    write_json(work / "manifest.json", {**manifest, "result": result})
+    # the old joint model's predictions and diagnostics go in the same step as the swap
+    from satp.stages.predictor import predictor_outputs
+    stale = [*predictor_outputs(run_dir, "joint"), *sorted((run_dir / "diagnostics").glob("sa__*-joint.parquet"))]
+    commit_staging(work, out, stale)
+    result = write_outputs(joint, result)
+    return {**result, "skipped": False, "manifest": str(out / "manifest.json")}

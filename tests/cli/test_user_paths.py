@@ -1,0 +1,218 @@
+"""The commands as a user types them: relative paths, another working folder, a moved --out folder.
+
+Runs the real ``satp`` command in a subprocess from a temporary working
+folder that is not the repository, on ``pipeline/smoke.toml`` with a relative
+``--out``; then queries and reports it, moves the whole folder elsewhere and
+queries and reports it again (issue 13). The ``satp`` that runs is a
+*non-editable* install: a wheel built from this checkout, installed into a
+fresh virtual environment that borrows only the third-party packages of the
+test environment, so the package must find its own schemas and configs.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import sysconfig
+from pathlib import Path
+
+import pytest
+
+from satp.contracts.paths import record_path, resolve_recorded, run_data_dir, write_run_json
+from satp.pipeline.runner import PIPELINE_DIR
+
+
+REPO = Path(__file__).resolve().parents[2]
+_PY: dict[str, str] = {}
+
+
+def installed_python(root: Path) -> str:
+    """A fresh venv under ``root`` with satp installed from a wheel of this checkout (built once)."""
+    if "py" not in _PY:
+        subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation",
+                        "-w", str(root / "wheel"), str(REPO)], check=True, capture_output=True)
+        venv = root / "venv"
+        subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
+        py = venv / "bin" / "python"
+        site = subprocess.run([py, "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                              check=True, capture_output=True, text=True).stdout.strip()
+        wheel = next((root / "wheel").glob("satp-*.whl"))
+        subprocess.run([sys.executable, "-m", "pip", "--python", str(py), "install", "-q", "--no-deps",
+                        str(wheel)], check=True, capture_output=True)
+        deps = Path(sysconfig.get_paths()["purelib"])  # polars, torch, ... (not satp: that one is editable)
+        (Path(site) / "zz_test_deps.pth").write_text(f"{deps}\n")
+        _PY["py"] = str(py)
+    return _PY["py"]
+
+
+def satp(*args: str, cwd: Path, check: bool = True) -> subprocess.CompletedProcess:
+    env = {**os.environ, "OMP_NUM_THREADS": "2"}
+    env.pop("PYTHONPATH", None)
+    py = _PY.get("py", sys.executable)
+    p = subprocess.run([py, "-m", "satp", *args], cwd=cwd, env=env, capture_output=True, text=True)
+    if check and p.returncode != 0:
+        raise AssertionError(f"satp {' '.join(args)} exited {p.returncode}:\n{p.stderr[-3000:]}")
+    return p
+
+
+@pytest.fixture(scope="module")
+def user_dir(tmp_path_factory):
+    """A working folder outside the repository holding a copy of the smoke config and a finished run."""
+    cwd = tmp_path_factory.mktemp("user")
+    py = installed_python(tmp_path_factory.mktemp("install"))
+    where = subprocess.run([py, "-c", "import satp, satp.contracts.schemas as s; print(satp.__file__, s.SCHEMA_DIR)"],
+                           cwd=cwd, capture_output=True, text=True, check=True).stdout
+    assert str(REPO) not in where, where  # the installed copy, not this checkout
+    shutil.copy(PIPELINE_DIR / "smoke.toml", cwd / "my.toml")
+    p = satp("run", "my.toml", "--out", "runs/smoke", "--quiet", cwd=cwd)
+    return cwd, p
+
+
+def test_run_with_relative_paths_ends_with_headline_and_report(user_dir):
+    cwd, p = user_dir
+    assert "SAS ADE / SAS FDE" in p.stdout
+    assert p.stdout.strip().splitlines()[-1] == "report: runs/smoke/report/index.html"
+    assert (cwd / "runs/smoke/report/index.html").stat().st_size > 10_000
+    assert p.stderr == ""  # --quiet: nothing but errors on the terminal
+    rec = json.loads((cwd / "runs/smoke/run/run.json").read_text())
+    assert rec["data_dir"] == "../data" and "data_dir_abs" not in rec
+
+
+def test_query_and_report_relative(user_dir):
+    cwd, _ = user_dir
+    q = satp("query", "runs/smoke", "SELECT count(*) AS n FROM tracks", "--format", "json", cwd=cwd)
+    assert json.loads(q.stdout)[0]["n"] > 0
+    q = satp("query", "runs/smoke/run", "SELECT count(DISTINCT record) AS n FROM windows", "--format", "json", cwd=cwd)
+    assert json.loads(q.stdout)[0]["n"] == 6  # 5 SinD records + 1 INTERACTION file, via run.json's data_dir
+    r = satp("report", "runs/smoke/run", "--out", "reports/mine", cwd=cwd)
+    assert (cwd / "reports/mine/index.html").exists() and r.stdout.strip().endswith("index.html")
+
+
+def test_moved_out_folder_still_opens(user_dir, tmp_path):
+    cwd, _ = user_dir
+    moved = tmp_path / "elsewhere" / "copy"
+    shutil.copytree(cwd / "runs/smoke", moved)
+    other = tmp_path / "cwd2"
+    other.mkdir()
+    for target in ("../elsewhere/copy", "../elsewhere/copy/run"):  # the out folder and the run folder inside
+        q = satp("query", target, "SELECT count(*) AS n FROM windows", "--format", "json", cwd=other)
+        assert json.loads(q.stdout)[0]["n"] > 0
+    satp("report", "../elsewhere/copy/run", "--out", "rep", cwd=other)
+    assert (other / "rep/index.html").exists()
+    # re-running the config on the moved folder recomputes nothing
+    shutil.copy(PIPELINE_DIR / "smoke.toml", other / "my.toml")
+    p = satp("run", "my.toml", "--out", "../elsewhere/copy", cwd=other)
+    assert "running" not in p.stderr and "up to date, skipped" in p.stderr
+
+
+def test_demo_command_with_relative_out(user_dir):
+    """`satp demo` is `satp run` on pipeline/demo.toml; on the finished smoke run it ends the same way."""
+    cwd, _ = user_dir
+    p = satp("demo", "--config", "my.toml", "--out", "runs/smoke", cwd=cwd)
+    assert "SAS ADE / SAS FDE" in p.stdout
+    assert p.stdout.strip().splitlines()[-1] == "report: runs/smoke/report/index.html"
+    assert "up to date, skipped" in p.stderr and "running" not in p.stderr
+
+
+def test_bad_arguments_are_one_line_and_exit_2(tmp_path):
+    cases = [
+        ("run", "missing.toml"),
+        ("query", "nowhere", "SELECT 1"),
+        ("report", "nowhere", "--out", "r"),
+        ("cache", "nowhere"),
+        ("evaluate", "nowhere"),
+        ("train", "sa", "nowhere"),
+        ("diagnose", "nowhere", "--method", "ensemble"),
+        ("ingest", "sind", "nowhere", "--out", "d"),
+        ("build-windows", "nowhere"),
+        ("train", "predictor", "nowhere", "--run", "r", "--device", "cuda:7"),
+    ]
+    for args in cases:
+        p = satp(*args, cwd=tmp_path, check=False)
+        lines = p.stderr.strip().splitlines()
+        assert p.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: "), (args, p.stderr)
+        assert "Traceback" not in p.stderr
+
+
+def test_verbose_shows_the_traceback(tmp_path):
+    p = satp("--verbose", "cache", "nowhere", cwd=tmp_path, check=False)
+    assert p.returncode != 0 and "Traceback" in p.stderr
+
+
+def test_version_and_group_help_have_examples(tmp_path):
+    from satp import __version__
+
+    assert satp("--version", cwd=tmp_path).stdout.strip() == f"satp {__version__}"
+    for group in ("synth", "train", "ingest"):
+        assert "Example: satp" in satp(group, "--help", cwd=tmp_path).stdout
+
+
+@pytest.mark.parametrize("anchor,target,stored", [
+    ("/a/run", "/a/data", "../data"),
+    ("/a/out/run", "/a/out/run/sub", "sub"),
+    ("/a/run", "/a/run", "."),
+])
+def test_record_path_is_relative_to_the_recording_file(anchor, target, stored):
+    assert record_path(target, anchor) == stored
+    assert resolve_recorded(stored, anchor) == Path(target)
+
+
+def test_old_run_json_keeps_opening(tmp_path, monkeypatch):
+    """Runs written before the rule: data_dir as typed (relative to the old working folder) + data_dir_abs."""
+    out = tmp_path / "runs" / "demo"
+    (out / "data").mkdir(parents=True)
+    (out / "run").mkdir()
+    old = {"data_dir": "runs/demo/data", "data_dir_abs": str(out / "data")}
+    (out / "run" / "run.json").write_text(json.dumps(old))
+    assert run_data_dir(out / "run") == out / "data"  # the absolute path still exists
+    old["data_dir_abs"] = "/gone/data"  # moved: the typed path from the working folder of the time
+    (out / "run" / "run.json").write_text(json.dumps(old))
+    monkeypatch.chdir(tmp_path)
+    assert run_data_dir(out / "run").resolve() == (out / "data").resolve()
+    monkeypatch.chdir(out / "run")  # from anywhere else: the `satp run` layout, run/ beside data/
+    assert run_data_dir(out / "run") == out / "data"
+    write_run_json(out / "run", out / "data")  # rewritten in the new form
+    assert json.loads((out / "run" / "run.json").read_text())["data_dir"] == "../data"
+
+
+def test_missing_data_dir_names_what_run_json_says(tmp_path):
+    (tmp_path / "run").mkdir()
+    write_run_json(tmp_path / "run", tmp_path / "data")
+    with pytest.raises(FileNotFoundError, match=r"run.json: data_dir '../data' does not exist"):
+        run_data_dir(tmp_path / "run")
+
+
+def test_ingest_says_on_the_terminal_what_a_record_lacks(tmp_path, capsys):
+    """Missing files, a record that yields no tracks and a skipped hidden folder are said, not only reported."""
+    from satp.data.ingest import ingest_sind
+    from satp.data.synth import synth_sind
+
+    raw = tmp_path / "raw"
+    folders = synth_sind(raw, records=3, minutes=0.2, seed=4)
+    (folders[1] / "Ped_smoothed_tracks.csv").unlink()  # some files missing
+    for f in ("Veh_smoothed_tracks.csv", "Ped_smoothed_tracks.csv"):  # metadata only
+        (folders[2] / f).unlink()
+    hidden = folders[0].parent / ".backup"
+    shutil.copytree(folders[0], hidden / folders[0].name)
+    ingest_sind(raw, tmp_path / "data")
+    err = capsys.readouterr().err
+    assert f"note: sind record {folders[1].name}: missing Ped_smoothed_tracks.csv" in err
+    assert f"warning: sind record {folders[2].name}: no tracks written" in err
+    assert f"note: skipped hidden folder {hidden}" in err
+
+
+def test_assess_with_relative_paths_and_a_moved_result(user_dir, tmp_path):
+    """`satp assess` from another working folder with relative paths; the result folder moves and still opens."""
+    cwd, _ = user_dir
+    satp("synth", "interaction", "newraw", "--scenario", "SYN_Other", "--minutes", "1", "--seed", "7", cwd=cwd)
+    p = satp("assess", "runs/smoke", "newraw", "--dataset", "interaction", "--out", "assessed", cwd=cwd)
+    assert (cwd / "assessed" / "report" / "index.html").exists(), p.stdout
+    moved = tmp_path / "moved"
+    shutil.copytree(cwd / "assessed", moved)
+    q = satp("query", str(moved), "SELECT DISTINCT record FROM predictions", "--format", "json", cwd=tmp_path)
+    assert {r["record"] for r in json.loads(q.stdout)} == {"SYN_Other_000"}
+    satp("report", str(moved / "run"), "--out", "rep2", cwd=tmp_path)
+    assert (tmp_path / "rep2" / "index.html").exists()

@@ -1,0 +1,109 @@
+"""One commit point for a dataset's tables and its ingest report (issue 16, item 9).
+
+A data folder holds an INTERACTION dataset and an old SinD ingest; a new SinD
+ingest is killed with a real SIGKILL (``SATP_KILL_AT``, :mod:`satp.faults`)
+at each step of its commit. Afterwards (once the next writer has started,
+which finishes a half-done commit) the folder is byte for byte either the
+old state or the new one, tables, report and manifest together, and the next
+ingest completes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from satp.data.ingest import ingest_interaction, ingest_sind
+from satp.data.ingest.stage import TABLES, journal_path, recover
+from satp.io import file_hash
+from satp.data.synth import synth_interaction, synth_sind
+
+STEPS = ["staged", "journal", *[f"table:{t}" for t in TABLES], "file:ingest_report.json",
+         "file:ingest_sind.manifest.json", "done"]
+
+
+def snapshot(data: Path) -> dict[str, str]:
+    """Every visible file of a data folder (tables, report, manifests) with its hash."""
+    return {p.relative_to(data).as_posix(): file_hash(p) for p in sorted(data.rglob("*"))
+            if p.is_file() and not any(part.startswith(".") for part in p.relative_to(data).parts)}
+
+
+@pytest.fixture(scope="module")
+def states(tmp_path_factory):
+    root = tmp_path_factory.mktemp("commit")
+    inter = root / "raw_interaction"
+    synth_interaction(inter, minutes=0.2, seed=3)
+    # the same raw folder path in both states, so the recorded sources match; other content
+    raw = {"old": root / "old_src", "new": root / "new_src"}
+    synth_sind(raw["old"], records=2, minutes=0.2, seed=1)
+    synth_sind(raw["new"], records=3, minutes=0.2, seed=2)
+    src = root / "sind"
+    folders = {}
+    for name in ("old", "new"):
+        if src.exists():
+            shutil.rmtree(src)
+        shutil.copytree(raw[name], src)
+        d = root / f"data_{name}"
+        ingest_interaction(inter, d)
+        ingest_sind(src, d)
+        folders[name] = d
+    # leave src holding the new raw data: the ingest the tests kill
+    return {"root": root, "src": src, "old": folders["old"], "new": folders["new"],
+            "old_snap": snapshot(folders["old"]), "new_snap": snapshot(folders["new"])}
+
+
+def test_the_two_states_differ_in_every_table_and_the_report(states):
+    old, new = states["old_snap"], states["new_snap"]
+    for t in TABLES:
+        assert {k: v for k, v in old.items() if k.startswith(f"{t}/dataset=sind")} != \
+               {k: v for k, v in new.items() if k.startswith(f"{t}/dataset=sind")}, t
+    for f in ("ingest_report.json", "ingest_sind.manifest.json"):
+        assert old[f] != new[f]
+    assert {k: v for k, v in old.items() if "dataset=interaction" in k} == \
+           {k: v for k, v in new.items() if "dataset=interaction" in k}
+
+
+@pytest.mark.parametrize("step", STEPS)
+def test_kill_at_each_commit_step_leaves_old_or_new(states, step, tmp_path):
+    data = tmp_path / "data"
+    shutil.copytree(states["old"], data)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "SATP_KILL_AT": f"ingest.commit:{step}"}
+    proc = subprocess.run([sys.executable, "-m", "satp.cli", "ingest", "sind", str(states["src"]), "--out", str(data)],
+                          env=env, capture_output=True, text=True, timeout=180)
+    assert proc.returncode == -9, proc.stderr  # really killed there
+    committed = step != "staged"
+    assert journal_path(data, "sind").exists() == (committed and step != "done")
+    if not committed:
+        assert snapshot(data) == states["old_snap"]  # nothing visible changed
+    recover(data)  # what the next writer (ingest, resample, build-windows) does first, under the lock
+    assert snapshot(data) == (states["new_snap"] if committed else states["old_snap"])
+    rep = json.loads((data / "ingest_report.json").read_text())
+    n_sind = len({k for k in rep["records"] if k.startswith("sind/")})
+    assert n_sind == (3 if committed else 2)
+    # the next ingest completes and leaves nothing behind
+    res = ingest_sind(states["src"], data)
+    assert res["records"] == 3
+    assert snapshot(data) == states["new_snap"]
+    assert not [p.name for p in data.iterdir() if p.name.startswith(".ingest-")]
+
+
+def test_next_ingest_finishes_a_half_done_commit_by_itself(states, tmp_path):
+    """No explicit recover(): the next `satp ingest` of any dataset replays the journal first."""
+    data = tmp_path / "data"
+    shutil.copytree(states["old"], data)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "SATP_KILL_AT": "ingest.commit:table:ped_meta"}
+    proc = subprocess.run([sys.executable, "-m", "satp.cli", "ingest", "sind", str(states["src"]), "--out", str(data)],
+                          env=env, capture_output=True, text=True, timeout=180)
+    assert proc.returncode == -9
+    res = subprocess.run([sys.executable, "-m", "satp.cli", "ingest", "interaction",
+                          str(states["root"] / "raw_interaction"), "--out", str(data)],
+                         env={**os.environ, "OMP_NUM_THREADS": "1"}, capture_output=True, text=True, timeout=180)
+    assert res.returncode == 0, res.stderr
+    assert json.loads(res.stdout)["skipped"] is True  # interaction unchanged
+    assert snapshot(data) == states["new_snap"]

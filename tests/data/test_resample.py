@@ -1,0 +1,84 @@
+"""2 Hz resampling against hand-computed values (SinD 100.1 ms, INTERACTION 100 ms steps)."""
+
+from __future__ import annotations
+
+import math
+
+import polars as pl
+import pytest
+
+from satp.contracts import schemas
+from satp.data.ingest import ingest_interaction
+from satp.data.resample import resample, resample_frame
+from satp.contracts.tables import scan
+from tests.data.test_ingest_sind import write
+
+SIND_STEP = 100.10010010010012 / 1000  # s, = 100/999 s
+
+
+def track(ts, xs, heading=None, tid="1"):
+    n = len(ts)
+    return pl.DataFrame({
+        "location": ["L"] * n, "track_id": [tid] * n, "agent_type": ["car"] * n, "raw_agent_type": ["car"] * n,
+        "agent_group": ["small_vehicle"] * n, "frame": list(range(n)), "t": ts, "x": xs, "y": [1.0] * n,
+        "vx": [2.0 * v for v in xs], "vy": [None] * n, "heading": heading or [0.0] * n, "length": [4.0] * n,
+        "width": [1.8] * n,
+    }, schema=schemas.load("tracks").polars_schema(exclude_partitions=True))
+
+
+def test_sind_steps():
+    ts = [i * SIND_STEP for i in range(11)]  # 0 .. 1.001 s
+    out = resample_frame(track(ts, [float(i) for i in range(11)]))
+    assert out["frame"].to_list() == [0, 1, 2] and out["t"].to_list() == [0.0, 0.5, 1.0]
+    # x = i at t = i * 100/999 s, so x(t) = 9.99 t: 0.5 s lies between samples 4 (0.4004 s) and 5 (0.5005 s)
+    assert out["x"].to_list() == pytest.approx([0.0, 4.995, 9.99], abs=1e-12)
+    assert out["vx"].to_list() == pytest.approx([0.0, 9.99, 19.98], abs=1e-12)
+    assert out["vy"].to_list() == [None] * 3 and out["length"].to_list() == [4.0] * 3
+    assert out["y"].to_list() == [1.0] * 3
+
+
+def test_heading_on_circle():
+    ts = [i * SIND_STEP for i in range(11)]
+    hd = [3.1] * 5 + [-3.1] * 6  # crosses +-pi between samples 4 and 5
+    out = resample_frame(track(ts, [0.0] * 11, hd))
+    w = (0.5 - 4 * SIND_STEP) / SIND_STEP  # 0.995
+    d = -6.2 + 2 * math.pi
+    want = 3.1 + w * d - 2 * math.pi
+    assert out["heading"].to_list() == pytest.approx([3.1, want, -3.1], abs=1e-9)
+
+
+def test_interaction_steps_no_extrapolation():
+    ts = [f / 10 for f in range(1, 11)]  # timestamp_ms 100 .. 1000
+    out = resample_frame(track(ts, [2.0 * f for f in range(1, 11)]))
+    assert out["frame"].to_list() == [1, 2]  # t = 0 lies before the first sample
+    assert out["x"].to_list() == pytest.approx([10.0, 20.0], abs=1e-12)
+
+
+def test_gap_not_interpolated():
+    ts = [0.1, 0.2, 0.3, 0.9, 1.0, 1.1, 1.2]
+    xs = [1.0, 2.0, 3.0, 9.0, 10.0, 11.0, 12.0]
+    out = resample_frame(track(ts, xs), max_gap=0.5)
+    assert out["frame"].to_list() == [2]
+    out = resample_frame(track(ts, xs), max_gap=1.0)
+    assert out["frame"].to_list() == [1, 2] and out["x"].to_list() == pytest.approx([5.0, 10.0])
+
+
+def test_two_tracks_independent():
+    a = track([0.0, 0.5, 1.0], [0.0, 1.0, 2.0], tid="a")
+    b = track([0.25, 0.75], [0.0, 5.0], tid="b")
+    out = resample_frame(pl.concat([a, b]))
+    assert out.select("track_id", "frame", "x").rows() == [("a", 0, 0.0), ("a", 1, 1.0), ("a", 2, 2.0), ("b", 1, 2.5)]
+
+
+def test_resample_end_to_end(tmp_path):
+    s = tmp_path / "raw" / "S"
+    rows = "".join(f"1,{f},{f * 100},car,{f * 0.3},0,3,0,0.1,4,2\n" for f in range(1, 21))
+    write(s / "vehicle_tracks_000.csv", "track_id,frame_id,timestamp_ms,agent_type,x,y,vx,vy,psi_rad,length,width\n" + rows)
+    ingest_interaction(s, tmp_path / "data")
+    out = resample(tmp_path / "data", hz=2.0)
+    assert (out["records"], out["rows_in"], out["rows_out"], out["skipped"]) == (1, 20, 4, False)
+    df = scan(tmp_path / "data" / "tracks_2hz").collect()
+    schemas.load("tracks").validate(df)
+    assert df["t"].to_list() == [0.5, 1.0, 1.5, 2.0] and df["x"].to_list() == pytest.approx([1.5, 3.0, 4.5, 6.0])
+    assert set(df["record"]) == {"S_000"} and set(df["dataset"]) == {"interaction"}
+    assert resample(tmp_path / "data", hz=2.0)["skipped"] is True

@@ -1,0 +1,104 @@
+"""Config values are type- and range-checked before the first stage runs (issue 16, item 8).
+
+Each value is validated (pydantic) against the annotation of the function
+parameter it becomes and against ``satp.pipeline.config.RANGES``; the error
+names the file, the table, the key, the value and what is allowed, and comes
+before synth or ingest has written anything.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from satp.pipeline.config import RANGES, allowed_text, range_text, type_text
+from satp.pipeline.runner import PIPELINE_DIR, ConfigError, load_config, run_pipeline
+
+SMOKE = PIPELINE_DIR / "smoke.toml"
+
+BAD = [
+    ("[resample]\nhz = 2.0", '[resample]\nhz = "fast"', r'\[resample\] hz = "fast": Input should be a valid number; '
+                                                     r"allowed: a number > 0"),
+    ("[predictor]\nepochs = 2", '[predictor]\nepochs = "two"',
+     r'\[predictor\] epochs = "two": Input should be a valid integer; allowed: an integer >= 1'),
+    ("[predictor]\nepochs = 2", "[predictor]\nepochs = -1",
+     r"\[predictor\] epochs = -1: Input should be greater than or equal to 1; allowed: an integer >= 1"),
+    ("batch_size = 32", "batch_size = 0",
+     r"\[predictor\] batch_size = 0: Input should be greater than or equal to 1; allowed: an integer >= 1"),
+]
+
+
+@pytest.mark.parametrize("good,bad,message", BAD, ids=["hz", "epochs-text", "epochs-negative", "batch_size"])
+def test_bad_value_in_the_file_fails_before_any_stage(tmp_path, good, bad, message):
+    text = SMOKE.read_text()
+    assert good in text
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(text.replace(good, bad, 1))
+    out = tmp_path / "out"
+    with pytest.raises(ConfigError, match=f"^{cfg}: {message}$"):
+        run_pipeline(cfg, out, quiet=True)
+    assert not (out / "raw").exists() and not (out / "data").exists()  # synth / ingest never started
+    assert not (out / "run.log").exists() or "running" not in (out / "run.log").read_text()
+
+
+@pytest.mark.parametrize("item,message", [
+    ("resample.hz=fast", r'\[resample\] hz = "fast" \(from --set resample.hz=fast\): .*allowed: a number > 0'),
+    ("predictor.epochs=two", r'\[predictor\] epochs = "two" \(from --set predictor.epochs=two\): .*an integer >= 1'),
+    ("predictor.epochs=-1", r"\[predictor\] epochs = -1 \(from --set predictor.epochs=-1\): "),
+    ("predictor.batch_size=0", r"\[predictor\] batch_size = 0 \(from --set predictor.batch_size=0\): "),
+    ("sa.batch_size=0", r"\[sa\] batch_size = 0 "),
+    ("baselines.ensemble.members=0", r"\[baselines.ensemble\] members = 0 "),
+    ("calibrate.alphas=[0.1, 1.5]", r"\[calibrate\] alphas = \[0.1, 1.5\] .*1.5: Input should be less than 1; "
+                                    r"allowed: a list of numbers in \(0, 1\)"),
+    ("run.seed=x", r'\[run\] seed = "x" .*allowed: an integer >= 0'),
+    ("baselines.methods=mu", r'\[baselines\] methods = "mu" .*allowed: a list of strings'),
+    ("windows.stride=1.5", r"\[windows\] stride = 1.5 .*Input should be a valid integer"),
+])
+def test_bad_value_via_set_is_named_with_its_override(tmp_path, item, message):
+    with pytest.raises(ConfigError, match=message):
+        load_config(SMOKE, [item])
+    out = tmp_path / "out"
+    with pytest.raises(ConfigError):
+        run_pipeline(SMOKE, out, quiet=True, overrides=[item])
+    assert not out.exists()  # nothing at all was written
+
+
+def test_cli_one_line_exit_2(tmp_path):
+    res = subprocess.run([sys.executable, "-m", "satp.cli", "run", str(SMOKE), "--out", str(tmp_path / "o"),
+                          "--set", "predictor.epochs=two"], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2
+    assert res.stderr.strip().splitlines() == [
+        f'error: {SMOKE}: [predictor] epochs = "two" (from --set predictor.epochs=two): '
+        "Input should be a valid integer; allowed: an integer >= 1"]
+    assert not (tmp_path / "o").exists()
+
+
+def test_good_values_pass_and_lenient_where_the_annotation_allows():
+    cfg = load_config(SMOKE, ["resample.hz=2", "predictor.grad_clip=1", "calibrate.data_dir=/some/path",
+                              "calibrate.failure_threshold={ pedestrian = 1.0, default = 2.0 }",
+                              "sa.patience=3", "windows.splits.mode=time_block"])
+    assert cfg["resample"]["hz"] == 2  # an integer is a valid float
+    with pytest.raises(ConfigError, match=r"failure_threshold = .*-2.0: Input should be greater than 0"):
+        load_config(SMOKE, ["calibrate.failure_threshold={ pedestrian = 1.0, default = -2.0 }"])
+
+
+def test_every_shipped_config_passes():
+    for p in sorted(PIPELINE_DIR.glob("*.toml")):
+        load_config(p)
+
+
+def test_ranges_are_in_one_table_and_read_well():
+    assert RANGES["epochs"] == {"ge": 1} and RANGES["lr"] == {"gt": 0} and RANGES["hz"] == {"gt": 0}
+    assert range_text("alphas") == "in (0, 1)" and range_text("recall") == "in (0, 1]"
+    assert type_text(int | None) == "an integer" and type_text(tuple[str, ...] | list[str]) == "a list of strings"
+    assert allowed_text("batch_size", int) == "an integer >= 1"
+
+
+def test_variants_of_sa_checked_one_by_one(tmp_path):
+    cfg = tmp_path / "v.toml"
+    cfg.write_text(SMOKE.read_text().replace("[sa]\nepochs = 3", '[sa]\nepochs = 3\nvariants = [{ fusion = "add" }, '
+                                                                 '{ epochs = 0 }]'))
+    with pytest.raises(ConfigError, match=r"\[sa.variants\[1\]\] epochs = 0: "):
+        load_config(cfg)

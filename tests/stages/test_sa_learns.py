@@ -1,0 +1,49 @@
+"""The self-awareness module learns a learnable signal: on a synthetic cache whose error is a known
+function of its inputs, a few hundred optimiser steps reach SAS > 0.9 on held-out rows."""
+
+from __future__ import annotations
+
+import numpy as np
+import polars as pl
+import torch
+
+from satp.contracts.cache_store import write_cache
+from satp.eval.metrics import sas
+from satp.stages.sa import train_sa
+
+
+def _cache(root, n=3000, seed=0):
+    """Errors grow with the predicted displacement (|pred_t| * 0.3) and with feature channel 0."""
+    rng = np.random.default_rng(seed)
+    T_h, T_f, F = 6, 6, 16
+    feat = rng.normal(size=(n, T_h, F)).astype(np.float32)
+    speed = rng.uniform(0.0, 2.0, n)  # m per step
+    heading = rng.uniform(-np.pi, np.pi, n)
+    steps = np.arange(1, T_f + 1)
+    pred = (speed[:, None, None] * steps[None, :, None]
+            * np.stack([np.cos(heading), np.sin(heading)], -1)[:, None, :]).astype(np.float32)
+    err = (0.3 * np.linalg.norm(pred, axis=-1) * (1 + 0.5 * np.tanh(feat[:, -1:, 0]))).astype(np.float32)
+    ang = rng.uniform(-np.pi, np.pi, (n, T_f))
+    gt = pred + err[..., None] * np.stack([np.cos(ang), np.sin(ang)], -1).astype(np.float32)
+    hist = -(speed[:, None, None] * np.arange(T_h - 1, -1, -1)[None, :, None]
+             * np.stack([np.cos(heading), np.sin(heading)], -1)[:, None, :]).astype(np.float32)
+    split = np.array(["train"] * (n - 1000) + ["val"] * 500 + ["test"] * 500)
+    index = pl.DataFrame({"row": np.arange(n), "sample_id": np.arange(n), "slot": np.zeros(n, np.int16),
+                          "track_id": [str(i) for i in range(n)], "dataset": ["sind"] * n, "record": ["r"] * n,
+                          "agent_type": ["car"] * n, "agent_group": ["small_vehicle"] * n, "split": split})
+    meta = {"feature_dim": F, "history": T_h, "future": T_f, "hz": 2.0, "method": "predictor", "variant": "default"}
+    write_cache(root / "cache", {"graph_features": feat, "pred": pred, "gt": gt, "hist": hist,
+                                 "err": np.linalg.norm(pred - gt, axis=-1).astype(np.float32)}, index, meta)
+    return split
+
+
+def test_module_learns_a_known_error_function(tmp_path):
+    torch.set_num_threads(1)
+    split = _cache(tmp_path)
+    res = train_sa(tmp_path, epochs=30, batch_size=256, lr=3e-3, device="cpu", quiet=True)
+    assert res["history"][-1]["epoch"] * 8 >= 200  # a few hundred optimiser steps (2000 rows / 256 = 8 per epoch)
+    d = pl.read_parquet(res["diagnostics"]).filter(pl.col("step") == 6).sort("sample_id")
+    err = np.load(tmp_path / "cache" / "err.npy")
+    test = split == "test"
+    assert sas(err[test].mean(1), d["score_ade"].to_numpy()[test]) > 0.9
+    assert sas(err[test, -1], d["score_fde"].to_numpy()[test]) > 0.9
