@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
+from satp.contracts.layout import RunLayout
 from satp.contracts import schemas
 from satp.io import write_parquet
 
@@ -23,7 +24,7 @@ AGENT_COLUMNS = ("sample_id", "slot", "track_id", "dataset", "record", "agent_ty
 
 def table_path(run_dir: str | Path, kind: str, method: str, variant: str = "default") -> Path:
     """``RUN_DIR/<kind>/<method>__<variant>.parquet`` (kind: predictions or diagnostics)."""
-    return Path(run_dir) / kind / f"{method}__{variant}.parquet"
+    return RunLayout(run_dir).table(kind, method, variant)
 
 
 def _long(index: pl.DataFrame, T: int) -> pl.DataFrame:

@@ -26,17 +26,19 @@ import numpy as np
 import polars as pl
 import torch
 
+from satp.contracts.methods import SA_DEFAULT
 from satp.contracts import schemas
 from satp.console import progress, say
 from satp.stages.baselines import Runner, available_methods, load_runner
 from satp.io import git_commit, write_parquet
-from satp.stages.predictor import data_hash, gather_batch, run_data_dir, windows_path
+from satp.contracts.paths import run_data_dir
+from satp.engine.batches import data_hash, gather_batch, windows_path
 from satp.contracts.window_store import WindowStore
 
 #: Issue 5's targets for predictor + self-awareness module.
 SA_MAX_RATIO = 1.25
 SA_MAX_MS = 10.66
-PAPER_SA_VARIANT = "concat-lstm-distance"
+PAPER_SA_VARIANT = SA_DEFAULT
 
 
 def _devices(device: str) -> list[torch.device]:

@@ -37,18 +37,9 @@ import polars as pl
 from satp.eval import metrics as M
 from satp.console import progress
 from satp.io import file_hash, make_manifest, manifest_matches, write_json, write_parquet
+from satp.contracts.methods import METHOD_ORDER, SA, SA_DEFAULT, SA_JOINT, TABLE_II, TABLE_III  # noqa: F401
 from satp.contracts.schemas import load as load_schema
 
-SA = "sa"
-SA_DEFAULT = "concat-lstm-distance"
-SA_JOINT = "concat-lstm-distance-joint"
-FUSIONS = ("gf", "add", "concat")
-ESTIMATORS = ("none", "mlp", "conv", "lstm")
-LABELS = ("velocity", "position", "distance")
-TABLE_II = frozenset(f"{f}-{e}-distance" for f in FUSIONS for e in ESTIMATORS)
-TABLE_III = frozenset(f"concat-lstm-{lab}" for lab in LABELS)
-METHOD_ORDER = ("sa", "mu_nmap", "mu_entropy", "mc_dropout", "ensemble", "ae",
-                "floor_speed", "floor_accel", "floor_path", "floor_fitted")
 MANIFEST_NAME = "metrics.manifest.json"
 SPLIT = "test"
 _GROUP_KEYS = ["method", "variant", "dataset", "error_kind", "agent_group"]

@@ -75,13 +75,11 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
+from satp.contracts.methods import ESTIMATORS, FRAMES, FUSIONS, LABELS
+
 from satp.models.grip import Seq2Seq
 
-FUSIONS = ("concat", "add", "gf")
-ESTIMATORS = ("lstm", "mlp", "conv", "none")
-LABELS = ("distance", "position", "velocity")
 LABEL_DIM = {"distance": 1, "position": 2, "velocity": 2}
-FRAMES = ("world", "agent")
 MIN_MOVE = 0.05  # m: below this the last step gives no heading (0.1 m/s at 2 Hz)
 
 

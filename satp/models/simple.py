@@ -13,7 +13,7 @@ It implements :class:`satp.models.base.Predictor` (``feature_dim``,
 ``predict(batch, slots)``), so :func:`satp.stages.cache.cache_predictor` caches it and
 :func:`satp.stages.sa.train_sa` trains the SA module on that cache unchanged.
 :func:`train_gru_predictor` trains it with the predictor's loss
-(:func:`satp.stages.predictor.batch_loss`, mean Euclidean error of the targets).
+(:func:`satp.engine.batches.batch_loss`, mean Euclidean error of the targets).
 """
 
 from __future__ import annotations
@@ -75,7 +75,7 @@ def train_gru_predictor(windows_dir: str | Path, out_dir: str | Path, epochs: in
     Returns (the best model in eval mode, fit's result dict).
     """
     from satp.device import resolve
-    from satp.stages.predictor import batch_loss, evaluate, gather_batch, split_ids
+    from satp.engine.batches import batch_loss, evaluate, gather_batch, split_ids
     from satp.engine.training import IndexDataset, TrainConfig, fit, load_checkpoint, seed_everything
     from satp.contracts.window_store import WindowStore
 

@@ -21,6 +21,7 @@ import numpy as np
 import polars as pl
 
 import satp
+from satp.contracts.methods import SA_DEFAULT
 from satp.eval.evaluate import read_metrics
 from satp.io import atomic_path, file_hash, git_commit, make_manifest, tree_hash, write_json
 from satp.report import figures, paper
@@ -34,7 +35,7 @@ from satp.report.page import img, json_details, kv_table, page, section
 from satp.report.tables import NOT_COMPUTED, TABLES, TITLES, render_paper, render_table
 from satp.contracts.window_store import WindowStore
 
-DEFAULT_SA = "concat-lstm-distance"
+DEFAULT_SA = SA_DEFAULT
 N_CASES = 2  # per selection rule: flagged most, flagged least, largest true error
 
 

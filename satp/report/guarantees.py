@@ -27,6 +27,7 @@ import numpy as np
 import polars as pl
 from matplotlib.figure import Figure
 
+from satp.contracts.methods import DEFAULT_VARIANT, SA_DEFAULT
 from satp.report.data import DATASET_DISPLAY, GROUP_DISPLAY, dataset_rank, display, method_rank
 from satp.report.figures import COLORS, png_b64
 from satp.report.page import img, section
@@ -39,7 +40,7 @@ NOT_RUN = ('<p class="note">Not computed in this run (run <code>satp calibrate R
 def _label(method: str, variant: str) -> str:
     if method == "constant":
         return f"constant radius ({variant})"
-    if variant in ("default", "concat-lstm-distance"):
+    if variant in (DEFAULT_VARIANT, SA_DEFAULT):
         return display(method)
     return f"{display(method)} [{variant}]"
 
@@ -81,7 +82,7 @@ def figure_pairs(df: pl.DataFrame, sa_variant: str | None) -> list[tuple[str, st
     variants, and constant-radius conformal around the predictor (the tables have every row)."""
     pairs = set(df.select("method", "variant").unique().rows())
     sa = [v for m, v in pairs if m == "sa"]
-    primary = sa_variant if sa_variant in sa else ("concat-lstm-distance" if "concat-lstm-distance" in sa
+    primary = sa_variant if sa_variant in sa else (SA_DEFAULT if SA_DEFAULT in sa
                                                    else (sorted(sa) or [None])[0])
     keep = [(m, v) for m, v in pairs if (m == "sa" and v == primary) or m not in ("sa", "constant")
             or (m == "constant" and v == "predictor")]

@@ -474,7 +474,8 @@ def _sa(c: _Ctx) -> dict:
 
 def _joint(c: _Ctx) -> dict:
     from satp.stages.cache import cache_predictor
-    from satp.stages.sa import diagnose_cache, load_joint_adapter
+    from satp.stages.sa import diagnose_cache
+    from satp.engine.frozen import load_joint_adapter
 
     adapter, meta = load_joint_adapter(c.trained.run, c.device)
     res = cache_predictor(adapter, c.data / "windows", c.run / "joint" / "cache", c.run, "joint", "default",

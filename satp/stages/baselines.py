@@ -1,7 +1,7 @@
 """The paper's baselines (Sec. IV-C): MU (NMaP, APE/FPE), MC dropout, deep ensemble, AE.
 
 Every baseline is a *runner*: ``runner.fn(batch, slots)`` maps a windows batch
-(:func:`satp.stages.predictor.gather_batch`) to the packed outputs of the slots it
+(:func:`satp.engine.batches.gather_batch`) to the packed outputs of the slots it
 decodes (``"target"`` or ``"present"``): ``pred_rel`` (N, T_f, 2) positions
 relative to the last observed position (m), ``idx`` (N,) flat slot b * V + v,
 and the method's diagnostic(s). :func:`diagnose` runs a runner over the
@@ -50,9 +50,10 @@ from satp.models.base import GripAdapter, PredictorOutput
 from satp.models.grip import GripConfig, GripPredictor, count_parameters
 from satp.models.mu import MUConfig, MUPredictor, maneuver_labels, mu_loss
 from satp.contracts.outputs import AGENT_COLUMNS, table_path, write_diagnostics, write_predictions
-from satp.stages.predictor import (agent_rows, batch_loss, data_hash, evaluate, gather_batch,
-                            grip_config_for, load_predictor, predictor_outputs, rel_targets, run_data_dir,
-                            split_ids, to_world, windows_path)
+from satp.stages.predictor import predictor_outputs
+from satp.contracts.paths import run_data_dir
+from satp.engine.batches import agent_rows, batch_loss, data_hash, evaluate, gather_batch, rel_targets, split_ids, to_world, windows_path, history_inputs
+from satp.engine.frozen import grip_config_for, load_grip_checkpoint, load_predictor
 from satp.engine.training import (IndexDataset, TrainConfig, begin_staging, checkpoint_stale, commit_staging, fit,
                             load_checkpoint, seed_everything)
 from satp.contracts.window_store import WindowStore
@@ -130,10 +131,6 @@ def _idx(mask: torch.Tensor) -> torch.Tensor:
     return mask.reshape(-1).nonzero(as_tuple=False).squeeze(1)
 
 
-def _radius(meta: dict) -> tuple[float, int]:
-    return float(meta["radius"]), int(meta["max_hop"])
-
-
 def predictor_runner(run_dir: str | Path, device: str = "auto") -> Runner:
     """The plain stage-1 predictor (trajectories only)."""
     adapter, meta = load_predictor(run_dir, device)
@@ -194,25 +191,11 @@ def mc_dropout_runner(run_dir: str | Path, device: str = "auto", samples: int = 
     return Runner("mc_dropout", count_parameters(model), fn, ck)
 
 
-def _load_grip_ckpt(path: Path, dev: torch.device, cls=GripPredictor) -> tuple[GripAdapter, dict]:
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: missing; run `satp train baseline ...` first")
-    ck = load_checkpoint(path, map_location=dev)
-    meta = ck["meta"]
-    model = MUPredictor(MUConfig.from_dict(meta["mu_config"])) if cls is MUPredictor else \
-        GripPredictor(GripConfig(**meta["grip_config"]))
-    model.load_state_dict(ck["model"])
-    adapter = GripAdapter(model, *_radius(meta)).to(dev).eval()
-    for p in adapter.parameters():
-        p.requires_grad_(False)
-    return adapter, {**meta, "checkpoint_hash": file_hash(path)}
-
-
 def mu_runner(run_dir: str | Path, device: str = "auto") -> Runner:
     """MU: the most probable maneuver's trajectory, NMaP and the probability-weighted entropy of the K maneuvers'
     trajectories (all K decoded in one pass, :meth:`MUPredictor.forward_modes`)."""
     dev = resolve(device)
-    adapter, meta = _load_grip_ckpt(_dir(run_dir, "mu") / "best.pt", dev, MUPredictor)
+    adapter, meta = load_grip_checkpoint(_dir(run_dir, "mu") / "best.pt", dev, MUPredictor)
     model: MUPredictor = adapter.model
 
     def fn(batch: dict, slots: str = "target") -> dict:
@@ -238,7 +221,7 @@ def ensemble_runner(run_dir: str | Path, device: str = "auto") -> Runner:
     paths = sorted(_dir(run_dir, "ensemble").glob("member_*/best.pt"), key=lambda p: int(p.parent.name[7:]))
     if not paths:
         raise FileNotFoundError(f"{_dir(run_dir, 'ensemble')}: no members; run `satp train baseline ensemble`")
-    loaded = [_load_grip_ckpt(p, dev) for p in paths]
+    loaded = [load_grip_checkpoint(p, dev) for p in paths]
     adapters = [a for a, _ in loaded]
 
     def fn(batch: dict, slots: str = "target") -> dict:
@@ -251,14 +234,6 @@ def ensemble_runner(run_dir: str | Path, device: str = "auto") -> Runner:
 
     params = sum(count_parameters(a.model) for a in adapters)
     return Runner("ensemble", params, fn, {p.parent.name: m["checkpoint_hash"] for p, (_, m) in zip(paths, loaded)})
-
-
-def history_inputs(batch: dict, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """-> hist (N, T_h, 2) history positions relative to the last observed one (m), mask (N, T_h) observed."""
-    dev = idx.device
-    h = agent_rows(batch["hist_xy"].to(dev, torch.float32), idx)  # (N, T_h, 2)
-    mask = agent_rows(batch["features"][:, 3].to(dev), idx) > 0.5  # (N, T_h)
-    return h - h[:, -1:], mask
 
 
 def ae_runner(run_dir: str | Path, device: str = "auto") -> Runner:
@@ -284,8 +259,9 @@ def ae_runner(run_dir: str | Path, device: str = "auto") -> Runner:
 
 
 def sa_runner(run_dir: str | Path, variant: str, device: str = "auto") -> Runner:
-    """Predictor + self-awareness module (satp.stages.sa.load_sa) on the predictor's feature and trajectory."""
-    from satp.stages.sa import load_sa, predict_with_sa  # imported lazily
+    """Predictor + self-awareness module (satp.engine.frozen.load_sa) on the predictor's feature and trajectory."""
+    from satp.stages.sa import predict_with_sa
+    from satp.engine.frozen import load_sa
 
     adapter, pmeta = load_predictor(run_dir, device)
     loaded = load_sa(run_dir, variant, device)

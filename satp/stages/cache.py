@@ -34,7 +34,9 @@ from satp.io import make_manifest, manifest_matches, read_json, write_json
 from satp.models.base import Predictor
 from satp.models.cv import ConstantVelocity
 from satp.contracts.outputs import table_path, write_predictions
-from satp.stages.predictor import agent_rows, data_hash, gather_batch, load_predictor, packed_hist, run_data_dir, to_world
+from satp.contracts.paths import run_data_dir
+from satp.engine.frozen import load_predictor
+from satp.engine.batches import agent_rows, data_hash, gather_batch, packed_hist, to_world
 from satp.contracts.window_store import WindowStore
 
 INDEX_COLUMNS = ("sample_id", "slot", "track_id", "dataset", "record", "agent_type", "agent_group", "split")

@@ -132,7 +132,7 @@ def predict_floor(models: list, X: np.ndarray) -> np.ndarray:
 
 
 def _inputs(run_dir: Path, store: CacheStore, windows: WindowStore) -> dict[str, str]:
-    from satp.stages.predictor import data_hash
+    from satp.engine.batches import data_hash
 
     return {"cache_err": file_hash(store.path / "err.npy"), "cache_pred": file_hash(store.path / "pred.npy"),
             "cache_index": file_hash(store.path / "index.parquet"),

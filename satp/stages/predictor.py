@@ -25,157 +25,25 @@ import time
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
 import torch
 
-from satp.contracts.paths import record_path, run_data_dir, write_run_json  # noqa: F401 (re-exported)
+from satp.contracts.paths import record_path, write_run_json
 from satp.device import resolve
-from satp.io import file_hash, git_commit, make_manifest, manifest_matches, read_json, tree_hash, write_json
-from satp.models.base import GripAdapter, PredictorOutput, last_observed
-from satp.models.grip import GripConfig, GripPredictor, count_parameters
-from satp.engine.training import (IndexDataset, TrainConfig, begin_staging, checkpoint_stale, clear_checkpoints,  # noqa: F401
-                            commit_staging, fit, load_checkpoint, seed_everything)
+from satp.io import file_hash, git_commit, make_manifest, manifest_matches, read_json, write_json
+from satp.models.base import GripAdapter, PredictorOutput
+from satp.models.grip import GripConfig, count_parameters
+from satp.engine.frozen import build_adapter, grip_config_for
+from satp.engine.training import (IndexDataset, TrainConfig, begin_staging, checkpoint_stale, commit_staging, fit, seed_everything)
 from satp.contracts.window_store import WindowStore
-
-BATCH_KEYS = ("features", "hist_xy", "fut_xy", "fut_mask", "present", "target", "origin", "group")
-
+from satp.engine.batches import batch_loss, data_hash, evaluate, gather_batch, split_ids, windows_path
 
 # -- data ---------------------------------------------------------------------------------
-def gather_batch(store: WindowStore, ids: np.ndarray | torch.Tensor) -> dict[str, torch.Tensor]:
-    """The batch of samples ``ids`` (B,): the keys of a collated WindowsDataset batch.
-
-    Same dtypes, except that hist_xy and fut_xy stay float64 (relative metres), so
-    world positions (origin + relative) are exact; the model casts to float32.
-    """
-    ids = np.asarray(ids.cpu() if isinstance(ids, torch.Tensor) else ids, dtype=np.int64)
-    a = store.array
-    f32 = {"features"}
-    out = {}
-    for k in BATCH_KEYS:
-        v = np.asarray(a(k)[ids])
-        if k in f32:
-            v = v.astype(np.float32, copy=False)
-        elif k == "group":
-            v = v.astype(np.int64)
-        out[k] = torch.from_numpy(np.ascontiguousarray(v))
-    out["sample_id"] = torch.from_numpy(ids.copy())
-    return out
-
-
-def windows_path(data_dir: str | Path) -> Path:
-    return Path(data_dir) / "windows"
-
-
-def data_hash(windows_dir: str | Path) -> str:
-    """The windows' content hash: its manifest key when it has one, else a tree hash of the files."""
-    m = Path(windows_dir) / "manifest.json"
-    if m.exists():
-        key = read_json(m).get("key")
-        if key:
-            return f"manifest:{key}"
-    return f"tree:{tree_hash(windows_dir)}"
-
-
-def split_ids(store: WindowStore, split: str) -> np.ndarray:
-    ids = store.sample_ids(split)
-    if len(ids) == 0:
-        raise ValueError(f"{store.path / 'samples.parquet'}: no samples with split == '{split}'")
-    return ids
 
 
 # -- per-agent targets and errors ----------------------------------------------------------
-def agent_rows(t: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """(B, C, T, V) -> (N, T, C) rows of flat slot index idx; (B, T, V) -> (N, T); (B, V) -> (N,)."""
-    if t.dim() == 4:
-        return GripPredictor.pack(t, idx)
-    if t.dim() == 3:
-        B, T, V = t.shape
-        return t.permute(0, 2, 1).reshape(B * V, T).index_select(0, idx)
-    return t.reshape(-1).index_select(0, idx)
-
-
-def packed_hist(batch: dict, idx: torch.Tensor) -> torch.Tensor:
-    """(N, T_h, 2) float32 history positions of flat slots ``idx`` relative to their last observed
-    position (m; unobserved steps 0), computed in float64: the stage-1 cache's ``hist``."""
-    i = idx.cpu()
-    last = agent_rows(batch["hist_xy"].double()[:, :, -1:, :], i)
-    hist = agent_rows(batch["hist_xy"].double(), i) - last
-    hmask = agent_rows(batch["features"][:, 3], i) > 0
-    return torch.where(hmask[..., None], hist, 0.0).float().to(idx.device)
-
-
-def rel_targets(batch: dict, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """-> gt (N, T_f, 2) true future positions relative to the last observed one (m), mask (N, T_f) bool."""
-    dev = idx.device
-    fut = agent_rows(batch["fut_xy"].to(dev), idx)  # (N, T_f, 2)
-    last = agent_rows(last_observed(batch).to(dev)[:, :, None, :], idx)  # (N, 1, 2)
-    mask = agent_rows(batch["fut_mask"].to(dev), idx).bool()
-    return fut - last, mask
-
-
-def masked_errors(out: PredictorOutput, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
-    """-> err (N, T_f) Euclidean error per step (m, Eq. 1), mask (N, T_f) of valid steps."""
-    gt, mask = rel_targets(batch, out.idx)
-    err = torch.sqrt(((out.pred_rel - gt.to(out.pred_rel.dtype)) ** 2).sum(-1) + 1e-12)
-    return err, mask
-
-
-def batch_loss(adapter: GripAdapter, batch: dict) -> torch.Tensor:
-    """Mean Euclidean distance (m) over the valid future steps of the batch's target agents."""
-    out = adapter.predict(batch, "target")
-    err, mask = masked_errors(out, batch)
-    m = mask.to(err.dtype)
-    return (err * m).sum() / m.sum().clamp(min=1.0)
-
-
-def to_world(batch: dict, out: PredictorOutput) -> tuple[np.ndarray, np.ndarray]:
-    """-> pred_world, gt_world (N, T_f, 2) float64 world metres.
-
-    pred = origin + last observed relative position + pred_rel; gt = origin + fut_xy.
-    """
-    idx = out.idx.cpu()
-    V = batch["present"].shape[1]
-    b = (idx // V).numpy()
-    origin = batch["origin"].double().numpy()[b][:, None, :]
-    last = agent_rows(last_observed(batch).double()[:, :, None, :], idx).numpy()
-    fut = agent_rows(batch["fut_xy"].double(), idx).numpy()
-    pred = origin + last + out.pred_rel.detach().cpu().double().numpy()
-    return pred, origin + fut
-
-
-@torch.no_grad()
-def evaluate(predictor, store: WindowStore, ids: np.ndarray, batch_size: int = 64) -> dict:
-    """ADE, FDE (m) and per-step mean error over the target agents of samples ``ids``."""
-    tot = None
-    cnt = None
-    ade_sum, fde_sum, n_ag, n_fde = 0.0, 0.0, 0, 0
-    for s in range(0, len(ids), batch_size):
-        batch = gather_batch(store, ids[s:s + batch_size])
-        out = predictor.predict(batch, "target")
-        err, mask = masked_errors(out, batch)
-        err, m = err.double().cpu(), mask.double().cpu()
-        tot = err.mul(m).sum(0) if tot is None else tot + err.mul(m).sum(0)
-        cnt = m.sum(0) if cnt is None else cnt + m.sum(0)
-        valid = m.sum(1) > 0
-        ade_sum += float((err.mul(m).sum(1)[valid] / m.sum(1)[valid]).sum())
-        n_ag += int(valid.sum())
-        last_ok = m[:, -1] > 0
-        fde_sum += float(err[last_ok, -1].sum())
-        n_fde += int(last_ok.sum())
-    steps = (tot / cnt.clamp(min=1)).tolist() if tot is not None else []
-    return {"ade": ade_sum / max(n_ag, 1), "fde": fde_sum / max(n_fde, 1), "step_err": steps, "n_agents": n_ag}
 
 
 # -- model construction --------------------------------------------------------------------
-def grip_config_for(meta: dict, config: GripConfig | None = None) -> GripConfig:
-    """GripConfig with num_node, max_hop and future taken from the windows meta.json."""
-    d = (config or GripConfig()).to_dict()
-    d.update(num_node=int(meta["max_agents"]), max_hop=int(meta["max_hop"]), future=int(meta["future"]))
-    return GripConfig(**d)
-
-
-def build_adapter(cfg: GripConfig, radius: float, max_hop: int) -> GripAdapter:
-    return GripAdapter(GripPredictor(cfg), radius, max_hop)
 
 
 def train_predictor(
@@ -264,28 +132,6 @@ def predictor_outputs(run_dir: str | Path, method: str = "predictor") -> list[Pa
         if method in pm:
             out.append(p)
     return out
-
-
-def load_predictor(run_dir: str | Path, device: str = "auto", which: str = "best") -> tuple[GripAdapter, dict]:
-    """Load RUN_DIR/predictor/<which>.pt as a frozen GripAdapter in eval mode.
-
-    Returns (adapter, meta): meta holds grip_config, train_config, data_hash,
-    git_commit, radius, max_hop, windows_meta, epoch, metrics, checkpoint, checkpoint_hash.
-    """
-    path = Path(run_dir) / "predictor" / f"{which}.pt"
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: no predictor checkpoint; run `satp train predictor DATA_DIR --run {run_dir}`")
-    dev = resolve(device)
-    ck = load_checkpoint(path, map_location=dev)
-    meta = dict(ck["meta"])
-    meta.update(epoch=ck.get("epoch"), metrics=ck.get("metrics"), checkpoint=str(path),
-                checkpoint_hash=file_hash(path))
-    adapter = build_adapter(GripConfig(**meta["grip_config"]), meta["radius"], meta["max_hop"])
-    adapter.model.load_state_dict(ck["model"])
-    adapter.to(dev).eval()
-    for p in adapter.parameters():
-        p.requires_grad_(False)
-    return adapter, meta
 
 
 def predictor_frame_fn(model: GripAdapter, meta: dict | None = None, device: str | torch.device = "auto",

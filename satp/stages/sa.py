@@ -50,59 +50,24 @@ from torch import nn
 
 from satp.console import progress, say
 from satp.contracts.cache_store import CacheStore
+from satp.contracts.methods import SA_DEFAULT, SOURCES, parse_variant, variant_name
 from satp.device import resolve
 from satp.io import file_hash, git_commit, make_manifest, manifest_matches, params_hash, read_json, write_json
 from satp.models.sa import (SAConfig, SAModule, count_parameters, make_label, sa_loss, scores,
                             step_estimates)
 from satp.models.base import PredictorOutput, slot_mask
-from satp.models.grip import GripConfig, GripPredictor, fused_seq2seq
+from satp.models.grip import GripPredictor, fused_seq2seq
 from satp.contracts.outputs import write_diagnostics
-from satp.engine.training import (IndexDataset, TrainConfig, begin_staging, checkpoint_stale, clear_checkpoints,  # noqa: F401
-                            commit_staging, fit, load_checkpoint, remove_outputs, seed_everything)
+from satp.engine.frozen import load_sa
+from satp.engine.training import (IndexDataset, TrainConfig, begin_staging, checkpoint_stale, commit_staging, fit, load_checkpoint, seed_everything)
 from satp.contracts.outputs import table_path
 
-SOURCES = ("train", "val", "kfold")
 NORM_ROWS = 100_000  # rows sampled to fit the normalisation buffers
 NORM_SAMPLES = 2_000  # joint: window samples whose target agents refit the buffers before each epoch
 VAL_HOLDOUT = 0.2  # source=val: fraction of val samples held out for the validation loss
 
 
 # -- names and folders --------------------------------------------------------------------
-def variant_name(fusion: str = "concat", estimator: str = "lstm", label: str = "distance",
-                 source: str = "train", joint: bool = False, frame: str = "world", kinematics: bool = False) -> str:
-    """``concat-lstm-distance`` [``-agent``] [``-kin``] [``-src_val`` | ``-src_kfold``] [``-joint``]."""
-    SAConfig(fusion=fusion, estimator=estimator, label=label, frame=frame, kinematics=kinematics)  # validates
-    if source not in SOURCES:
-        raise ValueError(f"source {source!r}; expected one of {SOURCES}")
-    name = f"{fusion}-{estimator}-{label}"
-    name += "-agent" if frame == "agent" else ""
-    name += "-kin" if kinematics else ""
-    if source != "train":
-        name += f"-src_{source}"
-    return name + ("-joint" if joint else "")
-
-
-def parse_variant(variant: str) -> dict:
-    """Inverse of :func:`variant_name` -> {fusion, estimator, label, source, joint, frame, kinematics}."""
-    parts = variant.split("-")
-    if len(parts) < 3:
-        raise ValueError(f"SA variant {variant!r}: expected <fusion>-<estimator>-<label>[-src_X][-joint]")
-    out = {"fusion": parts[0], "estimator": parts[1], "label": parts[2], "source": "train", "joint": False,
-           "frame": "world", "kinematics": False}
-    for p in parts[3:]:
-        if p == "joint":
-            out["joint"] = True
-        elif p == "agent":
-            out["frame"] = "agent"
-        elif p == "kin":
-            out["kinematics"] = True
-        elif p.startswith("src_"):
-            out["source"] = p[4:]
-        else:
-            raise ValueError(f"SA variant {variant!r}: unknown suffix {p!r}")
-    return out
-
-
 def sa_dir(run_dir: str | Path, variant: str) -> Path:
     return Path(run_dir) / "sa" / variant
 
@@ -256,28 +221,6 @@ def _write_diag(module: SAModule | None, store: CacheStore, run_dir: Path, varia
 
 
 # -- load / save --------------------------------------------------------------------------
-def load_sa(run_dir: str | Path, variant: str = "concat-lstm-distance", device: str = "auto",
-            which: str = "best", folder: str | Path | None = None) -> SAModule:
-    """A trained module in eval mode with frozen parameters (joint variants: the SA half of RUN_DIR/joint).
-
-    ``folder``: read the checkpoint from there instead (a staging folder being committed)."""
-    joint = parse_variant(variant)["joint"]
-    ckdir = Path(folder) if folder is not None else (Path(run_dir) / "joint" if joint else sa_dir(run_dir, variant))
-    path = ckdir / f"{which}.pt"
-    if not path.exists():
-        cmd = "satp train joint DATA_DIR --run RUN_DIR" if joint else f"satp train sa {run_dir}"
-        raise FileNotFoundError(f"{path}: no SA checkpoint for variant {variant}; run `{cmd}`")
-    dev = resolve(device)
-    ck = load_checkpoint(path, map_location=dev)
-    module = SAModule(SAConfig(**ck["meta"]["sa_config"]))
-    state = ck["model"]
-    if joint:
-        state = {k[3:]: v for k, v in state.items() if k.startswith("sa.")}
-    module.load_state_dict(state)
-    module.to(dev).eval()
-    for p in module.parameters():
-        p.requires_grad_(False)
-    return module
 
 
 def _fusable(model, module: SAModule) -> bool:
@@ -298,7 +241,7 @@ def predict_with_sa(adapter, module: SAModule, batch: dict, slots: str = "target
     ``module(out.feature, out.pred_rel)`` after ``adapter.predict`` (tested). Any
     other predictor runs the two calls one after the other.
     """
-    from satp.stages.predictor import packed_hist
+    from satp.engine.batches import packed_hist
 
     model = getattr(adapter, "model", None)
     if torch.is_grad_enabled() or not _fusable(model, module):
@@ -455,7 +398,7 @@ def _prov(variant: str, chash: str, ckpt_dir: Path, seed: int) -> dict:
             "checkpoint_hash": file_hash(ckpt_dir / "best.pt"), "git_commit": git_commit()}
 
 
-def diagnose_sa(run_dir: str | Path, variant: str = "concat-lstm-distance", device: str = "auto") -> dict:
+def diagnose_sa(run_dir: str | Path, variant: str = SA_DEFAULT, device: str = "auto") -> dict:
     """(Re)write RUN_DIR/diagnostics/sa__<variant>.parquet from a trained variant's best checkpoint.
 
     Two-stage variants read RUN_DIR/cache (pred_method predictor); joint ones RUN_DIR/joint/cache
@@ -486,28 +429,6 @@ def diagnose_cache(run_dir: str | Path, variant: str, cache_dir: str | Path, out
                        "joint" if joint else "predictor", _prov(variant, cache_hash(cdir), ckdir, seed))
 
 
-def load_joint_adapter(run_dir: str | Path, device: str = "auto"):
-    """The predictor half of RUN_DIR/joint/best.pt as a frozen GripAdapter in eval mode.
-
-    Returns (adapter, meta): meta is the checkpoint's (grip_config, sa_config, lambda, radius (m),
-    max_hop, variant, ...) plus checkpoint_hash. Its SA half is :func:`load_sa` of the ``-joint`` variant.
-    """
-    from satp.stages.predictor import build_adapter
-
-    path = Path(run_dir) / "joint" / "best.pt"
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: no joint checkpoint; run `satp train joint DATA_DIR --run {run_dir}`")
-    dev = resolve(device)
-    ck = load_checkpoint(path, map_location=dev)
-    meta = {**ck["meta"], "checkpoint_hash": file_hash(path)}
-    adapter = build_adapter(GripConfig(**meta["grip_config"]), meta["radius"], meta["max_hop"])
-    adapter.load_state_dict({k[len("adapter."):]: v for k, v in ck["model"].items() if k.startswith("adapter.")})
-    adapter.to(dev).eval()
-    for p in adapter.parameters():
-        p.requires_grad_(False)
-    return adapter, meta
-
-
 def remove_sa(run_dir: str | Path, variant: str) -> None:
     """Delete RUN_DIR/sa/<variant> (tests and --force flows)."""
     shutil.rmtree(sa_dir(run_dir, variant), ignore_errors=True)
@@ -524,7 +445,7 @@ class JointModel(nn.Module):
 
     def losses(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
         """-> (L_tp: mean Euclidean error of the targets (m), L_sa: Eq. 2 against the detached live error)."""
-        from satp.stages.predictor import masked_errors
+        from satp.engine.batches import masked_errors
 
         out = self.adapter.predict(batch, "target")
         err, mask = masked_errors(out, batch)
@@ -565,8 +486,9 @@ def train_joint(
     and diagnostics/sa__<fusion>-<estimator>-<label>-joint.parquet (pred_method joint).
     """
     from satp.stages.cache import cache_predictor
-    from satp.stages.predictor import (build_adapter, data_hash, gather_batch, grip_config_for,
-                                split_ids, windows_path, write_run_json)
+    from satp.contracts.paths import write_run_json
+    from satp.engine.frozen import build_adapter, grip_config_for
+    from satp.engine.batches import data_hash, gather_batch, split_ids, windows_path
     from satp.contracts.window_store import WindowStore
 
     data_dir, run_dir = Path(data_dir), Path(run_dir)
@@ -625,7 +547,7 @@ def train_joint(
     @torch.no_grad()
     def refit_normalisation(m: JointModel, epoch: int) -> None:
         """The two-stage module's normalisation, on the current predictor (eval mode: no BN update)."""
-        from satp.stages.predictor import masked_errors
+        from satp.engine.batches import masked_errors
 
         m.eval()
         feats, preds, errs = [], [], []

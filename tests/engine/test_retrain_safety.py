@@ -8,6 +8,8 @@ from pathlib import Path
 import pytest
 import torch
 
+import satp.engine.frozen as F
+import satp.engine.batches as B
 import satp.stages.predictor as P
 import satp.stages.sa as S
 from satp.eval.bench import bench_inference
@@ -85,19 +87,19 @@ def _raise_on_second_epoch(monkeypatch, module, name: str, per_epoch: int) -> No
 def test_killed_predictor_retrain_keeps_old_model_then_resumes(root, monkeypatch):
     run = root / "run"
     before = snapshot(run)
-    n_train = len(P.split_ids(P.WindowStore(P.windows_path(root / "data")), "train"))
+    n_train = len(B.split_ids(P.WindowStore(B.windows_path(root / "data")), "train"))
     _raise_on_second_epoch(monkeypatch, P, "batch_loss", -(-n_train // 6))
     with pytest.raises(KeyboardInterrupt):
         P.train_predictor(root / "data", run, **{**PRED_KW, "epochs": 2, "lr": 3e-3})
     assert snapshot(run) == before  # the old model (and its outputs) is still the visible one
-    adapter, meta = P.load_predictor(run, "cpu")
+    adapter, meta = F.load_predictor(run, "cpu")
     assert meta["train_config"]["lr"] == 1e-3
     assert (run / ".predictor.new" / "last.pt").exists()
     monkeypatch.undo()
     res = P.train_predictor(root / "data", run, **{**PRED_KW, "epochs": 2, "lr": 3e-3})
     assert res["epochs_run"] == 1 and len(res["history"]) == 2  # resumed after the completed epoch
     assert not (run / ".predictor.new").exists()
-    assert P.load_predictor(run, "cpu")[1]["train_config"]["lr"] == 3e-3
+    assert F.load_predictor(run, "cpu")[1]["train_config"]["lr"] == 3e-3
     # the old predictor's predictions and the diagnostics of its trajectories went with it
     assert not (run / "predictions" / "predictor__default.parquet").exists()
     assert not (run / "diagnostics" / f"sa__{VARIANT}.parquet").exists()
@@ -111,7 +113,7 @@ def test_killed_sa_retrain_keeps_old_variant_then_replaces_diagnostics(root, mon
     with pytest.raises(KeyboardInterrupt):
         S.train_sa(run, **{**SA_KW, "epochs": 2, "lr": 3e-3})
     assert snapshot(run) == before
-    S.load_sa(run, VARIANT, "cpu")
+    F.load_sa(run, VARIANT, "cpu")
     assert (run / "sa" / f".{VARIANT}.new" / "last.pt").exists()
     monkeypatch.undo()
     diag = run / "diagnostics" / f"sa__{VARIANT}.parquet"

@@ -23,8 +23,10 @@ import polars as pl
 import pytest
 import torch
 
+import satp.engine.frozen as F
 import satp.stages.baselines as B
-import satp.stages.predictor as P
+import satp.engine.batches as BT
+from satp.contracts.paths import write_run_json
 from satp.data.graph import fixed_graph
 from satp.models.ae import AEConfig, HistoryDecoder
 from satp.models.grip import GripConfig, GripPredictor
@@ -56,7 +58,7 @@ def tiny(tmp_path_factory):
     root = tmp_path_factory.mktemp("blref")
     data, run = root / "data", root / "run"
     make_windows(data / "windows", n_samples=6, V=V, seed=11, radius=RADIUS, max_hop=MAX_HOP, target_policy="t0")
-    P.write_run_json(run, data)
+    write_run_json(run, data)
     geo = {"radius": RADIUS, "max_hop": MAX_HOP}
     torch.manual_seed(0)
     _save(run / "predictor" / "best.pt", GripPredictor(GCFG), {"grip_config": GCFG.to_dict(), **geo})
@@ -75,7 +77,7 @@ def tiny(tmp_path_factory):
     (run / "baselines" / "mc_dropout").mkdir(parents=True)
     (run / "baselines" / "mc_dropout" / "config.json").write_text("{}")
     store = WindowStore(data / "windows")
-    batch = P.gather_batch(store, np.sort(store.sample_ids()))
+    batch = BT.gather_batch(store, np.sort(store.sample_ids()))
     return data, run, batch
 
 
@@ -295,7 +297,7 @@ def test_mc_dropout_runner_is_mean_and_entropy_of_the_samples(tiny, monkeypatch)
     """The runner's S = 5 stochastic passes are captured; trajectory = their mean, score = their entropy."""
     _, run, batch = tiny
     calls = []
-    real = P.load_predictor
+    real = F.load_predictor
 
     def spy_load(*a, **k):
         adapter, meta = real(*a, **k)

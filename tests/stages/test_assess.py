@@ -138,8 +138,9 @@ def test_windows_use_the_runs_settings(assessed, trained):
 def test_predictor_and_sa_equal_running_them_directly(assessed, trained, tmp_path):
     from satp.stages.cache import cache_predictor
     from satp.contracts.cache_store import CacheStore
-    from satp.stages.predictor import load_predictor
-    from satp.stages.sa import estimate, load_sa
+    from satp.engine.frozen import load_predictor
+    from satp.stages.sa import estimate
+    from satp.engine.frozen import load_sa
 
     out, _, _ = assessed
     adapter, _ = load_predictor(trained / "run", "cpu")
@@ -254,7 +255,8 @@ def test_real_interaction_sample(trained, tmp_path):
 def test_inference_entry_points_reproduce_the_runs_own_tables(trained, tmp_path):
     """build_cache_for, load_joint_adapter and diagnose_cache on the run's own data give the run's own tables."""
     from satp.stages.cache import build_cache_for, cache_predictor
-    from satp.stages.sa import diagnose_cache, load_joint_adapter
+    from satp.stages.sa import diagnose_cache
+    from satp.engine.frozen import load_joint_adapter
 
     run, data = trained / "run", trained / "data"
     build_cache_for(run, data, tmp_path, "cpu", quiet=True)

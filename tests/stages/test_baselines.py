@@ -15,7 +15,8 @@ from satp.models import mu as MU
 from satp.models.ae import HistoryDecoder, recon_error
 from satp.models.grip import GripPredictor, count_parameters
 from satp.models.mu import MANEUVERS, NO_LABEL, MUPredictor, maneuver_labels, mu_loss
-from satp.stages.predictor import gather_batch, train_predictor
+from satp.stages.predictor import train_predictor
+from satp.engine.batches import gather_batch
 from satp.engine.training import load_checkpoint
 from satp.contracts.window_store import WindowStore
 from tests import _reference as R
@@ -185,9 +186,9 @@ def test_mu_training_uses_the_true_maneuver(tmp_path, monkeypatch):
         classes |= set(want.tolist())
     assert len(classes) >= 2
     # the trajectory the loss sees is the one decoded under the true maneuver (deterministic in eval mode)
-    from satp.stages.baselines import _load_grip_ckpt
+    from satp.engine.frozen import load_grip_checkpoint
 
-    adapter, _ = _load_grip_ckpt(tmp_path / "run" / "baselines" / "mu" / "best.pt", torch.device("cpu"), MUPredictor)
+    adapter, _ = load_grip_checkpoint(tmp_path / "run" / "baselines" / "mu" / "best.pt", torch.device("cpu"), MUPredictor)
     seen.clear()
     batch = batches[0]
     with torch.no_grad():
@@ -265,7 +266,7 @@ def test_mc_dropout_rate_zero_gives_zero_entropy(tiny_run):
 
 def test_mc_dropout_keeps_batchnorm_in_eval(tiny_run):
     _, run = tiny_run
-    from satp.stages.predictor import load_predictor
+    from satp.engine.frozen import load_predictor
 
     model = load_predictor(run, "cpu")[0].model
     active = B.set_mc_dropout(model, 0.5)

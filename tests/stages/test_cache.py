@@ -8,6 +8,8 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
+import satp.engine.frozen as F
+import satp.engine.batches as B
 import satp.stages.predictor as P
 from satp.stages.cache import build_cache, cache_predictor
 from satp.contracts.cache_store import CACHE_ARRAYS, CacheDataset, CacheStore
@@ -44,8 +46,8 @@ def test_cache_equals_fresh_forward_pass(run):
     idx = cache.index
     assert idx["sample_id"].to_list() == s.tolist() and idx["slot"].to_list() == v.tolist()
     assert idx["row"].to_list() == list(range(len(s))) == list(range(res["predictor"]["rows"]))
-    model, _ = P.load_predictor(root / "run", device="cpu")
-    batch = P.gather_batch(store, np.arange(len(store)))  # one batch: other batching than the cache
+    model, _ = F.load_predictor(root / "run", device="cpu")
+    batch = B.gather_batch(store, np.arange(len(store)))  # one batch: other batching than the cache
     with torch.no_grad():
         out = model.predict(batch, "target")
     np.testing.assert_allclose(cache.array("pred"), out.pred_rel.numpy(), rtol=0, atol=1e-5)

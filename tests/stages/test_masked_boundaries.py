@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import torch
 
-import satp.stages.predictor as P
+import satp.engine.batches as B
 from satp.stages.cache import cache_predictor
 from satp.contracts.cache_store import CacheStore
 from satp.data.graph import fixed_graph
@@ -99,10 +99,10 @@ def test_batch_loss_and_evaluate_mask_cut_futures(partial):
     k = np.arange(1, T_F + 1)[None, :, None]
     err = np.linalg.norm(r["disp"][:, None] * k - (r["fut"] - r["last"]), axis=-1)  # (M, T_f)
     m = r["fmask"]
-    loss = P.batch_loss(cv, P.gather_batch(store, ids))
+    loss = B.batch_loss(cv, B.gather_batch(store, ids))
     assert float(loss) == pytest.approx(err[m].sum() / m.sum(), rel=1e-5)
     assert abs(err[m].sum() / m.sum() - err.mean()) > 1e-2  # the mask changes the value
-    res = P.evaluate(cv, store, ids, batch_size=3)
+    res = B.evaluate(cv, store, ids, batch_size=3)
     ade = np.mean([err[n][m[n]].mean() for n in range(len(err))])
     fde = err[m[:, -1], -1].mean()
     assert res["ade"] == pytest.approx(ade, rel=1e-5) and res["fde"] == pytest.approx(fde, rel=1e-5)
@@ -120,7 +120,7 @@ def test_joint_losses_mask_cut_futures(partial):
     with torch.no_grad():
         sa.decoder.bias.fill_(2.0)
     jm = JointModel(adapter, sa).eval()
-    batch = P.gather_batch(store, np.sort(store.sample_ids()))
+    batch = B.gather_batch(store, np.sort(store.sample_ids()))
     with torch.no_grad():
         l_tp, l_sa = jm.losses(batch)
         out = adapter.predict(batch, "target")

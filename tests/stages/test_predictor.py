@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 import torch
 
+import satp.engine.frozen as F
+import satp.engine.batches as B
 import satp.stages.predictor as P
 from satp.contracts.paths import run_data_dir
 from satp.device import resolve
@@ -44,7 +46,7 @@ def test_packed_decoding_equals_all_slots(data):
     torch.manual_seed(0)
     store = WindowStore(data / "windows")
     ad = GripAdapter(GripPredictor(GripConfig(num_node=12)), 15.0, 2).eval()
-    batch = P.gather_batch(store, np.arange(8))
+    batch = B.gather_batch(store, np.arange(8))
     with torch.no_grad():
         for slots in ("present", "target"):
             a = ad.predict(batch, slots)
@@ -66,26 +68,26 @@ def test_loss_is_mean_distance_on_target_agents_only(data):
     torch.manual_seed(1)
     store = WindowStore(data / "windows")
     ad = GripAdapter(GripPredictor(GripConfig(num_node=12)), 15.0, 2).eval()
-    batch = P.gather_batch(store, np.arange(6))
+    batch = B.gather_batch(store, np.arange(6))
     with torch.no_grad():
-        loss = float(P.batch_loss(ad, batch))
+        loss = float(B.batch_loss(ad, batch))
         out = ad.predict(batch, "target")
-        pw, gw = P.to_world(batch, out)
+        pw, gw = B.to_world(batch, out)
         assert loss == pytest.approx(np.linalg.norm(pw - gw, axis=-1).mean(), abs=1e-4)
         # moving the future of non-target agents changes nothing
         other = batch["present"] & ~batch["target"]
         assert other.any()
         b2 = dict(batch)
         b2["fut_xy"] = batch["fut_xy"] + 50.0 * other[:, None, None, :]
-        assert float(P.batch_loss(ad, b2)) == loss
+        assert float(B.batch_loss(ad, b2)) == loss
         b3 = dict(batch)
         b3["fut_xy"] = batch["fut_xy"] + 50.0 * batch["target"][:, None, None, :]
-        assert float(P.batch_loss(ad, b3)) > loss + 10
+        assert float(B.batch_loss(ad, b3)) > loss + 10
 
 
 def test_constant_velocity_extrapolates_last_displacement(data):
     store = WindowStore(data / "windows")
-    batch = P.gather_batch(store, np.arange(4))
+    batch = B.gather_batch(store, np.arange(4))
     cv = ConstantVelocity(6)
     assert isinstance(cv, Predictor)
     out = cv.predict(batch, "target")
@@ -108,7 +110,7 @@ def test_training_writes_checkpoints_with_provenance(data, trained):
     m = ck["meta"]
     assert m["grip_config"]["num_node"] == 12 and m["grip_config"]["max_hop"] == 2
     assert m["train_config"]["epochs"] == 2 and m["train_config"]["batch_size"] == 4
-    assert m["data_hash"] == P.data_hash(data / "windows") and m["data_hash"].startswith("tree:")
+    assert m["data_hash"] == B.data_hash(data / "windows") and m["data_hash"].startswith("tree:")
     assert m["git_commit"] == git_commit()
     log = [read_json_line for read_json_line in (pdir / "train_log.jsonl").read_text().splitlines()]
     assert len(log) == 2
@@ -116,11 +118,11 @@ def test_training_writes_checkpoints_with_provenance(data, trained):
     assert [h["epoch"] for h in hist] == [1, 2]
     assert res["best"]["val_ade"] == min(h["val_ade"] for h in hist)
     assert ck["epoch"] == res["best"]["epoch"]
-    model, meta = P.load_predictor(run, device="auto")
+    model, meta = F.load_predictor(run, device="auto")
     assert not model.training and meta["checkpoint_hash"] == res["best_checkpoint_hash"]
     if not torch.cuda.is_available():
         assert model.device.type == "cpu"
-    ev = P.evaluate(model, WindowStore(data / "windows"), WindowStore(data / "windows").sample_ids("val"))
+    ev = B.evaluate(model, WindowStore(data / "windows"), WindowStore(data / "windows").sample_ids("val"))
     assert ev["ade"] == pytest.approx(res["best"]["val_ade"], abs=1e-9)
 
 
@@ -139,7 +141,7 @@ def test_interrupted_training_resumes_to_identical_weights(data, trained, tmp_pa
     ref = load_checkpoint(ref_run / "predictor" / "last.pt")["model"]
     n_train = len(WindowStore(data / "windows").sample_ids("train"))
     per_epoch = -(-n_train // 4)
-    real = P.batch_loss
+    real = B.batch_loss
     calls = {"n": 0}
 
     def dying(adapter, batch):
@@ -164,9 +166,9 @@ def test_interrupted_training_resumes_to_identical_weights(data, trained, tmp_pa
 
 def test_frame_fn_predicts_every_present_agent(trained, data):
     run, _ = trained
-    model, meta = P.load_predictor(run, device="cpu")
+    model, meta = F.load_predictor(run, device="cpu")
     frame = P.predictor_frame_fn(model, meta, "cpu")
-    batch = P.gather_batch(WindowStore(data / "windows"), np.array([5]))
+    batch = B.gather_batch(WindowStore(data / "windows"), np.array([5]))
     out = frame(batch)
     assert out.idx.tolist() == batch["present"][0].nonzero().squeeze(1).tolist()
     ref = P.predictor_frame_fn(model, meta, "cpu", all_slots=True)(batch)
@@ -185,7 +187,7 @@ def test_adapter_accepts_a_collated_windows_dataset_batch(data):
     dl_batch = next(iter(DataLoader(WindowsDataset(store, ids=ids), batch_size=len(ids))))
     with torch.no_grad():
         a = ad.predict(dl_batch, "target")
-        b = ad.predict(P.gather_batch(store, ids), "target")
+        b = ad.predict(B.gather_batch(store, ids), "target")
     assert torch.equal(a.idx, b.idx)
     torch.testing.assert_close(a.pred_rel, b.pred_rel, rtol=0, atol=1e-5)
     assert torch.equal(dl_batch["sample_id"], torch.tensor(np.array(ids)))

@@ -9,6 +9,8 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
+import satp.engine.frozen as F
+import satp.engine.batches as B
 import satp.stages.predictor as P
 import satp.stages.sa as S
 import satp.engine.training as T
@@ -118,7 +120,7 @@ def test_training_lowers_the_loss_and_diagnostics_are_complete(run, trained):
     np.testing.assert_allclose(agg["m"], agg["score_ade"], rtol=1e-12)
     np.testing.assert_allclose(agg["l"], agg["score_fde"], rtol=1e-12)
     # est equals a fresh forward pass of the best checkpoint
-    m = S.load_sa(run / "run", "concat-lstm-distance", "cpu")
+    m = F.load_sa(run / "run", "concat-lstm-distance", "cpu")
     np.testing.assert_allclose(d["est"].to_numpy().reshape(M, T_f), S.estimate(m, store), rtol=1e-6)
     meta = read_parquet_metadata(res["diagnostics"])
     assert meta["variant"] == "concat-lstm-distance" and meta["cache_hash"] == S.cache_hash(store.path)
@@ -146,10 +148,10 @@ def test_predictor_is_frozen(run, trained, monkeypatch):
         return real(params, **kw)
 
     monkeypatch.setattr(T.torch.optim, "Adam", spy)
-    monkeypatch.setattr(P, "load_predictor", lambda *a, **k: pytest.fail("stage 2 loaded the predictor"))
+    monkeypatch.setattr(F, "load_predictor", lambda *a, **k: pytest.fail("stage 2 loaded the predictor"))
     r2 = S.train_sa(run / "run", fusion="gf", estimator="none", epochs=1, batch_size=8, device="cpu", quiet=True)
     assert len(seen) == 1 and sum(p.numel() for p in seen[0]) == r2["parameters"]
-    pred_ids = {id(p) for p in P.build_adapter(TINY, 15.0, 2).parameters()}
+    pred_ids = {id(p) for p in F.build_adapter(TINY, 15.0, 2).parameters()}
     assert not pred_ids & {id(p) for p in seen[0]}
     assert file_hash(run / "run" / "predictor" / "best.pt") == before
 
@@ -188,12 +190,12 @@ def test_val_source_learns_from_val_rows_only(tmp_path):
 
 
 def test_frame_fn_estimates_every_present_agent(run, trained):
-    model, meta = P.load_predictor(run / "run", "cpu")
-    frame = S.sa_frame_fn(model, meta, S.load_sa(run / "run", device="cpu"), "cpu")
+    model, meta = F.load_predictor(run / "run", "cpu")
+    frame = S.sa_frame_fn(model, meta, F.load_sa(run / "run", device="cpu"), "cpu")
     from satp.contracts.window_store import WindowStore
 
     store = WindowStore(run / "data" / "windows")
-    batch = P.gather_batch(store, np.array([0]))
+    batch = B.gather_batch(store, np.array([0]))
     out, est = frame(batch)
     assert est.shape == (int(batch["present"].sum()), 6) and out.pred_rel.shape[0] == est.shape[0]
 
@@ -211,11 +213,11 @@ def test_joint_training_writes_predictions_and_diagnostics(run):
     j = p.join(d, on=["sample_id", "slot", "step"], how="inner")
     assert j.height == p.height
     assert res["parameters"]["sa"] == count_parameters(SAModule(SAConfig(feature_dim=16, gf_hidden=8, hidden=8)))
-    sa = S.load_sa(r, "concat-lstm-distance-joint", "cpu")
+    sa = F.load_sa(r, "concat-lstm-distance-joint", "cpu")
     assert isinstance(sa, SAModule)
     # normalised like the two-stage module (fitted on the predictor's features, not the identity)
     assert not torch.equal(sa.feat_std, torch.ones_like(sa.feat_std)) and float(sa.pos_scale) != 1.0
-    two_stage = S.load_sa(r, "concat-lstm-distance", "cpu") if (r / "sa" / "concat-lstm-distance").is_dir() else None
+    two_stage = F.load_sa(r, "concat-lstm-distance", "cpu") if (r / "sa" / "concat-lstm-distance").is_dir() else None
     assert two_stage is None or set(dict(sa.named_buffers())) == set(dict(two_stage.named_buffers()))
 
 
@@ -237,7 +239,7 @@ def test_fused_self_aware_inference_equals_the_two_calls(tmp_path):
     from satp.models.base import GripAdapter
     from satp.models.grip import GripConfig, GripPredictor
     from satp.models.sa import SAConfig, SAModule
-    from satp.stages.predictor import gather_batch
+    from satp.engine.batches import gather_batch
     from satp.stages.sa import predict_with_sa
     from satp.contracts.window_store import WindowStore
     from tests._dummies import make_windows

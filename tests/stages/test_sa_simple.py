@@ -6,7 +6,7 @@ import numpy as np
 import polars as pl
 import torch
 
-import satp.stages.predictor as P
+import satp.engine.batches as B
 import satp.stages.sa as S
 from satp.stages.cache import cache_predictor
 from satp.contracts.cache_store import CacheStore
@@ -24,7 +24,7 @@ def test_gru_predictor_interface_and_packing(tmp_path):
     torch.manual_seed(0)
     m = GRUPredictor(hidden=8).eval()
     assert isinstance(m, Predictor)
-    batch = P.gather_batch(store, np.arange(6))
+    batch = B.gather_batch(store, np.arange(6))
     with torch.no_grad():
         out = m.predict(batch, "present")
         tgt = m.predict(batch, "target")

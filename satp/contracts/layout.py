@@ -1,0 +1,151 @@
+"""The folders satp writes, as classes that own every path in them.
+
+``OutLayout`` is a pipeline ``--out DIR`` (``satp run``, ``satp assess``),
+``DataLayout`` a DATA_DIR (ingest -> resample -> windows), ``RunLayout`` a
+RUN_DIR (models, caches, tables). Code asks these classes for a path instead
+of joining strings, so the layout is written down once (DESIGN.md draws it)
+and a reader finds every file a stage touches here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from satp.contracts.methods import DEFAULT_VARIANT, canonical, parse_variant
+
+
+@dataclass(frozen=True)
+class DataLayout:
+    """DATA_DIR: the ingested tables, the 2 Hz tracks and the windows."""
+
+    root: Path
+
+    def __init__(self, root: str | Path):
+        object.__setattr__(self, "root", Path(root))
+
+    @property
+    def tracks(self) -> Path:
+        return self.root / "tracks"
+
+    @property
+    def tracks_2hz(self) -> Path:
+        return self.root / "tracks_2hz"
+
+    @property
+    def windows(self) -> Path:
+        return self.root / "windows"
+
+    @property
+    def ingest_report(self) -> Path:
+        return self.root / "ingest_report.json"
+
+
+@dataclass(frozen=True)
+class RunLayout:
+    """RUN_DIR: trained models, the stage-1 cache and the result tables."""
+
+    root: Path
+
+    def __init__(self, root: str | Path):
+        object.__setattr__(self, "root", Path(root))
+
+    # -- models ---------------------------------------------------------------------------
+    @property
+    def run_json(self) -> Path:
+        return self.root / "run.json"
+
+    @property
+    def predictor(self) -> Path:
+        return self.root / "predictor"
+
+    def predictor_checkpoint(self, which: str = "best") -> Path:
+        return self.predictor / f"{which}.pt"
+
+    @property
+    def cache(self) -> Path:
+        return self.root / "cache"
+
+    @property
+    def sa_root(self) -> Path:
+        return self.root / "sa"
+
+    def sa(self, variant: str) -> Path:
+        """The folder of an SA variant's checkpoints (joint variants: RUN_DIR/joint, shared with the predictor)."""
+        return self.joint if parse_variant(variant)["joint"] else self.sa_root / variant
+
+    @property
+    def joint(self) -> Path:
+        return self.root / "joint"
+
+    @property
+    def baselines(self) -> Path:
+        return self.root / "baselines"
+
+    def baseline(self, name: str) -> Path:
+        return self.baselines / canonical(name)
+
+    def ensemble_members(self) -> list[Path]:
+        """RUN_DIR/baselines/ensemble/member_<k>/best.pt in member order."""
+        return sorted(self.baseline("ensemble").glob("member_*/best.pt"), key=lambda p: int(p.parent.name[7:]))
+
+    # -- tables ---------------------------------------------------------------------------
+    @property
+    def predictions(self) -> Path:
+        return self.root / "predictions"
+
+    @property
+    def diagnostics(self) -> Path:
+        return self.root / "diagnostics"
+
+    def table(self, kind: str, method: str, variant: str = DEFAULT_VARIANT) -> Path:
+        """RUN_DIR/<kind>/<method>__<variant>.parquet, kind = predictions | diagnostics."""
+        if kind not in ("predictions", "diagnostics"):
+            raise ValueError(f"table kind {kind!r}; expected predictions or diagnostics")
+        return self.root / kind / f"{method}__{variant}.parquet"
+
+    @property
+    def metrics(self) -> Path:
+        return self.root / "metrics.parquet"
+
+    @property
+    def efficiency(self) -> Path:
+        return self.root / "efficiency.parquet"
+
+    @property
+    def floors_manifest(self) -> Path:
+        return self.root / "floors.manifest.json"
+
+
+@dataclass(frozen=True)
+class OutLayout:
+    """A pipeline ``--out DIR``: raw CSVs, DATA_DIR, RUN_DIR, the report, stage manifests and the log."""
+
+    root: Path
+
+    def __init__(self, root: str | Path):
+        object.__setattr__(self, "root", Path(root))
+
+    @property
+    def raw(self) -> Path:
+        return self.root / "raw"
+
+    @property
+    def data(self) -> Path:
+        return self.root / "data"
+
+    @property
+    def run(self) -> Path:
+        return self.root / "run"
+
+    @property
+    def report(self) -> Path:
+        return self.root / "report"
+
+    @property
+    def manifests(self) -> Path:
+        return self.root / "manifests"
+
+    @property
+    def log(self) -> Path:
+        return self.root / "run.log"

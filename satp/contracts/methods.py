@@ -1,0 +1,74 @@
+"""Method and variant names: the one place that spells them.
+
+A *method* names what wrote a diagnostics table (``sa``, a baseline's
+diagnostic, a floor); a *variant* tells versions of one method apart
+(``default`` for everything but the SA module, whose variants name its
+fusion, estimator and label, Tables II-III). Stages, the evaluator, the
+report and the CLI import these names; nothing here imports anything of satp.
+"""
+
+from __future__ import annotations
+
+#: The self-awareness module's method name and its paper variant (Table I).
+SA = "sa"
+SA_DEFAULT = "concat-lstm-distance"
+SA_JOINT = "concat-lstm-distance-joint"
+DEFAULT_VARIANT = "default"
+
+#: SA variant parts (Sec. III-C), paper default first.
+FUSIONS = ("concat", "add", "gf")
+ESTIMATORS = ("lstm", "mlp", "conv", "none")
+LABELS = ("distance", "position", "velocity")
+FRAMES = ("world", "agent")
+SOURCES = ("train", "val", "kfold")
+
+#: The SA variants of Tables II (fusion x estimator) and III (label).
+TABLE_II = frozenset(f"{f}-{e}-distance" for f in FUSIONS for e in ESTIMATORS)
+TABLE_III = frozenset(f"concat-lstm-{lab}" for lab in LABELS)
+
+#: Diagnostics methods in the order tables and the headline list them.
+METHOD_ORDER = ("sa", "mu_nmap", "mu_entropy", "mc_dropout", "ensemble", "ae",
+                "floor_speed", "floor_accel", "floor_path", "floor_fitted")
+
+
+def canonical(name: str) -> str:
+    """A method name as stored (``mc-dropout`` is accepted for ``mc_dropout``)."""
+    return name.strip().lower().replace("-", "_")
+
+
+def variant_name(fusion: str = "concat", estimator: str = "lstm", label: str = "distance",
+                 source: str = "train", joint: bool = False, frame: str = "world", kinematics: bool = False) -> str:
+    """``concat-lstm-distance`` [``-agent``] [``-kin``] [``-src_val`` | ``-src_kfold``] [``-joint``]."""
+    for what, value, allowed in (("fusion", fusion, FUSIONS), ("estimator", estimator, ESTIMATORS),
+                                 ("label", label, LABELS), ("frame", frame, FRAMES), ("source", source, SOURCES)):
+        if value not in allowed:
+            raise ValueError(f"{what} {value!r}; expected one of {allowed}")
+    if frame == "agent" and label != "distance":
+        raise ValueError(f"frame 'agent' needs label 'distance' (rotation invariant), got {label!r}")
+    name = f"{fusion}-{estimator}-{label}"
+    name += "-agent" if frame == "agent" else ""
+    name += "-kin" if kinematics else ""
+    if source != "train":
+        name += f"-src_{source}"
+    return name + ("-joint" if joint else "")
+
+
+def parse_variant(variant: str) -> dict:
+    """Inverse of :func:`variant_name` -> {fusion, estimator, label, source, joint, frame, kinematics}."""
+    parts = variant.split("-")
+    if len(parts) < 3:
+        raise ValueError(f"SA variant {variant!r}: expected <fusion>-<estimator>-<label>[-src_X][-joint]")
+    out = {"fusion": parts[0], "estimator": parts[1], "label": parts[2], "source": "train", "joint": False,
+           "frame": "world", "kinematics": False}
+    for p in parts[3:]:
+        if p == "joint":
+            out["joint"] = True
+        elif p == "agent":
+            out["frame"] = "agent"
+        elif p == "kin":
+            out["kinematics"] = True
+        elif p.startswith("src_"):
+            out["source"] = p[4:]
+        else:
+            raise ValueError(f"SA variant {variant!r}: unknown suffix {p!r}")
+    return out
