@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from satp.device import resolve  # noqa: E402
 from satp.models.grip import GripConfig, count_parameters  # noqa: E402
-from satp.stages.predictor import predictor_frame_fn
+from satp.eval.bench import predictor_frame_fn
 from satp.engine.frozen import build_adapter
 from satp.engine.batches import gather_batch, masked_errors
 from satp.contracts.window_store import WindowStore, write_windows  # noqa: E402

@@ -8,13 +8,15 @@ from typing import List, Optional
 
 import typer
 
+from satp.contracts.methods import canonical
+from satp.stages.baselines import REGISTRY
 
-BASELINES = ("mu", "mc_dropout", "ensemble", "ae")
+BASELINES = tuple(REGISTRY)
 
 
 def _baseline_name(value: str) -> str:
     """Canonical baseline name; ``mc-dropout`` is accepted as an alias of ``mc_dropout``."""
-    name = value.strip().lower().replace("-", "_")
+    name = canonical(value)
     if name not in BASELINES:
         raise typer.BadParameter(f"{value!r}: expected one of {', '.join(BASELINES)}")
     return name

@@ -58,7 +58,7 @@ def train_joint_cmd(
 
     Example: satp train joint runs/demo/data --run runs/demo/run --lambda 0.1 --epochs 10
     """
-    from satp.stages.sa import train_joint
+    from satp.stages.joint import train_joint
 
     _echo(train_joint(data_dir, run, lam=lam, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
                       device=device, force=force))

@@ -116,3 +116,20 @@ def write_diagnostics(
     path = table_path(run_dir, "diagnostics", method, variant)
     write_parquet(df.to_arrow(), path, metadata=metadata)
     return path
+
+
+def outputs_of(run_dir: str | Path, method: str = "predictor") -> list[Path]:
+    """The tables made from ``method``'s trajectories: predictions/<method>__*.parquet and every
+    diagnostics table whose pred_method is ``method`` (they go when that model is replaced)."""
+    import pyarrow.parquet as pq
+
+    run_dir = Path(run_dir)
+    out = sorted((run_dir / "predictions").glob(f"{method}__*.parquet"))
+    for p in sorted((run_dir / "diagnostics").glob("*.parquet")):
+        try:
+            pm = set(pq.read_table(p, columns=["pred_method"]).column("pred_method").to_pylist())
+        except Exception:  # unreadable: leave it to `satp evaluate` to report
+            continue
+        if method in pm:
+            out.append(p)
+    return out

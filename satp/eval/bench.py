@@ -21,6 +21,7 @@ from __future__ import annotations
 import platform
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import polars as pl
@@ -34,6 +35,10 @@ from satp.io import git_commit, write_parquet
 from satp.contracts.paths import run_data_dir
 from satp.engine.batches import data_hash, gather_batch, windows_path
 from satp.contracts.window_store import WindowStore
+from satp.device import resolve
+from satp.engine.runners import predict_with_sa
+from satp.models.base import GripAdapter, PredictorOutput
+from satp.models.sa import SAModule, step_estimates
 
 #: Issue 5's targets for predictor + self-awareness module.
 SA_MAX_RATIO = 1.25
@@ -161,3 +166,45 @@ def format_ratios(df: pl.DataFrame) -> str:
         lines.append(f"target sa on {r['device']}: <= {SA_MAX_RATIO}x and <= {SA_MAX_MS} ms -> "
                      f"{r['time_x']:.2f}x, {r['ms_per_frame']:.2f} ms: {'met' if ok else 'NOT met'}")
     return "\n".join(lines)
+
+
+def sa_frame_fn(predictor_model, predictor_meta: dict | None, sa_module: SAModule,
+                device: str | torch.device = "auto") -> Callable[[dict], tuple]:
+    """callable(batch) -> (PredictorOutput of the present agents, est (N, T_f) m): predictor + SA per frame.
+
+    Eval mode, no grad, CUDA-synchronised, for the inference benchmark. ``predictor_meta`` is unused.
+    """
+    dev = resolve(device) if isinstance(device, str) else device
+    predictor_model = predictor_model.to(dev).eval()
+    sa_module = sa_module.to(dev).eval()
+    label = sa_module.cfg.label
+
+    def frame(batch: dict):
+        with torch.no_grad():
+            out, raw = predict_with_sa(predictor_model, sa_module, batch, "present")
+            est = step_estimates(raw, label)
+        if dev.type == "cuda":
+            torch.cuda.synchronize(dev)
+        return out, est
+
+    return frame
+
+
+def predictor_frame_fn(model: GripAdapter, meta: dict | None = None, device: str | torch.device = "auto",
+                       all_slots: bool = False) -> Callable[[dict], PredictorOutput]:
+    """A callable(batch_of_one) -> PredictorOutput that predicts every present agent of a frame.
+
+    Eval mode, no grad; ``all_slots=True`` decodes all V slots (GRIP++'s way) for comparison.
+    ``meta`` is accepted for symmetry with :func:`load_predictor` and unused.
+    """
+    dev = resolve(device) if isinstance(device, str) else device
+    model = model.to(dev).eval()
+
+    def frame(batch: dict) -> PredictorOutput:
+        with torch.no_grad():
+            out = model.predict(batch, "present", all_slots=all_slots)
+        if dev.type == "cuda":
+            torch.cuda.synchronize(dev)
+        return out
+
+    return frame

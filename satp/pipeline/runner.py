@@ -40,6 +40,7 @@ from satp import console
 from satp.contracts.paths import record_path
 from satp.io import code_version, make_manifest, read_json, tree_hash, write_json
 from satp.locks import data_folder, folder_lock
+from satp.stages.baselines import REGISTRY
 
 #: The shipped configs (``pipeline/`` of the repository; a copy inside the installed package).
 PIPELINE_DIR = Path(__file__).resolve().parent.parent / "_resources" / "pipeline"
@@ -169,9 +170,9 @@ def _sa(ctx: Ctx) -> None:
 
 
 def _joint(ctx: Ctx) -> None:
-    from satp.stages import sa
+    from satp.stages.joint import train_joint
 
-    sa.train_joint(ctx.data, ctx.run, device=ctx.device, **{"seed": ctx.seed, **_kw(ctx, "joint")})
+    train_joint(ctx.data, ctx.run, device=ctx.device, **{"seed": ctx.seed, **_kw(ctx, "joint")})
 
 
 def _baseline(name: str) -> Callable[[Ctx], None]:
@@ -186,12 +187,9 @@ def _baseline(name: str) -> Callable[[Ctx], None]:
     return body
 
 
-_BASELINE_METHODS = {
-    "mu": ("mu_nmap", "mu_entropy"),
-    "mc_dropout": ("mc_dropout",),
-    "ensemble": ("ensemble",),
-    "ae": ("ae",),
-}
+#: baseline stage -> the diagnostics tables it writes (satp.stages.baselines.REGISTRY is the one list)
+_BASELINE_METHODS = {name: b.diagnostics for name, b in REGISTRY.items()}
+_BASELINES = tuple(REGISTRY)
 
 
 def _evaluate(ctx: Ctx) -> None:
@@ -258,14 +256,14 @@ STAGES: list[Stage] = [
     *[
         Stage(b, ("cache",), _baseline(b), _baseline_enabled(b), lambda c, b=b: [c.run / "baselines" / b],
               help=f"baseline {b}")
-        for b in ("mu", "mc_dropout", "ensemble", "ae")
+        for b in _BASELINES
     ],
-    Stage("evaluate", ("cache", "sa", "floors", "joint", "mu", "mc_dropout", "ensemble", "ae"), _evaluate, _has("evaluate"),
+    Stage("evaluate", ("cache", "sa", "floors", "joint", *_BASELINES), _evaluate, _has("evaluate"),
           lambda c: [c.run / "metrics.parquet"], help="cutoff curves, AUCOC, SAS"),
-    Stage("calibrate", ("cache", "sa", "floors", "joint", "mu", "mc_dropout", "ensemble", "ae", "evaluate"), _calibrate,
+    Stage("calibrate", ("cache", "sa", "floors", "joint", *_BASELINES, "evaluate"), _calibrate,
           _has("calibrate"), lambda c: [c.run / f"{t}.parquet" for t in ("bounds", "coverage", "alarms", "slices")],
           help="conformal error bounds, failure alarms, scenario slices"),
-    Stage("bench", ("cache", "sa", "mu", "mc_dropout", "ensemble", "ae"), _bench, _has("bench"),
+    Stage("bench", ("cache", "sa", *_BASELINES), _bench, _has("bench"),
           lambda c: [c.run / "efficiency.parquet"], help="parameters and time per frame"),
     Stage("report", ("evaluate", "calibrate", "bench"), _report, _has("report"), lambda c: [c.report_dir],
           help="self-contained HTML report"),
@@ -296,11 +294,8 @@ def _targets() -> dict[str, tuple[str, str, int]]:
         "predictor": ("satp.stages.predictor", "train_predictor", 2),
         "sa": ("satp.stages.sa", "train_sa", 1),
         "sa.variants": ("satp.stages.sa", "train_sa", 1),
-        "joint": ("satp.stages.sa", "train_joint", 2),
-        "baselines.mu": ("satp.stages.baselines", "train_baseline", 3),
-        "baselines.mc_dropout": ("satp.stages.baselines", "train_baseline", 3),
-        "baselines.ensemble": ("satp.stages.baselines", "train_baseline", 3),
-        "baselines.ae": ("satp.stages.baselines", "train_baseline", 3),
+        "joint": ("satp.stages.joint", "train_joint", 2),
+        **{f"baselines.{b}": ("satp.stages.baselines", "train_baseline", 3) for b in _BASELINES},
         "floors": ("satp.stages.floors", "run_floors", 1),
         "evaluate": ("satp.eval.evaluate", "evaluate", 1),
         "calibrate": ("satp.eval.calibrate", "calibrate", 1),
@@ -312,7 +307,7 @@ _TOP = {
     "run": {"name", "seed", "device", "description"},
     "synth": {"sind", "interaction"},
     "ingest": {"sind", "interaction"},
-    "baselines": {"methods", "mu", "mc_dropout", "ensemble", "ae"},
+    "baselines": {"methods", *_BASELINES},
     "report": {"title"},
 }
 _EXTRA = {"windows": {"splits"}, "sa": {"variants"}}

@@ -58,6 +58,8 @@ from typing import Callable
 import numpy as np
 import polars as pl
 
+from satp.contracts.layout import RunLayout
+from satp.stages.baselines import REGISTRY
 from satp import console
 from satp.contracts.paths import RUN_JSON, RUN_JSON_VERSION, record_path, write_run_json
 from satp.io import code_version, file_hash, make_manifest, manifest_matches, read_json, tree_hash, write_json
@@ -71,7 +73,7 @@ OVERRIDABLE = {"windows.stride": int, "resample.max_gap": float, "evaluate.n_boo
 FIXED = ("resample.hz", *(f"windows.{k}" for k in WINDOW_KEYS if k != "stride"))
 SCALE_FACTOR = 20.0  # accepted ratio of motion scales (new / training), either way
 SCALE_ROWS = 100_000  # training cache rows sampled for the reference scale
-BASELINES = ("mu", "mc_dropout", "ensemble", "ae")
+BASELINES = tuple(REGISTRY)
 DEFAULT_MAX_GAP = 0.5  # s, satp.data.resample's default, when the run did not record its own
 
 
@@ -142,11 +144,8 @@ def _checkpoint_hashes(tr: TrainedRun) -> dict[str, str]:
     if tr.joint_variant:
         files["joint"] = r / "joint" / "best.pt"
     for b in tr.baselines:
-        if b == "ensemble":
-            for p in sorted((r / "baselines" / "ensemble").glob("member_*/best.pt"), key=lambda p: int(p.parent.name[7:])):
-                files[f"ensemble/{p.parent.name}"] = p
-        else:
-            files[b] = r / "baselines" / b / ("config.json" if b == "mc_dropout" else "best.pt")
+        home = RunLayout(r).baseline(b)  # files in a sub-folder (ensemble members) are keyed "<b>/<folder>"
+        files.update({b if p.parent == home else f"{b}/{p.parent.name}": p for p in REGISTRY[b].checkpoints(RunLayout(r))})
     return {k: file_hash(p) for k, p in files.items()}
 
 
@@ -607,12 +606,8 @@ def _sa_files(c: _Ctx, joint: bool) -> list[Path]:
     return sorted(p for p in (c.run / "diagnostics").glob("sa__*.parquet") if p.stem.endswith("-joint") == joint)
 
 
-_BASELINE_TABLES = {
-    "mu": _both(_tables("predictions", "mu"), _tables("diagnostics", "mu_nmap", "mu_entropy")),
-    "mc_dropout": _both(_tables("predictions", "mc_dropout"), _tables("diagnostics", "mc_dropout")),
-    "ensemble": _both(_tables("predictions", "ensemble"), _tables("diagnostics", "ensemble")),
-    "ae": _tables("diagnostics", "ae"),
-}
+_BASELINE_TABLES = {b.name: _both(_tables("predictions", *([b.name] if b.predictions else [])),
+                                   _tables("diagnostics", *b.diagnostics)) for b in REGISTRY.values()}
 _METHOD_STEPS = ("predictor", "sa", "floors", "joint", *BASELINES)
 
 STEPS: list[_Step] = [
@@ -644,7 +639,7 @@ STEPS: list[_Step] = [
           enabled=lambda c: c.trained.joint_variant is not None,
           clear=lambda c: [c.run / "joint", *_tables("predictions", "joint")(c), *_sa_files(c, True)]),
     *[_Step(b, ("fit",), _baseline(b), _BASELINE_TABLES[b],
-            inputs=_ckpts(b, *(("predictor",) if b in ("mc_dropout", "ae") else ())),
+            inputs=_ckpts(b, *(("predictor",) if REGISTRY[b].uses_predictor else ())),
             params=lambda c: {"device": _device_type(c.device), "seed": c.settings["evaluate"]["seed"]},
             enabled=lambda c, b=b: b in c.trained.baselines)
       for b in BASELINES],

@@ -23,17 +23,15 @@ from __future__ import annotations
 import shutil
 import time
 from pathlib import Path
-from typing import Callable
 
-import torch
 
 from satp.contracts.paths import record_path, write_run_json
 from satp.device import resolve
 from satp.io import file_hash, git_commit, make_manifest, manifest_matches, read_json, write_json
-from satp.models.base import GripAdapter, PredictorOutput
 from satp.models.grip import GripConfig, count_parameters
 from satp.engine.frozen import build_adapter, grip_config_for
 from satp.engine.training import (IndexDataset, TrainConfig, begin_staging, checkpoint_stale, commit_staging, fit, seed_everything)
+from satp.contracts.outputs import outputs_of
 from satp.contracts.window_store import WindowStore
 from satp.engine.batches import batch_loss, data_hash, evaluate, gather_batch, split_ids, windows_path
 
@@ -113,45 +111,8 @@ def train_predictor(
     manifest["result"] = result
     write_json(work / "config.json", {k: v for k, v in meta.items() if k != "git_commit"})
     write_json(work / "manifest.json", manifest)
-    commit_staging(work, pdir, [*predictor_outputs(run_dir), *predictor_outputs(run_dir, "mc_dropout")])
+    commit_staging(work, pdir, [*outputs_of(run_dir), *outputs_of(run_dir, "mc_dropout")])
     return {**result, "skipped": False, "manifest": str(pdir / "manifest.json")}
-
-
-def predictor_outputs(run_dir: str | Path, method: str = "predictor") -> list[Path]:
-    """The tables made from ``method``'s trajectories: predictions/<method>__*.parquet and every
-    diagnostics table whose pred_method is ``method`` (they go when that model is replaced)."""
-    import pyarrow.parquet as pq
-
-    run_dir = Path(run_dir)
-    out = sorted((run_dir / "predictions").glob(f"{method}__*.parquet"))
-    for p in sorted((run_dir / "diagnostics").glob("*.parquet")):
-        try:
-            pm = set(pq.read_table(p, columns=["pred_method"]).column("pred_method").to_pylist())
-        except Exception:  # unreadable: leave it to `satp evaluate` to report
-            continue
-        if method in pm:
-            out.append(p)
-    return out
-
-
-def predictor_frame_fn(model: GripAdapter, meta: dict | None = None, device: str | torch.device = "auto",
-                       all_slots: bool = False) -> Callable[[dict], PredictorOutput]:
-    """A callable(batch_of_one) -> PredictorOutput that predicts every present agent of a frame.
-
-    Eval mode, no grad; ``all_slots=True`` decodes all V slots (GRIP++'s way) for comparison.
-    ``meta`` is accepted for symmetry with :func:`load_predictor` and unused.
-    """
-    dev = resolve(device) if isinstance(device, str) else device
-    model = model.to(dev).eval()
-
-    def frame(batch: dict) -> PredictorOutput:
-        with torch.no_grad():
-            out = model.predict(batch, "present", all_slots=all_slots)
-        if dev.type == "cuda":
-            torch.cuda.synchronize(dev)
-        return out
-
-    return frame
 
 
 def remove_predictor(run_dir: str | Path) -> None:

@@ -26,6 +26,9 @@ import torch
 import satp.engine.frozen as F
 import satp.stages.baselines as B
 import satp.engine.batches as BT
+import satp.engine.runners as RN
+import satp.eval.uncertainty as U
+from satp.stages.baselines import ae as BAE, ensemble as BEN, mc_dropout as BMC, mu as BMU
 from satp.contracts.paths import write_run_json
 from satp.data.graph import fixed_graph
 from satp.models.ae import AEConfig, HistoryDecoder
@@ -197,14 +200,14 @@ def close(a, b, tol=1e-4):
 def test_entropy_hand_values_with_cross_term():
     # samples (0, 0) and (0.2, 0.2): Sigma / sigma0^2 = [[1, 1], [1, 1]] -> det(I + .) = 2 * 2 - 1 = 3
     pos = torch.tensor([[[[0.0, 0.0]], [[0.2, 0.2]]]], dtype=torch.float64)  # (N=1, S=2, T=1, 2)
-    assert B.gaussian_entropy(pos)[0, 0].item() == pytest.approx(0.5 * math.log(3.0), abs=1e-12)
+    assert U.gaussian_entropy(pos)[0, 0].item() == pytest.approx(0.5 * math.log(3.0), abs=1e-12)
     # anti-correlated: (0.2, 0) and (0, 0.2) -> [[1, -1], [-1, 1]]: det 3 as well (b enters squared)
     pos2 = torch.tensor([[[[0.2, 0.0]], [[0.0, 0.2]]]], dtype=torch.float64)
-    assert B.gaussian_entropy(pos2)[0, 0].item() == pytest.approx(0.5 * math.log(3.0), abs=1e-12)
+    assert U.gaussian_entropy(pos2)[0, 0].item() == pytest.approx(0.5 * math.log(3.0), abs=1e-12)
     # weights 3:1 on (0, 0), (0.2, 0.4): d = (0.05, 0.1), (-0.15, -0.3) -> Sigma = 0.1875 * [[0.04, 0.08], [0.08, 0.16]]
     # / 0.01 = [[0.75, 1.5], [1.5, 3]] -> det [[1.75, 1.5], [1.5, 4]] = 7 - 2.25 = 4.75
     pos3 = torch.tensor([[[[0.0, 0.0]], [[0.2, 0.4]]]], dtype=torch.float64)
-    h = B.gaussian_entropy(pos3, torch.tensor([[3.0, 1.0]]))
+    h = U.gaussian_entropy(pos3, torch.tensor([[3.0, 1.0]]))
     assert h[0, 0].item() == pytest.approx(0.5 * math.log(4.75), abs=1e-12)
     # the same by the loop reference, and on random samples with correlated spread
     assert R.entropy_ref(pos3.numpy(), np.array([[3.0, 1.0]]))[0, 0] == pytest.approx(0.5 * math.log(4.75))
@@ -212,8 +215,8 @@ def test_entropy_hand_values_with_cross_term():
     base = g.normal(size=(4, 5, 3, 1))
     rnd = np.concatenate([base, 0.7 * base + 0.1 * g.normal(size=base.shape)], -1) * 0.3
     w = g.uniform(0.1, 2.0, size=(4, 5))
-    close(B.gaussian_entropy(torch.from_numpy(rnd), torch.from_numpy(w)).numpy(), R.entropy_ref(rnd, w), 1e-10)
-    close(B.gaussian_entropy(torch.from_numpy(rnd)).numpy(), R.entropy_ref(rnd), 1e-10)
+    close(U.gaussian_entropy(torch.from_numpy(rnd), torch.from_numpy(w)).numpy(), R.entropy_ref(rnd, w), 1e-10)
+    close(U.gaussian_entropy(torch.from_numpy(rnd)).numpy(), R.entropy_ref(rnd), 1e-10)
 
 
 # -- runners -----------------------------------------------------------------------------------------
@@ -227,7 +230,7 @@ def test_fixture_has_partly_observed_targets(tiny):
 
 def test_predictor_runner_trajectory(tiny):
     _, run, batch = tiny
-    out = B.predictor_runner(run, "cpu").fn(batch, "target")
+    out = RN.predictor_runner(run, "cpu").fn(batch, "target")
     assert out["idx"].tolist() == flat_idx(batch).tolist()
     close(out["pred_rel"], predictor_positions(load(run / "predictor" / "best.pt", GripPredictor(GCFG)), batch))
 
@@ -239,7 +242,7 @@ def test_mu_runner_most_probable_maneuver_nmap_and_entropy(tiny):
     worst = ref["prob"].argmin(1)
     assert (worst != ref["best"]).all() and len(set(ref["best"].tolist())) > 1
     assert np.abs(ref["modes"][np.arange(len(worst)), worst] - ref["pred"]).max() > 0.05
-    out = B.mu_runner(run, "cpu").fn(batch, "target")
+    out = BMU.mu_runner(run, "cpu").fn(batch, "target")
     assert out["idx"].tolist() == flat_idx(batch).tolist()
     close(out["pred_rel"], ref["pred"])
     close(out["nmap"], ref["nmap"], 1e-6)
@@ -263,7 +266,7 @@ def test_mu_labels_on_partly_observed_targets(tiny):
     _, _, batch = tiny
     heading0, fut, fmask = true_future(batch)
     want = R.maneuver_ref(heading0, fut, fmask)
-    got = B.mu_true_maneuvers(batch, torch.as_tensor(flat_idx(batch)))
+    got = BMU.mu_true_maneuvers(batch, torch.as_tensor(flat_idx(batch)))
     assert got.tolist() == want.tolist()
     assert len(set(want.tolist())) >= 3 and (want >= 0).all()
     assert (~fmask.all(1)).sum() >= 2  # cut futures are labelled too
@@ -288,7 +291,7 @@ def test_mu_training_loss_is_true_maneuver_trajectory_plus_ce(tiny):
     want = sum(errs) / len(errs) + MCFG.ce_weight * sum(ces) / len(ces)
     model = load(run / "baselines" / "mu" / "best.pt", MUPredictor(MCFG))  # eval: dropout off
     adapter = GripAdapter(model, RADIUS, MAX_HOP).eval()
-    got = B._mu_batch_loss(adapter, batch)
+    got = BMU._mu_batch_loss(adapter, batch)
     assert got.requires_grad
     assert got.item() == pytest.approx(want, rel=1e-4, abs=1e-4)
 
@@ -313,8 +316,8 @@ def test_mc_dropout_runner_is_mean_and_entropy_of_the_samples(tiny, monkeypatch)
         model.decode_packed = spy
         return adapter, meta
 
-    monkeypatch.setattr(B, "load_predictor", spy_load)
-    runner = B.mc_dropout_runner(run, "cpu")
+    monkeypatch.setattr(BMC, "load_predictor", spy_load)
+    runner = BMC.mc_dropout_runner(run, "cpu")
     torch.manual_seed(0)
     out = runner.fn(batch, "target")
     assert len(calls) == 1
@@ -342,7 +345,7 @@ def test_ensemble_runner_mean_and_entropy(tiny):
     _, run, batch = tiny
     ref = ensemble_reference(run, batch)
     assert np.abs(ref["pos"][:, 0] - ref["pred"]).max() > 0.05
-    r = B.ensemble_runner(run, "cpu")
+    r = BEN.ensemble_runner(run, "cpu")
     assert r.params == MEMBERS * sum(p.numel() for p in GripPredictor(GCFG).parameters())
     out = r.fn(batch, "target")
     assert out["idx"].tolist() == flat_idx(batch).tolist()
@@ -355,7 +358,7 @@ def test_ae_runner_reconstruction_error_over_observed_history(tiny):
     ref = ae_reference(run, batch)
     # at unobserved history steps the relative position is not 0, so the mask matters
     assert np.abs(ref["hist"][~ref["obs"]]).max() > 1.0
-    out = B.ae_runner(run, "cpu").fn(batch, "target")
+    out = BAE.ae_runner(run, "cpu").fn(batch, "target")
     assert out["idx"].tolist() == flat_idx(batch).tolist()
     close(out["pred_rel"], ref["pred"])
     close(out["recon"], ref["recon"], 1e-5)

@@ -11,6 +11,10 @@ import pytest
 import torch
 
 from satp.stages import baselines as B
+import satp.engine.runners as RN
+import satp.eval.uncertainty as U
+import satp.models.wrappers as W
+from satp.stages.baselines import mc_dropout as BMC, mu as BMU
 from satp.models import mu as MU
 from satp.models.ae import HistoryDecoder, recon_error
 from satp.models.grip import GripPredictor, count_parameters
@@ -54,18 +58,18 @@ def _targets(data: Path) -> pl.DataFrame:
 def test_gaussian_entropy_hand_values():
     pos = torch.zeros(2, 2, 1, 2, dtype=torch.float64)
     pos[1, 1, 0, 0] = 0.2  # agent 1: samples (0, 0) and (0.2, 0): var_x = 0.01 = sigma0^2
-    h = B.gaussian_entropy(pos)
+    h = U.gaussian_entropy(pos)
     assert h.shape == (2, 1)
     assert h[0, 0].item() == 0.0
     assert h[1, 0].item() == pytest.approx(0.5 * math.log(2.0), abs=1e-12)
     # weights 3:1 -> var_x = 0.75 * 0.25 * 0.04 = 0.0075 -> H = 0.5 log(1.75)
-    hw = B.gaussian_entropy(pos, torch.tensor([[1.0, 1.0], [3.0, 1.0]]))
+    hw = U.gaussian_entropy(pos, torch.tensor([[1.0, 1.0], [3.0, 1.0]]))
     assert hw[1, 0].item() == pytest.approx(0.5 * math.log(1.75), abs=1e-12)
 
 
 def test_nmap_bounds_formula():
     logits = torch.tensor([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]])
-    v = B.nmap(logits)
+    v = U.nmap(logits)
     assert v[0].item() == pytest.approx(-1 / 3, abs=1e-12)
     assert v[1].item() == pytest.approx(-1 / (1 + 2 * math.exp(-10)), abs=1e-12)
 
@@ -162,7 +166,7 @@ def test_mu_training_uses_the_true_maneuver(tmp_path, monkeypatch):
     data = tmp_path / "data"
     make_windows(data / "windows", n_samples=12, V=8, seed=5, target_policy="t0")
     seen, batches = [], []
-    real_loss, real_batch = B.mu_loss, B._mu_batch_loss
+    real_loss, real_batch = MU.mu_loss, BMU._mu_batch_loss
 
     def spy_loss(disp, logits, labels, gt, mask, ce_weight=1.0):
         seen.append({"labels": labels.clone(), "disp": disp.detach().clone()})
@@ -172,8 +176,8 @@ def test_mu_training_uses_the_true_maneuver(tmp_path, monkeypatch):
         batches.append(batch)
         return real_batch(adapter, batch)
 
-    monkeypatch.setattr(B, "mu_loss", spy_loss)
-    monkeypatch.setattr(B, "_mu_batch_loss", spy_batch)
+    monkeypatch.setattr(BMU, "mu_loss", spy_loss)
+    monkeypatch.setattr(BMU, "_mu_batch_loss", spy_batch)
     B.train_baseline("mu", data, tmp_path / "run", epochs=1, batch_size=2, device="cpu", quiet=True)
     assert len(seen) == len(batches) >= 2
     classes = set()
@@ -192,7 +196,7 @@ def test_mu_training_uses_the_true_maneuver(tmp_path, monkeypatch):
     seen.clear()
     batch = batches[0]
     with torch.no_grad():
-        B._mu_batch_loss(adapter, batch)
+        BMU._mu_batch_loss(adapter, batch)
         x, A, _ = adapter.inputs(batch)
         disp_k, _, _, _ = adapter.model.forward_modes(x, A, batch["target"].bool())
     lab = seen[0]["labels"]
@@ -255,12 +259,12 @@ def test_mc_dropout_rate_zero_gives_zero_entropy(tiny_run):
     data, run = tiny_run
     store = WindowStore(data / "windows")
     batch = gather_batch(store, store.sample_ids("test"))
-    zero = B.mc_dropout_runner(run, "cpu", rate=0.0).fn(batch, "target")
+    zero = BMC.mc_dropout_runner(run, "cpu", rate=0.0).fn(batch, "target")
     assert float(zero["ent"].abs().max()) < 1e-12
-    ref = B.predictor_runner(run, "cpu").fn(batch, "target")
+    ref = RN.predictor_runner(run, "cpu").fn(batch, "target")
     assert torch.allclose(zero["pred_rel"], ref["pred_rel"], atol=1e-5)
     torch.manual_seed(0)
-    half = B.mc_dropout_runner(run, "cpu", rate=0.5).fn(batch, "target")
+    half = BMC.mc_dropout_runner(run, "cpu", rate=0.5).fn(batch, "target")
     assert float(half["ent"].min()) > 0.0
 
 
@@ -269,7 +273,7 @@ def test_mc_dropout_keeps_batchnorm_in_eval(tiny_run):
     from satp.engine.frozen import load_predictor
 
     model = load_predictor(run, "cpu")[0].model
-    active = B.set_mc_dropout(model, 0.5)
+    active = W.set_mc_dropout(model, 0.5)
     assert len(active) == 3  # one per Seq2Seq decoder; graph blocks trained with p = 0 stay off
     assert all(m.training for m in active)
     assert not any(m.training for m in model.modules() if isinstance(m, torch.nn.BatchNorm2d))

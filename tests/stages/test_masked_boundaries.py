@@ -27,7 +27,7 @@ from satp.models.base import GripAdapter
 from satp.models.cv import ConstantVelocity
 from satp.models.grip import GripConfig, GripPredictor
 from satp.models.sa import SAConfig, SAModule
-from satp.stages.sa import JointModel
+from satp.stages.joint import JointModel
 from satp.data.splits import SplitSpec
 from satp.contracts.tables import scan
 from satp.contracts.window_store import WindowStore

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+import satp.eval.bench as BE
 import satp.engine.frozen as F
 import satp.engine.batches as B
 import satp.stages.predictor as P
@@ -167,11 +168,11 @@ def test_interrupted_training_resumes_to_identical_weights(data, trained, tmp_pa
 def test_frame_fn_predicts_every_present_agent(trained, data):
     run, _ = trained
     model, meta = F.load_predictor(run, device="cpu")
-    frame = P.predictor_frame_fn(model, meta, "cpu")
+    frame = BE.predictor_frame_fn(model, meta, "cpu")
     batch = B.gather_batch(WindowStore(data / "windows"), np.array([5]))
     out = frame(batch)
     assert out.idx.tolist() == batch["present"][0].nonzero().squeeze(1).tolist()
-    ref = P.predictor_frame_fn(model, meta, "cpu", all_slots=True)(batch)
+    ref = BE.predictor_frame_fn(model, meta, "cpu", all_slots=True)(batch)
     torch.testing.assert_close(out.pred_rel, ref.pred_rel, rtol=0, atol=1e-6)
 
 

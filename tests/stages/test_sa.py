@@ -9,6 +9,8 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
+import satp.eval.bench as BE
+import satp.stages.joint as J
 import satp.engine.frozen as F
 import satp.engine.batches as B
 import satp.stages.predictor as P
@@ -191,7 +193,7 @@ def test_val_source_learns_from_val_rows_only(tmp_path):
 
 def test_frame_fn_estimates_every_present_agent(run, trained):
     model, meta = F.load_predictor(run / "run", "cpu")
-    frame = S.sa_frame_fn(model, meta, F.load_sa(run / "run", device="cpu"), "cpu")
+    frame = BE.sa_frame_fn(model, meta, F.load_sa(run / "run", device="cpu"), "cpu")
     from satp.contracts.window_store import WindowStore
 
     store = WindowStore(run / "data" / "windows")
@@ -202,7 +204,7 @@ def test_frame_fn_estimates_every_present_agent(run, trained):
 
 def test_joint_training_writes_predictions_and_diagnostics(run):
     r = run / "run"
-    res = S.train_joint(run / "data", r, lam=0.1, epochs=1, batch_size=6, device="cpu", grip_config=TINY,
+    res = J.train_joint(run / "data", r, lam=0.1, epochs=1, batch_size=6, device="cpu", grip_config=TINY,
                         sa_config=SMALL_SA, quiet=True)
     p = pl.read_parquet(r / "predictions" / "joint__default.parquet")
     d = pl.read_parquet(r / "diagnostics" / "sa__concat-lstm-distance-joint.parquet")
@@ -240,7 +242,7 @@ def test_fused_self_aware_inference_equals_the_two_calls(tmp_path):
     from satp.models.grip import GripConfig, GripPredictor
     from satp.models.sa import SAConfig, SAModule
     from satp.engine.batches import gather_batch
-    from satp.stages.sa import predict_with_sa
+    from satp.engine.runners import predict_with_sa
     from satp.contracts.window_store import WindowStore
     from tests._dummies import make_windows
 

@@ -1,0 +1,111 @@
+"""Inference runners: a method's forward pass on a windows batch, the interface every consumer uses.
+
+``runner.fn(batch, slots)`` maps a batch (:func:`satp.engine.batches.gather_batch`)
+to the packed outputs of the slots it decodes (``"target"`` or ``"present"``):
+``pred_rel`` (N, T_f, 2) positions relative to the last observed one (m), ``idx``
+(N,) flat slot b * V + v, and the method's diagnostic(s) (``est``, ``ent``, ``nmap``,
+``recon``). The predictor's and the SA module's runners are here; each baseline
+brings its own (:mod:`satp.stages.baselines`), and ``load_runner`` there finds any
+by name. ``diagnose`` writes their tables; :mod:`satp.eval.bench` times them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import torch
+
+from satp.engine.batches import packed_hist
+from satp.engine.frozen import load_predictor, load_sa
+from satp.models.base import PredictorOutput, slot_mask
+from satp.models.grip import GripPredictor, count_parameters, fused_seq2seq
+from satp.models.sa import SAModule
+
+
+
+
+@dataclass
+class Runner:
+    """A method's inference: ``fn(batch, slots) -> dict`` (see the module docstring); ``params`` in total."""
+
+    method: str
+    params: int
+    fn: Callable[[dict, str], dict]
+    checkpoints: dict
+
+
+def want_slots(batch: dict, slots: str, dev: torch.device) -> torch.Tensor:
+    return batch[slots].to(dev).bool()
+
+
+def flat_idx(mask: torch.Tensor) -> torch.Tensor:
+    return mask.reshape(-1).nonzero(as_tuple=False).squeeze(1)
+
+
+def predictor_runner(run_dir: str | Path, device: str = "auto") -> Runner:
+    """The plain stage-1 predictor (trajectories only)."""
+    adapter, meta = load_predictor(run_dir, device)
+
+    def fn(batch: dict, slots: str = "target") -> dict:
+        with torch.no_grad():
+            out = adapter.predict(batch, slots)
+            return {"pred_rel": out.pred_rel, "idx": out.idx}
+
+    return Runner("predictor", count_parameters(adapter.model), fn, {"predictor": meta["checkpoint_hash"]})
+
+
+def sa_runner(run_dir: str | Path, variant: str, device: str = "auto") -> Runner:
+    """Predictor + self-awareness module (satp.engine.frozen.load_sa) on the predictor's feature and trajectory."""
+
+    adapter, pmeta = load_predictor(run_dir, device)
+    loaded = load_sa(run_dir, variant, device)
+    module = loaded[0] if isinstance(loaded, tuple) else loaded
+    module.eval()
+
+    def fn(batch: dict, slots: str = "target") -> dict:
+        with torch.no_grad():
+            out, est = predict_with_sa(adapter, module, batch, slots)
+            return {"pred_rel": out.pred_rel, "idx": out.idx, "est": est}
+
+    params = count_parameters(adapter.model) + count_parameters(module)
+    return Runner("sa", params, fn, {"predictor": pmeta["checkpoint_hash"]})
+
+
+def _fusable(model, module: SAModule) -> bool:
+    """True when the module's graph-feature Seq2Seq has the predictor decoders' shapes."""
+    if not isinstance(model, GripPredictor):
+        return False
+    a, b = model.decoders[0], module.gf
+    return all(getattr(a.encoder, k) == getattr(b.encoder, k) for k in ("input_size", "hidden_size", "num_layers")) \
+        and a.linear.out_features == b.linear.out_features
+
+
+def predict_with_sa(adapter, module: SAModule, batch: dict, slots: str = "target") -> tuple[PredictorOutput, torch.Tensor]:
+    """Self-aware inference (no grad): the predictor's trajectories and the module's raw output (N, T_f, D).
+
+    For the GRIP++ predictor the module's graph-feature Seq2Seq runs fused with the
+    predictor's three decoders (:func:`satp.models.grip.fused_seq2seq`, one batched
+    pass; the two modules "work simultaneously", Fig. 3); the result equals
+    ``module(out.feature, out.pred_rel)`` after ``adapter.predict`` (tested). Any
+    other predictor runs the two calls one after the other.
+    """
+
+
+    model = getattr(adapter, "model", None)
+    if torch.is_grad_enabled() or not _fusable(model, module):
+        out = adapter.predict(batch, slots)
+        hist = packed_hist(batch, out.idx) if module.cfg.needs_hist else None
+        return out, module(out.feature, out.pred_rel, hist)
+    x, A, _ = adapter.inputs(batch)
+    idx = slot_mask(batch, slots).to(x.device).reshape(-1).nonzero(as_tuple=False).squeeze(1)
+    g = model.encode(x, A)
+    feat, last = model.pack(g, idx), model.pack(x[:, :2, -1:], idx)
+    D = len(model.decoders)
+    xs = torch.cat([feat.expand(D, *feat.shape), module.normalise(feat)[None]])
+    lasts = torch.cat([last.expand(D, *last.shape), last.new_zeros((1, *last.shape))])
+    outs = fused_seq2seq([*model.decoders, module.gf], xs, lasts, model.cfg.future)
+    pred_rel = outs[:D].mean(0).cumsum(1)
+    hist = packed_hist(batch, idx) if module.cfg.needs_hist else None
+    return PredictorOutput(pred_rel, feat, idx), module.estimate(outs[D], pred_rel, hist)

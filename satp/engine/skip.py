@@ -1,0 +1,46 @@
+"""Train-or-skip: the one skeleton a trained artifact is made or reused with.
+
+A trainer describes its work by a manifest (:func:`satp.io.make_manifest`: input
+hashes, parameters, code version -> key). :func:`train_or_skip` returns the
+recorded result when ``out_dir/manifest.json`` has the same key; otherwise it
+trains into the hidden sibling ``.<name>.new/`` (resumed after a kill when it
+was started for the same key and training config), which replaces ``out_dir``
+only when done (:func:`satp.engine.training.commit_staging`). The pipeline
+decides which *stages* run (``DIR/manifests/``); this decides whether a stage's
+*artifact* is made again, so a direct ``satp train ...`` call skips the same
+way a pipeline run does.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+from satp.engine.training import TrainConfig, begin_staging, checkpoint_stale, commit_staging
+from satp.io import manifest_matches, read_json, write_json
+
+
+def train_or_skip(out_dir: Path, manifest: dict, force: bool, work: Callable[[Path], dict],
+                  tcfg: TrainConfig | None = None, stale_outputs: Callable[[], list] = list) -> dict:
+    """Run ``work(folder)`` unless ``out_dir/manifest.json`` matches ``manifest``; record its result there.
+
+    ``work`` trains into the staging folder it is given and returns a JSON-able result;
+    ``stale_outputs()`` lists the tables made from the old model, removed when the new one
+    is committed. Returns the result plus ``skipped`` (bool).
+    """
+    if not force and manifest_matches(out_dir / "manifest.json", manifest):
+        return {**read_json(out_dir / "manifest.json").get("result", {}), "skipped": True}
+
+    def stale(d: Path) -> bool:
+        pending = d / "pending.json"
+        if pending.exists() and read_json(pending).get("key") != manifest["key"]:
+            return True
+        return tcfg is not None and checkpoint_stale(d, tcfg, {}, ())
+
+    stage = begin_staging(out_dir, force, stale)
+    write_json(stage / "pending.json", {"key": manifest["key"]})
+    result = work(stage)
+    write_json(stage / "manifest.json", {**manifest, "result": result})
+    (stage / "pending.json").unlink()
+    commit_staging(stage, out_dir, stale_outputs())
+    return {**result, "skipped": False}
