@@ -35,6 +35,7 @@ from pathlib import Path
 import duckdb
 import pyarrow.parquet as pq
 
+from satp.contracts.layout import DataLayout, RunLayout
 from satp.contracts.paths import run_data_dir
 
 __all__ = ["resolve", "connect", "views", "query", "schema", "VIEWS"]
@@ -94,7 +95,7 @@ def _view_sources(data: Path | None, run: Path | None) -> dict[str, str]:
                 glob = _sql_str(data / name / "**" / "*.parquet")
                 src[name] = f"read_parquet({glob}, hive_partitioning=1, hive_types_autocast=0)"
         for name, file in (("windows", "index.parquet"), ("samples", "samples.parquet")):
-            if (data / "windows" / file).exists():
+            if (DataLayout(data).windows / file).exists():
                 src[name] = f"read_parquet({_sql_str(data / 'windows' / file)})"
     if run is not None:
         for name in ("predictions", "diagnostics"):
@@ -103,7 +104,7 @@ def _view_sources(data: Path | None, run: Path | None) -> dict[str, str]:
         for name in ("metrics", "efficiency", "bounds", "coverage", "alarms", "slices"):  # satp calibrate: the last 4
             if (run / f"{name}.parquet").exists():
                 src[name] = f"read_parquet({_sql_str(run / f'{name}.parquet')})"
-        if "metrics" in src and "table" in pq.read_schema(run / "metrics.parquet").names:  # before paper_table
+        if "metrics" in src and "table" in pq.read_schema(RunLayout(run).metrics).names:  # before paper_table
             src["metrics"] = f'(SELECT * EXCLUDE ("table"), "table" AS paper_table FROM {src["metrics"]})'
     return src
 

@@ -34,7 +34,7 @@ def assess_cmd(
 
     Example: satp assess runs/demo DR_DEU_Roundabout_OF --dataset interaction --out runs/assess_of
     """
-    from satp.stages.assess import assess
+    from satp.pipeline.assess import assess
     from satp.eval.evaluate import headline, read_metrics
 
     res = assess(run, raw, dataset, out, overrides=set_, name=name, device=device, force=force, quiet=quiet)

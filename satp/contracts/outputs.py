@@ -124,8 +124,8 @@ def outputs_of(run_dir: str | Path, method: str = "predictor") -> list[Path]:
     import pyarrow.parquet as pq
 
     run_dir = Path(run_dir)
-    out = sorted((run_dir / "predictions").glob(f"{method}__*.parquet"))
-    for p in sorted((run_dir / "diagnostics").glob("*.parquet")):
+    out = sorted((RunLayout(run_dir).predictions).glob(f"{method}__*.parquet"))
+    for p in sorted((RunLayout(run_dir).diagnostics).glob("*.parquet")):
         try:
             pm = set(pq.read_table(p, columns=["pred_method"]).column("pred_method").to_pylist())
         except Exception:  # unreadable: leave it to `satp evaluate` to report

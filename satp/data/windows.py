@@ -36,7 +36,7 @@ and all future frames; ``"t0"`` = observed at t0 and at least one future frame
 are never filled in: they are 0 with mask 0.
 
 Graph. Not stored (S x 3 x 120 x 120 float32 would be 7 GB for SinD's
-~41,000 samples): :func:`satp.data.graph.fixed_graph` rebuilds it
+~41,000 samples): :func:`satp.contracts.graph.fixed_graph` rebuilds it
 deterministically from ``hist_xy[:, :, -1]`` and ``present`` with
 ``neighbor_radius`` / ``max_hop`` from ``meta.json`` (translation does not
 change distances, so relative positions give the world-frame graph). Default radius :data:`DEFAULT_NEIGHBOR_RADIUS` = 20 m:
@@ -72,6 +72,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
+from satp.contracts.layout import DataLayout
 from satp.contracts import schemas
 from satp.console import progress
 from satp.contracts.agents import AGENT_GROUPS
@@ -119,7 +120,7 @@ class DenseRecord:
 
 def record_files(data_dir: str | Path) -> list[tuple[str, str, Path]]:
     """``(dataset, record, path)`` of every ``tracks_2hz`` partition, sorted."""
-    root = Path(data_dir) / "tracks_2hz"
+    root = DataLayout(data_dir).tracks_2hz
     files = sorted(root.glob("dataset=*/record=*/*.parquet"))
     if not files:
         raise FileNotFoundError(f"{root}: no dataset=<d>/record=<r>/*.parquet files; run the resampler first")
@@ -393,7 +394,7 @@ def build_windows(
         raise ValueError("history, future, stride and max_agents must be >= 1")
     t_start = time.perf_counter()
     data_dir = Path(data_dir)
-    out_dir = data_dir / "windows"
+    out_dir = DataLayout(data_dir).windows
     files = record_files(data_dir)
     spec = SplitSpec.from_obj(splits)
     bad_req = sorted(set(require_splits) - set(SPLITS))
@@ -414,7 +415,7 @@ def build_windows(
     if spec.mode == "time_block":
         params["blocks"] = plan.block_table()
         params["gap_frames"] = plan.gap
-    manifest = make_manifest("windows", {"tracks_2hz": tree_hash(data_dir / "tracks_2hz")}, params)
+    manifest = make_manifest("windows", {"tracks_2hz": tree_hash(DataLayout(data_dir).tracks_2hz)}, params)
     if not force and manifest_matches(out_dir / "manifest.json", manifest) and (out_dir / "build_report.json").exists():
         return {**read_json(out_dir / "build_report.json"), "skipped": True}
     counts = [_count_samples(sc, (d, r), plan, history, future, stride) for (d, r, _), sc in zip(files, scans)]

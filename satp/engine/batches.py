@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from satp.contracts.layout import DataLayout
 from satp.contracts.window_store import WindowStore
 from satp.io import read_json, tree_hash
 from satp.models.base import GripAdapter, PredictorOutput, last_observed
@@ -47,7 +48,7 @@ def gather_batch(store: WindowStore, ids: np.ndarray | torch.Tensor) -> dict[str
 
 
 def windows_path(data_dir: str | Path) -> Path:
-    return Path(data_dir) / "windows"
+    return DataLayout(data_dir).windows
 
 
 def data_hash(windows_dir: str | Path) -> str:

@@ -27,6 +27,7 @@ import numpy as np
 import polars as pl
 import torch
 
+from satp.contracts.layout import RunLayout
 from satp.contracts.methods import SA_DEFAULT
 from satp.contracts import schemas
 from satp.console import progress, say
@@ -140,11 +141,11 @@ def bench_inference(run_dir: str | Path, frames: int = 200, threads: int = 2, de
         torch.set_num_threads(old_threads)
     sch = schemas.load("efficiency")
     df = sch.conform(pl.DataFrame(rows))
-    sch.validate(df, source=str(run_dir / "efficiency.parquet"))
+    sch.validate(df, source=str(RunLayout(run_dir).efficiency))
     meta = {"frames": frames, "warmup": warmup, "threads": threads, "frame_sample_ids": ids[warmup:].tolist(),
             "data_hash": data_hash(store.path), "git_commit": git_commit(), "torch": torch.__version__,
             "machine": platform.processor() or platform.machine()}
-    write_parquet(df.to_arrow(), run_dir / "efficiency.parquet", metadata=meta)
+    write_parquet(df.to_arrow(), RunLayout(run_dir).efficiency, metadata=meta)
     if not quiet:
         say(format_ratios(df))
     return df

@@ -79,6 +79,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
+from satp.contracts.layout import DataLayout, RunLayout
 from satp.eval import metrics as M
 from satp.contracts.agents import AGENT_GROUPS
 from satp.contracts.paths import run_data_dir
@@ -110,14 +111,14 @@ def trainer_splits(run_dir: str | Path) -> dict[str, tuple[str, ...]]:
     """``{trainer: splits it learned from or selected on}`` for every trainer found in ``RUN_DIR``."""
     run = Path(run_dir)
     out: dict[str, tuple[str, ...]] = {}
-    if (run / "predictor").is_dir():
+    if (RunLayout(run).predictor).is_dir():
         out["predictor"] = TRAINING_SPLITS  # fits on train, best epoch on val (satp.stages.predictor)
-    for cfg in sorted((run / "sa").glob("*/config.json")):
+    for cfg in sorted((RunLayout(run).sa_root).glob("*/config.json")):
         source = read_json(cfg).get("source", "train")
         out[f"sa/{cfg.parent.name}"] = ("val",) if source == "val" else TRAINING_SPLITS
-    if (run / "joint").is_dir():
+    if (RunLayout(run).joint).is_dir():
         out["joint"] = TRAINING_SPLITS
-    for b in sorted(p for p in (run / "baselines").glob("*") if p.is_dir()):
+    for b in sorted(p for p in (RunLayout(run).baselines).glob("*") if p.is_dir()):
         out[f"baselines/{b.name}"] = TRAINING_SPLITS  # mc_dropout is the predictor itself
     return out
 
@@ -145,7 +146,7 @@ def check_calibration_rows(run_dir: str | Path, calib_agents: pl.DataFrame, cali
     """
     run = Path(run_dir)
     trained = check_calib_split(run, calib_split)
-    cfg = run / "predictor" / "config.json"
+    cfg = RunLayout(run).predictor / "config.json"
     if not cfg.exists() or calib_agents.height == 0:
         return
     meta = read_json(cfg).get("windows_meta") or {}
@@ -157,7 +158,7 @@ def check_calibration_rows(run_dir: str | Path, calib_agents: pl.DataFrame, cali
         if (ds, rec) not in blocked and overlaps_splits(meta, ds, rec, [0.0], [0.0], splits)[0]:
             bad.append(f"{ds}/{rec} (whole record: {meta['assignment'][f'{ds}/{rec}']})")
     if blocked:
-        wdir = Path(data_dir) / "windows" if data_dir is not None else None
+        wdir = DataLayout(data_dir).windows if data_dir is not None else None
         if wdir is None or not (wdir / "index.parquet").exists():
             raise ValueError(f"calibrate: the predictor was trained on time-block splits of {blocked}; without the "
                              f"windows folder the calib rows cannot be checked against them")
@@ -430,14 +431,14 @@ def _table(name: str, rows: list[dict] | pl.DataFrame, sort: list[str]) -> pl.Da
 
 
 def _inputs(run: Path, data_dir: Path | None) -> dict[str, str]:
-    files = sorted((run / "predictions").glob("*.parquet")) + sorted((run / "diagnostics").glob("*.parquet"))
-    files += [run / "predictor" / "config.json"] + sorted((run / "sa").glob("*/config.json"))
+    files = sorted((RunLayout(run).predictions).glob("*.parquet")) + sorted((RunLayout(run).diagnostics).glob("*.parquet"))
+    files += [RunLayout(run).predictor / "config.json"] + sorted((RunLayout(run).sa_root).glob("*/config.json"))
     out = {str(f.relative_to(run)): file_hash(f) for f in files if f.exists()}
     if data_dir is not None:
         for name in ("vehicle_meta",):
             if (data_dir / name).is_dir():
                 out[f"data:{name}"] = tree_hash(data_dir / name)
-        w = data_dir / "windows" / "manifest.json"
+        w = DataLayout(data_dir).windows / "manifest.json"
         if w.exists():
             out["data:windows"] = str(read_json(w).get("key"))
     return out

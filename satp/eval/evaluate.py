@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
+from satp.contracts.layout import RunLayout
 from satp.eval import metrics as M
 from satp.console import progress
 from satp.io import file_hash, make_manifest, manifest_matches, write_json, write_parquet
@@ -218,7 +219,7 @@ def evaluate(run_dir: str | Path, n_boot: int = 200, seed: int = 0) -> pl.DataFr
     holds the same provenance (input hashes, n_boot, seed, manifest key).
     """
     run_dir = Path(run_dir)
-    out = run_dir / "metrics.parquet"
+    out = RunLayout(run_dir).metrics
     params = {"n_boot": int(n_boot), "seed": int(seed), "split": SPLIT}
     manifest = make_manifest("evaluate", _inputs(run_dir), params)
     if out.exists() and manifest_matches(run_dir / MANIFEST_NAME, manifest):

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
+from satp.contracts.layout import DataLayout
 from satp.data.scenario import crossing_expr, violation_expr, window_maneuver
 
 __all__ = ["sas_cluster_bootstrap", "slice_labels", "SLICE_KINDS"]
@@ -126,7 +127,7 @@ def slice_labels(data_dir: str | Path | None, agents: pl.DataFrame) -> pl.DataFr
         out = out.join(meta, on=["dataset", "record", "track_id"], how="left")
     else:
         out = out.with_columns(pl.lit(None, pl.String).alias("crossing"), pl.lit(None, pl.String).alias("violation"))
-    wdir = Path(data_dir) / "windows" if data_dir is not None else None
+    wdir = DataLayout(data_dir).windows if data_dir is not None else None
     if wdir is not None and (wdir / "meta.json").exists() and out.height:
         from satp.contracts.window_store import WindowStore
 

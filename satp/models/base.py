@@ -19,7 +19,7 @@ from typing import Protocol, runtime_checkable
 import torch
 from torch import nn
 
-from satp.data.graph import fixed_graph
+from satp.contracts.graph import fixed_graph
 from satp.models.grip import GripPredictor
 
 

@@ -2,7 +2,7 @@
 
 Input: a (B, C, T_h, V) tensor (C = 4 channels: dx, dy, heading, mask; T_h = 6
 history steps at 2 Hz; V agent slots) and the fixed graph (B, K, V, V) from
-:func:`satp.data.graph.fixed_graph` (K = max_hop + 1).
+:func:`satp.contracts.graph.fixed_graph` (K = max_hop + 1).
 
 Encoder: BatchNorm2d over the input channels, then three graph convolution
 blocks (64 channels, temporal kernel 5, residual connections) with learnable

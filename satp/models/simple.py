@@ -12,13 +12,12 @@ last observed position are their cumulative sum (metres).
 It implements :class:`satp.models.base.Predictor` (``feature_dim``,
 ``predict(batch, slots)``), so :func:`satp.stages.cache.cache_predictor` caches it and
 :func:`satp.stages.sa.train_sa` trains the SA module on that cache unchanged.
-:func:`train_gru_predictor` trains it with the predictor's loss
+:func:`satp.stages.predictor.train_gru_predictor` trains it with the predictor's loss
 (:func:`satp.engine.batches.batch_loss`, mean Euclidean error of the targets).
 """
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import torch
 from torch import nn
@@ -67,26 +66,3 @@ class GRUPredictor(nn.Module):
         return PredictorOutput(disp.cumsum(1), feat, idx)
 
 
-def train_gru_predictor(windows_dir: str | Path, out_dir: str | Path, epochs: int = 5, batch_size: int = 32,
-                        lr: float = 1e-3, seed: int = 0, hidden: int = 64, device: str = "auto",
-                        quiet: bool = False) -> tuple[GRUPredictor, dict]:
-    """Train a :class:`GRUPredictor` on the train split (best checkpoint by val ADE, m) in ``out_dir``.
-
-    Returns (the best model in eval mode, fit's result dict).
-    """
-    from satp.device import resolve
-    from satp.engine.batches import batch_loss, evaluate, gather_batch, split_ids
-    from satp.engine.training import IndexDataset, TrainConfig, fit, load_checkpoint, seed_everything
-    from satp.contracts.window_store import WindowStore
-
-    store = WindowStore(windows_dir)
-    dev = resolve(device)
-    seed_everything(seed)
-    model = GRUPredictor(hidden=hidden, future=int(store.meta["future"])).to(dev)
-    tr, va = split_ids(store, "train"), split_ids(store, "val")
-    cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed)
-    res = fit(model, IndexDataset(tr), lambda m, ids: batch_loss(m, gather_batch(store, ids)),
-              lambda m: {"val_ade": evaluate(m, store, va)["ade"]}, out_dir, cfg, metric="val_ade",
-              meta={"hidden": hidden, "future": model.future}, desc="gru predictor", quiet=quiet)
-    model.load_state_dict(load_checkpoint(Path(out_dir) / "best.pt", map_location=dev)["model"])
-    return model.eval(), res

@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from satp import console
+from satp.contracts.layout import DataLayout, OutLayout, RunLayout
 from satp.contracts.paths import record_path
 from satp.io import code_version, make_manifest, read_json, tree_hash, write_json
 from satp.locks import data_folder, folder_lock
@@ -66,15 +67,15 @@ class Ctx:
 
     @property
     def raw(self) -> Path:
-        return self.out / "raw"
+        return OutLayout(self.out).raw
 
     @property
     def data(self) -> Path:
-        return self.out / "data"
+        return OutLayout(self.out).data
 
     @property
     def run(self) -> Path:
-        return self.out / "run"
+        return OutLayout(self.out).run
 
     def section(self, name: str) -> dict:
         return dict(self.config.get(name, {}))
@@ -236,35 +237,35 @@ STAGES: list[Stage] = [
           lambda c: [c.data / n for n in ("tracks", "vehicle_meta", "ped_meta", "traffic_lights",
                                           "recording_meta", "ingest_report.json")],
           raw_inputs=_ingest_sources, help="raw CSVs -> canonical Parquet"),
-    Stage("resample", ("ingest",), _resample, lambda c: True, lambda c: [c.data / "tracks_2hz"],
+    Stage("resample", ("ingest",), _resample, lambda c: True, lambda c: [DataLayout(c.data).tracks_2hz],
           help="tracks -> 2 Hz grid"),
-    Stage("windows", ("resample",), _windows, lambda c: True, lambda c: [c.data / "windows"],
+    Stage("windows", ("resample",), _windows, lambda c: True, lambda c: [DataLayout(c.data).windows],
           help="6 s windows and graph tensors"),
-    Stage("predictor", ("windows",), _predictor, lambda c: True, lambda c: [c.run / "predictor"],
+    Stage("predictor", ("windows",), _predictor, lambda c: True, lambda c: [RunLayout(c.run).predictor],
           help="train the GRIP++-style predictor"),
     Stage("cache", ("predictor",), _cache, lambda c: True,
-          lambda c: [c.run / "cache", c.run / "predictions" / "predictor__default.parquet"],
+          lambda c: [RunLayout(c.run).cache, RunLayout(c.run).predictions / "predictor__default.parquet"],
           help="cache predictions and graph features"),
-    Stage("sa", ("cache",), _sa, _has("sa"), lambda c: [c.run / "sa"], help="train the self-awareness module"),
+    Stage("sa", ("cache",), _sa, _has("sa"), lambda c: [RunLayout(c.run).sa_root], help="train the self-awareness module"),
     Stage("floors", ("cache",), _floors, _has("floors"),
-          lambda c: [c.run / "floors.manifest.json", *[c.run / "diagnostics" / f"{m}__default.parquet"
+          lambda c: [RunLayout(c.run).floors_manifest, *[RunLayout(c.run).diagnostics / f"{m}__default.parquet"
                                                          for m in ("floor_speed", "floor_accel", "floor_path",
                                                                    "floor_fitted")]],
           help="no-learning floors: kinematic scores and a fitted regression"),
-    Stage("joint", ("windows",), _joint, _has("joint"), lambda c: [c.run / "joint"],
+    Stage("joint", ("windows",), _joint, _has("joint"), lambda c: [RunLayout(c.run).joint],
           help="single-stage predictor + module (Table IV)"),
     *[
-        Stage(b, ("cache",), _baseline(b), _baseline_enabled(b), lambda c, b=b: [c.run / "baselines" / b],
+        Stage(b, ("cache",), _baseline(b), _baseline_enabled(b), lambda c, b=b: [RunLayout(c.run).baselines / b],
               help=f"baseline {b}")
         for b in _BASELINES
     ],
     Stage("evaluate", ("cache", "sa", "floors", "joint", *_BASELINES), _evaluate, _has("evaluate"),
-          lambda c: [c.run / "metrics.parquet"], help="cutoff curves, AUCOC, SAS"),
+          lambda c: [RunLayout(c.run).metrics], help="cutoff curves, AUCOC, SAS"),
     Stage("calibrate", ("cache", "sa", "floors", "joint", *_BASELINES, "evaluate"), _calibrate,
           _has("calibrate"), lambda c: [c.run / f"{t}.parquet" for t in ("bounds", "coverage", "alarms", "slices")],
           help="conformal error bounds, failure alarms, scenario slices"),
     Stage("bench", ("cache", "sa", *_BASELINES), _bench, _has("bench"),
-          lambda c: [c.run / "efficiency.parquet"], help="parameters and time per frame"),
+          lambda c: [RunLayout(c.run).efficiency], help="parameters and time per frame"),
     Stage("report", ("evaluate", "calibrate", "bench"), _report, _has("report"), lambda c: [c.report_dir],
           help="self-contained HTML report"),
 ]
@@ -444,7 +445,7 @@ def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -
 def _setup_logging(out: Path, quiet: bool, verbose: bool) -> list[tuple[logging.Logger, logging.Handler]]:
     """Stage messages and Python warnings to ``out/run.log``; to stderr too unless ``quiet`` (errors always)."""
     out.mkdir(parents=True, exist_ok=True)
-    fh = _LogFile(out / "run.log")
+    fh = _LogFile(OutLayout(out).log)
     fh.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
     fh.setLevel(logging.DEBUG)
     sh = logging.StreamHandler(sys.stderr)
@@ -473,7 +474,7 @@ def _stage_key(ctx: Ctx, stage: Stage, keys: dict[str, str]) -> dict:
     if stage.name in _BASELINE_METHODS:
         params["config"] = ctx.section("baselines").get(stage.name, {})
     if stage.name == "ingest":
-        params["sources"] = {k: record_path(v, ctx.out / "manifests") for k, v in stage.raw_inputs(ctx).items()}
+        params["sources"] = {k: record_path(v, OutLayout(ctx.out).manifests) for k, v in stage.raw_inputs(ctx).items()}
     inputs = {d: keys[d] for d in stage.deps if d in keys}
     for name, p in stage.raw_inputs(ctx).items():
         if stage.name == "ingest" and "synth" in keys and name in ctx.section("synth"):
@@ -548,10 +549,10 @@ def _run_pipeline(
     out = Path(out)
     run_cfg = cfg.get("run", {})
     ctx = Ctx(config_path=cfg_path, config=cfg, out=out,
-              report_dir=Path(report_dir) if report_dir else out / "report",
+              report_dir=Path(report_dir) if report_dir else OutLayout(out).report,
               device=run_cfg.get("device", "auto"), seed=int(run_cfg.get("seed", 0)))
     handlers = _setup_logging(out, quiet, verbose)
-    man_dir = out / "manifests"
+    man_dir = OutLayout(out).manifests
     man_dir.mkdir(parents=True, exist_ok=True)
     lo = STAGE_NAMES.index(from_stage) if from_stage else 0
     hi = STAGE_NAMES.index(until) if until else len(STAGE_NAMES) - 1

@@ -28,6 +28,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from satp.contracts.layout import OutLayout, RunLayout
 from satp.contracts.paths import resolve_recorded
 from satp.io import read_json
 
@@ -107,7 +108,7 @@ def status(out: str | Path, config: str | Path | None = None, overrides: list[st
     from satp.pipeline.runner import STAGES, Ctx, _stage_key, load_config
 
     out = Path(out)
-    man = out / "manifests"
+    man = OutLayout(out).manifests
     run = out / "run"
     if not man.is_dir():
         raise FileNotFoundError(f"{man}: missing; {out} is no pipeline out folder "
@@ -157,7 +158,7 @@ def status(out: str | Path, config: str | Path | None = None, overrides: list[st
         stages.append({"stage": st.name, "state": state, "detail": detail})
     return {"out": str(out), "config": str(cfg_path) if cfg_path else None, "config_source": source,
             "overrides": ovr, "lock": lock, "stages": stages,
-            "predictions": _outputs(run / "predictions"), "diagnostics": _outputs(run / "diagnostics")}
+            "predictions": _outputs(RunLayout(run).predictions), "diagnostics": _outputs(RunLayout(run).diagnostics)}
 
 
 def format_status(st: dict) -> str:

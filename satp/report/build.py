@@ -21,6 +21,7 @@ import numpy as np
 import polars as pl
 
 import satp
+from satp.contracts.layout import DataLayout, RunLayout
 from satp.contracts.methods import SA_DEFAULT
 from satp.eval.evaluate import read_metrics
 from satp.io import atomic_path, file_hash, git_commit, make_manifest, tree_hash, write_json
@@ -156,11 +157,11 @@ def _select_cases(scores: pl.DataFrame, sa_variant: str) -> pl.DataFrame:
 
 
 def _qualitative(run_dir: Path, data_dir: Path | None, scores: pl.DataFrame | None, sa_variant: str | None) -> str:
-    if scores is None or sa_variant is None or data_dir is None or not (data_dir / "windows" / "meta.json").exists():
+    if scores is None or sa_variant is None or data_dir is None or not (DataLayout(data_dir).windows / "meta.json").exists():
         return '<p class="note">Not computed in this run (needs self-awareness diagnostics, predictions and windows).</p>'
     cases_df = _select_cases(scores, sa_variant)
     steps = agent_steps(run_dir, "sa", sa_variant, cases_df)
-    store = WindowStore(data_dir / "windows")
+    store = WindowStore(DataLayout(data_dir).windows)
     hist_xy, feats, origin = store.array("hist_xy"), store.array("features"), store.array("origin")
     cases = []
     for r in cases_df.iter_rows(named=True):
@@ -231,8 +232,8 @@ def build_report(run_dir: str | Path, out_dir: str | Path) -> Path:
         raise FileNotFoundError(f"{run_dir}: no such run directory")
     date = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M:%S")
     facts = run_facts(run_dir)
-    metrics = read_metrics(run_dir / "metrics.parquet")
-    eff = read_optional(run_dir / "efficiency.parquet")
+    metrics = read_metrics(RunLayout(run_dir).metrics)
+    eff = read_optional(RunLayout(run_dir).efficiency)
     scores = agent_scores(run_dir)
     sa_variant = primary_sa_variant(metrics, scores)
     body = (_run_section(run_dir, facts, date) + _tables_section(metrics, training_budgets(run_dir)) + _efficiency_section(eff)

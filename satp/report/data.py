@@ -12,6 +12,7 @@ from pathlib import Path
 
 import polars as pl
 
+from satp.contracts.layout import DataLayout, RunLayout
 from satp.query import connect, resolve
 
 #: Display names of the methods (column ``method``).
@@ -73,7 +74,7 @@ def agent_scores(run_dir: Path, split: str = "test") -> pl.DataFrame | None:
     Joins diagnostics with the predictions they name on (sample_id, slot, step);
     None when either table is missing or they do not join.
     """
-    if not any((run_dir / "predictions").glob("*.parquet")) or not any((run_dir / "diagnostics").glob("*.parquet")):
+    if not any((RunLayout(run_dir).predictions).glob("*.parquet")) or not any((RunLayout(run_dir).diagnostics).glob("*.parquet")):
         return None
     con = connect(run_dir)
     try:
@@ -124,8 +125,8 @@ def run_facts(run_dir: Path) -> dict:
     data_dir, _ = resolve(run_dir)
     run_json = json.loads((run_dir / "run.json").read_text()) if (run_dir / "run.json").exists() else {}
     counts = None
-    if data_dir is not None and (data_dir / "windows" / "samples.parquet").exists():
-        s = pl.read_parquet(data_dir / "windows" / "samples.parquet")
+    if data_dir is not None and (DataLayout(data_dir).windows / "samples.parquet").exists():
+        s = pl.read_parquet(DataLayout(data_dir).windows / "samples.parquet")
         counts = (
             s.group_by("dataset", "split")
             .agg(
@@ -148,8 +149,8 @@ def run_facts(run_dir: Path) -> dict:
         except ValueError:
             configs[str(p.relative_to(run_dir))] = {"error": "not valid JSON"}
     meta = {}
-    if data_dir is not None and (data_dir / "windows" / "meta.json").exists():
-        meta = json.loads((data_dir / "windows" / "meta.json").read_text())
+    if data_dir is not None and (DataLayout(data_dir).windows / "meta.json").exists():
+        meta = json.loads((DataLayout(data_dir).windows / "meta.json").read_text())
     seeds = find_seeds({"run.json": run_json, **configs})
     return {"run_json": run_json, "data_dir": data_dir, "counts": counts, "configs": configs,
             "windows_meta": meta, "seeds": seeds}

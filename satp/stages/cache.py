@@ -28,6 +28,7 @@ import numpy as np
 import polars as pl
 import torch
 
+from satp.contracts.layout import DataLayout, RunLayout
 from satp.console import progress
 from satp.contracts.cache_store import CACHE_ARRAYS, write_cache
 from satp.io import make_manifest, manifest_matches, read_json, write_json
@@ -152,9 +153,9 @@ def build_cache_for(run_dir: str | Path, data_dir: str | Path, out_run_dir: str 
     DATA_DIR and out_run_dir = run_dir); nothing in ``run_dir`` is written. Same return value.
     """
     run_dir, out_run_dir = Path(run_dir), Path(out_run_dir)
-    windows = Path(data_dir) / "windows"
+    windows = DataLayout(data_dir).windows
     adapter, pmeta = load_predictor(run_dir, device)
-    cache_dir = out_run_dir / "cache"
+    cache_dir = RunLayout(out_run_dir).cache
     manifest = make_manifest("cache", {"windows": data_hash(windows), "predictor": pmeta["checkpoint_hash"]},
                              {"batch_size": batch_size, "device": adapter.device.type})
     outputs = [table_path(out_run_dir, "predictions", m) for m in ("predictor", "cv")]

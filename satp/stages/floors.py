@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
+from satp.contracts.layout import RunLayout
 from satp.contracts.agents import AGENT_GROUPS
 from satp.contracts.cache_store import CacheStore
 from satp.console import say
@@ -153,12 +154,12 @@ def run_floors(run_dir: str | Path, methods: list[str] | tuple[str, ...] = FLOOR
     bad = sorted(set(methods) - set(FLOORS))
     if bad:
         raise ValueError(f"unknown floor(s) {bad}; expected some of {list(FLOORS)}")
-    store = CacheStore(run_dir / "cache")
+    store = CacheStore(RunLayout(run_dir).cache)
     windows = WindowStore(run_data_dir(run_dir) / "windows")
-    mpath = run_dir / "floors.manifest.json"
+    mpath = RunLayout(run_dir).floors_manifest
     manifest = make_manifest("floors", _inputs(run_dir, store, windows),
                              {"methods": list(methods), "seed": seed, "gbt": GBT_PARAMS})
-    paths = {m: run_dir / "diagnostics" / f"{m}__default.parquet" for m in methods}
+    paths = {m: RunLayout(run_dir).diagnostics / f"{m}__default.parquet" for m in methods}
     if not force and manifest_matches(mpath, manifest) and all(p.exists() for p in paths.values()):
         return {m: str(p) for m, p in paths.items()}
     feats = cache_features(store, windows)
@@ -189,7 +190,7 @@ def feature_table(run_dir: str | Path) -> pl.DataFrame:
     from satp.contracts.paths import run_data_dir
 
     run_dir = Path(run_dir)
-    store = CacheStore(run_dir / "cache")
+    store = CacheStore(RunLayout(run_dir).cache)
     feats = cache_features(store, WindowStore(run_data_dir(run_dir) / "windows"))
     err = np.asarray(store.array("err"), dtype=np.float64)
     idx = store.index.sort("row")

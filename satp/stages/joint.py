@@ -14,6 +14,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from satp.contracts.layout import RunLayout
 from satp.contracts.methods import variant_name
 from satp.contracts.outputs import outputs_of, table_path
 from satp.contracts.paths import write_run_json
@@ -97,10 +98,10 @@ def train_joint(
     variant = variant_name(scfg.fusion, scfg.estimator, scfg.label, joint=True)
     dhash = data_hash(store.path)
     radius, max_hop = float(wm["neighbor_radius"]), int(wm["max_hop"])
-    out = run_dir / "joint"
+    out = RunLayout(run_dir).joint
     manifest = make_manifest("joint", {"windows": dhash}, {"grip": gcfg.to_dict(), "sa": scfg.to_dict(),
                                                            "train": tcfg.to_dict(), "lambda": lam, "radius": radius})
-    diag_path = run_dir / "diagnostics" / f"sa__{variant}.parquet"
+    diag_path = RunLayout(run_dir).diagnostics / f"sa__{variant}.parquet"
     pred_path = table_path(run_dir, "predictions", "joint", "default")
 
     def write_outputs(joint: JointModel, result: dict) -> dict:
@@ -173,7 +174,7 @@ def train_joint(
               "best_checkpoint_hash": file_hash(work / "best.pt")}
     write_json(work / "manifest.json", {**manifest, "result": result})
     # the old joint model's predictions and diagnostics go in the same step as the swap
-    stale = [*outputs_of(run_dir, "joint"), *sorted((run_dir / "diagnostics").glob("sa__*-joint.parquet"))]
+    stale = [*outputs_of(run_dir, "joint"), *sorted((RunLayout(run_dir).diagnostics).glob("sa__*-joint.parquet"))]
     commit_staging(work, out, stale)
     result = write_outputs(joint, result)
     return {**result, "skipped": False, "manifest": str(out / "manifest.json")}

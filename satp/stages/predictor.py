@@ -25,12 +25,14 @@ import time
 from pathlib import Path
 
 
+from satp.contracts.layout import RunLayout
 from satp.contracts.paths import record_path, write_run_json
 from satp.device import resolve
 from satp.io import file_hash, git_commit, make_manifest, manifest_matches, read_json, write_json
+from satp.models.simple import GRUPredictor
 from satp.models.grip import GripConfig, count_parameters
 from satp.engine.frozen import build_adapter, grip_config_for
-from satp.engine.training import (IndexDataset, TrainConfig, begin_staging, checkpoint_stale, commit_staging, fit, seed_everything)
+from satp.engine.training import (IndexDataset, TrainConfig, begin_staging, checkpoint_stale, load_checkpoint, commit_staging, fit, seed_everything)
 from satp.contracts.outputs import outputs_of
 from satp.contracts.window_store import WindowStore
 from satp.engine.batches import batch_loss, data_hash, evaluate, gather_batch, split_ids, windows_path
@@ -75,7 +77,7 @@ def train_predictor(
     cfg = grip_config_for(wm, config)
     dhash = data_hash(store.path)
     radius, max_hop = float(wm["neighbor_radius"]), int(wm["max_hop"])
-    pdir = run_dir / "predictor"
+    pdir = RunLayout(run_dir).predictor
     manifest = make_manifest("predictor", {"windows": dhash},
                              {"grip": cfg.to_dict(), "train": tcfg.to_dict(), "radius": radius})
     if not force and manifest_matches(pdir / "manifest.json", manifest) and (pdir / "best.pt").exists():
@@ -117,4 +119,24 @@ def train_predictor(
 
 def remove_predictor(run_dir: str | Path) -> None:
     """Delete RUN_DIR/predictor (used by tests and `--force` flows)."""
-    shutil.rmtree(Path(run_dir) / "predictor", ignore_errors=True)
+    shutil.rmtree(RunLayout(run_dir).predictor, ignore_errors=True)
+
+
+def train_gru_predictor(windows_dir: str | Path, out_dir: str | Path, epochs: int = 5, batch_size: int = 32,
+                        lr: float = 1e-3, seed: int = 0, hidden: int = 64, device: str = "auto",
+                        quiet: bool = False) -> tuple[GRUPredictor, dict]:
+    """Train a :class:`GRUPredictor` on the train split (best checkpoint by val ADE, m) in ``out_dir``.
+
+    Returns (the best model in eval mode, fit's result dict).
+    """
+    store = WindowStore(windows_dir)
+    dev = resolve(device)
+    seed_everything(seed)
+    model = GRUPredictor(hidden=hidden, future=int(store.meta["future"])).to(dev)
+    tr, va = split_ids(store, "train"), split_ids(store, "val")
+    cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed)
+    res = fit(model, IndexDataset(tr), lambda m, ids: batch_loss(m, gather_batch(store, ids)),
+              lambda m: {"val_ade": evaluate(m, store, va)["ade"]}, out_dir, cfg, metric="val_ade",
+              meta={"hidden": hidden, "future": model.future}, desc="gru predictor", quiet=quiet)
+    model.load_state_dict(load_checkpoint(Path(out_dir) / "best.pt", map_location=dev)["model"])
+    return model.eval(), res

@@ -46,6 +46,7 @@ import numpy as np
 import polars as pl
 import torch
 
+from satp.contracts.layout import RunLayout
 from satp.console import progress, say
 from satp.contracts.cache_store import CacheStore
 from satp.contracts.methods import SA_DEFAULT, SOURCES, parse_variant, variant_name
@@ -64,7 +65,7 @@ VAL_HOLDOUT = 0.2  # source=val: fraction of val samples held out for the valida
 
 # -- names and folders --------------------------------------------------------------------
 def sa_dir(run_dir: str | Path, variant: str) -> Path:
-    return Path(run_dir) / "sa" / variant
+    return RunLayout(run_dir).sa_root / variant
 
 
 def cache_hash(cache_dir: str | Path) -> str:
@@ -263,7 +264,7 @@ def train_sa(
     if select not in ("sas", "loss"):
         raise ValueError(f"select {select!r}; expected 'sas' or 'loss'")
     variant = variant_name(fusion, estimator, label, source, frame=frame, kinematics=kinematics)
-    store = CacheStore(run_dir / "cache")
+    store = CacheStore(RunLayout(run_dir).cache)
     shp = store.meta.get("shapes", {})
     T_h, F = (shp.get("graph_features") or list(store.array("graph_features").shape))[1:]
     base = (config or SAConfig()).to_dict()
@@ -341,7 +342,7 @@ def diagnose_sa(run_dir: str | Path, variant: str = SA_DEFAULT, device: str = "a
     """
     run_dir = Path(run_dir)
     joint = parse_variant(variant)["joint"]
-    cdir = run_dir / "joint" / "cache" if joint else run_dir / "cache"
+    cdir = RunLayout(run_dir).joint / "cache" if joint else RunLayout(run_dir).cache
     return diagnose_cache(run_dir, variant, cdir, run_dir, device)
 
 
@@ -357,7 +358,7 @@ def diagnose_cache(run_dir: str | Path, variant: str, cache_dir: str | Path, out
     """
     run_dir, cdir = Path(run_dir), Path(cache_dir)
     joint = parse_variant(variant)["joint"]
-    ckdir = run_dir / "joint" if joint else sa_dir(run_dir, variant)
+    ckdir = RunLayout(run_dir).joint if joint else sa_dir(run_dir, variant)
     store = CacheStore(cdir)
     seed = load_checkpoint(ckdir / "best.pt")["train_config"]["seed"] if (ckdir / "best.pt").exists() else 0
     return _write_diag(load_sa(run_dir, variant, device), store, Path(out_run_dir), variant,

@@ -1,4 +1,4 @@
-"""satp.data.graph.fixed_graph against a brute-force pairwise-distance + BFS hop computation."""
+"""satp.contracts.graph.fixed_graph against a brute-force pairwise-distance + BFS hop computation."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from satp.data.graph import fixed_graph
+from satp.contracts.graph import fixed_graph
 
 
 def brute_graph(pos: np.ndarray, present: np.ndarray, radius: float, max_hop: int,

@@ -30,7 +30,7 @@ import satp.engine.runners as RN
 import satp.eval.uncertainty as U
 from satp.stages.baselines import ae as BAE, ensemble as BEN, mc_dropout as BMC, mu as BMU
 from satp.contracts.paths import write_run_json
-from satp.data.graph import fixed_graph
+from satp.contracts.graph import fixed_graph
 from satp.models.ae import AEConfig, HistoryDecoder
 from satp.models.grip import GripConfig, GripPredictor
 from satp.models.base import GripAdapter

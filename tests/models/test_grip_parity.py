@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from satp.data.graph import fixed_graph
+from satp.contracts.graph import fixed_graph
 from satp.models.base import GripAdapter, last_observed
 from satp.models.grip import GripConfig, GripPredictor
 from satp.contracts.window_store import WindowStore

@@ -21,7 +21,7 @@ import torch
 import satp.engine.batches as B
 from satp.stages.cache import cache_predictor
 from satp.contracts.cache_store import CacheStore
-from satp.data.graph import fixed_graph
+from satp.contracts.graph import fixed_graph
 from satp.data.ingest import ingest_sind
 from satp.models.base import GripAdapter
 from satp.models.cv import ConstantVelocity

@@ -11,7 +11,8 @@ import satp.stages.sa as S
 from satp.stages.cache import cache_predictor
 from satp.contracts.cache_store import CacheStore
 from satp.models.base import Predictor
-from satp.models.simple import GRUPredictor, train_gru_predictor
+from satp.models.simple import GRUPredictor
+from satp.stages.predictor import train_gru_predictor
 from satp.contracts.window_store import WindowStore
 from tests._dummies import make_windows
 

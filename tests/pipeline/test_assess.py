@@ -15,7 +15,7 @@ import numpy as np
 import polars as pl
 import pytest
 
-from satp.stages.assess import assess
+from satp.pipeline.assess import assess
 from satp.io import file_hash, tree_hash
 from satp.pipeline.runner import PIPELINE_DIR, run_pipeline
 from satp.data.synth import synth_interaction

@@ -58,7 +58,7 @@ from typing import Callable
 import numpy as np
 import polars as pl
 
-from satp.contracts.layout import RunLayout
+from satp.contracts.layout import DataLayout, OutLayout, RunLayout
 from satp.stages.baselines import REGISTRY
 from satp import console
 from satp.contracts.paths import RUN_JSON, RUN_JSON_VERSION, record_path, write_run_json
@@ -112,9 +112,9 @@ def open_run(run: str | Path) -> TrainedRun:
     from satp.engine.training import load_checkpoint
 
     run = Path(run)
-    if (run / "run" / "predictor").is_dir() and not (run / "predictor").is_dir():
+    if (run / "run" / "predictor").is_dir() and not (RunLayout(run).predictor).is_dir():
         run = run / "run"
-    best = run / "predictor" / "best.pt"
+    best = RunLayout(run).predictor_checkpoint()
     if not best.exists():
         raise FileNotFoundError(f"{best}: not a trained run (no predictor checkpoint); give a `satp run` out "
                                 "folder or its run/ folder")
@@ -124,12 +124,12 @@ def open_run(run: str | Path) -> TrainedRun:
         data = None
     methods = available_methods(run)
     sa = [m[3:] for m in methods if m.startswith("sa:")]
-    joint = run / "joint" / "best.pt"
+    joint = RunLayout(run).joint / "best.pt"
     joint_variant = load_checkpoint(joint)["meta"]["variant"] if joint.exists() else None
     tr = TrainedRun(run, data, dict(load_checkpoint(best)["meta"]), sa, joint_variant,
                     [m for m in BASELINES if m in methods], {})
     tr.checkpoints = _checkpoint_hashes(tr)
-    fman = run / "floors.manifest.json"
+    fman = RunLayout(run).floors_manifest
     if fman.exists():
         f = read_json(fman)
         tr.floors = {"methods": list(f["params"]["methods"]), "seed": int(f["params"].get("seed", 0)), "key": f["key"]}
@@ -139,10 +139,10 @@ def open_run(run: str | Path) -> TrainedRun:
 def _checkpoint_hashes(tr: TrainedRun) -> dict[str, str]:
     """{name: SHA-256} of every checkpoint assess uses (mc_dropout: its config; it is the predictor)."""
     r = tr.run
-    files = {"predictor": r / "predictor" / "best.pt"}
-    files.update({f"sa/{v}": r / "sa" / v / "best.pt" for v in tr.sa_variants})
+    files = {"predictor": RunLayout(r).predictor_checkpoint()}
+    files.update({f"sa/{v}": RunLayout(r).sa_root / v / "best.pt" for v in tr.sa_variants})
     if tr.joint_variant:
-        files["joint"] = r / "joint" / "best.pt"
+        files["joint"] = RunLayout(r).joint / "best.pt"
     for b in tr.baselines:
         home = RunLayout(r).baseline(b)  # files in a sub-folder (ensemble members) are keyed "<b>/<folder>"
         files.update({b if p.parent == home else f"{b}/{p.parent.name}": p for p in REGISTRY[b].checkpoints(RunLayout(r))})
@@ -162,7 +162,7 @@ def trained_settings(tr: TrainedRun) -> tuple[dict, dict]:
     windows.update(neighbor_radius=float(tr.meta["radius"]), max_hop=int(tr.meta["max_hop"]))
     src.update({f"windows.{k}": ckpt for k in WINDOW_KEYS} | {"resample.hz": ckpt})
     resample = {"hz": float(wm.get("hz", 2.0)), "max_gap": DEFAULT_MAX_GAP}
-    rman = tr.data / "tracks_2hz" / "manifest.json" if tr.data else None
+    rman = DataLayout(tr.data).tracks_2hz / "manifest.json" if tr.data else None
     if rman is not None and rman.exists():
         resample["max_gap"] = float(read_json(rman)["params"]["max_gap"])
         src["resample.max_gap"] = str(rman)
@@ -261,7 +261,7 @@ def longest_track(data_dir: Path) -> int:
     from satp.contracts.tables import scan
 
     try:
-        lf = scan(data_dir / "tracks_2hz")
+        lf = scan(DataLayout(data_dir).tracks_2hz)
     except FileNotFoundError:
         return 0
     g = ("record", "track_id")
@@ -307,9 +307,9 @@ def reference_scale(run_dir: Path) -> float | None:
     """95th percentile (m) of the movement per grid step of the run's training agents (RUN/cache, split train)."""
     from satp.contracts.cache_store import CacheStore
 
-    if not (run_dir / "cache" / "meta.json").exists():
+    if not (RunLayout(run_dir).cache / "meta.json").exists():
         return None
-    store = CacheStore(run_dir / "cache")
+    store = CacheStore(RunLayout(run_dir).cache)
     rows = store.rows("train")
     if not len(rows):
         return None
@@ -390,15 +390,15 @@ class _Ctx:
 
     @property
     def data(self) -> Path:
-        return self.out / "data"
+        return OutLayout(self.out).data
 
     @property
     def run(self) -> Path:
-        return self.out / "run"
+        return OutLayout(self.out).run
 
     @property
     def report(self) -> Path:
-        return self.out / "report"
+        return OutLayout(self.out).report
 
     def rel(self, p: Path) -> str:
         return record_path(p, self.out)
@@ -453,7 +453,7 @@ def _windows(c: _Ctx) -> dict:
 
 
 def _fit(c: _Ctx) -> dict:
-    new = windows_scale(c.data / "windows")
+    new = windows_scale(DataLayout(c.data).windows)
     return check_scale(new, reference_scale(c.trained.run), c.settings["resample"]["hz"], c.raw)
 
 
@@ -467,7 +467,7 @@ def _predictor(c: _Ctx) -> dict:
 def _sa(c: _Ctx) -> dict:
     from satp.stages.sa import diagnose_cache
 
-    return {v: diagnose_cache(c.trained.run, v, c.run / "cache", c.run, c.device)["summary"].get("test", {})
+    return {v: diagnose_cache(c.trained.run, v, RunLayout(c.run).cache, c.run, c.device)["summary"].get("test", {})
             for v in c.trained.sa_variants}
 
 
@@ -477,9 +477,9 @@ def _joint(c: _Ctx) -> dict:
     from satp.engine.frozen import load_joint_adapter
 
     adapter, meta = load_joint_adapter(c.trained.run, c.device)
-    res = cache_predictor(adapter, c.data / "windows", c.run / "joint" / "cache", c.run, "joint", "default",
+    res = cache_predictor(adapter, DataLayout(c.data).windows, RunLayout(c.run).joint / "cache", c.run, "joint", "default",
                           meta={"joint_checkpoint_hash": meta["checkpoint_hash"], "lambda": meta["lambda"]}, quiet=True)
-    diag = diagnose_cache(c.trained.run, c.trained.joint_variant, c.run / "joint" / "cache", c.run, c.device)
+    diag = diagnose_cache(c.trained.run, c.trained.joint_variant, RunLayout(c.run).joint / "cache", c.run, c.device)
     return {"joint": res["metrics"].get("test", {}), c.trained.joint_variant: diag["summary"].get("test", {})}
 
 
@@ -495,8 +495,8 @@ def _floors(c: _Ctx) -> dict:
     from satp.contracts.outputs import write_diagnostics
     from satp.contracts.window_store import WindowStore
 
-    store = CacheStore(c.run / "cache")
-    feats = F.cache_features(store, WindowStore(c.data / "windows"))
+    store = CacheStore(RunLayout(c.run).cache)
+    feats = F.cache_features(store, WindowStore(DataLayout(c.data).windows))
     scores, index = F.simple_scores(feats), store.index.sort("row")
     T = int(store.array("err").shape[1])
     meta = {"stage": "floors", "trained_floors_key": c.trained.floors["key"], "features": list(F.FEATURES)}
@@ -521,8 +521,8 @@ def _fitted_floor(c: _Ctx) -> list:
     if c.trained.data is None:
         raise FileNotFoundError(f"{c.trained.run / RUN_JSON}: the run's data folder is missing; floor_fitted needs "
                                 "its training windows")
-    old = CacheStore(c.trained.run / "cache")
-    feats = F.cache_features(old, WindowStore(c.trained.data / "windows"))
+    old = CacheStore(RunLayout(c.trained.run).cache)
+    feats = F.cache_features(old, WindowStore(DataLayout(c.trained.data).windows))
     rows, _ = source_rows(old, "train", c.trained.floors["seed"])
     X = np.stack([feats[k] for k in F.FEATURES], axis=1)
     return F.fit_floor(X[rows], np.asarray(old.array("err"), dtype=np.float64)[rows], c.trained.floors["seed"])
@@ -603,7 +603,7 @@ def _both(*fns: Callable[[_Ctx], list[Path]]) -> Callable[[_Ctx], list[Path]]:
 
 
 def _sa_files(c: _Ctx, joint: bool) -> list[Path]:
-    return sorted(p for p in (c.run / "diagnostics").glob("sa__*.parquet") if p.stem.endswith("-joint") == joint)
+    return sorted(p for p in (RunLayout(c.run).diagnostics).glob("sa__*.parquet") if p.stem.endswith("-joint") == joint)
 
 
 _BASELINE_TABLES = {b.name: _both(_tables("predictions", *([b.name] if b.predictions else [])),
@@ -614,36 +614,36 @@ STEPS: list[_Step] = [
     _Step("ingest", (), _ingest, lambda c: [c.data / "tracks", c.data / "ingest_report.json"],
           inputs=lambda c: {"raw": tree_hash(c.raw)}, params=lambda c: {"dataset": c.dataset},
           clear=lambda c: [c.data]),
-    _Step("resample", ("ingest",), _resample, lambda c: [c.data / "tracks_2hz"],
+    _Step("resample", ("ingest",), _resample, lambda c: [DataLayout(c.data).tracks_2hz],
           params=lambda c: c.settings["resample"]),
-    _Step("windows", ("resample",), _windows, lambda c: [c.data / "windows"],
+    _Step("windows", ("resample",), _windows, lambda c: [DataLayout(c.data).windows],
           params=lambda c: {**c.settings["windows"], "splits": {"test_only": [c.dataset]}}),
     _Step("fit", ("windows",), _fit, lambda c: [],
           inputs=lambda c: {"train_cache": _cache_key(c.trained.run)}, params=lambda c: {"factor": SCALE_FACTOR}),
     _Step("predictor", ("fit",), _predictor,
-          lambda c: [c.run / "cache", *_tables("predictions", "predictor", "cv")(c)],
+          lambda c: [RunLayout(c.run).cache, *_tables("predictions", "predictor", "cv")(c)],
           inputs=_ckpts("predictor"), params=lambda c: {"device": _device_type(c.device)}),
     _Step("sa", ("predictor",), _sa,
-          lambda c: [c.run / "diagnostics" / f"sa__{v}.parquet" for v in c.trained.sa_variants],
+          lambda c: [RunLayout(c.run).diagnostics / f"sa__{v}.parquet" for v in c.trained.sa_variants],
           inputs=_ckpts("sa"), params=lambda c: {"device": _device_type(c.device)},
           enabled=lambda c: bool(c.trained.sa_variants), clear=lambda c: _sa_files(c, False)),
     _Step("floors", ("predictor",), _floors,
-          lambda c: [c.run / "diagnostics" / f"{m}__default.parquet" for m in c.trained.floors["methods"]],
+          lambda c: [RunLayout(c.run).diagnostics / f"{m}__default.parquet" for m in c.trained.floors["methods"]],
           inputs=lambda c: {"trained_floors": c.trained.floors["key"]},
           enabled=lambda c: c.trained.floors is not None,
-          clear=lambda c: sorted((c.run / "diagnostics").glob("floor_*__default.parquet"))),
+          clear=lambda c: sorted((RunLayout(c.run).diagnostics).glob("floor_*__default.parquet"))),
     _Step("joint", ("fit",), _joint,
-          lambda c: [c.run / "joint", *_tables("predictions", "joint")(c),
-                     c.run / "diagnostics" / f"sa__{c.trained.joint_variant}.parquet"],
+          lambda c: [RunLayout(c.run).joint, *_tables("predictions", "joint")(c),
+                     RunLayout(c.run).diagnostics / f"sa__{c.trained.joint_variant}.parquet"],
           inputs=_ckpts("joint"), params=lambda c: {"device": _device_type(c.device)},
           enabled=lambda c: c.trained.joint_variant is not None,
-          clear=lambda c: [c.run / "joint", *_tables("predictions", "joint")(c), *_sa_files(c, True)]),
+          clear=lambda c: [RunLayout(c.run).joint, *_tables("predictions", "joint")(c), *_sa_files(c, True)]),
     *[_Step(b, ("fit",), _baseline(b), _BASELINE_TABLES[b],
             inputs=_ckpts(b, *(("predictor",) if REGISTRY[b].uses_predictor else ())),
             params=lambda c: {"device": _device_type(c.device), "seed": c.settings["evaluate"]["seed"]},
             enabled=lambda c, b=b: b in c.trained.baselines)
       for b in BASELINES],
-    _Step("evaluate", _METHOD_STEPS, _evaluate, lambda c: [c.run / "metrics.parquet", c.run / "metrics.manifest.json"],
+    _Step("evaluate", _METHOD_STEPS, _evaluate, lambda c: [RunLayout(c.run).metrics, c.run / "metrics.manifest.json"],
           params=lambda c: c.settings["evaluate"],
           enabled=lambda c: bool(c.trained.sa_variants or c.trained.joint_variant or c.trained.baselines
                                  or c.trained.floors)),
@@ -656,7 +656,7 @@ STEP_NAMES = [s.name for s in STEPS]
 def _cache_key(run_dir: Path) -> str:
     from satp.stages.sa import cache_hash
 
-    return cache_hash(run_dir / "cache") if (run_dir / "cache" / "meta.json").exists() else "none"
+    return cache_hash(RunLayout(run_dir).cache) if (RunLayout(run_dir).cache / "meta.json").exists() else "none"
 
 
 def _device_type(device: str) -> str:
@@ -686,7 +686,7 @@ def _log(out: Path, msg: str) -> None:
 
 def _run_step(c: _Ctx, step: _Step, force: bool) -> tuple[str, float]:
     """Run one step unless its manifest key matches and its outputs exist; -> (status, seconds)."""
-    man_path = c.out / "manifests" / f"{step.name}.json"
+    man_path = OutLayout(c.out).manifests / f"{step.name}.json"
     if not step.enabled(c):
         _remove([*(step.clear or step.outputs)(c), man_path])
         return "disabled", 0.0
@@ -716,7 +716,7 @@ def _run_step(c: _Ctx, step: _Step, force: bool) -> tuple[str, float]:
 def _clear_after(c: _Ctx, i: int) -> None:
     """After a failed step ``i``: remove what later steps wrote for earlier inputs (OUT never mixes two recordings)."""
     for step in STEPS[i + 1:]:
-        _remove([*(step.clear or step.outputs)(c), c.out / "manifests" / f"{step.name}.json"])
+        _remove([*(step.clear or step.outputs)(c), OutLayout(c.out).manifests / f"{step.name}.json"])
     if i <= STEP_NAMES.index("predictor"):
         _remove([c.run / RUN_JSON])
 
