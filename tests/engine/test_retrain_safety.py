@@ -13,15 +13,13 @@ import satp.engine.batches as B
 import satp.stages.predictor as P
 import satp.stages.sa as S
 from satp.eval.bench import bench_inference
-from satp.stages.cache import build_cache
 from satp.contracts.cache_store import CacheStore
 from satp.io import file_hash
-from satp.models.grip import GripConfig
 from satp.models.sa import SAConfig
-from tests._dummies import make_windows
+from tests.conftest import TINY_GRIP
 
 torch.set_num_threads(1)
-TINY = GripConfig(channels=16, hidden=8, n_blocks=1)
+TINY = TINY_GRIP
 SMALL_SA = SAConfig(gf_hidden=8, hidden=8)
 VARIANT = "concat-lstm-distance"
 PRED_KW = dict(epochs=1, batch_size=6, device="cpu", config=TINY, quiet=True)
@@ -29,13 +27,10 @@ SA_KW = dict(epochs=1, batch_size=8, device="cpu", config=SMALL_SA, quiet=True)
 
 
 @pytest.fixture(scope="module")
-def base(tmp_path_factory):
-    root = tmp_path_factory.mktemp("retrain")
-    make_windows(root / "data" / "windows", n_samples=18, V=8, seed=2)
-    P.train_predictor(root / "data", root / "run", **PRED_KW)
-    build_cache(root / "run", device="cpu", batch_size=6, quiet=True)
-    S.train_sa(root / "run", **SA_KW)
-    return root
+def base(tiny_cached_run):
+    """The session's tiny run (tests/conftest.py: trained with PRED_KW) plus one SA variant."""
+    S.train_sa(tiny_cached_run / "run", **SA_KW)
+    return tiny_cached_run
 
 
 @pytest.fixture

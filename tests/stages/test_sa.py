@@ -24,19 +24,17 @@ from satp.models.grip import GripConfig, GripPredictor
 from satp.models.sa import (ESTIMATORS, FUSIONS, LABEL_DIM, LABELS, SAConfig, SAModule, count_parameters,
                             make_label, sa_loss, scores, step_estimates)
 from tests._dummies import make_windows
+from tests.conftest import TINY_GRIP
 
 torch.set_num_threads(1)
-TINY = GripConfig(channels=16, hidden=8, n_blocks=1)
+TINY = TINY_GRIP
 SMALL_SA = SAConfig(gf_hidden=8, hidden=8)
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    root = tmp_path_factory.mktemp("sa")
-    make_windows(root / "data" / "windows", n_samples=18, V=8, seed=2)
-    P.train_predictor(root / "data", root / "run", epochs=1, batch_size=6, device="cpu", config=TINY, quiet=True)
-    build_cache(root / "run", device="cpu", batch_size=6, quiet=True)
-    return root
+def run(tiny_cached_run):
+    """18 windows, V = 8, seed 2; 1-epoch TINY predictor; its cache (tests/conftest.py)."""
+    return tiny_cached_run
 
 
 @pytest.fixture(scope="module")
