@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import math
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -313,3 +315,28 @@ def test_cli_help_has_examples():
     for cmd in (["train", "baseline", "--help"], ["diagnose", "--help"], ["bench-inference", "--help"]):
         res = CliRunner().invoke(app, cmd)
         assert res.exit_code == 0 and "Example:" in res.output
+
+
+def test_changed_windows_retrain_the_baseline_never_resume_it(tmp_path):
+    """A baseline trained on other windows is retrained, not resumed from its old last.pt (issue 14)."""
+    data, run = tmp_path / "data", tmp_path / "run"
+    make_windows(data / "windows", n_samples=12, V=8, seed=3)
+    train_predictor(data, run, epochs=1, batch_size=4, device="cpu", quiet=True)
+    first = B.train_baseline("mu", data, run, epochs=1, device="cpu", quiet=True)
+    old_hash = json.loads((run / "baselines" / "mu" / "manifest.json").read_text())["inputs"]["windows"]
+    old_best = (run / "baselines" / "mu" / "best.pt").read_bytes()
+    # a killed retrain on the old windows leaves a staged last.pt behind
+    staged = run / "baselines" / ".mu.new"
+    shutil.copytree(run / "baselines" / "mu", staged)
+    (staged / "pending.json").write_text(json.dumps({"key": "an-old-key"}))
+    shutil.rmtree(data / "windows")
+    make_windows(data / "windows", n_samples=12, V=8, seed=4)
+    second = B.train_baseline("mu", data, run, epochs=1, device="cpu", quiet=True)
+    man = json.loads((run / "baselines" / "mu" / "manifest.json").read_text())
+    assert first["skipped"] is False and second["skipped"] is False
+    assert man["inputs"]["windows"] != old_hash
+    log = [json.loads(line) for line in (run / "baselines" / "mu" / "train_log.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in log if "epoch" in r] == [1]  # one fresh epoch: the old log was not continued
+    # resuming the finished stale last.pt would have trained nothing and kept the old weights
+    assert (run / "baselines" / "mu" / "best.pt").read_bytes() != old_best
+    assert not staged.exists()
