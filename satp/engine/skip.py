@@ -21,21 +21,26 @@ from satp.io import manifest_matches, read_json, write_json
 
 
 def train_or_skip(out_dir: Path, manifest: dict, force: bool, work: Callable[[Path], dict],
-                  tcfg: TrainConfig | None = None, stale_outputs: Callable[[], list] = list) -> dict:
+                  tcfg: TrainConfig | None = None, stale_outputs: Callable[[], list] = list,
+                  stale_meta: tuple[dict, tuple[str, ...]] = ({}, ()), require: str | None = None) -> dict:
     """Run ``work(folder)`` unless ``out_dir/manifest.json`` matches ``manifest``; record its result there.
 
     ``work`` trains into the staging folder it is given and returns a JSON-able result;
     ``stale_outputs()`` lists the tables made from the old model, removed when the new one
-    is committed. Returns the result plus ``skipped`` (bool).
+    is committed. A staging folder left by a kill is resumed only when it was started for
+    the same manifest key, the same ``tcfg`` and the same ``meta[k]`` for ``stale_meta =
+    (meta, keys)``. ``require``: a file that must exist in ``out_dir`` for a skip (e.g.
+    ``best.pt``). Returns the result plus ``skipped`` (bool).
     """
-    if not force and manifest_matches(out_dir / "manifest.json", manifest):
+    if (not force and manifest_matches(out_dir / "manifest.json", manifest)
+            and (require is None or (out_dir / require).exists())):
         return {**read_json(out_dir / "manifest.json").get("result", {}), "skipped": True}
 
     def stale(d: Path) -> bool:
         pending = d / "pending.json"
         if pending.exists() and read_json(pending).get("key") != manifest["key"]:
             return True
-        return tcfg is not None and checkpoint_stale(d, tcfg, {}, ())
+        return tcfg is not None and checkpoint_stale(d, tcfg, *stale_meta)
 
     stage = begin_staging(out_dir, force, stale)
     write_json(stage / "pending.json", {"key": manifest["key"]})

@@ -28,11 +28,12 @@ from pathlib import Path
 from satp.contracts.layout import RunLayout
 from satp.contracts.paths import record_path, write_run_json
 from satp.device import resolve
-from satp.io import file_hash, git_commit, make_manifest, manifest_matches, read_json, write_json
+from satp.io import file_hash, git_commit, make_manifest, write_json
 from satp.models.simple import GRUPredictor
 from satp.models.grip import GripConfig, count_parameters
+from satp.engine.skip import train_or_skip
 from satp.engine.frozen import build_adapter, grip_config_for
-from satp.engine.training import (IndexDataset, TrainConfig, begin_staging, checkpoint_stale, load_checkpoint, commit_staging, fit, seed_everything)
+from satp.engine.training import (IndexDataset, TrainConfig, load_checkpoint, fit, seed_everything)
 from satp.contracts.outputs import outputs_of
 from satp.contracts.window_store import WindowStore
 from satp.engine.batches import batch_loss, data_hash, evaluate, gather_batch, split_ids, windows_path
@@ -80,41 +81,39 @@ def train_predictor(
     pdir = RunLayout(run_dir).predictor
     manifest = make_manifest("predictor", {"windows": dhash},
                              {"grip": cfg.to_dict(), "train": tcfg.to_dict(), "radius": radius})
-    if not force and manifest_matches(pdir / "manifest.json", manifest) and (pdir / "best.pt").exists():
-        write_run_json(run_dir, data_dir)
-        old = read_json(pdir / "manifest.json")
-        return {**old.get("result", {}), "skipped": True, "manifest": str(pdir / "manifest.json")}
     meta = {"grip_config": cfg.to_dict(), "train_config": tcfg.to_dict(), "data_hash": dhash,
             "git_commit": git_commit(), "radius": radius, "max_hop": max_hop, "windows_meta": wm,
             "data_dir": record_path(data_dir, pdir)}
     write_run_json(run_dir, data_dir)
-    # train beside the old model (RUN_DIR/.predictor.new/, resumable); it replaces predictor/ when done
-    work = begin_staging(pdir, force, lambda d: checkpoint_stale(d, tcfg, meta, ("grip_config", "data_hash")))
-    seed_everything(seed)
-    adapter = build_adapter(cfg, radius, max_hop).to(dev)
-    train_ids, val_ids = split_ids(store, "train"), split_ids(store, "val")
 
-    def loss_fn(_model, ids):
-        return batch_loss(adapter, gather_batch(store, ids))
+    def work(folder: Path) -> dict:
+        seed_everything(seed)
+        adapter = build_adapter(cfg, radius, max_hop).to(dev)
+        train_ids, val_ids = split_ids(store, "train"), split_ids(store, "val")
 
-    def val_fn(_model):
-        r = evaluate(adapter, store, val_ids, batch_size=max(64, batch_size))
-        return {"val_ade": r["ade"], "val_fde": r["fde"]}
+        def loss_fn(_model, ids):
+            return batch_loss(adapter, gather_batch(store, ids))
 
-    t0 = time.perf_counter()
-    res = fit(adapter.model, IndexDataset(train_ids), loss_fn, val_fn, work, tcfg, metric="val_ade",
-              meta=meta, desc="predictor", quiet=quiet)
-    wall = time.perf_counter() - t0
-    train_s = sum(h["seconds"] for h in res["history"][-res["epochs_run"]:]) if res["epochs_run"] else 0.0
-    result = {"best": res["best"], "history": res["history"], "parameters": count_parameters(adapter.model),
-              "epochs_run": res["epochs_run"], "wall_s": wall,
-              "samples_per_s": res["epochs_run"] * len(train_ids) / train_s if train_s else None,
-              "best_checkpoint_hash": file_hash(work / "best.pt")}
-    manifest["result"] = result
-    write_json(work / "config.json", {k: v for k, v in meta.items() if k != "git_commit"})
-    write_json(work / "manifest.json", manifest)
-    commit_staging(work, pdir, [*outputs_of(run_dir), *outputs_of(run_dir, "mc_dropout")])
-    return {**result, "skipped": False, "manifest": str(pdir / "manifest.json")}
+        def val_fn(_model):
+            r = evaluate(adapter, store, val_ids, batch_size=max(64, batch_size))
+            return {"val_ade": r["ade"], "val_fde": r["fde"]}
+
+        t0 = time.perf_counter()
+        res = fit(adapter.model, IndexDataset(train_ids), loss_fn, val_fn, folder, tcfg, metric="val_ade",
+                  meta=meta, desc="predictor", quiet=quiet)
+        wall = time.perf_counter() - t0
+        train_s = sum(h["seconds"] for h in res["history"][-res["epochs_run"]:]) if res["epochs_run"] else 0.0
+        write_json(folder / "config.json", {k: v for k, v in meta.items() if k != "git_commit"})
+        return {"best": res["best"], "history": res["history"], "parameters": count_parameters(adapter.model),
+                "epochs_run": res["epochs_run"], "wall_s": wall,
+                "samples_per_s": res["epochs_run"] * len(train_ids) / train_s if train_s else None,
+                "best_checkpoint_hash": file_hash(folder / "best.pt")}
+
+    # trains beside the old model (RUN_DIR/.predictor.new/, resumable); it replaces predictor/ when done
+    result = train_or_skip(pdir, manifest, force, work, tcfg,
+                           lambda: [*outputs_of(run_dir), *outputs_of(run_dir, "mc_dropout")],
+                           stale_meta=(meta, ("grip_config", "data_hash")), require="best.pt")
+    return {**result, "manifest": str(pdir / "manifest.json")}
 
 
 def remove_predictor(run_dir: str | Path) -> None:

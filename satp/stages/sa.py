@@ -51,12 +51,13 @@ from satp.console import progress, say
 from satp.contracts.cache_store import CacheStore
 from satp.contracts.methods import SA_DEFAULT, SOURCES, parse_variant, variant_name
 from satp.device import resolve
-from satp.io import file_hash, git_commit, make_manifest, manifest_matches, params_hash, read_json, write_json
+from satp.io import file_hash, git_commit, make_manifest, params_hash, write_json
 from satp.models.sa import (SAConfig, SAModule, count_parameters, make_label, sa_loss, scores,
                             step_estimates)
 from satp.contracts.outputs import write_diagnostics
+from satp.engine.skip import train_or_skip
 from satp.engine.frozen import load_sa
-from satp.engine.training import (IndexDataset, TrainConfig, begin_staging, checkpoint_stale, commit_staging, fit, load_checkpoint, seed_everything)
+from satp.engine.training import (IndexDataset, TrainConfig, fit, load_checkpoint, seed_everything)
 from satp.contracts.outputs import table_path
 
 NORM_ROWS = 100_000  # rows sampled to fit the normalisation buffers
@@ -275,58 +276,58 @@ def train_sa(
     out = sa_dir(run_dir, variant)
     manifest = make_manifest("sa", {"cache": chash}, {"variant": variant, "source": source, "sa": cfg.to_dict(),
                                                       "train": tcfg.to_dict(), "select": select})
-    if not force and manifest_matches(out / "manifest.json", manifest) and (out / "best.pt").exists():
-        res = read_json(out / "manifest.json").get("result", {})
-        if not Path(res.get("diagnostics", "")).exists():
-            res.update(_write_diag(load_sa(run_dir, variant, device), store, run_dir, variant, "predictor",
-                                   _prov(variant, chash, out, seed)))
-        return {**res, "skipped": True, "manifest": str(out / "manifest.json")}
     meta = {"sa_config": cfg.to_dict(), "variant": variant, "source": source, "cache_hash": chash, "select": select,
             "cache_meta": store.meta, "git_commit": git_commit()}
-    # train beside the old module (RUN_DIR/sa/.<variant>.new/, resumable); it replaces sa/<variant>/ when done
+    diag = table_path(run_dir, "diagnostics", "sa", variant)
     seed_everything(seed)
     fit_rows, val_rows = source_rows(store, source, seed)  # raises for source kfold: before anything is touched
-    work = begin_staging(out, force,
-                         lambda d: checkpoint_stale(d, tcfg, meta, ("sa_config", "cache_hash", "source", "select")))
-    module = SAModule(cfg)
-    norm_rows = np.sort(np.random.default_rng(seed).permutation(fit_rows)[:NORM_ROWS])
-    nb = gather_rows(store, norm_rows, label)
-    module.fit_normalisation(nb["feature"], nb["pred"], nb["label"])
-    module.to(dev)
-    n_params = count_parameters(module)
-    if not quiet:
-        say(f"[sa {variant}] module parameters: {n_params:,}; fit rows {len(fit_rows)}, val rows "
-              f"{len(val_rows)}")
+    est_of_best: list[np.ndarray] = []
 
-    def loss_fn(m: SAModule, rows) -> torch.Tensor:
-        b = gather_rows(store, rows, label, dev)
-        return sa_loss(m(b["feature"], b["pred"], b["hist"]), b["label"])
+    def work(folder: Path) -> dict:
+        module = SAModule(cfg)
+        norm_rows = np.sort(np.random.default_rng(seed).permutation(fit_rows)[:NORM_ROWS])
+        nb = gather_rows(store, norm_rows, label)
+        module.fit_normalisation(nb["feature"], nb["pred"], nb["label"])
+        module.to(dev)
+        n_params = count_parameters(module)
+        if not quiet:
+            say(f"[sa {variant}] module parameters: {n_params:,}; fit rows {len(fit_rows)}, val rows "
+                f"{len(val_rows)}")
 
-    def val_fn(m: SAModule) -> dict:
-        rec = {"val_loss": mean_loss(m, store, val_rows)}
-        if select == "sas":
-            rec["val_neg_sas"] = -_val_sas(m, store, val_rows)
-        return rec
+        def loss_fn(m: SAModule, rows) -> torch.Tensor:
+            b = gather_rows(store, rows, label, dev)
+            return sa_loss(m(b["feature"], b["pred"], b["hist"]), b["label"])
 
-    res = fit(module, IndexDataset(fit_rows), loss_fn, val_fn, work, tcfg,
-              metric="val_neg_sas" if select == "sas" else "val_loss",
-              params=list(module.parameters()), meta=meta, desc=f"sa {variant}", quiet=quiet)
-    best = load_sa(run_dir, variant, device, folder=work)
-    est = estimate(best, store)
-    diag = table_path(run_dir, "diagnostics", "sa", variant)
-    result = {"variant": variant, "parameters": n_params, "best": res["best"], "history": res["history"],
-              "epochs_run": res["epochs_run"], "fit_rows": int(len(fit_rows)), "val_rows": int(len(val_rows)),
-              "best_checkpoint_hash": file_hash(work / "best.pt"), "diagnostics": str(diag),
-              "summary": summarise(est, np.asarray(store.array("err"), dtype=np.float64),
-                                   store.index.sort("row")["split"].to_numpy())}
-    manifest["result"] = result
-    write_json(work / "config.json", {k: v for k, v in meta.items() if k != "git_commit"})
-    write_json(work / "manifest.json", manifest)
-    # the old module's diagnostics go in the same step; the new ones are written from the committed checkpoint
-    # (killed before that, a rerun finds the manifest matching and the diagnostics missing, and writes them)
-    commit_staging(work, out, [diag])
-    result.update(_write_diag(None, store, run_dir, variant, "predictor", _prov(variant, chash, out, seed), est=est))
-    return {**result, "skipped": False, "manifest": str(out / "manifest.json")}
+        def val_fn(m: SAModule) -> dict:
+            rec = {"val_loss": mean_loss(m, store, val_rows)}
+            if select == "sas":
+                rec["val_neg_sas"] = -_val_sas(m, store, val_rows)
+            return rec
+
+        res = fit(module, IndexDataset(fit_rows), loss_fn, val_fn, folder, tcfg,
+                  metric="val_neg_sas" if select == "sas" else "val_loss",
+                  params=list(module.parameters()), meta=meta, desc=f"sa {variant}", quiet=quiet)
+        est_of_best.append(estimate(load_sa(run_dir, variant, device, folder=folder), store))
+        write_json(folder / "config.json", {k: v for k, v in meta.items() if k != "git_commit"})
+        return {"variant": variant, "parameters": n_params, "best": res["best"], "history": res["history"],
+                "epochs_run": res["epochs_run"], "fit_rows": int(len(fit_rows)), "val_rows": int(len(val_rows)),
+                "best_checkpoint_hash": file_hash(folder / "best.pt"), "diagnostics": str(diag),
+                "summary": summarise(est_of_best[0], np.asarray(store.array("err"), dtype=np.float64),
+                                     store.index.sort("row")["split"].to_numpy())}
+
+    # trains beside the old module (RUN_DIR/sa/.<variant>.new/, resumable); it replaces sa/<variant>/ when done,
+    # removing the old module's diagnostics in the same step; the new ones are written from the committed
+    # checkpoint (killed before that, a rerun finds the manifest matching and the diagnostics missing, and writes them)
+    result = train_or_skip(out, manifest, force, work, tcfg, lambda: [diag],
+                           stale_meta=(meta, ("sa_config", "cache_hash", "source", "select")), require="best.pt")
+    if result["skipped"]:
+        if not Path(result.get("diagnostics", "")).exists():
+            result.update(_write_diag(load_sa(run_dir, variant, device), store, run_dir, variant, "predictor",
+                                      _prov(variant, chash, out, seed)))
+        return {**result, "manifest": str(out / "manifest.json")}
+    result.update(_write_diag(None, store, run_dir, variant, "predictor", _prov(variant, chash, out, seed),
+                              est=est_of_best[0]))
+    return {**result, "manifest": str(out / "manifest.json")}
 
 
 def _prov(variant: str, chash: str, ckpt_dir: Path, seed: int) -> dict:
