@@ -39,3 +39,30 @@ def tiny_cached_run(_tiny_cached_template, tmp_path_factory) -> Path:
     dst = tmp_path_factory.mktemp("tiny") / "root"
     shutil.copytree(_tiny_cached_template, dst)
     return dst
+
+
+@pytest.fixture(scope="session")
+def smoke_template(tmp_path_factory) -> tuple[Path, dict]:
+    """``satp run pipeline/smoke.toml`` once per session -> (out folder, run_pipeline's result).
+
+    Read-only: a test that re-runs or changes the run takes :func:`smoke_copy`.
+    ``SATP_TEST_SMOKE_OUT=<dir>`` reuses an existing smoke out folder (for iterating on tests).
+    """
+    import os
+
+    from satp.pipeline.runner import PIPELINE_DIR, run_pipeline
+
+    given = os.environ.get("SATP_TEST_SMOKE_OUT")
+    if given:
+        return Path(given), {}
+    out = tmp_path_factory.mktemp("smoke-template") / "out"
+    return out, run_pipeline(PIPELINE_DIR / "smoke.toml", out, quiet=True)
+
+
+@pytest.fixture(scope="module")
+def smoke_copy(smoke_template, tmp_path_factory) -> tuple[Path, dict]:
+    """A private copy of the session's smoke run (the folder is relocatable) -> (out folder, result)."""
+    out, res = smoke_template
+    dst = tmp_path_factory.mktemp("smoke") / "out"
+    shutil.copytree(out, dst, symlinks=True)
+    return dst, res

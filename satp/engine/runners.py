@@ -21,7 +21,7 @@ from satp.engine.batches import packed_hist
 from satp.engine.frozen import load_predictor, load_sa
 from satp.models.base import PredictorOutput, slot_mask
 from satp.models.grip import GripPredictor, count_parameters, fused_seq2seq
-from satp.models.sa import SAModule
+from satp.models.sa import SAModule, step_estimates
 
 
 
@@ -57,17 +57,16 @@ def predictor_runner(run_dir: str | Path, device: str = "auto") -> Runner:
 
 
 def sa_runner(run_dir: str | Path, variant: str, device: str = "auto") -> Runner:
-    """Predictor + self-awareness module (satp.engine.frozen.load_sa) on the predictor's feature and trajectory."""
-
+    """Predictor + self-awareness module (:func:`satp.engine.frozen.load_sa`): ``est`` (N, T_f) is the
+    module's per-step error estimate (m, :func:`satp.models.sa.step_estimates`), as its diagnostics hold."""
     adapter, pmeta = load_predictor(run_dir, device)
-    loaded = load_sa(run_dir, variant, device)
-    module = loaded[0] if isinstance(loaded, tuple) else loaded
-    module.eval()
+    module = load_sa(run_dir, variant, device)
+    label = module.cfg.label
 
     def fn(batch: dict, slots: str = "target") -> dict:
         with torch.no_grad():
-            out, est = predict_with_sa(adapter, module, batch, slots)
-            return {"pred_rel": out.pred_rel, "idx": out.idx, "est": est}
+            out, raw = predict_with_sa(adapter, module, batch, slots)
+            return {"pred_rel": out.pred_rel, "idx": out.idx, "est": step_estimates(raw, label)}
 
     params = count_parameters(adapter.model) + count_parameters(module)
     return Runner("sa", params, fn, {"predictor": pmeta["checkpoint_hash"]})

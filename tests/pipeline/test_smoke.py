@@ -25,10 +25,9 @@ SMOKE = PIPELINE_DIR / "smoke.toml"
 
 
 @pytest.fixture(scope="module")
-def smoke_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("smoke") / "out"
-    res = run_pipeline(SMOKE, out, quiet=True)
-    return out, res
+def smoke_run(smoke_copy):
+    """A copy of the session's smoke run (tests/conftest.py): these tests re-run and change it."""
+    return smoke_copy
 
 
 def test_every_stage_ran_and_wrote_its_outputs(smoke_run):

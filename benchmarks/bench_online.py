@@ -1,0 +1,108 @@
+"""Benchmark (not a test): per-frame latency of online ``SelfAwarePredictor.step`` vs the eager batch path.
+
+On a trained run (the smoke or demo run), streams one raw record frame by
+frame through ``.step`` (predictor + SA by default) and, right after every
+step that predicted, times the eager path of :mod:`satp.eval.bench` (the
+method's runner, ``runner.fn(batch, "present")``, batch of one) on the same
+window, round-robin so that background load hits both alike. Also times the
+model call alone on the online batch. Checks that the online trajectories and
+estimates equal the eager runner's for the reported agents (to 1e-5).
+``torch.set_num_threads(--threads)``; CPU. Prints p50 / p95 / p99 / max (ms),
+the ratios online / eager and the load average (other processes on a 2-core
+machine inflate multi-thread timings badly).
+
+Usage: python benchmarks/bench_online.py --run OUT/run --record OUT/raw/sind/Synthetic/syn_4 [--threads 2]
+       [--method sa] [--variant concat-lstm-distance] [--frames N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def _stats(ms) -> str:
+    ms = np.asarray(ms)
+    if not len(ms):
+        return "n=0"
+    p50, p95, p99 = np.percentile(ms, [50, 95, 99])
+    return f"n={len(ms):4d}  p50 {p50:7.2f}  p95 {p95:7.2f}  p99 {p99:7.2f}  max {ms.max():7.2f} ms"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--run", required=True, type=Path, help="RUN_DIR (or a pipeline --out)")
+    ap.add_argument("--record", required=True, type=Path, help="raw SinD record folder or INTERACTION tracks CSV")
+    ap.add_argument("--method", default="sa")
+    ap.add_argument("--variant", default=None)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--frames", type=int, default=None, help="raw frames to stream (default: the whole record)")
+    ap.add_argument("--warmup", type=int, default=30, help="untimed raw frames first")
+    a = ap.parse_args()
+
+    from satp.online import SelfAwarePredictor
+    from satp.stages.baselines import baseline, load_runner
+    from satp.online.replay import raw_frames, read_raw_record
+
+    torch.set_num_threads(a.threads)
+    run = a.run / "run" if (a.run / "run").is_dir() and not (a.run / "run.json").exists() else a.run
+    ds, record, tracks = read_raw_record(a.record)
+    p = SelfAwarePredictor.from_run(run, method=a.method, variant=a.variant, device="cpu", dataset=ds)
+    name = f"sa:{p.method.variant}" if p.method.method == "sa" else (
+        "predictor" if p.method.method == "predictor" else baseline(p.method.method).name)
+    eager = load_runner(run, name, "cpu")
+    frames = raw_frames(tracks)[: a.frames]
+    load0 = os.getloadavg()
+    t_all, t_pred, t_eager, t_model, n_agents, maxdiff = [], [], [], [], [], 0.0
+    for i, fr in enumerate(frames):
+        t0 = time.perf_counter()
+        r = p.step(fr)
+        dt = (time.perf_counter() - t0) * 1e3
+        if i < a.warmup:
+            continue
+        t_all.append(dt)
+        if not r.n:
+            continue
+        t_pred.append(dt)
+        n_agents.append(r.n)
+        b = p.last_batch
+        t0 = time.perf_counter()
+        out = eager.fn(b, "present")
+        t_eager.append((time.perf_counter() - t0) * 1e3)
+        t0 = time.perf_counter()
+        p.method.fn(b)
+        t_model.append((time.perf_counter() - t0) * 1e3)
+        # equality with the eager runner on the reported agents (present slots include them)
+        idx = out["idx"].numpy()
+        rows = np.searchsorted(idx, r.slot)
+        pw = r.position[:, None, :] + out["pred_rel"].double().numpy()[rows]
+        maxdiff = max(maxdiff, float(np.abs(pw - r.pred).max()))
+        if r.est is not None and "est" in out and p.method.method == "sa":
+            e = out["est"].double().numpy()[rows]
+            e = e[..., 0] if e.ndim == 3 else e
+            maxdiff = max(maxdiff, float(np.abs(e - r.est).max()))
+    load1 = os.getloadavg()
+    print(f"{ds}/{record}: {len(frames)} raw frames ({a.warmup} warm-up), {p.method.method} {p.method.variant}, "
+          f"cpu, {a.threads} threads, torch {torch.__version__}; V = {p.V} slots, "
+          f"{np.mean(n_agents) if n_agents else 0:.1f} agents reported per predicting step")
+    print(f"load average before {load0[0]:.2f}, after {load1[0]:.2f} (cores: {os.cpu_count()})")
+    print(f"online .step, every raw frame   {_stats(t_all)}")
+    print(f"online .step, predicting frames {_stats(t_pred)}")
+    print(f"eager runner (satp.eval.bench)  {_stats(t_eager)}")
+    print(f"model call alone (online batch) {_stats(t_model)}")
+    if t_pred and t_eager:
+        r50 = np.median(t_pred) / np.median(t_eager)
+        r99 = np.percentile(t_pred, 99) / np.percentile(t_eager, 99)
+        print(f"ratio online/eager (predicting frames): p50 {r50:.2f}x, p99 {r99:.2f}x")
+        ok = np.median(t_pred) <= 3.0 and np.percentile(t_pred, 99) <= 5.0
+        print(f"target p50 <= 3 ms and p99 <= 5 ms per predicting frame: {'met' if ok else 'NOT met'}")
+    print(f"max |online - eager| over trajectories and estimates: {maxdiff:.2e} m (tolerance 1e-5)")
+
+
+if __name__ == "__main__":
+    main()
