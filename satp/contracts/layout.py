@@ -149,3 +149,21 @@ class OutLayout:
     @property
     def log(self) -> Path:
         return self.root / "run.log"
+
+
+class OutFolders:
+    """Mixin for an object with an ``out`` folder (a pipeline or assess context): its OutLayout folders."""
+
+    out: Path
+
+    @property
+    def data(self) -> Path:
+        return OutLayout(self.out).data
+
+    @property
+    def run(self) -> Path:
+        return OutLayout(self.out).run
+
+    @property
+    def report(self) -> Path:
+        return OutLayout(self.out).report

@@ -58,7 +58,7 @@ from typing import Callable
 import numpy as np
 import polars as pl
 
-from satp.contracts.layout import DataLayout, OutLayout, RunLayout
+from satp.contracts.layout import DataLayout, OutFolders, OutLayout, RunLayout
 from satp.stages.baselines import REGISTRY
 from satp import console
 from satp.contracts.paths import RUN_JSON, RUN_JSON_VERSION, record_path, write_run_json
@@ -377,7 +377,7 @@ def ingest_notes(data_dir: Path) -> list[str]:
 # Steps
 # --------------------------------------------------------------------------------------
 @dataclass
-class _Ctx:
+class _Ctx(OutFolders):
     trained: TrainedRun
     raw: Path
     dataset: str
@@ -387,18 +387,6 @@ class _Ctx:
     name: str | None
     keys: dict[str, str] = field(default_factory=dict)
     results: dict[str, dict] = field(default_factory=dict)
-
-    @property
-    def data(self) -> Path:
-        return OutLayout(self.out).data
-
-    @property
-    def run(self) -> Path:
-        return OutLayout(self.out).run
-
-    @property
-    def report(self) -> Path:
-        return OutLayout(self.out).report
 
     def rel(self, p: Path) -> str:
         return record_path(p, self.out)

@@ -37,7 +37,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from satp import console
-from satp.contracts.layout import DataLayout, OutLayout, RunLayout
+from satp.contracts.layout import DataLayout, OutFolders, OutLayout, RunLayout
 from satp.contracts.paths import record_path
 from satp.io import code_version, make_manifest, read_json, tree_hash, write_json
 from satp.locks import data_folder, folder_lock
@@ -57,7 +57,7 @@ class ConfigError(ValueError):
 # Context and stage table
 # --------------------------------------------------------------------------------------
 @dataclass
-class Ctx:
+class Ctx(OutFolders):
     config_path: Path
     config: dict
     out: Path
@@ -68,14 +68,6 @@ class Ctx:
     @property
     def raw(self) -> Path:
         return OutLayout(self.out).raw
-
-    @property
-    def data(self) -> Path:
-        return OutLayout(self.out).data
-
-    @property
-    def run(self) -> Path:
-        return OutLayout(self.out).run
 
     def section(self, name: str) -> dict:
         return dict(self.config.get(name, {}))

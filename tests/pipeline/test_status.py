@@ -22,29 +22,8 @@ from satp.pipeline import runner as pipeline
 from satp.cli import app
 from satp.locks import folder_lock
 from satp.pipeline.runner import run_pipeline, status
+from tests.pipeline.test_logic import CONFIG  # the same tiny config
 
-CONFIG = """
-[run]
-seed = 0
-[synth.sind]
-records = 2
-[resample]
-hz = 2.0
-[windows]
-stride = 1
-[predictor]
-epochs = 1
-[sa]
-epochs = {sa_epochs}
-[baselines]
-methods = ["ae"]
-[evaluate]
-n_boot = 10
-[bench]
-frames = 5
-[report]
-title = "t"
-"""
 
 ENABLED = ["synth", "ingest", "resample", "windows", "predictor", "cache", "sa", "ae", "evaluate", "bench", "report"]
 
