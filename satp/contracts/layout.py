@@ -116,6 +116,14 @@ class RunLayout:
     def floors_manifest(self) -> Path:
         return self.root / "floors.manifest.json"
 
+    @property
+    def replay_root(self) -> Path:
+        return self.root / "replay"
+
+    def replay(self, record: str) -> Path:
+        """RUN_DIR/replay/<record>/: latency.parquet, predictions.parquet, replay.html (``satp replay``)."""
+        return self.replay_root / record
+
 
 @dataclass(frozen=True)
 class OutLayout:

@@ -113,6 +113,34 @@ def _tables_section(metrics: pl.DataFrame | None, budgets: pl.DataFrame | None =
     return section("Tables I-VI", cap + "".join(parts), "tables")
 
 
+def _replay_section(run_dir: Path, out_dir: Path) -> str:
+    """Online replays (RUN_DIR/replay/<record>/, ``satp replay``): each animation is copied beside the report
+    (``replay/<record>.html``, self-contained) and linked, with its measured per-frame latency."""
+    rows = []
+    for folder in sorted(p for p in RunLayout(run_dir).replay_root.glob("*") if (p / "latency.parquet").exists()):
+        lat = pl.read_parquet(folder / "latency.parquet").row(0, named=True)
+        link = "-"
+        if (folder / "replay.html").exists():
+            dest = out_dir / "replay" / f"{folder.name}.html"
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            with atomic_path(dest) as tmp:
+                tmp.write_bytes((folder / "replay.html").read_bytes())
+            link = f"<a href='replay/{escape(folder.name)}.html'>animation</a>"
+        rows.append(f"<tr><th class='rowh'>{escape(folder.name)}</th><td>{escape(str(lat['method']))} "
+                    f"{escape(str(lat['variant']))}</td><td>{lat['frames']}</td><td>{lat['agents_mean']:.1f}</td>"
+                    f"<td>{lat['p50_ms']:.2f}</td><td>{lat['p95_ms']:.2f}</td><td>{lat['p99_ms']:.2f}</td>"
+                    f"<td>{lat['max_ms']:.2f}</td><td>{escape(str(lat['device']))}, {lat['threads']} threads</td>"
+                    f"<td>{link}</td></tr>")
+    if not rows:
+        return ""
+    body = ("<p>A raw record streamed frame by frame through the online API (<code>satp.online</code>; "
+            "predicted paths, conformal radii, alarms, then the true future). Latency of every "
+            "<code>.step</code>, in ms, on this run's machine.</p><table class='eff'><thead><tr><th>record</th>"
+            "<th>method</th><th>raw frames</th><th>agents/frame</th><th>p50</th><th>p95</th><th>p99</th>"
+            "<th>max</th><th>device</th><th></th></tr></thead><tbody>" + "".join(rows) + "</tbody></table>")
+    return section("Online replay", body)
+
+
 def _efficiency_section(eff: pl.DataFrame | None) -> str:
     if eff is None or eff.height == 0:
         body = NOT_COMPUTED
@@ -237,7 +265,8 @@ def build_report(run_dir: str | Path, out_dir: str | Path) -> Path:
     scores = agent_scores(run_dir)
     sa_variant = primary_sa_variant(metrics, scores)
     body = (_run_section(run_dir, facts, date) + _tables_section(metrics, training_budgets(run_dir)) + _efficiency_section(eff)
-            + _figures_section(run_dir, facts, metrics, scores, sa_variant) + guarantees_section(run_dir, sa_variant))
+            + _figures_section(run_dir, facts, metrics, scores, sa_variant) + guarantees_section(run_dir, sa_variant)
+            + _replay_section(run_dir, out_dir))
     meta = (f"Run <code>{escape(str(run_dir))}</code> · satp {escape(satp.__version__)} · commit "
             f"{escape(git_commit()[:12])} · {date} UTC · self-contained, opens from disk")
     html = page("Self-aware trajectory prediction: run report", meta, body)
