@@ -1,4 +1,5 @@
-# Two commands do all set-up: `make demo` and `make test`.
+# Two commands do all set-up: `make demo` and `make test` (the venv gets the dev tools and the
+# optional scale-out engines, dask and ray, so their tests run instead of skipping).
 PY ?= python3.11
 VENV ?= .venv
 BIN := $(VENV)/bin
@@ -10,7 +11,7 @@ $(BIN)/python:
 	$(BIN)/python -m pip install -q --upgrade pip
 
 $(VENV)/.installed: pyproject.toml | $(BIN)/python
-	$(BIN)/python -m pip install -q -e ".[dev]"
+	$(BIN)/python -m pip install -q -e ".[dev,dask,ray]"
 	touch $@
 
 venv: $(VENV)/.installed

@@ -7,6 +7,10 @@ from pathlib import Path
 
 import typer
 
+BACKEND_HELP = ("where the per-record work runs: local (this machine; --workers > 1: a process pool), "
+                "dask or ray (pip install 'satp[dask]' / 'satp[ray]'); same output either way")
+WORKERS_HELP = "worker processes (local: 1 = in this process; dask / ray: a local cluster of this size)"
+
 ingest_app = typer.Typer(help="Ingest raw SinD / INTERACTION CSVs into the canonical tables.\n\n"
                          "Example: satp ingest sind runs/raw/sind --out runs/data", no_args_is_help=True)
 
@@ -31,6 +35,8 @@ def sind(
                                 "skipping it and ingesting the others"),
     wait: bool = typer.Option(False, "--wait", help="when another process is writing DATA_DIR, wait for it "
                               "(default: exit 2 at once, naming its pid)"),
+    backend: str = typer.Option("local", "--backend", help=BACKEND_HELP),
+    workers: int = typer.Option(1, "--workers", help=WORKERS_HELP),
 ) -> None:
     """Ingest SinD tracks, metadata and traffic lights into DATA_DIR.
 
@@ -42,7 +48,7 @@ def sind(
     """
     from satp.data.ingest import ingest_sind
 
-    _run(ingest_sind, raw_dir, out, force=force, strict=strict, wait=wait)
+    _run(ingest_sind, raw_dir, out, force=force, strict=strict, wait=wait, backend=backend, workers=workers)
 
 
 @ingest_app.command("interaction")
@@ -54,6 +60,8 @@ def interaction(
                                 "skipping it and ingesting the others"),
     wait: bool = typer.Option(False, "--wait", help="when another process is writing DATA_DIR, wait for it "
                               "(default: exit 2 at once, naming its pid)"),
+    backend: str = typer.Option("local", "--backend", help=BACKEND_HELP),
+    workers: int = typer.Option(1, "--workers", help=WORKERS_HELP),
 ) -> None:
     """Ingest INTERACTION vehicle/pedestrian track files into DATA_DIR.
 
@@ -65,7 +73,8 @@ def interaction(
     """
     from satp.data.ingest import ingest_interaction
 
-    _run(ingest_interaction, raw_dir, out, force=force, strict=strict, wait=wait)
+    _run(ingest_interaction, raw_dir, out, force=force, strict=strict, wait=wait, backend=backend,
+         workers=workers)
 
 
 def resample_cmd(
@@ -75,6 +84,8 @@ def resample_cmd(
     force: bool = typer.Option(False, help="recompute even when the manifest matches"),
     wait: bool = typer.Option(False, "--wait", help="when another process is writing DATA_DIR, wait for it "
                               "(default: exit 2 at once, naming its pid)"),
+    backend: str = typer.Option("local", "--backend", help=BACKEND_HELP),
+    workers: int = typer.Option(1, "--workers", help=WORKERS_HELP),
 ) -> None:
     """Resample DATA_DIR/tracks onto a t = k / hz grid into DATA_DIR/tracks_2hz.
 
@@ -82,7 +93,7 @@ def resample_cmd(
     """
     from satp.data.resample import resample
 
-    _run(resample, data_dir, hz=hz, max_gap=max_gap, force=force, wait=wait)
+    _run(resample, data_dir, hz=hz, max_gap=max_gap, force=force, wait=wait, backend=backend, workers=workers)
 
 
 def register(app: typer.Typer) -> None:

@@ -8,6 +8,7 @@ from typing import Optional
 
 import typer
 
+from satp.cli.ingest import BACKEND_HELP, WORKERS_HELP
 from satp.data.windows import DEFAULT_NEIGHBOR_RADIUS
 
 
@@ -30,6 +31,8 @@ def register(app: typer.Typer) -> None:
                                          help="build even when the train or val split gets no sample (test-only data)"),
         wait: bool = typer.Option(False, "--wait", help="when another process is writing DATA_DIR, wait for it "
                                   "(default: exit 2 at once, naming its pid)"),
+        backend: str = typer.Option("local", "--backend", help=BACKEND_HELP),
+        workers: int = typer.Option(1, "--workers", help=WORKERS_HELP),
     ) -> None:
         """Cut the 2 Hz tracks into 6 s window samples (DATA_DIR/windows/) with train/val/calib/test splits.
 
@@ -49,7 +52,8 @@ def register(app: typer.Typer) -> None:
             rep = build_windows(
                 data_dir, history=history, future=future, stride=stride, max_agents=max_agents,
                 neighbor_radius=neighbor_radius, max_hop=max_hop, splits=splits, target_policy=target_policy,
-                force=force, require_splits=() if allow_empty else ("train", "val"),
+                force=force, require_splits=() if allow_empty else ("train", "val"), backend=backend,
+                workers=workers,
             )
         keys = ("skipped", "n_records", "n_samples", "samples_per_split", "agents_kept", "agents_dropped",
                 "targets", "records_too_short", "seconds")

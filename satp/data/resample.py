@@ -14,7 +14,9 @@ folder swap with ``tracks_2hz/manifest.json``, holding the data folder's lock
 (:mod:`satp.locks`).
 
 Columnar: per record one polars ``join_asof`` backward and one forward; no
-Python loop over rows or frames.
+Python loop over rows or frames. ``backend`` / ``workers``: the records in
+worker processes (:func:`satp.parallel.map_records`), each writing its own
+partition into the staging folder; same output as the default serial loop.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from satp.io import atomic_path, code_version, make_manifest, manifest_matches, 
 from satp.data.ingest.stage import to_arrow
 from satp.locks import data_folder
 from satp.contracts.tables import partition_path, partition_values
+from satp.parallel import check_backend, is_serial, map_records
 
 OUT_TABLE = "tracks_2hz"
 CARRY = ["location", "agent_type", "raw_agent_type", "agent_group", "length", "width"]
@@ -77,25 +80,43 @@ def resample_frame(df: pl.DataFrame, hz: float = 2.0, max_gap: float = 0.5) -> p
 
 
 def resample(data_dir: str | Path, hz: float = 2.0, max_gap: float = 0.5, force: bool = False,
-             wait: bool | float = False) -> dict:
+             wait: bool | float = False, backend: str = "local", workers: int = 1) -> dict:
     """Resample ``DATA_DIR/tracks`` to ``DATA_DIR/tracks_2hz`` (hz in Hz, max_gap in s).
 
     Returns {records, rows_in, rows_out, hz, max_gap, skipped}. Skips when
     ``tracks_2hz/manifest.json`` matches the input tracks' hash and parameters.
     ``wait``: when another process is writing ``data_dir``, wait for it (True,
     or at most that many seconds) instead of raising
-    :class:`satp.locks.FolderBusy`.
+    :class:`satp.locks.FolderBusy`. ``backend`` / ``workers``: where the records are resampled
+    (:func:`satp.parallel.map_records`; default: one after the other in this process).
     """
     data_dir = Path(data_dir)
     if hz <= 0 or max_gap <= 0:
         raise ValueError(f"hz ({hz}) and max_gap ({max_gap}) must be positive")
+    check_backend(backend, workers)
     if not (data_dir / "tracks").is_dir():
         raise FileNotFoundError(f"{data_dir / 'tracks'}: no tracks partitions; run `satp ingest` first")
     with data_folder(data_dir, wait=wait):
-        return _resample(data_dir, hz, max_gap, force)
+        return _resample(data_dir, hz, max_gap, force, backend, workers)
 
 
-def _resample(data_dir: Path, hz: float, max_gap: float, force: bool) -> dict:
+def _resample_record(task) -> tuple[int, int]:
+    """Resample one record's partition ``f`` into ``tmp``; (rows in, rows out)."""
+    f, data_dir, tmp, hz, max_gap, version = task
+    src = data_dir / "tracks"
+    params = {"hz": hz, "max_gap": max_gap}
+    ds, rec = partition_values(f.parent, src).values()  # decoded; partition_path encodes again
+    df = pl.read_parquet(f, hive_partitioning=False)
+    out = resample_frame(df, hz, max_gap)
+    arrow = to_arrow(out, schemas.load("tracks").arrow_schema(exclude_partitions=True))
+    write_parquet(arrow, partition_path(tmp, dataset=ds, record=rec), use_dictionary=STRINGS,
+                  metadata={"satp_table": OUT_TABLE, "params": params, "satp_version": version,
+                            "source": f.relative_to(data_dir).as_posix()})
+    return df.height, out.height
+
+
+def _resample(data_dir: Path, hz: float, max_gap: float, force: bool, backend: str = "local",
+              workers: int = 1) -> dict:
     src, dst = data_dir / "tracks", data_dir / OUT_TABLE
     files = sorted(src.glob("dataset=*/record=*/part-0.parquet"))
     if not files:
@@ -106,17 +127,16 @@ def _resample(data_dir: Path, hz: float, max_gap: float, force: bool) -> dict:
         return {**_read_summary(dst), "skipped": True}
     summary = {"records": 0, "rows_in": 0, "rows_out": 0, "hz": hz, "max_gap": max_gap}
     with atomic_path(dst) as tmp:
-        for f in progress(files, desc="resample", unit="record", disable=len(files) < 2):
-            ds, rec = partition_values(f.parent, src).values()  # decoded; partition_path encodes again
-            df = pl.read_parquet(f, hive_partitioning=False)
-            out = resample_frame(df, hz, max_gap)
-            arrow = to_arrow(out, schemas.load("tracks").arrow_schema(exclude_partitions=True))
-            write_parquet(arrow, partition_path(tmp, dataset=ds, record=rec), use_dictionary=STRINGS,
-                          metadata={"satp_table": OUT_TABLE, "params": params, "satp_version": code_version(),
-                                    "source": f.relative_to(data_dir).as_posix()})
+        tasks = [(f, data_dir, tmp, hz, max_gap, code_version()) for f in files]
+        if is_serial(backend, workers):
+            rows = (_resample_record(t) for t in progress(tasks, desc="resample", unit="record",
+                                                           disable=len(files) < 2))
+        else:
+            rows = map_records(_resample_record, tasks, backend=backend, workers=workers)
+        for rows_in, rows_out in rows:
             summary["records"] += 1
-            summary["rows_in"] += df.height
-            summary["rows_out"] += out.height
+            summary["rows_in"] += rows_in
+            summary["rows_out"] += rows_out
         manifest["summary"] = summary
         write_json(tmp / "manifest.json", manifest)
     return {**summary, "skipped": False}

@@ -58,6 +58,14 @@ outputs, which are appended to the ``.npy`` files sequentially (header first,
 shape known from a cheap counting pass over the frame column), so memory is
 one record's arrays plus the index table, whatever the load. No Python loop
 over rows, frames or samples.
+
+Scale-out. ``backend`` / ``workers`` (default ``"local"``, 1: the loop above,
+in this process) compute the records' windows in worker processes
+(:func:`satp.parallel.map_records`): each task writes its record's arrays as
+``.npy`` shards into the staging folder (sample ids are known from the
+counting pass), and this process appends the shards in record order and
+deletes them, so the output is byte-identical to the serial build (disk: the
+shards of all records at once, memory: one record's arrays).
 """
 
 from __future__ import annotations
@@ -80,6 +88,7 @@ from satp.io import atomic_path, make_manifest, manifest_matches, read_json, tre
 from satp.data.splits import SPLITS, TRAINING_SPLITS, SplitPlan, SplitSpec
 from satp.contracts.tables import partition_values
 from satp.contracts.window_store import ARRAYS, CHANNELS, DTYPES
+from satp.parallel import check_backend, is_serial, map_records
 
 DEFAULT_NEIGHBOR_RADIUS = 20.0
 TARGET_POLICIES = ("full", "t0")
@@ -367,6 +376,8 @@ def build_windows(
     target_policy: str = "full",
     force: bool = False,
     require_splits: tuple[str, ...] | list[str] = TRAINING_SPLITS,
+    backend: str = "local",
+    workers: int = 1,
 ) -> dict[str, Any]:
     """Build ``DATA_DIR/windows/`` from ``DATA_DIR/tracks_2hz/``; return the build report.
 
@@ -384,6 +395,8 @@ def build_windows(
         require_splits: splits that must get at least one sample (default train and val, which
             training needs); an empty one raises ValueError naming the fractions and records.
             ``()`` for test-only data.
+        backend, workers: where the records' windows are computed (:func:`satp.parallel.map_records`;
+            default ``"local"``, 1: in this process). Not part of the manifest: the output is the same.
 
     Skips the work (report ``skipped: true``) when the manifest (input hash of
     tracks_2hz + parameters) matches.
@@ -392,6 +405,7 @@ def build_windows(
         raise ValueError(f"target_policy must be one of {TARGET_POLICIES}, got {target_policy!r}")
     if history < 1 or future < 1 or stride < 1 or max_agents < 1:
         raise ValueError("history, future, stride and max_agents must be >= 1")
+    check_backend(backend, workers)
     t_start = time.perf_counter()
     data_dir = Path(data_dir)
     out_dir = DataLayout(data_dir).windows
@@ -423,7 +437,7 @@ def build_windows(
     shapes = _shapes(sum(c[0] for c in counts), history, future, max_agents)
     with atomic_path(out_dir) as tmp:
         tmp.mkdir(parents=True)
-        recs, index, samples, hz = _write_records(tmp, files, counts, shapes, plan, params)
+        recs, index, samples, hz = _write_records(tmp, files, counts, shapes, plan, params, backend, workers)
         prov = {"manifest_key": manifest["key"], "inputs": manifest["inputs"], "params": params}
         write_parquet(index.to_arrow(), tmp / "index.parquet", metadata=prov)
         write_parquet(samples.to_arrow(), tmp / "samples.parquet", metadata=prov)
@@ -480,16 +494,47 @@ def check_finite(d: DenseRecord, arrays: dict[str, np.ndarray], fr0: np.ndarray,
             "nothing written. Positions this large are outside the ingest's plausibility bounds (satp.data.ingest.bounds)")
 
 
-def _write_records(tmp: Path, files, counts, shapes, plan: SplitPlan, params) -> tuple[list, pl.DataFrame, pl.DataFrame, float]:
+def _record_windows(df: pl.DataFrame, hz: float, ds: str, rec: str, path: Path, count, sid: int, plan: SplitPlan,
+                    params) -> tuple[dict[str, np.ndarray], pl.DataFrame, pl.DataFrame, dict]:
+    """One record's windows: (arrays, index rows, samples rows, record report); sample ids from ``sid``."""
+    H, Fu, V = params["history"], params["future"], params["max_agents"]
+    n_s, _, n_empty, _, n_gap = count
+    d = densify(df, ds, rec, V, hz, path)
+    fr0 = t0_frames(d.n_frames, d.n_present, H, Fu, params["stride"])
+    split = plan.window_splits(ds, rec, fr0, H, Fu)
+    fr0, split = fr0[split != ""], split[split != ""]
+    if len(fr0) != n_s:
+        raise RuntimeError(f"{path}: {len(fr0)} samples, the counting pass found {n_s}")
+    arrays = gather(d, fr0, H, Fu, params["target_policy"])
+    check_finite(d, arrays, fr0, H, path)
+    idx, smp = _index_rows(d, arrays, fr0, sid, split)
+    return arrays, idx, smp, _record_report(d, fr0, arrays, plan.records[(ds, rec)], n_empty, H + Fu, split, n_gap)
+
+
+def _window_task(task) -> tuple[float, pl.DataFrame, pl.DataFrame, dict]:
+    """One record in a worker process: its arrays go to ``.npy`` shards in ``shard`` (the staging folder)."""
+    (ds, rec, path), count, sid, plan, params, shard = task
+    df = read_record(path)
+    hz = infer_hz(df, path)
+    arrays, idx, smp, report = _record_windows(df, hz, ds, rec, path, count, sid, plan, params)
+    shard.mkdir(parents=True, exist_ok=True)
+    for k in ARRAYS:
+        np.save(shard / f"{k}.npy", np.ascontiguousarray(arrays[k], dtype=DTYPES[k]), allow_pickle=False)
+    return hz, idx, smp, report
+
+
+def _write_records(tmp: Path, files, counts, shapes, plan: SplitPlan, params, backend: str = "local",
+                   workers: int = 1) -> tuple[list, pl.DataFrame, pl.DataFrame, float]:
     """Process the records in order, appending their arrays to the .npy files in ``tmp``.
 
     Returns (per-record reports, index, samples, hz).
     """
-    H, Fu, V = params["history"], params["future"], params["max_agents"]
     recs, index_parts, sample_parts, hz_seen, sid = [], [], [], set(), 0
     writers = {k: _NpyAppender(tmp / f"{k}.npy", DTYPES[k], shapes[k]) for k in ARRAYS}
     try:
-        for (ds, rec, path), (n_s, _, n_empty, _, n_gap) in progress(
+        if not is_serial(backend, workers):
+            return _write_parallel(tmp, files, counts, plan, params, backend, workers, writers)
+        for (ds, rec, path), count in progress(
             list(zip(files, counts)), desc="build-windows", unit="record", disable=None
         ):
             df = read_record(path)
@@ -497,26 +542,46 @@ def _write_records(tmp: Path, files, counts, shapes, plan: SplitPlan, params) ->
             hz_seen.add(hz)
             if len(hz_seen) > 1:
                 raise ValueError(f"{path}: grid rate {hz} Hz differs from other records ({sorted(hz_seen)})")
-            d = densify(df, ds, rec, V, hz, path)
-            fr0 = t0_frames(d.n_frames, d.n_present, H, Fu, params["stride"])
-            split = plan.window_splits(ds, rec, fr0, H, Fu)
-            fr0, split = fr0[split != ""], split[split != ""]
-            if len(fr0) != n_s:
-                raise RuntimeError(f"{path}: {len(fr0)} samples, the counting pass found {n_s}")
-            arrays = gather(d, fr0, H, Fu, params["target_policy"])
-            check_finite(d, arrays, fr0, H, path)
+            arrays, idx, smp, report = _record_windows(df, hz, ds, rec, path, count, sid, plan, params)
             for k in ARRAYS:
                 writers[k].append(arrays[k])
-            idx, smp = _index_rows(d, arrays, fr0, sid, split)
             index_parts.append(idx)
             sample_parts.append(smp)
-            recs.append(_record_report(d, fr0, arrays, plan.records[(ds, rec)], n_empty, H + Fu, split, n_gap))
-            sid += len(fr0)
+            recs.append(report)
+            sid += count[0]
     finally:
         for w in writers.values():
             w.f.close()
     for w in writers.values():
         w.close()
+    index = schemas.load("windows_index").conform(_concat(index_parts, _empty_index()))
+    return recs, index, _concat(sample_parts, _empty_samples()), (hz_seen.pop() if hz_seen else 2.0)
+
+
+def _write_parallel(tmp: Path, files, counts, plan: SplitPlan, params, backend: str, workers: int,
+                    writers: dict) -> tuple[list, pl.DataFrame, pl.DataFrame, float]:
+    """:func:`_write_records` with one task per record (:func:`satp.parallel.map_records`), shards in ``tmp``."""
+    sids = np.concatenate([[0], np.cumsum([c[0] for c in counts], dtype=np.int64)])[:-1]
+    shards = tmp / ".shards"
+    tasks = [(f, c, int(s), plan, params, shards / f"{i:06d}") for i, (f, c, s) in enumerate(zip(files, counts, sids))]
+    out = map_records(_window_task, tasks, backend=backend, workers=workers)
+    recs, index_parts, sample_parts, hz_seen = [], [], [], set()
+    for (_, _, path), task, (hz, idx, smp, report) in zip(files, tasks, out):
+        hz_seen.add(hz)
+        if len(hz_seen) > 1:
+            raise ValueError(f"{path}: grid rate {hz} Hz differs from other records ({sorted(hz_seen)})")
+        for k in ARRAYS:
+            writers[k].append(np.load(task[-1] / f"{k}.npy", mmap_mode="r", allow_pickle=False))
+        index_parts.append(idx)
+        sample_parts.append(smp)
+        recs.append(report)
+    for w in writers.values():
+        w.f.close()
+    for w in writers.values():
+        w.close()
+    import shutil
+
+    shutil.rmtree(shards, ignore_errors=True)
     index = schemas.load("windows_index").conform(_concat(index_parts, _empty_index()))
     return recs, index, _concat(sample_parts, _empty_samples()), (hz_seen.pop() if hz_seen else 2.0)
 

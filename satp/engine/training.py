@@ -14,6 +14,30 @@ The budget a model got is part of its result and of ``last.pt``: epochs run,
 the best epoch, optimiser steps, samples per epoch, wall seconds and whether
 it stopped early (:func:`budget`), so a report can show that methods were
 compared on fair, converged training.
+
+Data-parallel training (``torchrun --nproc_per_node=N``): when
+``torch.distributed`` is initialised with more than one process, ``fit``
+trains with :class:`~torch.nn.parallel.DistributedDataParallel` instead
+(:func:`_fit_ddp`; the single-process loop above is untouched). Each step uses
+the single-process run's global batch (``batch_size`` samples, drawn by the
+same (seed, epoch) permutation), dealt out across the ranks by
+:class:`GlobalBatchSampler` (a ``DistributedSampler``; ``set_epoch`` each
+epoch); each rank's loss is weighted by its share of the batch, so the
+averaged gradient is the global batch's and the loss curve matches one process
+(exactly for a per-sample mean loss without batch statistics). Validation,
+checkpoints, the log and ``budget.json`` are rank 0's only (the whole
+validation set, once: no sample duplicated); its metrics are broadcast so that
+every rank takes the same early-stopping decision. BatchNorm: on CUDA the
+model's BatchNorm layers become ``SyncBatchNorm`` (batch statistics over the
+global batch, as in one process); on the CPU (gloo), where PyTorch has no
+SyncBatchNorm, each rank normalises with its own share's statistics and DDP
+broadcasts rank 0's running statistics to every rank at the start of each
+forward, so rank 0's running statistics are the ones that count: validation
+and the checkpoints use them (the loss curve then differs from one process by
+the batch-statistics noise of a B/N-sample share, and every share needs >= 2
+samples: choose ``batch_size`` so that the last, short batch gives each rank 2).
+The checkpoints hold the plain module's ``state_dict`` and load in a single
+process.
 """
 
 from __future__ import annotations
@@ -31,6 +55,7 @@ import numpy as np
 import torch
 from torch import nn
 from torch.utils.data import DataLoader, Dataset, RandomSampler
+from torch.utils.data.distributed import DistributedSampler
 
 from satp.console import progress, say
 from satp.io import atomic_path, write_json
@@ -215,7 +240,12 @@ def fit(
 
     Returns: {"best": {...metrics of the best epoch}, "history": [...], "epochs_run": int
     (in this call), "budget": :func:`budget` of the whole training}.
+
+    Under ``torchrun`` (``torch.distributed`` initialised, world size > 1): :func:`_fit_ddp`.
     """
+    if (world := _world()) is not None:
+        return _fit_ddp(model, train_set, loss_fn, val_fn, out_dir, cfg, metric, params, meta, desc, quiet,
+                        on_epoch_start, *world)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     params = params if params is not None else [p for p in model.parameters() if p.requires_grad]
@@ -287,6 +317,159 @@ def fit(
         if stopped:
             say(f"[{desc}] stopped early after epoch {epoch + 1}: no improvement of {metric} for "
                 f"{cfg.patience} epochs (best epoch {best['epoch']})")
+    return {"best": best, "history": history, "epochs_run": len(history) - start,
+            "budget": budget(history, best, cfg, stopped, metric)}
+
+
+def _world() -> tuple[int, int] | None:
+    """(rank, world size) of an initialised process group of more than one process, else None."""
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
+        return dist.get_rank(), dist.get_world_size()
+    return None
+
+
+class GlobalBatchSampler(DistributedSampler):
+    """This rank's share of each global batch of the single-process run (a batch sampler).
+
+    The permutation of epoch e is the one :func:`make_loader` draws (a generator seeded with
+    ``seed * 100_003 + e``; ``set_epoch(e)`` selects it), cut into global batches of
+    ``batch_size``; rank r takes the r-th of ``num_replicas`` consecutive slices of each. A rank
+    whose slice of the last, short batch is empty repeats that batch's last sample with weight 0,
+    so every rank runs the same number of steps. ``shares[i]`` = (real samples of this rank,
+    samples of the global batch) of step i of the current epoch.
+    """
+
+    def __init__(self, dataset: Dataset, batch_size: int, seed: int, num_replicas: int, rank: int):
+        super().__init__(dataset, num_replicas=num_replicas, rank=rank, shuffle=True, seed=seed * 100_003)
+        self.batch_size = batch_size
+        self.shares: list[tuple[int, int]] = []
+
+    def _batches(self) -> list[list[int]]:
+        g = torch.Generator()
+        g.manual_seed(self.seed + self.epoch)
+        perm = torch.randperm(len(self.dataset), generator=g).tolist()
+        out, self.shares = [], []
+        for i in range(0, len(perm), self.batch_size):
+            chunk = perm[i:i + self.batch_size]
+            per = -(-len(chunk) // self.num_replicas)
+            mine = chunk[self.rank * per:(self.rank + 1) * per]
+            self.shares.append((len(mine), len(chunk)))
+            out.append(mine or chunk[-1:])
+        return out
+
+    def __iter__(self):
+        return iter(self._batches())
+
+    def __len__(self) -> int:
+        return -(-len(self.dataset) // self.batch_size)
+
+
+def _fit_ddp(model, train_set, loss_fn, val_fn, out_dir, cfg: TrainConfig, metric, params, meta, desc, quiet,
+             on_epoch_start, rank: int, world: int) -> dict:
+    """:func:`fit` on ``world`` processes with DistributedDataParallel (see the module docstring).
+
+    ``loss_fn`` gets the DDP-wrapped model: it must run the forward pass through it (the gradient
+    all-reduce hooks on that forward).
+    """
+    import torch.distributed as dist
+    from torch.nn.parallel import DistributedDataParallel
+
+    out = Path(out_dir)
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+    dev = next(model.parameters()).device
+    params = params if params is not None else [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=max(1, cfg.step_size), gamma=cfg.gamma)
+    history: list[dict] = []
+    best: dict | None = None
+    start, stopped = 0, False
+    last_path = out / "last.pt"
+    dist.barrier()
+    if last_path.exists():
+        ck = load_checkpoint(last_path, map_location=dev)
+        if ck.get("train_config") == cfg.to_dict():
+            model.load_state_dict(ck["model"])
+            opt.load_state_dict(ck["optimizer"])
+            sched.load_state_dict(ck["scheduler"])
+            _set_rng_state(ck["rng"])
+            history, best, start = ck["history"], ck["best"], ck["epoch"] + 1
+            stopped = bool(ck.get("stopped_early", False))
+            if not quiet and rank == 0:
+                say(f"[{desc}] resuming after epoch {start} of {cfg.epochs} ({world} processes)")
+    if start == 0:
+        seed_everything(cfg.seed)
+    if dev.type == "cuda":
+        model = nn.SyncBatchNorm.convert_sync_batchnorm(model)
+    # find_unused_parameters: which parameters a batch uses can depend on the batch (the predictor's
+    # per-group heads); DDP then marks the others ready instead of waiting for their gradients forever
+    wrapped = DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None,
+                                      find_unused_parameters=True)
+    sampler = GlobalBatchSampler(train_set, cfg.batch_size, cfg.seed, world, rank)
+    log = out / "train_log.jsonl"
+    for epoch in range(start, cfg.epochs):
+        if stopped:
+            break
+        if on_epoch_start is not None:
+            on_epoch_start(model, epoch)
+        model.train()
+        sampler.set_epoch(epoch)
+        loader = DataLoader(train_set, batch_sampler=sampler, num_workers=cfg.num_workers)
+        t0 = time.perf_counter()
+        total, n = 0.0, 0
+        bar = progress(loader, desc=f"{desc} {epoch + 1}/{cfg.epochs}", leave=False, disable=quiet or rank != 0)
+        for batch in bar:
+            mine, whole = sampler.shares[n]
+            opt.zero_grad(set_to_none=True)
+            loss = loss_fn(wrapped, batch)
+            (loss * (mine * world / whole)).backward()  # DDP averages over ranks: the global batch's mean
+            if cfg.grad_clip:
+                nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+            opt.step()
+            step = torch.tensor([float(loss.detach()) * mine / whole], dtype=torch.float64, device=dev)
+            dist.all_reduce(step)
+            total += float(step)
+            n += 1
+            bar.set_postfix(loss=f"{total / n:.4f}")
+        sched.step()
+        msg = [None]
+        if rank == 0:
+            model.eval()
+            with torch.no_grad():
+                msg = [val_fn(model)]
+        dist.broadcast_object_list(msg, src=0)
+        val = msg[0]
+        rec = {"epoch": epoch + 1, "train_loss": total / max(n, 1), **val,
+               "seconds": time.perf_counter() - t0, "samples": len(train_set), "steps": n}
+        history.append(rec)
+        improved = best is None or val[metric] < best[metric]
+        stopped = (not improved and cfg.patience is not None
+                   and epoch + 1 - int(best["epoch"]) >= cfg.patience)
+        if improved:
+            best = dict(rec)
+        if rank == 0:
+            state = model.state_dict()
+            if improved:
+                save_checkpoint(out / "best.pt", {"model": state, "epoch": epoch + 1, "metrics": rec,
+                                                  "meta": meta or {}, "train_config": cfg.to_dict()})
+            save_checkpoint(last_path, {"model": state, "optimizer": opt.state_dict(),
+                                        "scheduler": sched.state_dict(), "rng": _rng_state(), "epoch": epoch,
+                                        "history": history, "best": best, "meta": meta or {},
+                                        "train_config": cfg.to_dict(), "stopped_early": stopped,
+                                        "world_size": world})
+            with open(log, "a") as f:
+                f.write(json.dumps(rec) + "\n")
+            if not quiet:
+                say(f"[{desc}] epoch {epoch + 1}/{cfg.epochs} ({world} processes) " +
+                    " ".join(f"{k}={v:.4f}" for k, v in rec.items() if isinstance(v, float)))
+            write_json(out / "budget.json", {"desc": desc, "metric": metric, "world_size": world,
+                                             **budget(history, best, cfg, stopped, metric)})
+            if stopped:
+                say(f"[{desc}] stopped early after epoch {epoch + 1}: no improvement of {metric} for "
+                    f"{cfg.patience} epochs (best epoch {best['epoch']})")
+    dist.barrier()  # rank 0's checkpoints are on disk before any rank returns
     return {"best": best, "history": history, "epochs_run": len(history) - start,
             "budget": budget(history, best, cfg, stopped, metric)}
 

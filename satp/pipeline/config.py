@@ -73,7 +73,8 @@ RANGES: dict[str, dict[str, float]] = {
 
 #: Value types of the tables that are no function's keyword arguments.
 TOP_TYPES: dict[str, dict[str, Any]] = {
-    "run": {"name": str, "seed": int, "device": str, "description": str},
+    "run": {"name": str, "seed": int, "device": str, "description": str, "backend": Literal["local", "dask", "ray"],
+            "workers": Annotated[int, Field(ge=1)]},
     "ingest": {"sind": str, "interaction": str},
     "baselines": {"methods": list[str]},
     "report": {"title": str},

@@ -8,7 +8,7 @@ an error naming the file, the table and the allowed keys.
 ``run_pipeline`` runs the enabled stages in order::
 
     synth -> ingest -> resample -> windows -> predictor -> cache -> sa -> floors -> joint
-          -> mu -> mc_dropout -> ensemble -> ae -> evaluate -> calibrate -> bench -> report
+          -> mu -> mc_dropout -> ensemble -> ae -> evaluate -> calibrate -> replay -> bench -> report
 
 Everything lives under ``--out DIR``: ``DIR/raw`` (synthetic raw CSVs),
 ``DIR/data`` (DATA_DIR), ``DIR/run`` (RUN_DIR), ``DIR/report``,
@@ -123,13 +123,20 @@ def _ingest(ctx: Ctx) -> None:
     for ds, path in src.items():
         if not path.exists():
             raise ConfigError(f"{ctx.config_path}: [ingest] {ds} = {path}: no such folder")
-        getattr(ingest, f"ingest_{ds}")(path, ctx.data)
+        getattr(ingest, f"ingest_{ds}")(path, ctx.data, **_engine(ctx))
+
+
+def _engine(ctx: Ctx) -> dict:
+    """``[run] backend / workers`` for the per-record data stages (satp.parallel; not part of any stage key:
+    every backend writes the same bytes)."""
+    run = ctx.section("run")
+    return {k: run[k] for k in ("backend", "workers") if k in run}
 
 
 def _resample(ctx: Ctx) -> None:
     from satp.data.resample import resample
 
-    resample(ctx.data, **_kw(ctx, "resample"))
+    resample(ctx.data, **_kw(ctx, "resample"), **_engine(ctx))
 
 
 def _windows(ctx: Ctx) -> None:
@@ -137,7 +144,7 @@ def _windows(ctx: Ctx) -> None:
 
     kw = _kw(ctx, "windows")
     splits = ctx.section("windows").get("splits")
-    build_windows(ctx.data, splits=splits, **kw)
+    build_windows(ctx.data, splits=splits, **kw, **_engine(ctx))
 
 
 def _predictor(ctx: Ctx) -> None:
@@ -203,6 +210,15 @@ def _calibrate(ctx: Ctx) -> None:
     calibrate(ctx.run, **{"seed": ctx.seed, **ctx.section("calibrate")})
 
 
+def _replay(ctx: Ctx) -> None:
+    """Stream one raw record (``[replay] record``, relative to DIR/raw) through the online API (satp.online)."""
+    from satp.online.replay import replay
+
+    sec = ctx.section("replay")
+    record = sec.pop("record")
+    replay(ctx.run, ctx.raw / record, out_dir=RunLayout(ctx.run).replay(Path(record).name), **sec)
+
+
 def _bench(ctx: Ctx) -> None:
     from satp.eval.bench import bench_inference
 
@@ -256,9 +272,11 @@ STAGES: list[Stage] = [
     Stage("calibrate", ("cache", "sa", "floors", "joint", *_BASELINES, "evaluate"), _calibrate,
           _has("calibrate"), lambda c: [c.run / f"{t}.parquet" for t in ("bounds", "coverage", "alarms", "slices")],
           help="conformal error bounds, failure alarms, scenario slices"),
+    Stage("replay", ("calibrate",), _replay, _has("replay"), lambda c: [RunLayout(c.run).replay_root],
+          help="stream one raw record through the online API: latency and an animation"),
     Stage("bench", ("cache", "sa", *_BASELINES), _bench, _has("bench"),
           lambda c: [RunLayout(c.run).efficiency], help="parameters and time per frame"),
-    Stage("report", ("evaluate", "calibrate", "bench"), _report, _has("report"), lambda c: [c.report_dir],
+    Stage("report", ("evaluate", "calibrate", "replay", "bench"), _report, _has("report"), lambda c: [c.report_dir],
           help="self-contained HTML report"),
 ]
 STAGE_NAMES = [s.name for s in STAGES]
@@ -293,17 +311,18 @@ def _targets() -> dict[str, tuple[str, str, int]]:
         "evaluate": ("satp.eval.evaluate", "evaluate", 1),
         "calibrate": ("satp.eval.calibrate", "calibrate", 1),
         "bench": ("satp.eval.bench", "bench_inference", 1),
+        "replay": ("satp.online.replay", "replay", 2),
     }
 
 
 _TOP = {
-    "run": {"name", "seed", "device", "description"},
+    "run": {"name", "seed", "device", "description", "backend", "workers"},
     "synth": {"sind", "interaction"},
     "ingest": {"sind", "interaction"},
     "baselines": {"methods", *_BASELINES},
     "report": {"title"},
 }
-_EXTRA = {"windows": {"splits"}, "sa": {"variants"}}
+_EXTRA = {"windows": {"splits"}, "sa": {"variants"}, "replay": {"record"}}
 
 
 def _check_keys(path: Path, where: str, got: dict, allowed: set[str] | None) -> None:
@@ -325,7 +344,7 @@ def validate_config(path: Path, cfg: dict, origin: dict[str, dict[str, str]] | N
     origin = origin or {}
 
     known_tables = set(_TOP) | {"resample", "windows", "predictor", "cache", "sa", "floors", "joint", "evaluate", "calibrate",
-                                   "bench"}
+                                   "bench", "replay"}
     _check_keys(path, "<top level>", cfg, known_tables)
     for table, keys in _TOP.items():
         if table in cfg:

@@ -102,3 +102,25 @@ def test_variants_of_sa_checked_one_by_one(tmp_path):
                                                                  '{ epochs = 0 }]'))
     with pytest.raises(ConfigError, match=r"\[sa.variants\[1\]\] epochs = 0: "):
         load_config(cfg)
+
+
+def test_run_backend_and_workers_are_checked_and_kept_out_of_stage_keys(tmp_path):
+    """[run] backend / workers reach the data stages (satp.parallel), are validated, and change no stage key."""
+    text = SMOKE.read_text()
+    assert "[run]\n" in text
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace("[run]\n", '[run]\nbackend = "spark"\n', 1))
+    with pytest.raises(ConfigError, match=r'\[run\] backend = "spark"'):
+        load_config(bad)
+    good = tmp_path / "good.toml"
+    good.write_text(text.replace("[run]\n", '[run]\nbackend = "local"\nworkers = 2\n', 1))
+    from satp.pipeline import runner as R
+
+    cfg = load_config(good)
+    ctx = R.Ctx(good, cfg, tmp_path / "out", tmp_path / "out" / "report")
+    assert R._engine(ctx) == {"backend": "local", "workers": 2}
+    plain = R.Ctx(SMOKE, load_config(SMOKE), tmp_path / "out", tmp_path / "out" / "report")
+    for name in ("resample", "windows"):
+        st = R._BY_NAME[name]
+        assert R._stage_key(ctx, st, {"ingest": "k", "resample": "k"})["key"] == \
+            R._stage_key(plain, st, {"ingest": "k", "resample": "k"})["key"]

@@ -20,6 +20,13 @@ says why (``records.<d>/<r>.skipped`` / ``error``, its files' rows under
 With ``strict=True`` the first such error stops the ingest instead; it also
 stops when no record at all could be ingested. Either way nothing is
 committed on an error.
+
+``backend`` / ``workers`` (default ``"local"``, 1: the records one after the
+other in this process) read the records in worker processes instead
+(:func:`satp.parallel.map_records`: a local process pool, Dask or Ray), one
+task per record writing that record's partitions into the staging folder; the
+parent holds the lock, merges the report in record order and commits once, so
+the tables, report and manifest are byte-identical to a serial ingest.
 """
 
 from __future__ import annotations
@@ -38,13 +45,15 @@ from satp.data.ingest.interaction import InteractionAdapter
 from satp.data.ingest.report import REPORT_NAME, FileReport, merged_report
 from satp.data.ingest.sind import SindAdapter
 from satp.data.ingest.stage import TABLES, Stage
+from satp.data.ingest.stage import write_partition
 from satp.io import code_version, file_hash, make_manifest, manifest_matches
 from satp.locks import data_folder
+from satp.parallel import check_backend, is_serial, map_records
 
 __all__ = ["IngestError", "ingest_sind", "ingest_interaction", "run_ingest", "SindAdapter", "InteractionAdapter"]
 
 def ingest_sind(raw_dir: str | Path, data_dir: str | Path, force: bool = False, strict: bool = False,
-                wait: bool | float = False) -> dict:
+                wait: bool | float = False, backend: str = "local", workers: int = 1) -> dict:
     """Ingest a SinD download (city/record folders, or one record folder) into ``data_dir``.
 
     Returns a summary dict (records, rows_read/written/rejected/repaired,
@@ -53,19 +62,20 @@ def ingest_sind(raw_dir: str | Path, data_dir: str | Path, force: bool = False, 
     unusable record when ``strict`` (otherwise that record is skipped and
     reported). ``wait``: when another process is writing ``data_dir``, wait
     for it (True, or at most that many seconds) instead of raising
-    :class:`satp.locks.FolderBusy` at once.
+    :class:`satp.locks.FolderBusy` at once. ``backend`` / ``workers``: read the records in
+    worker processes (:mod:`satp.parallel`; same output).
     """
-    return run_ingest(SindAdapter(), raw_dir, data_dir, force, strict, wait)
+    return run_ingest(SindAdapter(), raw_dir, data_dir, force, strict, wait, backend, workers)
 
 
 def ingest_interaction(raw_dir: str | Path, data_dir: str | Path, force: bool = False, strict: bool = False,
-                       wait: bool | float = False) -> dict:
+                       wait: bool | float = False, backend: str = "local", workers: int = 1) -> dict:
     """Ingest INTERACTION ``recorded_trackfiles`` (or one scenario folder) into ``data_dir``.
 
     ``strict``: stop at the first unusable record (scenario file number)
-    instead of skipping it; see :func:`ingest_sind` for the summary and ``wait``.
+    instead of skipping it; see :func:`ingest_sind` for the summary, ``wait``, ``backend`` and ``workers``.
     """
-    return run_ingest(InteractionAdapter(), raw_dir, data_dir, force, strict, wait)
+    return run_ingest(InteractionAdapter(), raw_dir, data_dir, force, strict, wait, backend, workers)
 
 
 def _manifest_path(data_dir: Path, dataset: str) -> Path:
@@ -77,23 +87,25 @@ def _rel(path: Path, raw_dir: Path) -> str:
 
 
 def run_ingest(adapter: Adapter, raw_dir: str | Path, data_dir: str | Path, force: bool = False,
-               strict: bool = False, wait: bool | float = False) -> dict:
+               strict: bool = False, wait: bool | float = False, backend: str = "local", workers: int = 1) -> dict:
     """Discover, read, check and write every record of ``raw_dir`` with ``adapter``.
 
     Skips the work (``skipped: True``) when the manifest (input SHA-256s,
     schema versions, code version) matches and every partition exists (not
     when ``strict`` and the last run skipped a record: then it re-runs, and
     stops at that record). Holds ``data_dir``'s lock throughout (``wait``:
-    see :func:`ingest_sind`) and first finishes a commit a killed run left.
+    see :func:`ingest_sind`) and first finishes a commit a killed run left. ``backend`` /
+    ``workers``: see :func:`satp.parallel.map_records` (``"local"``, 1: in this process).
     """
+    check_backend(backend, workers)
     raw_dir, data_dir = Path(raw_dir).resolve(), Path(data_dir)
     records = adapter.discover(raw_dir)  # a bad RAW_DIR fails before DATA_DIR is touched
     with data_folder(data_dir, wait=wait):
-        return _run_ingest(adapter, records, raw_dir, data_dir, force, strict)
+        return _run_ingest(adapter, records, raw_dir, data_dir, force, strict, backend, workers)
 
 
 def _run_ingest(adapter: Adapter, records: list[RawRecord], raw_dir: Path, data_dir: Path, force: bool,
-                strict: bool) -> dict:
+                strict: bool, backend: str = "local", workers: int = 1) -> dict:
     for h in hidden_folders(raw_dir) if raw_dir.is_dir() else []:
         say(f"note: skipped hidden folder {h}")
     paths = [f.path for r in records for f in r.files]
@@ -112,7 +124,13 @@ def _run_ingest(adapter: Adapter, records: list[RawRecord], raw_dir: Path, data_
                     return {**summary, "skipped": True}
         stage = Stage(data_dir, adapter.dataset)
         try:
-            reports, rec_info = _ingest_records(adapter, records, raw_dir, hashes, stage, strict)
+            if is_serial(backend, workers):
+                reports, rec_info = _ingest_records(adapter, records, raw_dir, hashes, stage, strict)
+            else:
+                for h in hashes.values():  # the workers hash their own records' files
+                    h.cancel()
+                reports, rec_info, hashes = _ingest_parallel(adapter, records, raw_dir, stage, strict, backend,
+                                                             workers)
             inputs = {_rel(p, raw_dir): h.result() for p, h in hashes.items()}
             manifest = make_manifest("ingest", inputs, params)
             manifest["outputs"] = stage.written
@@ -171,32 +189,91 @@ def _named(e: OSError, path: Path) -> OSError:
     return OSError(code, os.strerror(code), str(path))
 
 
+def _ingest_record(adapter, rec: RawRecord, raw_dir: Path, hashes: dict, write, strict: bool, version: str):
+    """Read, check and ``write(table, record, df, meta)`` one record: (file reports, record info, error or None)."""
+    reps, parts, sources, err = _read_record(adapter, rec, raw_dir, strict)
+    if err is not None:
+        for r in reps:
+            r.sha256 = hashes[raw_dir / r.path].result()
+        info = {"location": rec.location, "files": [_rel(f.path, raw_dir) for f in rec.files],
+                "missing": rec.missing, "ignored_files": rec.ignored, "tables": [],
+                "skipped": True, "error": str(err)}
+        return reps, info, err
+    for table, dfs in parts.items():
+        df = pl.concat(dfs) if len(dfs) > 1 else dfs[0]  # e.g. SinD vehicles, then pedestrians
+        for r in sources[table]:
+            r.sha256 = hashes[raw_dir / r.path].result()
+        meta = {"sources": [{"path": r.path, "sha256": r.sha256} for r in sources[table]],
+                "satp_version": version, "location": rec.location}
+        write(table, rec.record, df, meta)
+    info = {"location": rec.location, "files": [_rel(f.path, raw_dir) for f in rec.files],
+            "missing": rec.missing, "ignored_files": rec.ignored, "tables": sorted(parts)}
+    return reps, info, None
+
+
 def _ingest_records(adapter, records: list[RawRecord], raw_dir: Path, hashes: dict, stage: Stage, strict: bool = False):
+    results = []
+    for rec in progress(records, desc=f"ingest {adapter.dataset}", unit="record", disable=len(records) < 2):
+        results.append(_ingest_record(adapter, rec, raw_dir, hashes, stage.write, strict, code_version()))
+        if results[-1][2] is None:
+            _tell(adapter.dataset, rec, results[-1][1]["tables"])
+    return _merge_records(adapter, records, results)
+
+
+class _Hashed:
+    """A file hash computed in a worker, with the ``result()`` of the parent's hash futures."""
+
+    def __init__(self, value: str):
+        self.value = value
+
+    def result(self) -> str:
+        return self.value
+
+
+def _ingest_task(task):
+    """One record in a worker process: its partitions go into the staging folder ``root``."""
+    adapter, rec, raw_dir, root, strict, version = task
+    hashes = {f.path: _Hashed(file_hash(f.path)) for f in rec.files}
+    written: list[str] = []
+
+    def write(table, record, df, meta):
+        written.append(write_partition(root, adapter.dataset, table, record, df, meta))
+
+    reps, info, err = _ingest_record(adapter, rec, raw_dir, hashes, write, strict, version)
+    return reps, info, err, written, {p: h.value for p, h in hashes.items()}
+
+
+def _ingest_parallel(adapter, records: list[RawRecord], raw_dir: Path, stage: Stage, strict: bool, backend: str,
+                     workers: int):
+    """:func:`_ingest_records` with one task per record (:func:`satp.parallel.map_records`).
+
+    Returns (file reports, record infos, path -> hash); the staged partitions are listed in
+    ``stage.written`` in record order, as a serial ingest lists them.
+    """
+    version = code_version()  # the parent's: a source edited during the run must not split the partitions
+    tasks = [(adapter, rec, raw_dir, stage.root, strict, version) for rec in records]
+    out = map_records(_ingest_task, tasks, backend=backend, workers=workers)
+    hashes: dict = {}
+    for rec, (_, info, err, written, h) in zip(records, out):
+        stage.written.extend(written)
+        hashes.update({p: _Hashed(v) for p, v in h.items()})
+        if err is None:
+            _tell(adapter.dataset, rec, info["tables"])
+    hashes = {f.path: hashes[f.path] for r in records for f in r.files}  # the order of the serial manifest
+    reports, rec_info = _merge_records(adapter, records, [o[:3] for o in out])
+    return reports, rec_info, hashes
+
+
+def _merge_records(adapter, records: list[RawRecord], results):
+    """File reports and record infos of ``results`` (one (reps, info, err) per record, in order)."""
     reports: list[FileReport] = []
     rec_info: dict[str, dict] = {}
     errors: list[IngestError] = []
-    for rec in progress(records, desc=f"ingest {adapter.dataset}", unit="record", disable=len(records) < 2):
-        reps, parts, sources, err = _read_record(adapter, rec, raw_dir, strict)
+    for rec, (reps, info, err) in zip(records, results):
         reports.extend(reps)
+        rec_info[rec.record] = info
         if err is not None:
             errors.append(err)
-            for r in reps:
-                r.sha256 = hashes[raw_dir / r.path].result()
-            rec_info[rec.record] = {"location": rec.location, "files": [_rel(f.path, raw_dir) for f in rec.files],
-                                    "missing": rec.missing, "ignored_files": rec.ignored, "tables": [],
-                                    "skipped": True, "error": str(err)}
-            continue
-        for table, dfs in parts.items():
-            df = pl.concat(dfs) if len(dfs) > 1 else dfs[0]  # e.g. SinD vehicles, then pedestrians
-            for r in sources[table]:
-                r.sha256 = hashes[raw_dir / r.path].result()
-            meta = {"sources": [{"path": r.path, "sha256": r.sha256} for r in sources[table]],
-                    "satp_version": code_version(), "location": rec.location}
-            stage.write(table, rec.record, df, meta)
-        _tell(adapter.dataset, rec, sorted(parts))
-        rec_info[rec.record] = {"location": rec.location, "files": [_rel(f.path, raw_dir) for f in rec.files],
-                                "missing": rec.missing, "ignored_files": rec.ignored,
-                                "tables": sorted(parts)}
     if errors and len(errors) == len(records):  # nothing usable: a fatal error (exit code 2), nothing committed
         raise errors[0] if len(errors) == 1 else IngestError(
             f"no {adapter.dataset} record could be ingested ({len(errors)} records); first: {errors[0]}")

@@ -105,6 +105,21 @@ def _replay(data_dir: Path, jpath: Path) -> str:
     return ds
 
 
+def write_partition(root: Path, dataset: str, table: str, record: str, df: pl.DataFrame,
+                    metadata: dict[str, Any]) -> str:
+    """Write one partition into the staging folder ``root``; return its path relative to ``root``.
+
+    :meth:`Stage.write`, and a worker process of a parallel ingest (:mod:`satp.parallel`; the
+    parent collects the returned paths in record order).
+    """
+    schema = schemas.load(table)
+    arrow = to_arrow(df, schema.arrow_schema(exclude_partitions=True))
+    path = partition_path(Path(root) / table, dataset=dataset, record=record)
+    strings = [f.name for f in arrow.schema if pa.types.is_large_string(f.type) or pa.types.is_string(f.type)]
+    write_parquet(arrow, path, metadata={"satp_table": table, **metadata}, use_dictionary=strings)
+    return str(path.relative_to(root))
+
+
 class Stage:
     """Collects partitions of one dataset, then commits them atomically per table."""
 
@@ -121,12 +136,7 @@ class Stage:
 
     def write(self, table: str, record: str, df: pl.DataFrame, metadata: dict[str, Any]) -> None:
         """Write one partition ``<table>/dataset=<d>/record=<r>/part-0.parquet`` into the stage."""
-        schema = schemas.load(table)
-        arrow = to_arrow(df, schema.arrow_schema(exclude_partitions=True))
-        path = partition_path(self.root / table, dataset=self.dataset, record=record)
-        strings = [f.name for f in arrow.schema if pa.types.is_large_string(f.type) or pa.types.is_string(f.type)]
-        write_parquet(arrow, path, metadata={"satp_table": table, **metadata}, use_dictionary=strings)
-        self.written.append(str(path.relative_to(self.root)))
+        self.written.append(write_partition(self.root, self.dataset, table, record, df, metadata))
 
     def commit(self, files: dict[str, Any] | None = None) -> None:
         """Make the staged tables and ``files`` (name in DATA_DIR -> JSON object) current, at one point.
