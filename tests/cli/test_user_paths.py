@@ -129,6 +129,16 @@ def test_bad_arguments_are_one_line_and_exit_2(tmp_path):
         ("ingest", "sind", "nowhere", "--out", "d"),
         ("build-windows", "nowhere"),
         ("train", "predictor", "nowhere", "--run", "r", "--device", "cuda:7"),
+        ("train", "baseline", "mu", "nowhere", "--run", "r"),
+        ("train", "joint", "nowhere", "--run", "r"),
+        ("synth", "sind", "o", "--records", "0"),
+        ("resample", "nowhere"),
+        ("calibrate", "nowhere"),
+        ("bench-inference", "nowhere"),
+        ("assess", "nowhere", "nowhere2", "--dataset", "sind", "--out", "o"),
+        ("replay", "nowhere", "nowhere2"),
+        ("status", "nowhere"),
+        ("demo", "--config", "nowhere.toml"),
     ]
     for args in cases:
         p = satp(*args, cwd=tmp_path, check=False)

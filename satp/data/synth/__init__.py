@@ -52,6 +52,8 @@ def synth_sind(
     ``jaywalker_share`` (pedestrians), ``noise_m`` (m), ``warmup_s`` (s).
     Returns the record folders written.
     """
+    if records < 1 or not minutes > 0:
+        raise ValueError(f"synth sind: records ({records}) must be >= 1 and minutes ({minutes}) > 0")
     out_dir = Path(out_dir)
     sp, bp = split_params(scene_params)
     scene = dataclasses.replace(SIND_SCENE, **sp)
@@ -83,6 +85,8 @@ def synth_interaction(
     and cyclists as ``pedestrian/bicycle`` in the pedestrian file). ``params``
     as in :func:`synth_sind`. Returns the scenario folder.
     """
+    if not minutes > 0:
+        raise ValueError(f"synth interaction: minutes ({minutes}) must be > 0")
     out_dir = Path(out_dir)
     sp, bp = split_params(params)
     bp.setdefault("runner_share", 0.03)
