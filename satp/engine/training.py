@@ -296,9 +296,7 @@ def fit(
         rec = {"epoch": epoch + 1, "train_loss": total / max(n, 1), **val,
                "seconds": time.perf_counter() - t0, "samples": len(train_set), "steps": n}
         history.append(rec)
-        improved = best is None or val[metric] < best[metric]
-        stopped = (not improved and cfg.patience is not None
-                   and epoch + 1 - int(best["epoch"]) >= cfg.patience)
+        improved, stopped = _early_stop(rec, best, metric, cfg)
         if improved:
             best = dict(rec)
             save_checkpoint(out / "best.pt", {"model": model.state_dict(), "epoch": epoch + 1, "metrics": rec,
@@ -319,6 +317,12 @@ def fit(
                 f"{cfg.patience} epochs (best epoch {best['epoch']})")
     return {"best": best, "history": history, "epochs_run": len(history) - start,
             "budget": budget(history, best, cfg, stopped, metric)}
+
+
+def _early_stop(rec: dict, best: dict | None, metric: str, cfg: TrainConfig) -> tuple[bool, bool]:
+    """-> (this epoch improved ``metric`` on the best so far, training stops: ``cfg.patience`` epochs without)."""
+    improved = best is None or rec[metric] < best[metric]
+    return improved, (not improved and cfg.patience is not None and rec["epoch"] - int(best["epoch"]) >= cfg.patience)
 
 
 def _world() -> tuple[int, int] | None:
@@ -444,9 +448,7 @@ def _fit_ddp(model, train_set, loss_fn, val_fn, out_dir, cfg: TrainConfig, metri
         rec = {"epoch": epoch + 1, "train_loss": total / max(n, 1), **val,
                "seconds": time.perf_counter() - t0, "samples": len(train_set), "steps": n}
         history.append(rec)
-        improved = best is None or val[metric] < best[metric]
-        stopped = (not improved and cfg.patience is not None
-                   and epoch + 1 - int(best["epoch"]) >= cfg.patience)
+        improved, stopped = _early_stop(rec, best, metric, cfg)
         if improved:
             best = dict(rec)
         if rank == 0:
