@@ -249,25 +249,9 @@ def fit(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     params = params if params is not None else [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=max(1, cfg.step_size), gamma=cfg.gamma)
-    history: list[dict] = []
-    best: dict | None = None
-    start, stopped = 0, False
+    opt, sched, history, best, start, stopped = _start(model, params, cfg, out / "last.pt", "cpu",
+                                                       None if quiet else f"[{desc}] resuming")
     last_path = out / "last.pt"
-    if last_path.exists():
-        ck = load_checkpoint(last_path)
-        if ck.get("train_config") == cfg.to_dict():
-            model.load_state_dict(ck["model"])
-            opt.load_state_dict(ck["optimizer"])
-            sched.load_state_dict(ck["scheduler"])
-            _set_rng_state(ck["rng"])
-            history, best, start = ck["history"], ck["best"], ck["epoch"] + 1
-            stopped = bool(ck.get("stopped_early", False))
-            if not quiet:
-                say(f"[{desc}] resuming after epoch {start} of {cfg.epochs}")
-    if start == 0:
-        seed_everything(cfg.seed)
     log = out / "train_log.jsonl"
     for epoch in range(start, cfg.epochs):
         if stopped:
@@ -317,6 +301,34 @@ def fit(
                 f"{cfg.patience} epochs (best epoch {best['epoch']})")
     return {"best": best, "history": history, "epochs_run": len(history) - start,
             "budget": budget(history, best, cfg, stopped, metric)}
+
+
+def _start(model: nn.Module, params, cfg: TrainConfig, last_path: Path, map_location, resume_msg: str | None,
+           msg_tail: str = "") -> tuple:
+    """Adam + StepLR for ``params``, resumed from ``last_path`` when it was
+    written with the same TrainConfig (model, optimiser, scheduler, RNG, history); seeded when fresh.
+
+    Returns (opt, sched, history, best, start epoch, stopped early); ``resume_msg`` is said on resuming.
+    """
+    opt = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=max(1, cfg.step_size), gamma=cfg.gamma)
+    history: list[dict] = []
+    best: dict | None = None
+    start, stopped = 0, False
+    if last_path.exists():
+        ck = load_checkpoint(last_path, map_location=map_location)
+        if ck.get("train_config") == cfg.to_dict():
+            model.load_state_dict(ck["model"])
+            opt.load_state_dict(ck["optimizer"])
+            sched.load_state_dict(ck["scheduler"])
+            _set_rng_state(ck["rng"])
+            history, best, start = ck["history"], ck["best"], ck["epoch"] + 1
+            stopped = bool(ck.get("stopped_early", False))
+            if resume_msg:
+                say(f"{resume_msg} after epoch {start} of {cfg.epochs}{msg_tail}")
+    if start == 0:
+        seed_everything(cfg.seed)
+    return opt, sched, history, best, start, stopped
 
 
 def _early_stop(rec: dict, best: dict | None, metric: str, cfg: TrainConfig) -> tuple[bool, bool]:
@@ -385,26 +397,11 @@ def _fit_ddp(model, train_set, loss_fn, val_fn, out_dir, cfg: TrainConfig, metri
         out.mkdir(parents=True, exist_ok=True)
     dev = next(model.parameters()).device
     params = params if params is not None else [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=max(1, cfg.step_size), gamma=cfg.gamma)
-    history: list[dict] = []
-    best: dict | None = None
-    start, stopped = 0, False
-    last_path = out / "last.pt"
     dist.barrier()
-    if last_path.exists():
-        ck = load_checkpoint(last_path, map_location=dev)
-        if ck.get("train_config") == cfg.to_dict():
-            model.load_state_dict(ck["model"])
-            opt.load_state_dict(ck["optimizer"])
-            sched.load_state_dict(ck["scheduler"])
-            _set_rng_state(ck["rng"])
-            history, best, start = ck["history"], ck["best"], ck["epoch"] + 1
-            stopped = bool(ck.get("stopped_early", False))
-            if not quiet and rank == 0:
-                say(f"[{desc}] resuming after epoch {start} of {cfg.epochs} ({world} processes)")
-    if start == 0:
-        seed_everything(cfg.seed)
+    opt, sched, history, best, start, stopped = _start(model, params, cfg, out / "last.pt", dev,
+                                                       None if quiet or rank else f"[{desc}] resuming",
+                                                       f" ({world} processes)")
+    last_path = out / "last.pt"
     if dev.type == "cuda":
         model = nn.SyncBatchNorm.convert_sync_batchnorm(model)
     # find_unused_parameters: which parameters a batch uses can depend on the batch (the predictor's
