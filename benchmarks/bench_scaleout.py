@@ -66,7 +66,6 @@ def _predictor_epoch(rank: int, world: int, init: str, data: str, out: str, batc
     from satp.engine.batches import batch_loss, evaluate, gather_batch, split_ids, windows_path
     from satp.engine.frozen import build_adapter, grip_config_for
     from satp.engine.training import IndexDataset, TrainConfig, fit, seed_everything
-    from satp.models.base import GripAdapter
 
     store = WindowStore(windows_path(data))
     cfg = grip_config_for(store.meta, None)
@@ -75,11 +74,8 @@ def _predictor_epoch(rank: int, world: int, init: str, data: str, out: str, batc
     adapter = build_adapter(cfg, radius, hop)
     val_ids = split_ids(store, "val")
 
-    train_adapter = GripAdapter(adapter.model, radius, hop)
-
     def loss_fn(model, ids):  # the forward runs through the model fit passes (the DDP wrapper under torchrun)
-        train_adapter._modules["model"] = model
-        return batch_loss(train_adapter, gather_batch(store, ids))
+        return batch_loss(adapter.through(model), gather_batch(store, ids))
 
     def val_fn(_model):
         r = evaluate(adapter, store, val_ids, batch_size=max(64, batch_size))

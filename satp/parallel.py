@@ -15,6 +15,11 @@ in the order of ``items``, computed by
 - ``"ray"``: the current Ray session if ``ray.is_initialized()``, else
   ``ray.init(num_cpus=workers)`` for this call (shut down after it).
 
+Inside ``with shared_engine():`` (what ``satp run`` wraps a pipeline in) the
+first Dask or Ray call's cluster or session is kept for the later ones and
+closed when the block ends: one engine start per pipeline run, none when
+every data stage is skipped.
+
 Dask and Ray are optional extras (``pip install 'satp[dask]'`` /
 ``pip install 'satp[ray]'``); this module imports them only when such a
 backend is asked for, and a missing one is a one-line ValueError naming the
@@ -38,12 +43,39 @@ task writes into a staging folder after the parent has dropped it.
 from __future__ import annotations
 
 import importlib.util
-from typing import Any, Callable, Iterable, Sequence
+from contextlib import contextmanager
+from typing import Any, Callable, Iterable, Iterator, Sequence
 
 BACKENDS = ("local", "dask", "ray")
 _EXTRAS = {"dask": ("dask", "distributed"), "ray": ("ray",)}
 #: modules the local pool's fork server imports before it forks workers (before polars' thread pool exists)
 _PRELOAD = ["satp.data.ingest", "satp.data.resample", "satp.data.windows"]
+
+
+#: while a :func:`shared_engine` block is open: its depth and the closers of the engines it started
+_shared: dict[str, Any] = {"depth": 0, "close": []}
+
+
+@contextmanager
+def shared_engine() -> Iterator[None]:
+    """Keep the Dask cluster / Ray session the first call inside starts until the block ends."""
+    _shared["depth"] += 1
+    try:
+        yield
+    finally:
+        _shared["depth"] -= 1
+        if _shared["depth"] == 0:
+            closers, _shared["close"] = _shared["close"], []
+            for close in reversed(closers):
+                close()
+
+
+def _keep(close: Callable[[], None]) -> bool:
+    """Hand an engine's ``close`` to the open :func:`shared_engine` block; False (close it yourself) if none."""
+    if _shared["depth"]:
+        _shared["close"].append(close)
+        return True
+    return False
 
 
 def check_backend(backend: str, workers: int = 1) -> None:
@@ -132,6 +164,13 @@ def _dask(tasks: list[_Task], workers: int) -> list:
     except ValueError:  # no client in this process: a local cluster for this call
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
         client = own = Client(cluster)
+
+        def close(c=client, cl=cluster) -> None:
+            c.close()
+            cl.close()
+
+        if _keep(close):
+            own = None
     try:
         futs = client.map(_run, tasks, pure=False)
         wait(futs)
@@ -144,9 +183,7 @@ def _dask(tasks: list[_Task], workers: int) -> list:
         return _first_error(results)
     finally:
         if own is not None:
-            cluster = own.cluster
-            own.close()
-            cluster.close()
+            close()
 
 
 def _ray(tasks: list[_Task], workers: int) -> list:
@@ -155,6 +192,7 @@ def _ray(tasks: list[_Task], workers: int) -> list:
     own = not ray.is_initialized()
     if own:
         ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, configure_logging=False)
+        own = not _keep(ray.shutdown)
     try:
         remote = ray.remote(num_cpus=1)(_run)
         refs = [remote.remote(t) for t in tasks]
@@ -172,4 +210,4 @@ def _ray(tasks: list[_Task], workers: int) -> list:
             ray.shutdown()
 
 
-__all__ = ["BACKENDS", "check_backend", "is_serial", "map_records"]
+__all__ = ["BACKENDS", "check_backend", "is_serial", "map_records", "shared_engine"]

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import functools
 import importlib
+import os
 import sys
 from typing import Callable, Optional
 
@@ -110,5 +111,15 @@ def _wrap_all(typer_app: typer.Typer) -> None:
 _wrap_all(app)
 
 
+#: the commands that train data-parallel under ``torchrun`` (:mod:`satp.engine.distributed`)
+DISTRIBUTED = (("train", "predictor"), ("train", "sa"), ("train", "baseline"))
+
+
 def main() -> None:
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:  # started by torchrun with several processes
+        words = tuple(a for a in sys.argv[1:] if not a.startswith("-"))[:2]
+        if words not in DISTRIBUTED:
+            typer.echo(f"error: under torchrun only `satp {'`, `satp '.join(' '.join(d) for d in DISTRIBUTED)}` "
+                       f"train data-parallel; run `satp {' '.join(words)}` without torchrun", err=True)
+            raise SystemExit(2)
     app()

@@ -8,6 +8,7 @@ from typing import List, Optional
 
 import typer
 
+from satp.cli.ddp import NPROC_HELP, maybe_launch
 from satp.contracts.methods import canonical
 from satp.stages.baselines import REGISTRY
 
@@ -34,18 +35,28 @@ def train_baseline_cmd(
     members: int = typer.Option(5, help="Ensemble members."),
     device: str = typer.Option("auto", help="auto (CUDA if available, else CPU), cpu or cuda."),
     force: bool = typer.Option(False, "--force", help="Retrain even when the manifest matches."),
+    nproc: int = typer.Option(1, "--nproc", help=NPROC_HELP),
 ) -> None:
     """Train a baseline of Sec. IV-C into RUN_DIR/baselines/<name>/ and print its parameter count.
 
     mu classifies K = 4 fixed maneuvers (straight, left, right, U-turn or stationary) labelled from the true future.
 
     Example: satp train baseline ensemble runs/demo/data --run runs/demo/run --epochs 10
+
+    Data-parallel (ensemble only; each member in turn):
+    satp train baseline ensemble runs/demo/data --run runs/demo/run --nproc 2
     """
+    if nproc > 1 and name != "ensemble":
+        raise typer.BadParameter(f"--nproc {nproc}: only ensemble trains data-parallel, not {name}")
+    maybe_launch(nproc)
+    from satp.engine import distributed
     from satp.stages.baselines import train_baseline
 
-    res = train_baseline(name, data_dir, run, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
-                         device=device, members=members, force=force)
-    typer.echo(json.dumps(res, indent=2, default=str))
+    with distributed.session(device) as dev:
+        res = train_baseline(name, data_dir, run, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
+                             device=dev, members=members, force=force)
+        if distributed.is_main():
+            typer.echo(json.dumps(res, indent=2, default=str))
 
 
 def diagnose_cmd(

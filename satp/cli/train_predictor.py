@@ -7,6 +7,8 @@ from pathlib import Path
 
 import typer
 
+from satp.cli.ddp import NPROC_HELP, maybe_launch
+
 
 def _summary(res: dict) -> str:
     return json.dumps(res, indent=2, default=str)
@@ -24,17 +26,25 @@ def train_predictor_cmd(
     gamma: float = typer.Option(0.5, help="StepLR decay factor."),
     device: str = typer.Option("auto", help="auto (CUDA if available, else CPU), cpu or cuda."),
     force: bool = typer.Option(False, "--force", help="Retrain even when the manifest matches."),
+    nproc: int = typer.Option(1, "--nproc", help=NPROC_HELP),
 ) -> None:
     """Train the GRIP++-style predictor on DATA_DIR/windows (resumes after an interruption).
 
     Example: satp train predictor runs/demo/data --run runs/demo/run --epochs 10 --batch-size 32
+
+    Data-parallel (DDP; gloo on the CPU, nccl on CUDA), the same global batch:
+    satp train predictor runs/demo/data --run runs/demo/run --nproc 2
     """
+    maybe_launch(nproc)
+    from satp.engine import distributed
     from satp.stages.predictor import train_predictor
 
-    res = train_predictor(data_dir, run, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
-                          device=device, step_size=step_size, gamma=gamma, patience=patience, force=force)
-    res.pop("history", None)
-    typer.echo(_summary(res))
+    with distributed.session(device) as dev:
+        res = train_predictor(data_dir, run, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
+                              device=dev, step_size=step_size, gamma=gamma, patience=patience, force=force)
+        res.pop("history", None)
+        if distributed.is_main():
+            typer.echo(_summary(res))
 
 
 def cache_cmd(

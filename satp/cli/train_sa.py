@@ -7,6 +7,8 @@ from pathlib import Path
 
 import typer
 
+from satp.cli.ddp import NPROC_HELP, maybe_launch
+
 
 def _echo(res: dict) -> None:
     res = {k: v for k, v in res.items() if k != "history"}
@@ -31,16 +33,24 @@ def train_sa_cmd(
     kinematics: bool = typer.Option(False, "--kinematics", help="Beyond the paper: the agent's own history as an input."),
     patience: int = typer.Option(None, help="Early stopping: epochs without improvement (default: none)."),
     force: bool = typer.Option(False, "--force", help="Retrain even when the manifest matches."),
+    nproc: int = typer.Option(1, "--nproc", help=NPROC_HELP),
 ) -> None:
     """Train the self-awareness module on the frozen predictor's cache; write its diagnostics.
 
     Example: satp train sa runs/demo/run --fusion concat --estimator lstm --label distance --epochs 30
+
+    Data-parallel: satp train sa runs/demo/run --nproc 2 (or torchrun --standalone --nproc_per_node=2 -m satp train sa runs/demo/run)
     """
+    maybe_launch(nproc)
+    from satp.engine import distributed
     from satp.stages.sa import train_sa
 
-    _echo(train_sa(run_dir, fusion=fusion, estimator=estimator, label=label, source=source, epochs=epochs,
-                   batch_size=batch_size, lr=lr, step_size=step_size, gamma=gamma, seed=seed, device=device,
-                   select=select, frame=frame, kinematics=kinematics, patience=patience, force=force))
+    with distributed.session(device) as dev:
+        res = train_sa(run_dir, fusion=fusion, estimator=estimator, label=label, source=source, epochs=epochs,
+                       batch_size=batch_size, lr=lr, step_size=step_size, gamma=gamma, seed=seed, device=dev,
+                       select=select, frame=frame, kinematics=kinematics, patience=patience, force=force)
+        if distributed.is_main():
+            _echo(res)
 
 
 def train_joint_cmd(

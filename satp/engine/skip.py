@@ -8,7 +8,8 @@ was started for the same key and training config), which replaces ``out_dir``
 only when done (:func:`satp.engine.training.commit_staging`). The pipeline
 decides which *stages* run (``DIR/manifests/``); this decides whether a stage's
 *artifact* is made again, so a direct ``satp train ...`` call skips the same
-way a pipeline run does.
+way a pipeline run does. Under ``torchrun`` rank 0 alone decides, stages and
+commits (:mod:`satp.engine.distributed`); every rank runs ``work``.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable
 
+from satp.engine import distributed
 from satp.engine.training import TrainConfig, begin_staging, checkpoint_stale, commit_staging
 from satp.io import manifest_matches, read_json, write_json
 
@@ -32,9 +34,29 @@ def train_or_skip(out_dir: Path, manifest: dict, force: bool, work: Callable[[Pa
     (meta, keys)``. ``require``: a file that must exist in ``out_dir`` for a skip (e.g.
     ``best.pt``). Returns the result plus ``skipped`` (bool).
     """
-    if (not force and manifest_matches(out_dir / "manifest.json", manifest)
-            and (require is None or (out_dir / require).exists())):
-        return {**read_json(out_dir / "manifest.json").get("result", {}), "skipped": True}
+    decision = None
+    if distributed.is_main():  # under torchrun rank 0 decides and stages; every rank trains into its folder
+        if (not force and manifest_matches(out_dir / "manifest.json", manifest)
+                and (require is None or (out_dir / require).exists())):
+            decision = {**read_json(out_dir / "manifest.json").get("result", {}), "skipped": True}
+        else:
+            decision = str(_stage(out_dir, manifest, force, tcfg, stale_meta))
+    decision = distributed.broadcast(decision)
+    if isinstance(decision, dict):
+        return decision
+    stage = Path(decision)
+    result = work(stage)
+    if distributed.is_main():
+        write_json(stage / "manifest.json", {**manifest, "result": result})
+        (stage / "pending.json").unlink()
+        commit_staging(stage, out_dir, stale_outputs())
+    distributed.barrier()
+    return {**result, "skipped": False}
+
+
+def _stage(out_dir: Path, manifest: dict, force: bool, tcfg: TrainConfig | None,
+           stale_meta: tuple[dict, tuple[str, ...]]) -> Path:
+    """The staging folder to train ``manifest``'s artifact in (a matching one left by a kill is resumed)."""
 
     def stale(d: Path) -> bool:
         pending = d / "pending.json"
@@ -44,8 +66,4 @@ def train_or_skip(out_dir: Path, manifest: dict, force: bool, work: Callable[[Pa
 
     stage = begin_staging(out_dir, force, stale)
     write_json(stage / "pending.json", {"key": manifest["key"]})
-    result = work(stage)
-    write_json(stage / "manifest.json", {**manifest, "result": result})
-    (stage / "pending.json").unlink()
-    commit_staging(stage, out_dir, stale_outputs())
-    return {**result, "skipped": False}
+    return stage

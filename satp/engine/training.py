@@ -57,7 +57,9 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset, RandomSampler
 from torch.utils.data.distributed import DistributedSampler
 
+from satp import faults
 from satp.console import progress, say
+from satp.engine import distributed
 from satp.io import atomic_path, write_json
 
 
@@ -243,7 +245,7 @@ def fit(
 
     Under ``torchrun`` (``torch.distributed`` initialised, world size > 1): :func:`_fit_ddp`.
     """
-    if (world := _world()) is not None:
+    if (world := distributed.world()) is not None:
         return _fit_ddp(model, train_set, loss_fn, val_fn, out_dir, cfg, metric, params, meta, desc, quiet,
                         on_epoch_start, *world)
     out = Path(out_dir)
@@ -291,6 +293,7 @@ def fit(
                                     "train_config": cfg.to_dict(), "stopped_early": stopped})
         with open(log, "a") as f:
             f.write(json.dumps(rec) + "\n")
+        faults.point(f"train.epoch:{epoch + 1}")
         if not quiet:
             say(f"[{desc}] epoch {epoch + 1}/{cfg.epochs} " +
                 " ".join(f"{k}={v:.4f}" for k, v in rec.items() if isinstance(v, float)))
@@ -304,9 +307,10 @@ def fit(
 
 
 def _start(model: nn.Module, params, cfg: TrainConfig, last_path: Path, map_location, resume_msg: str | None,
-           msg_tail: str = "") -> tuple:
+           msg_tail: str = "", rank: int = 0) -> tuple:
     """Adam + StepLR for ``params``, resumed from ``last_path`` when it was
     written with the same TrainConfig (model, optimiser, scheduler, RNG, history); seeded when fresh.
+    Under DDP each ``rank`` takes its own RNG state back (rank 0's when the world was smaller).
 
     Returns (opt, sched, history, best, start epoch, stopped early); ``resume_msg`` is said on resuming.
     """
@@ -321,7 +325,8 @@ def _start(model: nn.Module, params, cfg: TrainConfig, last_path: Path, map_loca
             model.load_state_dict(ck["model"])
             opt.load_state_dict(ck["optimizer"])
             sched.load_state_dict(ck["scheduler"])
-            _set_rng_state(ck["rng"])
+            ranks = ck.get("rng_ranks") or [ck["rng"]]
+            _set_rng_state(ranks[rank] if rank < len(ranks) else ck["rng"])
             history, best, start = ck["history"], ck["best"], ck["epoch"] + 1
             stopped = bool(ck.get("stopped_early", False))
             if resume_msg:
@@ -335,15 +340,6 @@ def _early_stop(rec: dict, best: dict | None, metric: str, cfg: TrainConfig) -> 
     """-> (this epoch improved ``metric`` on the best so far, training stops: ``cfg.patience`` epochs without)."""
     improved = best is None or rec[metric] < best[metric]
     return improved, (not improved and cfg.patience is not None and rec["epoch"] - int(best["epoch"]) >= cfg.patience)
-
-
-def _world() -> tuple[int, int] | None:
-    """(rank, world size) of an initialised process group of more than one process, else None."""
-    import torch.distributed as dist
-
-    if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
-        return dist.get_rank(), dist.get_world_size()
-    return None
 
 
 class GlobalBatchSampler(DistributedSampler):
@@ -400,7 +396,7 @@ def _fit_ddp(model, train_set, loss_fn, val_fn, out_dir, cfg: TrainConfig, metri
     dist.barrier()
     opt, sched, history, best, start, stopped = _start(model, params, cfg, out / "last.pt", dev,
                                                        None if quiet or rank else f"[{desc}] resuming",
-                                                       f" ({world} processes)")
+                                                       f" ({world} processes)", rank)
     last_path = out / "last.pt"
     if dev.type == "cuda":
         model = nn.SyncBatchNorm.convert_sync_batchnorm(model)
@@ -448,18 +444,21 @@ def _fit_ddp(model, train_set, loss_fn, val_fn, out_dir, cfg: TrainConfig, metri
         improved, stopped = _early_stop(rec, best, metric, cfg)
         if improved:
             best = dict(rec)
+        rngs = [None] * world  # every rank's RNG state: a resumed run draws what an uninterrupted one would
+        dist.all_gather_object(rngs, _rng_state())
         if rank == 0:
             state = model.state_dict()
             if improved:
                 save_checkpoint(out / "best.pt", {"model": state, "epoch": epoch + 1, "metrics": rec,
                                                   "meta": meta or {}, "train_config": cfg.to_dict()})
             save_checkpoint(last_path, {"model": state, "optimizer": opt.state_dict(),
-                                        "scheduler": sched.state_dict(), "rng": _rng_state(), "epoch": epoch,
-                                        "history": history, "best": best, "meta": meta or {},
+                                        "scheduler": sched.state_dict(), "rng": rngs[0], "rng_ranks": rngs,
+                                        "epoch": epoch, "history": history, "best": best, "meta": meta or {},
                                         "train_config": cfg.to_dict(), "stopped_early": stopped,
                                         "world_size": world})
             with open(log, "a") as f:
                 f.write(json.dumps(rec) + "\n")
+            faults.point(f"train.epoch:{epoch + 1}")
             if not quiet:
                 say(f"[{desc}] epoch {epoch + 1}/{cfg.epochs} ({world} processes) " +
                     " ".join(f"{k}={v:.4f}" for k, v in rec.items() if isinstance(v, float)))

@@ -79,6 +79,21 @@ class GripAdapter(nn.Module):
     def device(self) -> torch.device:
         return next(self.model.parameters()).device
 
+    def through(self, net: nn.Module) -> "GripAdapter":
+        """This adapter with ``net`` running the network: ``self.model`` itself, or a wrapper of it.
+
+        Training under DistributedDataParallel must run the forward pass through
+        the wrapper (its gradient all-reduce hooks on that call); ``fit`` hands the
+        loss function the wrapper, and the loss calls ``adapter.through(net)``.
+        """
+        if net is self.model:
+            return self
+        view = GripAdapter.__new__(GripAdapter)
+        nn.Module.__init__(view)
+        view.model = net
+        view.radius, view.max_hop, view.feature_dim = self.radius, self.max_hop, self.feature_dim
+        return view
+
     def inputs(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """-> x (B, 4, T_h, V) float32, A (B, K, V, V) fixed graph, present (B, V) bool, on the model's device."""
         dev = self.device

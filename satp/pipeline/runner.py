@@ -41,6 +41,7 @@ from satp.contracts.layout import DataLayout, OutFolders, OutLayout, RunLayout
 from satp.contracts.paths import record_path
 from satp.io import code_version, make_manifest, read_json, tree_hash, write_json
 from satp.locks import data_folder, folder_lock
+from satp.parallel import shared_engine
 from satp.stages.baselines import REGISTRY
 
 #: The shipped configs (``pipeline/`` of the repository; a copy inside the installed package).
@@ -527,7 +528,7 @@ def run_pipeline(
         if s is not None and s not in STAGE_NAMES:
             raise ConfigError(f"unknown stage '{s}'; stages: {', '.join(STAGE_NAMES)}")
     cfg = load_config(Path(config), overrides)
-    with folder_lock(Path(out), wait=wait), data_folder(Path(out) / "data", wait=wait):
+    with folder_lock(Path(out), wait=wait), data_folder(Path(out) / "data", wait=wait), shared_engine():
         return _run_pipeline(config, cfg, out, from_stage, until, force, quiet, verbose, report_dir, overrides)
 
 

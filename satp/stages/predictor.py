@@ -28,6 +28,7 @@ from pathlib import Path
 from satp.contracts.layout import RunLayout
 from satp.contracts.paths import record_path, write_run_json
 from satp.device import resolve
+from satp.engine import distributed
 from satp.io import file_hash, git_commit, make_manifest, write_json
 from satp.models.simple import GRUPredictor
 from satp.models.grip import GripConfig, count_parameters
@@ -84,15 +85,16 @@ def train_predictor(
     meta = {"grip_config": cfg.to_dict(), "train_config": tcfg.to_dict(), "data_hash": dhash,
             "git_commit": git_commit(), "radius": radius, "max_hop": max_hop, "windows_meta": wm,
             "data_dir": record_path(data_dir, pdir)}
-    write_run_json(run_dir, data_dir)
+    if distributed.is_main():
+        write_run_json(run_dir, data_dir)
 
     def work(folder: Path) -> dict:
         seed_everything(seed)
         adapter = build_adapter(cfg, radius, max_hop).to(dev)
         train_ids, val_ids = split_ids(store, "train"), split_ids(store, "val")
 
-        def loss_fn(_model, ids):
-            return batch_loss(adapter, gather_batch(store, ids))
+        def loss_fn(net, ids):  # net: adapter.model, or its DDP wrapper under torchrun
+            return batch_loss(adapter.through(net), gather_batch(store, ids))
 
         def val_fn(_model):
             r = evaluate(adapter, store, val_ids, batch_size=max(64, batch_size))
@@ -103,7 +105,8 @@ def train_predictor(
                   meta=meta, desc="predictor", quiet=quiet)
         wall = time.perf_counter() - t0
         train_s = sum(h["seconds"] for h in res["history"][-res["epochs_run"]:]) if res["epochs_run"] else 0.0
-        write_json(folder / "config.json", {k: v for k, v in meta.items() if k != "git_commit"})
+        if distributed.is_main():
+            write_json(folder / "config.json", {k: v for k, v in meta.items() if k != "git_commit"})
         return {"best": res["best"], "history": res["history"], "parameters": count_parameters(adapter.model),
                 "epochs_run": res["epochs_run"], "wall_s": wall,
                 "samples_per_s": res["epochs_run"] * len(train_ids) / train_s if train_s else None,

@@ -51,6 +51,7 @@ from satp.console import progress, say
 from satp.contracts.cache_store import CacheStore
 from satp.contracts.methods import SA_DEFAULT, SOURCES, parse_variant, variant_name
 from satp.device import resolve
+from satp.engine import distributed
 from satp.io import file_hash, git_commit, make_manifest, params_hash, write_json
 from satp.models.sa import (SAConfig, SAModule, count_parameters, make_label, sa_loss, scores,
                             step_estimates)
@@ -308,7 +309,8 @@ def train_sa(
                   metric="val_neg_sas" if select == "sas" else "val_loss",
                   params=list(module.parameters()), meta=meta, desc=f"sa {variant}", quiet=quiet)
         est_of_best.append(estimate(load_sa(run_dir, variant, device, folder=folder), store))
-        write_json(folder / "config.json", {k: v for k, v in meta.items() if k != "git_commit"})
+        if distributed.is_main():
+            write_json(folder / "config.json", {k: v for k, v in meta.items() if k != "git_commit"})
         return {"variant": variant, "parameters": n_params, "best": res["best"], "history": res["history"],
                 "epochs_run": res["epochs_run"], "fit_rows": int(len(fit_rows)), "val_rows": int(len(val_rows)),
                 "best_checkpoint_hash": file_hash(folder / "best.pt"), "diagnostics": str(diag),
@@ -320,6 +322,8 @@ def train_sa(
     # checkpoint (killed before that, a rerun finds the manifest matching and the diagnostics missing, and writes them)
     result = train_or_skip(out, manifest, force, work, tcfg, lambda: [diag],
                            stale_meta=(meta, ("sa_config", "cache_hash", "source", "select")), require="best.pt")
+    if not distributed.is_main():  # under torchrun: rank 0 writes the diagnostics
+        return {**result, "manifest": str(out / "manifest.json")}
     if result["skipped"]:
         if not Path(result.get("diagnostics", "")).exists():
             result.update(_write_diag(load_sa(run_dir, variant, device), store, run_dir, variant, "predictor",

@@ -163,3 +163,23 @@ def test_importing_satp_never_imports_the_engines():
     code = ("import sys, satp.parallel, satp.data.ingest, satp.data.resample, satp.data.windows; "
             "bad = [m for m in ('dask', 'distributed', 'ray') if m in sys.modules]; assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def _worker_pid(_item) -> int:
+    import os
+
+    return os.getpid()
+
+
+@pytest.mark.parametrize("backend", ["dask", "ray"])
+def test_a_shared_engine_is_started_once_for_every_call_inside(backend):
+    """``satp run`` wraps a pipeline in shared_engine(): one cluster / session for all its data stages."""
+    pytest.importorskip(backend)
+    from satp.parallel import shared_engine
+
+    with shared_engine():
+        first = set(map_records(_worker_pid, range(4), backend, 2))
+        second = set(map_records(_worker_pid, range(4), backend, 2))
+    assert first & second  # the same worker processes served both calls
+    apart = set(map_records(_worker_pid, range(4), backend, 2))
+    assert not apart & first  # outside the block each call starts (and closes) its own

@@ -51,6 +51,7 @@ from satp.contracts.outputs import AGENT_COLUMNS, write_diagnostics, write_predi
 from satp.contracts.paths import run_data_dir
 from satp.contracts.window_store import WindowStore
 from satp.device import resolve
+from satp.engine import distributed
 from satp.engine.batches import data_hash, gather_batch, to_world, windows_path
 from satp.engine.runners import Runner, predictor_runner, sa_runner
 from satp.io import git_commit
@@ -123,6 +124,9 @@ def train_baseline(
     n = canonical(name)
     if n not in REGISTRY:
         raise ValueError(f"unknown baseline {name!r}; expected one of {TRAINABLE}")
+    if distributed.launched() and n != "ensemble":
+        raise ValueError(f"baseline {n} does not train data-parallel (its loss bypasses the DDP forward); "
+                         "run it without torchrun (only ensemble does)")
     data_dir, run_dir = Path(data_dir), Path(run_dir)
     job = TrainJob(store=WindowStore(windows_path(data_dir)), run_dir=run_dir, device=resolve(device), force=force,
                    quiet=quiet, seed=seed, members=members,

@@ -107,8 +107,8 @@ def fit_adapter(adapter: GripAdapter, store: WindowStore, out_dir: Path, tcfg: T
                  meta: dict, desc: str, quiet: bool) -> dict:
     train_ids, val_ids = split_ids(store, "train"), split_ids(store, "val")
 
-    def loss_fn(_model, ids):
-        return loss(adapter, gather_batch(store, ids))
+    def loss_fn(net, ids):  # net: adapter.model, or its DDP wrapper under torchrun
+        return loss(adapter.through(net), gather_batch(store, ids))
 
     def val_fn(_model):
         r = evaluate(adapter, store, val_ids, batch_size=max(64, tcfg.batch_size))

@@ -1,0 +1,107 @@
+"""``satp train predictor|sa|baseline ensemble`` data-parallel on 2 CPU processes (torchrun, gloo).
+
+The commands as a user runs them: ``--nproc 2`` (the command re-runs itself
+under torchrun), and ``torchrun -m satp`` itself. Rank 0 alone stages,
+commits and prints; a kill mid-training resumes to the uninterrupted run's
+curve; the checkpoints load in one process.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests._dummies import make_windows
+
+SATP = [sys.executable, "-m", "satp"]
+TORCHRUN = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "-m", "satp"]
+TRAIN = ["--epochs", "3", "--batch-size", "3", "--device", "cpu"]
+
+
+def _run(args: list[str], cwd: Path, **env) -> subprocess.CompletedProcess:
+    return subprocess.run(args, cwd=cwd, capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "OMP_NUM_THREADS": "1", **env})
+
+
+def _ok(p: subprocess.CompletedProcess) -> dict:
+    assert p.returncode == 0, p.stderr[-3000:]
+    return json.loads(p.stdout)  # one JSON document: printed by rank 0 only
+
+
+def _curve(run: Path, sub: str = "predictor") -> list[float]:
+    return [json.loads(line)["train_loss"] for line in (run / sub / "train_log.jsonl").read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory) -> Path:
+    r = tmp_path_factory.mktemp("ddp-cli")
+    make_windows(r / "data" / "windows", n_samples=18, V=8, seed=2)
+    return r
+
+
+@pytest.fixture(scope="module")
+def two(root) -> tuple[Path, dict]:
+    """RUN_DIR ``two``: the predictor trained on 2 processes (relative paths, from ROOT)."""
+    res = _ok(_run([*SATP, "train", "predictor", "data", "--run", "two", *TRAIN, "--nproc", "2"], root))
+    return root / "two", res
+
+
+def test_predictor_on_two_processes_is_written_once_skips_and_loads_in_one(root, two):
+    run, res = two
+    assert res["skipped"] is False and res["epochs_run"] == 3
+    pdir = run / "predictor"
+    assert json.loads((pdir / "budget.json").read_text())["world_size"] == 2
+    assert len(_curve(run)) == 3  # rank 0 logged each epoch once
+    assert not [p.name for p in run.iterdir() if p.name.startswith(".")]  # no staging folder left
+    # one process's run on the same global batches starts alike (per-rank BatchNorm statistics and dropout
+    # draws differ, so the curves are close, not equal; the exact match is tests/parallel/test_ddp.py's)
+    one = _ok(_run([*SATP, "train", "predictor", "data", "--run", "one", *TRAIN], root))
+    assert _curve(run)[0] == pytest.approx(_curve(root / "one")[0], rel=0.3)
+    assert one["parameters"] == res["parameters"]
+    again = _ok(_run([*SATP, "train", "predictor", "data", "--run", "two", *TRAIN, "--nproc", "2"], root))
+    assert again["skipped"] is True
+    cache = _ok(_run([*SATP, "cache", "two", "--device", "cpu"], root))  # the checkpoint, in one process
+    assert cache["skipped"] is False and (run / "cache" / "manifest.json").exists()
+
+
+def test_a_killed_two_process_run_resumes_to_the_uninterrupted_curve(root, two):
+    killed = _run([*SATP, "train", "predictor", "data", "--run", "kill", *TRAIN, "--nproc", "2"], root,
+                  SATP_KILL_AT="train.epoch:2")
+    assert killed.returncode != 0
+    assert not (root / "kill" / "predictor").exists()  # nothing committed
+    resumed = _run([*SATP, "train", "predictor", "data", "--run", "kill", *TRAIN, "--nproc", "2"], root)
+    _ok(resumed)
+    assert "resuming after epoch 2 of 3 (2 processes)" in resumed.stderr
+    assert _curve(root / "kill") == pytest.approx(_curve(two[0]), rel=1e-6)
+
+
+def test_torchrun_trains_sa_and_an_ensemble_member(root, two):
+    run = root / "sa_run"
+    shutil.copytree(two[0], run)
+    _ok(_run([*SATP, "cache", "sa_run", "--device", "cpu"], root))
+    res = _ok(_run([*TORCHRUN, "train", "sa", "sa_run", "--epochs", "2", "--device", "cpu"], root))
+    sub = f"sa/{res['variant']}"
+    assert json.loads((run / sub / "budget.json").read_text())["world_size"] == 2
+    assert len(_curve(run, sub)) == 2
+    assert (run / "diagnostics" / f"sa__{res['variant']}.parquet").exists()
+    ens = _ok(_run([*SATP, "train", "baseline", "ensemble", "data", "--run", "sa_run", "--members", "1",
+                    "--epochs", "1", "--batch-size", "3", "--device", "cpu", "--nproc", "2"], root))
+    assert ens["members"][0]["skipped"] is False
+    member = run / "baselines" / "ensemble" / "member_0"
+    assert json.loads((member / "budget.json").read_text())["world_size"] == 2
+
+
+@pytest.mark.parametrize("args", [
+    [*SATP, "train", "baseline", "mu", "data", "--run", "two", "--device", "cpu", "--nproc", "2"],
+    [*TORCHRUN, "cache", "two", "--device", "cpu"],
+])
+def test_what_cannot_train_data_parallel_is_refused_in_one_line(root, two, args):
+    p = _run(args, root)
+    assert p.returncode != 0
+    assert "data-parallel" in p.stderr
