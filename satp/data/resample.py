@@ -14,7 +14,8 @@ folder swap with ``tracks_2hz/manifest.json``, holding the data folder's lock
 (:mod:`satp.locks`).
 
 Columnar: per record one polars ``join_asof`` backward and one forward; no
-Python loop over rows or frames. ``backend`` / ``workers``: the records in
+Python loop over rows or frames. :func:`resample_step` is the same resampling
+in numpy for tracks with at most two samples (the online predictor's step). ``backend`` / ``workers``: the records in
 worker processes (:func:`satp.parallel.map_records`), each writing its own
 partition into the staging folder; same output as the default serial loop.
 """
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import polars as pl
 
 from satp.contracts import schemas
@@ -77,6 +79,54 @@ def resample_frame(df: pl.DataFrame, hz: float = 2.0, max_gap: float = 0.5) -> p
         *[pl.col(f"{c}_0").alias(c) for c in CARRY],
     )
     return schemas.load("tracks").conform(out, exclude_partitions=True).sort(["track_id", "frame"])
+
+
+def _wrap_np(a: np.ndarray) -> np.ndarray:
+    """Angle wrapped to (-pi, pi] (:func:`_wrap` in numpy)."""
+    return np.arctan2(np.sin(a), np.cos(a))
+
+
+def resample_step(t_a: np.ndarray, a: dict[str, np.ndarray], t_b: np.ndarray, b: dict[str, np.ndarray],
+                  hz: float, max_gap: float, k_lo: int, k_hi: int) -> tuple[np.ndarray, np.ndarray, dict]:
+    """:func:`resample_frame` of tracks with at most two raw samples each, in numpy (the online step).
+
+    Track i has a sample ``b`` at ``t_b[i]`` and, when ``t_a[i]`` is not NaN, an
+    earlier one ``a`` at ``t_a[i]``; ``a`` and ``b`` map x, y, vx, vy, heading
+    to (n,) arrays. The same grid, as-of matching, gap rule and arithmetic as
+    :func:`resample_frame` on those rows (tested equal: bit for bit, headings to
+    1e-15 rad, where numpy's and polars' sin / cos / atan2 may differ in the last
+    bit), for the grid indices in [k_lo, k_hi] only.
+
+    Returns (track (m,) index into the n tracks, frame (m,) grid index k, values: x, y, vx, vy,
+    heading (m,) and ``prev`` (m,) bool, True where the values' earlier neighbour is ``a``,
+    whose labels a carried column takes); rows ordered by (track, frame).
+    """
+    has_a = ~np.isnan(t_a)
+    first = np.where(has_a, t_a, t_b)
+    lo = np.maximum(np.ceil(first * hz), k_lo).astype(np.int64)
+    hi = np.minimum(np.floor(t_b * hz), k_hi).astype(np.int64)
+    n = np.maximum(hi - lo + 1, 0)
+    track = np.repeat(np.arange(len(t_b)), n)
+    frame = lo[track] + (np.arange(len(track)) - np.repeat(np.cumsum(n) - n, n))
+    t = frame / hz
+    ta, tb, ha = t_a[track], t_b[track], has_a[track]
+    # backward as-of: the latest sample at or before t; forward: the earliest at or after t
+    prev_b, prev_a = tb <= t, ~(tb <= t) & ha & (ta <= t)
+    next_a = ha & (ta >= t)
+    next_b = ~next_a & (tb >= t)
+    t0, t1 = np.where(prev_b, tb, ta), np.where(next_a, ta, tb)
+    ok = (prev_b | prev_a) & (next_a | next_b) & (t1 - t0 <= max_gap + 1e-9)
+    track, frame, t, t0, t1 = track[ok], frame[ok], t[ok], t0[ok], t1[ok]
+    prev_a, next_a = prev_a[ok], next_a[ok]
+    dt = t1 - t0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        w = np.where(dt > 0, np.clip((t - t0) / np.where(dt > 0, dt, 1.0), 0.0, 1.0), 0.0)
+    v0 = {c: np.where(prev_a, a[c][track], b[c][track]) for c in (*LINEAR, "heading")}
+    v1 = {c: np.where(next_a, a[c][track], b[c][track]) for c in (*LINEAR, "heading")}
+    out = {c: v0[c] + w * (v1[c] - v0[c]) for c in LINEAR}
+    out["heading"] = _wrap_np(v0["heading"] + w * _wrap_np(v1["heading"] - v0["heading"]))
+    out["prev"] = prev_a
+    return track, frame, out
 
 
 def resample(data_dir: str | Path, hz: float = 2.0, max_gap: float = 0.5, force: bool = False,

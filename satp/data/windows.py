@@ -162,7 +162,8 @@ def infer_hz(df: pl.DataFrame, path: Path | str = "<table>") -> float:
     return round(hz, 9)
 
 
-def _heading_expr() -> pl.Expr:
+def heading_expr() -> pl.Expr:
+    """The model's heading (rad, wrapped): the heading column, else the velocity's direction, else 0."""
     h = pl.col("heading")
     vel = pl.arctan2(pl.col("vy"), pl.col("vx"))
     raw = (
@@ -173,6 +174,13 @@ def _heading_expr() -> pl.Expr:
     return pl.arctan2(raw.sin(), raw.cos())  # wrapped to [-pi, pi]
 
 
+def heading_values(heading: np.ndarray, vx: np.ndarray, vy: np.ndarray) -> np.ndarray:
+    """:func:`heading_expr` on numpy arrays (NaN = unknown; tested equal)."""
+    vel = np.arctan2(vy, vx)
+    raw = np.where(~np.isnan(heading), heading, np.where(~np.isnan(vel), vel, 0.0))
+    return np.arctan2(np.sin(raw), np.cos(raw))
+
+
 def densify(
     df: pl.DataFrame, dataset: str, record: str, max_agents: int, hz: float, source: str | Path = "<table>"
 ) -> DenseRecord:
@@ -180,7 +188,7 @@ def densify(
 
     Raises ValueError naming ``source`` and the rows when a (track_id, frame) occurs twice.
     """
-    df = df.with_columns(_heading_expr().alias("h"), (pl.col("track_id").rank("dense") - 1).cast(pl.Int64).alias("ai"))
+    df = df.with_columns(heading_expr().alias("h"), (pl.col("track_id").rank("dense") - 1).cast(pl.Int64).alias("ai"))
     agents = df.unique(subset="ai", keep="first", maintain_order=True).sort("ai").select(
         "track_id", "agent_type", "agent_group")
     A = agents.height

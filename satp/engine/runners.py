@@ -20,6 +20,7 @@ import torch
 from satp.engine.batches import packed_hist
 from satp.engine.frozen import load_predictor, load_sa
 from satp.models.base import PredictorOutput, slot_mask
+from satp.models.fast import InferencePlan
 from satp.models.grip import GripPredictor, count_parameters, fused_seq2seq
 from satp.models.sa import SAModule, step_estimates
 
@@ -81,17 +82,38 @@ def _fusable(model, module: SAModule) -> bool:
         and a.linear.out_features == b.linear.out_features
 
 
-def predict_with_sa(adapter, module: SAModule, batch: dict, slots: str = "target") -> tuple[PredictorOutput, torch.Tensor]:
+def inference_plan(adapter, module: SAModule | None = None) -> InferencePlan | None:
+    """The frozen predictor's (and SA module's) :class:`~satp.models.fast.InferencePlan`; None where none applies.
+
+    None for a predictor other than GRIP++ and for an SA module whose Seq2Seq does not fuse with it.
+    """
+    model = getattr(adapter, "model", None)
+    if not isinstance(model, GripPredictor) or (module is not None and not _fusable(model, module)):
+        return None
+    return InferencePlan(model, () if module is None else (module.gf,))
+
+
+def predict_planned(adapter, plan: InferencePlan, batch: dict, slots: str = "target") -> PredictorOutput:
+    """``adapter.predict(batch, slots)`` of a frozen GRIP++ predictor through its plan (inference)."""
+    x, A, _ = adapter.inputs(batch)
+    idx = slot_mask(batch, slots).to(x.device).reshape(-1).nonzero(as_tuple=False).squeeze(1)
+    feat = plan.features(x, A, idx)
+    disp = plan.decode(feat, GripPredictor.pack(x[:, :2, -1:], idx))[:plan.n_decoders].mean(0)
+    return PredictorOutput(disp.cumsum(1), feat, idx)
+
+
+def predict_with_sa(adapter, module: SAModule, batch: dict, slots: str = "target",
+                    plan: InferencePlan | None = None) -> tuple[PredictorOutput, torch.Tensor]:
     """Self-aware inference (no grad): the predictor's trajectories and the module's raw output (N, T_f, D).
 
     For the GRIP++ predictor the module's graph-feature Seq2Seq runs fused with the
     predictor's three decoders (:func:`satp.models.grip.fused_seq2seq`, one batched
     pass; the two modules "work simultaneously", Fig. 3); the result equals
     ``module(out.feature, out.pred_rel)`` after ``adapter.predict`` (tested). Any
-    other predictor runs the two calls one after the other.
+    other predictor runs the two calls one after the other. ``plan``: the frozen pair's
+    :class:`~satp.models.fast.InferencePlan` (``InferencePlan(model, (module.gf,))``), the
+    same function with less work per frame (online use).
     """
-
-
     model = getattr(adapter, "model", None)
     if torch.is_grad_enabled() or not _fusable(model, module):
         out = adapter.predict(batch, slots)
@@ -99,12 +121,13 @@ def predict_with_sa(adapter, module: SAModule, batch: dict, slots: str = "target
         return out, module(out.feature, out.pred_rel, hist)
     x, A, _ = adapter.inputs(batch)
     idx = slot_mask(batch, slots).to(x.device).reshape(-1).nonzero(as_tuple=False).squeeze(1)
-    g = model.encode(x, A)
-    feat, last = model.pack(g, idx), model.pack(x[:, :2, -1:], idx)
+    feat = plan.features(x, A, idx) if plan is not None else model.pack(model.encode(x, A), idx)
+    last = model.pack(x[:, :2, -1:], idx)
     D = len(model.decoders)
     xs = torch.cat([feat.expand(D, *feat.shape), module.normalise(feat)[None]])
     lasts = torch.cat([last.expand(D, *last.shape), last.new_zeros((1, *last.shape))])
-    outs = fused_seq2seq([*model.decoders, module.gf], xs, lasts, model.cfg.future)
+    outs = (plan.decode(xs, lasts) if plan is not None
+            else fused_seq2seq([*model.decoders, module.gf], xs, lasts, model.cfg.future))
     pred_rel = outs[:D].mean(0).cumsum(1)
     hist = packed_hist(batch, idx) if module.cfg.needs_hist else None
     return PredictorOutput(pred_rel, feat, idx), module.estimate(outs[D], pred_rel, hist)

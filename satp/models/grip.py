@@ -215,21 +215,49 @@ def _gru_step(gi: torch.Tensor, h: torch.Tensor, w_hh: torch.Tensor, b_hh: torch
     return n + z * (h - n)
 
 
-def fused_seq2seq(decoders, feat: torch.Tensor, last: torch.Tensor, steps: int) -> torch.Tensor:
+def stack_seq2seq(decoders) -> tuple:
+    """The weights :func:`fused_seq2seq` runs D same-shaped :class:`Seq2Seq` modules with, stacked once.
+
+    Returns (encoder layers, decoder layers, output weight (D, H, 2), output bias (D, 1, 2)); each layer
+    as :func:`_stack_gru` gives it.
+    """
+    layers = decoders[0].encoder.num_layers
+    enc = [_stack_gru([d.encoder for d in decoders], k) for k in range(layers)]
+    dec = [_stack_gru([d.decoder for d in decoders], k) for k in range(layers)]
+    w_out = torch.stack([d.linear.weight.t() for d in decoders])
+    b_out = torch.stack([d.linear.bias for d in decoders])[:, None, :]
+    return enc, dec, w_out, b_out
+
+
+def gru_step_lean(gi: torch.Tensor, h: torch.Tensor, w_hh: torch.Tensor, b_hh: torch.Tensor) -> torch.Tensor:
+    """:func:`_gru_step` in 6 operators instead of 13 (r and z in one sigmoid, addcmul, lerp).
+
+    The same equations; float rounding differs (lerp), so the batch pipeline keeps
+    :func:`_gru_step` and the per-frame inference plan (:mod:`satp.models.fast`) uses this.
+    """
+    H = h.shape[-1]
+    gh = torch.baddbmm(b_hh, h, w_hh)
+    rz = torch.sigmoid(gi[..., :2 * H] + gh[..., :2 * H])
+    n = torch.tanh(torch.addcmul(gi[..., 2 * H:], rz[..., :H], gh[..., 2 * H:]))
+    return torch.lerp(n, h, rz[..., H:])
+
+
+def fused_seq2seq(decoders, feat: torch.Tensor, last: torch.Tensor, steps: int, weights: tuple | None = None,
+                  step=_gru_step) -> torch.Tensor:
     """Run D same-shaped :class:`Seq2Seq` modules at once (inference) with batched matmuls.
 
     Args:
         feat: (N, T_h, F) shared by all, or (D, N, T_h, F) one input per module.
         last: (N, 1, 2) or (D, N, 1, 2): each module's first decoder input.
+        weights: :func:`stack_seq2seq` of ``decoders``, when already stacked (frozen modules).
+        step: the GRU cell step (:func:`_gru_step`, or :func:`gru_step_lean`).
 
     Returns: (D, N, steps, 2), module d's output at [d] (equal to ``decoders[d](...)``).
     """
     D = len(decoders)
     N, T, F = feat.shape[-3:]
-    layers = decoders[0].encoder.num_layers
     H = decoders[0].encoder.hidden_size
-    enc = [_stack_gru([d.encoder for d in decoders], k) for k in range(layers)]
-    dec = [_stack_gru([d.decoder for d in decoders], k) for k in range(layers)]
+    enc, dec, w_out, b_out = weights if weights is not None else stack_seq2seq(decoders)
     x = feat.expand(D, N, T, F).reshape(D, N * T, F)
     h = []
     for k, (w_ih, w_hh, b_ih, b_hh) in enumerate(enc):
@@ -237,18 +265,16 @@ def fused_seq2seq(decoders, feat: torch.Tensor, last: torch.Tensor, steps: int) 
         hk = feat.new_zeros(D, N, H)
         outs = []
         for t in range(T):
-            hk = _gru_step(gi[:, :, t], hk, w_hh, b_hh)
+            hk = step(gi[:, :, t], hk, w_hh, b_hh)
             outs.append(hk)
         h.append(hk)
         x = torch.stack(outs, dim=2).reshape(D, N * T, H)
-    w_out = torch.stack([d.linear.weight.t() for d in decoders])
-    b_out = torch.stack([d.linear.bias for d in decoders])[:, None, :]
     inp = last.expand(D, N, 1, last.shape[-1])[:, :, 0]
     preds = []
     for _ in range(steps):
         y = inp
         for k, (w_ih, w_hh, b_ih, b_hh) in enumerate(dec):
-            h[k] = _gru_step(torch.baddbmm(b_ih, y, w_ih), h[k], w_hh, b_hh)
+            h[k] = step(torch.baddbmm(b_ih, y, w_ih), h[k], w_hh, b_hh)
             y = h[k]
         inp = torch.baddbmm(b_out, y, w_out) + inp
         preds.append(inp)

@@ -3,9 +3,10 @@
 :class:`GridHistory` keeps, for every live track, its last raw sample and a
 (3, T_h, A) ring of its last T_h grid positions and headings. When a frame's
 time t passes grid time g = k / hz (k integer), the grid values at g come from
-:func:`satp.data.resample.resample_frame` (the offline resampler itself) run
-on each track's last raw sample before t and its sample in this frame, so
-online and offline interpolate identically (linear, heading on the shorter
+:func:`satp.data.resample.resample_step` (the offline resampler's arithmetic
+in numpy, tested equal to :func:`~satp.data.resample.resample_frame`) on each
+track's last raw sample before t and its sample in this frame, so online and
+offline interpolate identically (linear, heading on the shorter
 arc, no value across a gap > ``max_gap``, nothing before a track's first raw
 sample). The grid frame g is closed at the first frame at or after it: a
 track absent from that frame is absent at g (offline it would be
@@ -29,8 +30,8 @@ import numpy as np
 import polars as pl
 
 from satp.contracts.agents import AGENT_GROUPS
-from satp.data.resample import resample_frame
-from satp.data.windows import DenseRecord, _heading_expr, gather
+from satp.data.resample import resample_step
+from satp.data.windows import DenseRecord, gather, heading_values
 from satp.online.frames import Frame
 
 _GROUP_CODE = {g: i for i, g in enumerate(AGENT_GROUPS)}
@@ -109,33 +110,47 @@ class GridHistory:
         self.t = f.t
         return closed
 
-    def _raw_rows(self, f: Frame) -> pl.DataFrame:
-        """The raw rows the resampler needs: each track's last sample before ``f`` (if any) and its row in ``f``."""
-        parts = []
-        if self.last is not None and len(self.last):
-            keep = np.isin(self.last.ids, f.ids, assume_unique=True)
-            parts.append(_rows(self.last, keep))
-        parts.append(_rows(f, None))
-        return pl.concat(parts) if len(parts) > 1 else parts[0]
+    def _grid(self, f: Frame, k_lo: int, k_hi: int) -> tuple[np.ndarray, np.ndarray, dict, np.ndarray, np.ndarray]:
+        """Grid samples in [k_lo, k_hi] of the tracks of ``f`` from each one's last sample before ``f`` and its
+        sample in ``f`` (:func:`satp.data.resample.resample_step`, the offline resampler's arithmetic).
+
+        Returns (track index into ``f``, grid index k, values x, y, vx, vy, heading, agent_type, agent_group
+        (labels of the earlier neighbour, as offline)), ordered by (track_id, k).
+        """
+        n = len(f)
+        t_a = np.full(n, np.nan)
+        a = {c: np.full(n, np.nan) for c in _VALUES}
+        a_type, a_group = f.agent_type.copy(), f.agent_group.copy()
+        old = self.last
+        if old is not None and len(old):
+            i = np.minimum(np.searchsorted(old.ids, f.ids), len(old) - 1)
+            has = old.ids[i] == f.ids
+            j = i[has]
+            t_a[has] = old.row_times()[j]
+            for c in _VALUES:
+                a[c][has] = getattr(old, c)[j]
+            a_type[has], a_group[has] = old.agent_type[j], old.agent_group[j]
+        track, frame, v = resample_step(t_a, a, f.row_times(), {c: getattr(f, c) for c in _VALUES}, self.hz,
+                                        self.max_gap, k_lo, k_hi)
+        prev = v.pop("prev")
+        atype = np.where(prev, a_type[track], f.agent_type[track])
+        agroup = np.where(prev, a_group[track], f.agent_group[track])
+        return track, frame, v, atype, agroup
 
     def _close(self, f: Frame, k_hi: int) -> int | None:
-        grid = resample_frame(self._raw_rows(f), self.hz, self.max_gap)
         k_lo = (self.k + 1) if self.k is not None else -(2 ** 62)
-        g = grid.select("frame", "track_id", "x", "y", _heading_expr().alias("h"), "agent_type", "agent_group")
-        frames = g["frame"].to_numpy()
-        rows = (frames >= k_lo) & (frames <= k_hi)
+        track, frames, v, atype, agroup = self._grid(f, k_lo, k_hi)
         if self.k is None:
-            if not rows.any():
+            if not len(frames):
                 return None  # nothing on the grid yet (every track's first sample is after g)
-            k_lo = int(frames[rows].min())
-        cols = {c: g[c].to_numpy()[rows] for c in g.columns}  # sorted by (track_id, frame)
-        frames = cols["frame"]
+            k_lo = int(frames.min())
+        ids = f.ids[track]
+        h = heading_values(v["heading"], v["vx"], v["vy"])
         for k in range(max(k_lo, k_hi - self.H + 1), k_hi + 1):  # older frames would leave the ring anyway
             self._advance(k)
             sel = frames == k
             if sel.any():
-                self._write(cols["track_id"][sel].astype(str), cols["x"][sel], cols["y"][sel], cols["h"][sel],
-                            cols["agent_type"][sel], cols["agent_group"][sel])
+                self._write(ids[sel].astype(str), v["x"][sel], v["y"][sel], h[sel], atype[sel], agroup[sel])
         self.k = k_hi
         self._drop_empty()
         return k_hi
@@ -209,17 +224,5 @@ class GridHistory:
         return Window(self.k, arrays, ids, at, ag)
 
 
+_VALUES = ("x", "y", "vx", "vy", "heading")
 _ARR = ("ids", "agent_type", "agent_group", "x", "y", "vx", "vy", "heading", "length", "width")
-
-
-def _rows(f: Frame, keep: np.ndarray | None) -> pl.DataFrame:
-    """Raw rows in the columns :func:`resample_frame` reads (tracks schema, NaN for unknown numbers)."""
-    s = slice(None) if keep is None else keep
-    atype = f.agent_type[s]
-    return pl.DataFrame({
-        "track_id": f.ids[s].astype(object), "t": f.row_times()[s], "x": f.x[s], "y": f.y[s], "vx": f.vx[s], "vy": f.vy[s],
-        "heading": f.heading[s], "location": np.full(len(atype), "", dtype=object), "agent_type": atype,
-        "raw_agent_type": atype, "agent_group": f.agent_group[s], "length": f.length[s], "width": f.width[s],
-    }, schema={"track_id": pl.String, "t": pl.Float64, "x": pl.Float64, "y": pl.Float64, "vx": pl.Float64,
-               "vy": pl.Float64, "heading": pl.Float64, "location": pl.String, "agent_type": pl.String,
-               "raw_agent_type": pl.String, "agent_group": pl.String, "length": pl.Float64, "width": pl.Float64})

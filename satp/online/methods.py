@@ -36,7 +36,7 @@ import torch
 
 from satp.contracts.methods import SA_DEFAULT, canonical, parse_variant
 from satp.engine.frozen import load_joint_adapter, load_predictor, load_sa
-from satp.engine.runners import predict_with_sa
+from satp.engine.runners import inference_plan, predict_planned, predict_with_sa
 from satp.models.sa import step_estimates
 from satp.stages.baselines import DIAG_METHODS, REGISTRY, baseline, load_runner
 
@@ -73,22 +73,24 @@ def load_method(run_dir: str | Path, method: str = "sa", variant: str | None = N
         adapter, _ = load_joint_adapter(run_dir, device) if joint else load_predictor(run_dir, device)
         module = load_sa(run_dir, variant, device)
         label = module.cfg.label
+        plan = inference_plan(adapter, module)
 
         def fn(batch: dict) -> dict:
             with torch.inference_mode():
-                out, raw = predict_with_sa(adapter, module, batch, "target")
+                out, raw = predict_with_sa(adapter, module, batch, "target", plan)
                 return {"pred_rel": out.pred_rel, "idx": out.idx, "est": step_estimates(raw, label)}
 
         return Method("sa", variant, "joint" if joint else "predictor", fn, True)
     if variant not in (None, "default"):
         raise ValueError(f"method {m} has no variants (got variant {variant!r}); variants are for method sa")
     if m == "predictor":
-        runner = load_runner(run_dir, "predictor", device)
+        adapter, _ = load_predictor(run_dir, device)
+        plan = inference_plan(adapter)
 
         def fn_p(batch: dict) -> dict:
             with torch.inference_mode():
-                out = runner.fn(batch, "target")
-            return {"pred_rel": out["pred_rel"], "idx": out["idx"], "est": None}
+                out = adapter.predict(batch, "target") if plan is None else predict_planned(adapter, plan, batch)
+            return {"pred_rel": out.pred_rel, "idx": out.idx, "est": None}
 
         return Method("predictor", "default", "predictor", fn_p, False)
     spec = baseline(m)

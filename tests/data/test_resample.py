@@ -82,3 +82,67 @@ def test_resample_end_to_end(tmp_path):
     assert df["t"].to_list() == [0.5, 1.0, 1.5, 2.0] and df["x"].to_list() == pytest.approx([1.5, 3.0, 4.5, 6.0])
     assert set(df["record"]) == {"S_000"} and set(df["dataset"]) == {"interaction"}
     assert resample(tmp_path / "data", hz=2.0)["skipped"] is True
+
+
+def _pairs(n: int, seed: int):
+    """n tracks: each a sample b and (for most) an earlier sample a; gaps, exact grid hits and NaN headings."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    t_b = np.round(rng.uniform(10, 12, n), 1)
+    t_b[:5] = [10.5, 11.0, 10.0, 11.5, 10.7]  # exactly on the 2 Hz grid (first four)
+    gap = rng.choice([0.1, 0.1001, 0.3, 0.5, 0.5000000001, 0.7, 1.2], n)
+    t_a = t_b - gap
+    t_a[rng.random(n) < 0.2] = np.nan  # new tracks: one sample only
+    t_a[5] = 10.5  # a sample exactly on the grid
+    vals = lambda: {c: rng.normal(0, 5, n) for c in ("x", "y", "vx", "vy")} | {"heading": rng.uniform(-3.2, 3.2, n)}
+    a, b = vals(), vals()
+    a["heading"][rng.random(n) < 0.2] = np.nan
+    b["vx"][rng.random(n) < 0.2] = np.nan
+    return t_a, a, t_b, b
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_resample_step_is_resample_frame(seed):
+    """The online step's numpy resampler gives resample_frame's rows and values on the same raw samples."""
+    import numpy as np
+
+    from satp.data.resample import resample_step
+
+    n = 60
+    t_a, a, t_b, b = _pairs(n, seed)
+    ids = np.array([f"{i:03d}" for i in range(n)])
+    rows = []
+    for tt, v, lab in ((t_a, a, "early"), (t_b, b, "late")):
+        keep = ~np.isnan(tt)
+        rows.append(pl.DataFrame({
+            "track_id": ids[keep], "t": tt[keep], **{c: v[c][keep] for c in ("x", "y", "vx", "vy", "heading")},
+            "location": [""] * int(keep.sum()), "agent_type": [lab] * int(keep.sum()),
+            "raw_agent_type": [lab] * int(keep.sum()), "agent_group": [lab] * int(keep.sum()),
+            "length": [4.0] * int(keep.sum()), "width": [2.0] * int(keep.sum())}))
+    want = resample_frame(pl.concat(rows), 2.0, 0.5)
+    track, frame, got = resample_step(t_a, a, t_b, b, 2.0, 0.5, -(2 ** 62), 2 ** 62)
+    assert len(want) > 20
+    assert ids[track].tolist() == want["track_id"].to_list() and frame.tolist() == want["frame"].to_list()
+    for c in ("x", "y", "vx", "vy"):  # the same IEEE operations: bit for bit
+        np.testing.assert_array_equal(got[c], want[c].fill_null(np.nan).to_numpy(), err_msg=c)
+    # sin, cos, atan2 of numpy and of polars may differ in the last bit
+    np.testing.assert_allclose(got["heading"], want["heading"].to_numpy(), rtol=0, atol=1e-15)
+    assert np.where(got["prev"], "early", "late").tolist() == want["agent_type"].to_list()
+    # a grid window keeps only its frames
+    lo = int(frame.min()) + 1
+    t2, f2, _ = resample_step(t_a, a, t_b, b, 2.0, 0.5, lo, lo)
+    assert f2.tolist() == [lo] * int((frame == lo).sum()) and t2.tolist() == track[frame == lo].tolist()
+
+
+def test_heading_values_is_heading_expr():
+    import numpy as np
+
+    from satp.data.windows import heading_expr, heading_values
+
+    nan = float("nan")
+    h = np.array([0.5, nan, nan, 4.0, -3.5, nan])
+    vx = np.array([1.0, 0.0, nan, 1.0, 0.0, -1.0])
+    vy = np.array([0.0, 2.0, 1.0, 0.0, 0.0, -1e-9])
+    want = pl.DataFrame({"heading": h, "vx": vx, "vy": vy}).select(heading_expr())["heading"].to_numpy()
+    np.testing.assert_allclose(heading_values(h, vx, vy), want, rtol=0, atol=1e-15)

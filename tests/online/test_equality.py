@@ -3,8 +3,9 @@
 For every window of the record (t0 = its last history frame), the step that
 closes t0 must report each target agent of the window with the trajectory of
 ``predictions/<pred_method>__default.parquet`` and the estimate of
-``diagnostics/<method>__<variant>.parquet`` to 1e-5 m, and build the same
-model inputs as ``DATA_DIR/windows`` (features, positions, slots, origin).
+``diagnostics/<method>__<variant>.parquet`` to 1e-5 m (trajectories of the
+GRIP++ predictor to 2.5e-5 m, see ``TOL_PRED``), and build the same model
+inputs as ``DATA_DIR/windows`` (features, positions, slots, origin).
 """
 
 from __future__ import annotations
@@ -18,6 +19,11 @@ from satp.online import SelfAwarePredictor
 from satp.online.replay import raw_frames, read_raw_record
 
 TOL = 1e-5
+#: online, the frozen predictor runs through its inference plan (satp.models.fast), a reordering of the same
+#: sums: measured on 115 frames of this record, the batch pipeline's float32 trajectories are 1.4e-5 m from the
+#: float64 function and the plan's 4.6e-6 m, so the two float32 results may differ by their sum
+#: (tests/models/test_fast.py holds the plan to 1e-5 m of float64)
+TOL_PRED = 2.5e-5
 
 
 def _raw(smoke_out, dataset: str):
@@ -64,7 +70,7 @@ def _compare(res: dict, off: pl.DataFrame, has_est: bool) -> int:
         assert r.slot[i] == a["slot"]
         want = np.stack([a["pred_x"], a["pred_y"]], axis=1)
         assert r.pred.shape[1:] == (T, 2)
-        np.testing.assert_allclose(r.pred[i], want, rtol=0, atol=TOL)
+        np.testing.assert_allclose(r.pred[i], want, rtol=0, atol=TOL_PRED)
         if has_est:
             np.testing.assert_allclose(r.est[i], np.asarray(a["est"]), rtol=0, atol=TOL)
         n += 1
@@ -124,3 +130,34 @@ def test_conformal_radius_and_alarm_match_calibrate(smoke_out, smoke_run):
         i = int(np.flatnonzero(r.track_id == g["track_id"][0])[0])
         np.testing.assert_allclose(r.radius[i], g["radius"].to_numpy(), rtol=1e-6, atol=1e-5)
         assert r.alarm[i] == (r.est[i, -1] >= cal.threshold)
+
+
+def test_the_inference_plan_is_within_1e5_m_of_the_float64_predictor(smoke_out, smoke_run):
+    """The plan (online path) against the trained predictor evaluated in float64, on every predicting frame."""
+    import copy
+
+    import torch
+
+    from satp.engine.frozen import load_predictor
+    from satp.engine.runners import inference_plan, predict_planned
+
+    ds, _, tracks = read_raw_record(_raw(smoke_out, "sind"))
+    p = SelfAwarePredictor.from_run(smoke_run, method="predictor", device="cpu", dataset=ds)
+    adapter, _ = load_predictor(smoke_run, "cpu")
+    plan = inference_plan(adapter)
+    m64 = copy.deepcopy(adapter.model).double()
+    err_plan = err_eager = 0.0
+    frames = 0
+    with torch.inference_mode():
+        for fr in raw_frames(tracks):
+            if not p.step(fr).n:
+                continue
+            b = p.last_batch
+            x, A, present = adapter.inputs(b)
+            exact = m64(x.double(), A.double(), present)[0].cumsum(1)
+            err_plan = max(err_plan, float((predict_planned(adapter, plan, b, "present").pred_rel - exact).abs().max()))
+            err_eager = max(err_eager, float((adapter.predict(b, "present").pred_rel - exact).abs().max()))
+            frames += 1
+    assert frames > 50
+    assert err_plan < 1e-5  # measured 4.6e-6 m; the eager float32 path: 1.4e-5 m
+    assert err_plan < err_eager
