@@ -11,6 +11,13 @@ estimates equal the eager runner's for the reported agents (to 1e-5).
 the ratios online / eager and the load average (other processes on a 2-core
 machine inflate multi-thread timings badly).
 
+Then, for the predictor + SA module alone (eager against the frozen
+inference plan of :mod:`satp.models.fast`, round-robin): one frame with every
+one of the V = 120 slots occupied (the paper's V; a test window of the run
+with its empty slots filled by copies of its agents, shifted), and the offline
+throughput in frames (windows) per second over the run's test windows in
+batches of 64 (the cache stage's path) and one by one.
+
 Usage: python benchmarks/bench_online.py --run OUT/run --record OUT/raw/sind/Synthetic/syn_4 [--threads 2]
        [--method sa] [--variant concat-lstm-distance] [--frames N]
 """
@@ -101,7 +108,76 @@ def main() -> None:
         print(f"ratio online/eager (predicting frames): p50 {r50:.2f}x, p99 {r99:.2f}x")
         ok = np.median(t_pred) <= 3.0 and np.percentile(t_pred, 99) <= 5.0
         print(f"target p50 <= 3 ms and p99 <= 5 ms per predicting frame: {'met' if ok else 'NOT met'}")
-    print(f"max |online - eager| over trajectories and estimates: {maxdiff:.2e} m (tolerance 1e-5)")
+    # the plan is a reordering of the eager sums, 3x closer to the float64 function (tests/online/test_equality.py)
+    print(f"max |online - eager| over trajectories and estimates: {maxdiff:.2e} m (tolerance 2.5e-5)")
+    if p.method.method == "sa":
+        _model_only(run, p.method.variant)
+
+
+def _full_frame(batch: dict) -> dict:
+    """A copy of one window with all V slots occupied: empty slots take present agents' histories, shifted 3 m."""
+    import torch
+
+    b = {k: v.clone() if torch.is_tensor(v) else v for k, v in batch.items()}
+    pres = b["present"][0].nonzero().squeeze(1)
+    V = b["present"].shape[1]
+    src = pres[torch.arange(V) % len(pres)]
+    shift = torch.arange(V, dtype=torch.float64) // len(pres) * 3.0
+    for k in ("features", "hist_xy", "fut_xy", "fut_mask", "group"):
+        b[k] = b[k][..., src]
+    b["hist_xy"] = b["hist_xy"] + shift  # broadcast over the last (slot) axis: every copy moved 3 m in x and y
+    for k in ("present", "target"):
+        b[k] = torch.ones_like(b[k])
+    return b
+
+
+def _model_only(run: Path, variant: str) -> None:
+    import torch
+
+    from satp.contracts.paths import run_data_dir
+    from satp.contracts.window_store import WindowStore
+    from satp.engine.batches import gather_batch, split_ids, windows_path
+    from satp.engine.frozen import load_predictor, load_sa
+    from satp.engine.runners import inference_plan, predict_with_sa
+
+    adapter, _ = load_predictor(run, "cpu")
+    module = load_sa(run, variant, "cpu")
+    plan = inference_plan(adapter, module)
+    store = WindowStore(windows_path(run_data_dir(run)))
+    ids = split_ids(store, "test")
+    full = _full_frame(gather_batch(store, ids[:1]))
+    n = int(full["present"].sum())
+
+    def timed(batch, pl, reps):
+        ms = []
+        with torch.inference_mode():
+            for _ in range(reps):
+                t0 = time.perf_counter()
+                predict_with_sa(adapter, module, batch, "present", pl)
+                ms.append((time.perf_counter() - t0) * 1e3)
+        return ms
+
+    t = {"eager": [], "plan": []}
+    for _ in range(20):
+        timed(full, None, 1), timed(full, plan, 1)  # warm-up
+    for _ in range(100):
+        t["eager"] += timed(full, None, 1)
+        t["plan"] += timed(full, plan, 1)
+    print(f"predictor + SA, one frame of {n} agents (V = {full['present'].shape[1]} slots all occupied):")
+    for k, v in t.items():
+        print(f"  {k:5s} {_stats(v)}")
+    print(f"  ratio eager/plan p50 {np.median(t['eager']) / np.median(t['plan']):.2f}x")
+    batches = [gather_batch(store, ids[s:s + 64]) for s in range(0, len(ids), 64)]
+    ones = [gather_batch(store, ids[s:s + 1]) for s in range(min(len(ids), 200))]
+    for name, bs, pl in (("batches of 64, eager", batches, None), ("batches of 64, plan", batches, plan),
+                         ("one by one, eager", ones, None), ("one by one, plan", ones, plan)):
+        timed(bs[0], pl, 2)
+        t0 = time.perf_counter()
+        for b in bs:
+            timed(b, pl, 1)
+        wall = time.perf_counter() - t0
+        frames = sum(int(b["present"].shape[0]) for b in bs)
+        print(f"offline throughput, {name}: {frames / wall:8.1f} frames/s ({frames} test windows)")
 
 
 if __name__ == "__main__":

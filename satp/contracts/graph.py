@@ -39,7 +39,7 @@ def fixed_graph(pos: torch.Tensor, present: torch.Tensor, radius: float, max_hop
     """
     pos = pos.float()
     pres = present.bool()
-    dist = torch.cdist(pos, pos)
+    dist = torch.cdist(pos, pos, compute_mode=_cdist_mode(pos.shape[1]))
     pair = pres[:, :, None] & pres[:, None, :]
     a1 = ((dist < radius) & pair).float()  # self-loops: dist 0 < radius
     B, V, _ = a1.shape
@@ -58,3 +58,44 @@ def fixed_graph(pos: torch.Tensor, present: torch.Tensor, radius: float, max_hop
     inv = torch.where(deg > 0, 1.0 / deg.clamp(min=1.0), torch.zeros_like(deg))
     ad = within.float() * inv[:, None, :]
     return torch.stack([ad * (hop == k) for k in range(max_hop + 1)], dim=1)
+
+
+def _cdist_mode(n: int) -> str:
+    """torch.cdist's own default choice for n x n points, spelt out (the matmul form above 25 points)."""
+    return "use_mm_for_euclid_dist" if n > 25 else "donot_use_mm_for_euclid_dist"
+
+
+def fixed_graph_one(pos: torch.Tensor, present: torch.Tensor, radius: float, max_hop: int = 2,
+                    empty_self_loops: bool = True) -> torch.Tensor:
+    """:func:`fixed_graph` of one sample (B = 1) from its present agents only: the same (1, K, V, V) matrix.
+
+    Present agents connect only to each other and an empty slot only to itself
+    (hop 0, degree 1), so the graph is the present block's graph, scattered into
+    V x V, plus the empty slots' self-loops. The block's distances are computed
+    in the V-point form (``compute_mode``), so that no pair at the radius falls
+    the other side of it (tested equal to :func:`fixed_graph` on random frames).
+    Used per frame online, where ~20 of 120 slots are occupied.
+    """
+    V = pos.shape[1]
+    P = present[0].bool().nonzero(as_tuple=False).squeeze(1)
+    n = len(P)
+    p = pos[:, P].float()
+    dist = torch.cdist(p, p, compute_mode=_cdist_mode(V))
+    a1 = (dist < radius).float()
+    hop = torch.full((1, n, n), max_hop + 1, dtype=torch.long, device=pos.device)
+    hop[:, torch.arange(n), torch.arange(n)] = 0
+    reach, power = a1 > 0, a1
+    for d in range(1, max_hop + 1):
+        hop[reach & (hop > d)] = d
+        if d < max_hop:
+            power = torch.bmm(power, a1).clamp_(max=1.0)
+            reach = power > 0
+    within = hop <= max_hop
+    inv = 1.0 / within.float().sum(dim=1).clamp(min=1.0)
+    ad = within.float() * inv[:, None, :]
+    out = torch.zeros(1, max_hop + 1, V, V, device=pos.device)
+    out[0][:, P[:, None], P[None, :]] = torch.stack([ad[0] * (hop[0] == k) for k in range(max_hop + 1)])
+    if empty_self_loops:
+        e = (~present[0].bool()).nonzero(as_tuple=False).squeeze(1)
+        out[0, 0, e, e] = 1.0
+    return out

@@ -20,6 +20,7 @@ import torch
 from satp.engine.batches import packed_hist
 from satp.engine.frozen import load_predictor, load_sa
 from satp.models.base import PredictorOutput, slot_mask
+from satp.contracts.graph import fixed_graph, fixed_graph_one
 from satp.models.fast import InferencePlan
 from satp.models.grip import GripPredictor, count_parameters, fused_seq2seq
 from satp.models.sa import SAModule, step_estimates
@@ -93,9 +94,14 @@ def inference_plan(adapter, module: SAModule | None = None) -> InferencePlan | N
     return InferencePlan(model, () if module is None else (module.gf,))
 
 
+def _graph(batch: dict):
+    """The fixed-graph function for the plan's path: one sample's from its present agents only (equal)."""
+    return fixed_graph_one if batch["present"].shape[0] == 1 else fixed_graph
+
+
 def predict_planned(adapter, plan: InferencePlan, batch: dict, slots: str = "target") -> PredictorOutput:
     """``adapter.predict(batch, slots)`` of a frozen GRIP++ predictor through its plan (inference)."""
-    x, A, _ = adapter.inputs(batch)
+    x, A, _ = adapter.inputs(batch, _graph(batch))
     idx = slot_mask(batch, slots).to(x.device).reshape(-1).nonzero(as_tuple=False).squeeze(1)
     feat = plan.features(x, A, idx)
     disp = plan.decode(feat, GripPredictor.pack(x[:, :2, -1:], idx))[:plan.n_decoders].mean(0)
@@ -119,7 +125,7 @@ def predict_with_sa(adapter, module: SAModule, batch: dict, slots: str = "target
         out = adapter.predict(batch, slots)
         hist = packed_hist(batch, out.idx) if module.cfg.needs_hist else None
         return out, module(out.feature, out.pred_rel, hist)
-    x, A, _ = adapter.inputs(batch)
+    x, A, _ = adapter.inputs(batch) if plan is None else adapter.inputs(batch, _graph(batch))
     idx = slot_mask(batch, slots).to(x.device).reshape(-1).nonzero(as_tuple=False).squeeze(1)
     feat = plan.features(x, A, idx) if plan is not None else model.pack(model.encode(x, A), idx)
     last = model.pack(x[:, :2, -1:], idx)

@@ -94,13 +94,17 @@ class GripAdapter(nn.Module):
         view.radius, view.max_hop, view.feature_dim = self.radius, self.max_hop, self.feature_dim
         return view
 
-    def inputs(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """-> x (B, 4, T_h, V) float32, A (B, K, V, V) fixed graph, present (B, V) bool, on the model's device."""
+    def inputs(self, batch: dict, graph=fixed_graph) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """-> x (B, 4, T_h, V) float32, A (B, K, V, V) fixed graph, present (B, V) bool, on the model's device.
+
+        ``graph``: :func:`~satp.contracts.graph.fixed_graph`, or for one sample its equal
+        :func:`~satp.contracts.graph.fixed_graph_one` (built from the present agents only).
+        """
         dev = self.device
         x = batch["features"].to(dev, torch.float32, non_blocking=True)
         present = batch["present"].to(dev).bool()
         pos = last_observed(batch).to(dev, torch.float32).transpose(1, 2)  # (B, V, 2)
-        A = fixed_graph(pos, present, self.radius, self.max_hop)
+        A = graph(pos, present, self.radius, self.max_hop)
         return x, A, present
 
     def predict(self, batch: dict, slots: str = "target", all_slots: bool = False) -> PredictorOutput:

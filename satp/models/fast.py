@@ -19,8 +19,9 @@ computes the encoder and decoders exactly as :meth:`GripPredictor.encode` and
   aggregation needs only those columns of the adjacency, and its temporal
   convolution, BatchNorm and residual act per slot. For one sample that skips
   about 5/6 of the last block.
-- The decoders' GRU weights stacked once, not per call, and a GRU step of 6
-  operators instead of 13 (:func:`~satp.models.grip.gru_step_lean`).
+- The decoders' GRU weights stacked once, not per call, a GRU step of 6
+  operators instead of 13 (:func:`~satp.models.grip.gru_step_lean`), and the
+  step loop compiled by TorchScript.
 
 The plan holds copies of the weights: build it after the weights are final
 (frozen models only) and build it again if they change. Training, MC dropout
@@ -29,11 +30,32 @@ and the batch pipeline use the modules themselves.
 
 from __future__ import annotations
 
+import functools
+import warnings
+
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from satp.models.grip import GripPredictor, GraphConvBlock, fused_seq2seq, gru_step_lean, stack_seq2seq
+from satp.models.grip import GripPredictor, GraphConvBlock, seq2seq_loop, stack_seq2seq
+
+
+@functools.lru_cache(maxsize=1)
+def _scripted_loop():
+    """:func:`~satp.models.grip.seq2seq_loop` compiled by TorchScript (once per process, ~0.3 s).
+
+    Measured on the smoke run's frames (22 agents, 4 stacked Seq2Seq, 1 thread):
+    2.2 ms eager, 1.75 ms scripted, equal outputs. Also tried: ``torch.compile``
+    (inductor, ``dynamic=True`` for the varying agent count) was slower than eager
+    here (3.4-6.2 ms) and took 7 s to compile; on the encoder it was 1.6x faster
+    but 31 s to compile and 3e-5 off eager.
+    """
+    try:  # TorchScript is deprecated (torch 2.13 warns); where it is gone or fails, the loop runs eagerly
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            return torch.jit.script(seq2seq_loop)
+    except Exception:  # noqa: BLE001 - any failure of the optional compiler leaves the same function, uncompiled
+        return seq2seq_loop
 
 
 def _bn_affine(bn: nn.BatchNorm2d) -> tuple[torch.Tensor, torch.Tensor]:
@@ -130,4 +152,8 @@ class InferencePlan:
 
         feat (N, T_h, F) or (D, N, T_h, F), last (N, 1, 2) or (D, N, 1, 2) -> (D, N, T_f, 2).
         """
-        return fused_seq2seq(self.decoders, feat, last, self.future, self.weights, gru_step_lean)
+        D = len(self.decoders)
+        N, T, F = feat.shape[-3:]
+        enc, dec, w_out, b_out = self.weights
+        return _scripted_loop()(feat.expand(D, N, T, F), last.expand(D, N, 1, last.shape[-1]), enc, dec, w_out,
+                                b_out, self.future, True)

@@ -24,6 +24,7 @@ exactly 496,302 parameters (Table I, MC-dropout row).
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import List
 
 import torch
 from torch import nn
@@ -201,7 +202,7 @@ def _stack_gru(grus: list[nn.GRU], layer: int):
     w_hh = torch.stack([getattr(g, f"weight_hh_l{layer}").t() for g in grus])
     b_ih = torch.stack([getattr(g, f"bias_ih_l{layer}") for g in grus])[:, None, :]
     b_hh = torch.stack([getattr(g, f"bias_hh_l{layer}") for g in grus])[:, None, :]
-    return w_ih, w_hh, b_ih, b_hh
+    return [w_ih, w_hh, b_ih, b_hh]
 
 
 def _gru_step(gi: torch.Tensor, h: torch.Tensor, w_hh: torch.Tensor, b_hh: torch.Tensor) -> torch.Tensor:
@@ -243,38 +244,53 @@ def gru_step_lean(gi: torch.Tensor, h: torch.Tensor, w_hh: torch.Tensor, b_hh: t
 
 
 def fused_seq2seq(decoders, feat: torch.Tensor, last: torch.Tensor, steps: int, weights: tuple | None = None,
-                  step=_gru_step) -> torch.Tensor:
+                  lean: bool = False) -> torch.Tensor:
     """Run D same-shaped :class:`Seq2Seq` modules at once (inference) with batched matmuls.
 
     Args:
         feat: (N, T_h, F) shared by all, or (D, N, T_h, F) one input per module.
         last: (N, 1, 2) or (D, N, 1, 2): each module's first decoder input.
         weights: :func:`stack_seq2seq` of ``decoders``, when already stacked (frozen modules).
-        step: the GRU cell step (:func:`_gru_step`, or :func:`gru_step_lean`).
+        lean: the GRU step :func:`gru_step_lean` instead of :func:`_gru_step`.
 
     Returns: (D, N, steps, 2), module d's output at [d] (equal to ``decoders[d](...)``).
     """
     D = len(decoders)
     N, T, F = feat.shape[-3:]
-    H = decoders[0].encoder.hidden_size
     enc, dec, w_out, b_out = weights if weights is not None else stack_seq2seq(decoders)
-    x = feat.expand(D, N, T, F).reshape(D, N * T, F)
-    h = []
-    for k, (w_ih, w_hh, b_ih, b_hh) in enumerate(enc):
-        gi = torch.baddbmm(b_ih, x, w_ih).view(D, N, T, -1)
-        hk = feat.new_zeros(D, N, H)
-        outs = []
+    return seq2seq_loop(feat.expand(D, N, T, F), last.expand(D, N, 1, last.shape[-1]), enc, dec, w_out, b_out,
+                        steps, lean)
+
+
+def seq2seq_loop(x: torch.Tensor, last: torch.Tensor, enc: List[List[torch.Tensor]], dec: List[List[torch.Tensor]],
+                 w_out: torch.Tensor, b_out: torch.Tensor, steps: int, lean: bool) -> torch.Tensor:
+    """The loop of :func:`fused_seq2seq`: x (D, N, T_h, F), last (D, N, 1, 2), stacked weights -> (D, N, steps, 2).
+
+    Plain tensors and lists only, so that ``torch.jit.script`` compiles this very
+    function (:mod:`satp.models.fast` runs it scripted: the same operations, less
+    interpreter overhead per step).
+    """
+    D, N, T, F = x.shape
+    H = enc[0][1].shape[1]
+    xs = x.reshape(D, N * T, F)
+    h: List[torch.Tensor] = []
+    for ws in enc:
+        gi = torch.baddbmm(ws[2], xs, ws[0]).view(D, N, T, -1)
+        hk = x.new_zeros(D, N, H)
+        outs: List[torch.Tensor] = []
         for t in range(T):
-            hk = step(gi[:, :, t], hk, w_hh, b_hh)
+            hk = gru_step_lean(gi[:, :, t], hk, ws[1], ws[3]) if lean else _gru_step(gi[:, :, t], hk, ws[1], ws[3])
             outs.append(hk)
         h.append(hk)
-        x = torch.stack(outs, dim=2).reshape(D, N * T, H)
-    inp = last.expand(D, N, 1, last.shape[-1])[:, :, 0]
-    preds = []
+        xs = torch.stack(outs, dim=2).reshape(D, N * T, H)
+    inp = last[:, :, 0]
+    preds: List[torch.Tensor] = []
     for _ in range(steps):
         y = inp
-        for k, (w_ih, w_hh, b_ih, b_hh) in enumerate(dec):
-            h[k] = step(torch.baddbmm(b_ih, y, w_ih), h[k], w_hh, b_hh)
+        for k in range(len(dec)):
+            ws = dec[k]
+            gi = torch.baddbmm(ws[2], y, ws[0])
+            h[k] = gru_step_lean(gi, h[k], ws[1], ws[3]) if lean else _gru_step(gi, h[k], ws[1], ws[3])
             y = h[k]
         inp = torch.baddbmm(b_out, y, w_out) + inp
         preds.append(inp)
