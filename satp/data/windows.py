@@ -206,18 +206,7 @@ def densify(
     xyh[0, fi, ai], xyh[1, fi, ai], xyh[2, fi, ai] = xv, yv, df["h"].to_numpy()
     gcode = np.full(A + 1, -1, dtype=np.int8)
     gcode[:A] = agents["agent_group"].replace_strict({g: i for i, g in enumerate(AGENT_GROUPS)}, return_dtype=pl.Int8)
-    # slots: per frame, agents sorted by distance to the centre of all present agents (ties: track order)
-    cnt = np.bincount(fi, minlength=F)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        cx = np.bincount(fi, weights=xv, minlength=F) / cnt
-        cy = np.bincount(fi, weights=yv, minlength=F) / cnt
-    d2 = (xv - cx[fi]) ** 2 + (yv - cy[fi]) ** 2
-    order = np.lexsort((ai, d2, fi))
-    starts = np.concatenate([[0], np.cumsum(cnt)[:-1]])
-    rank = np.arange(len(order)) - starts[fi[order]]
-    keep = rank < max_agents
-    slots = np.full((F, max_agents), A, dtype=np.int64)
-    slots[fi[order][keep], rank[keep]] = ai[order][keep]
+    slots, cnt = choose_slots(fi, ai, xv, yv, F, A, max_agents)
     loc = df["location"][0] if df.height else ""
     return DenseRecord(dataset, record, loc, hz, f0, xyh, agents, gcode, slots, cnt, np.maximum(cnt - max_agents, 0))
 
@@ -234,6 +223,29 @@ def _scatter(out: np.ndarray, s: np.ndarray, v: np.ndarray, packed: np.ndarray) 
     """``out[s[n], c, t, v[n]] = packed[c, t, n]`` for out (S, C, T, V) and packed (C, T, N)."""
     S, C, T, V = out.shape
     out.reshape(S, C * T, V)[s, :, v] = packed.reshape(C * T, -1).T
+
+
+def choose_slots(fi: np.ndarray, ai: np.ndarray, x: np.ndarray, y: np.ndarray, F: int, A: int,
+                 max_agents: int) -> tuple[np.ndarray, np.ndarray]:
+    """The slots of every frame: its agents nearest the centre of all present agents first (ties: track order).
+
+    Args: one row per (frame ``fi``, agent ``ai``) observation with position ``x``, ``y`` (m), in
+    (agent, frame) order; F frames, A agents, ``max_agents`` = V slots.
+    Returns: slots (F, V) agent index per slot (A = empty), agents present per frame (F,).
+    The online predictor calls it with one frame (F = 1), so its slot choice is this one.
+    """
+    cnt = np.bincount(fi, minlength=F)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cx = np.bincount(fi, weights=x, minlength=F) / cnt
+        cy = np.bincount(fi, weights=y, minlength=F) / cnt
+    d2 = (x - cx[fi]) ** 2 + (y - cy[fi]) ** 2
+    order = np.lexsort((ai, d2, fi))
+    starts = np.concatenate([[0], np.cumsum(cnt)[:-1]])
+    rank = np.arange(len(order)) - starts[fi[order]]
+    keep = rank < max_agents
+    slots = np.full((F, max_agents), A, dtype=np.int64)
+    slots[fi[order][keep], rank[keep]] = ai[order][keep]
+    return slots, cnt
 
 
 def gather(d: DenseRecord, fr0: np.ndarray, history: int, future: int, target_policy: str) -> dict[str, np.ndarray]:

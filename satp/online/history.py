@@ -17,9 +17,8 @@ every raw frame the two agree exactly).
 time with :func:`satp.data.windows.gather` (the windows builder's feature
 code) on a :class:`satp.data.windows.DenseRecord` holding only the last
 T_h grid frames. The slot choice for t0 (the V agents nearest the centre of
-all agents present, ties by track_id) is :func:`choose_slots`, the
-one-frame form of the choice inside :func:`satp.data.windows.densify`
-(which is entangled with its polars pivot; tested equal).
+all agents present, ties by track_id) is :func:`satp.data.windows.choose_slots`,
+the windows builder's own, called for one frame.
 """
 
 from __future__ import annotations
@@ -31,30 +30,20 @@ import polars as pl
 
 from satp.contracts.agents import AGENT_GROUPS
 from satp.data.resample import resample_step
-from satp.data.windows import DenseRecord, gather, heading_values
+from satp.data.windows import DenseRecord, choose_slots, gather, heading_values
 from satp.online.frames import Frame
 
 _GROUP_CODE = {g: i for i, g in enumerate(AGENT_GROUPS)}
 
 
-def choose_slots(x: np.ndarray, y: np.ndarray, max_agents: int) -> np.ndarray:
-    """Agent indices (<= V,) of the slots at one frame, nearest the centre first (ties: lower index).
+def nearest_slots(x: np.ndarray, y: np.ndarray, max_agents: int) -> np.ndarray:
+    """Agent indices (<= V,) of the slots at one frame: :func:`satp.data.windows.choose_slots` with F = 1.
 
-    ``x``, ``y`` (A,) metres, NaN = absent, agents in track_id order (the
-    order of ``densify``'s agent index). Same arithmetic as ``densify``
-    (bincount means, squared distances, lexsort), so the order is identical.
+    ``x``, ``y`` (A,) metres, NaN = absent, agents in track_id order (the order of ``densify``'s agent index).
     """
     ai = np.flatnonzero(~np.isnan(x))
-    if len(ai) == 0:
-        return ai
-    xv, yv = x[ai], y[ai]
-    z = np.zeros(len(ai), dtype=np.int64)
-    cnt = np.bincount(z, minlength=1)
-    cx = np.bincount(z, weights=xv, minlength=1) / cnt
-    cy = np.bincount(z, weights=yv, minlength=1) / cnt
-    d2 = (xv - cx[z]) ** 2 + (yv - cy[z]) ** 2
-    order = np.lexsort((ai, d2))
-    return ai[order][:max_agents]
+    slots, _ = choose_slots(np.zeros(len(ai), dtype=np.int64), ai, x[ai], y[ai], 1, len(x), max_agents)
+    return slots[0][slots[0] < len(x)]
 
 
 @dataclass
@@ -201,7 +190,7 @@ class GridHistory:
         if self._k_ring is None or self._k_ring != self.k:
             return None
         A = len(self.ids)
-        slot_agents = choose_slots(self.xyh[0, -1], self.xyh[1, -1], self.V)
+        slot_agents = nearest_slots(self.xyh[0, -1], self.xyh[1, -1], self.V)
         if len(slot_agents) == 0:
             return None
         xyh = np.full((3, self.H + 1, A + 1), np.nan)  # + the pad agent, + one unobserved future frame

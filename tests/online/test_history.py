@@ -9,7 +9,7 @@ import pytest
 from satp.data.resample import resample_frame
 from satp.data.windows import densify
 from satp.online.frames import as_frame
-from satp.online.history import GridHistory, choose_slots
+from satp.online.history import GridHistory, nearest_slots
 
 
 def _irregular_tracks(seed: int = 0, n_tracks: int = 12, seconds: float = 12.0) -> pl.DataFrame:
@@ -70,7 +70,7 @@ def test_choose_slots_equals_densify(V):
                        "frame": 0, "t": 0.0, "x": x, "y": y, "vx": 0.0, "vy": 0.0, "heading": 0.0}).filter(
         pl.col("x").is_not_nan())
     d = densify(df, "d", "r", V, 2.0)
-    got = choose_slots(x, y, V)
+    got = nearest_slots(x, y, V)
     # densify's agent index = rank among the observed tracks; map ours (index among all n) to it
     observed = np.flatnonzero(~np.isnan(x))
     assert np.searchsorted(observed, got).tolist() == d.slots[0][d.slots[0] < d.n_agents].tolist()
