@@ -308,10 +308,13 @@ def _sources(cal_ds: np.ndarray, test_datasets: list[str]) -> dict[str, tuple[np
             for d in test_datasets}
 
 
-def _coverage_rows(cell, sel_c, sel_t, shift, alphas, modes, eps, base) -> list[dict]:
+def _coverage_rows(cell, sel_c, sel_t, shift, alphas, modes, eps, base, n_boot: int = 200,
+                   seed: int = 0) -> list[dict]:
     err_c, est_c, err_t, est_t = cell["err"][sel_c], cell["est"][sel_c], cell["err"][sel_t], cell["est"][sel_t]
     g_c = cell["agents"]["agent_group"].to_numpy()[sel_c].astype(str)
     g_t = cell["agents"]["agent_group"].to_numpy()[sel_t].astype(str)
+    a_t = cell["agents"].filter(pl.Series(sel_t))
+    track = (a_t["record"] + "/" + a_t["track_id"]).to_numpy()
     groups = [g for g in AGENT_GROUPS if (g_t == g).any()]
     rows = []
     for alpha in alphas:
@@ -325,8 +328,12 @@ def _coverage_rows(cell, sel_c, sel_t, shift, alphas, modes, eps, base) -> list[
                     m = np.ones(len(g_t), bool) if g == "all" else g_t == g
                     n_cal = len(g_c) if (g == "all" or calib == "global") else int((g_c == g).sum())
                     fin = np.isfinite(r[m])
+                    # the calibration fixed, the test tracks resampled: how much the coverage moves with them
+                    lo, hi = M.cluster_mean_ci(np.all(err_t[m] <= r[m], axis=1).astype(float), track[m], n_boot,
+                                               _seed(seed, (*base.values(), alpha, mode, calib, g)))
                     rows.append({**base, "agent_group": g, "alpha": float(alpha), "mode": mode, "calibration": calib,
                                  "shift": shift, "n_calib": n_cal, **C.coverage(err_t[m], r[m]),
+                                 "joint_coverage_lo": _nan_none(lo), "joint_coverage_hi": _nan_none(hi),
                                  "inf_fraction": float(1.0 - fin.mean()) if fin.size else 0.0,
                                  "mean_finite_radius": float(r[m][fin].mean()) if fin.any() else None})
     return rows
@@ -481,7 +488,7 @@ def calibrate(
         budget: alarm budget (fraction of all agents) of recall_at_budget.
         slice_alpha: level of the slice table's coverage columns (joint mode).
         eps: floor of the estimates (metres).
-        n_boot, seed: the per-track bootstrap of the slice SAS.
+        n_boot, seed: the per-track bootstrap of the slice SAS and of the test coverage.
         calib_split, test_split: split names (calib_split must be held out from every trainer).
         data_dir: DATA_DIR (default: run.json's) for vehicle meta and windows (slices, checks).
         force: recompute even when the manifest matches.
@@ -538,7 +545,7 @@ def calibrate(
             sel_t = is_t & (ds == d)
             base = {"dataset": d, "split": test_split, "method": cell["method"], "variant": cell["variant"],
                     "pred_method": cell["pred_method"], "pred_variant": cell["pred_variant"]}
-            crow = _coverage_rows(cell, sel_c, sel_t, shift, alphas, modes, eps, base)
+            crow = _coverage_rows(cell, sel_c, sel_t, shift, alphas, modes, eps, base, n_boot, seed)
             cov.extend(crow)
             for alpha in bounds_alphas:
                 for mode in modes:

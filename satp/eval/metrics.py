@@ -193,6 +193,33 @@ def _weighted_aucoc(ew: np.ndarray, w: np.ndarray, starts: np.ndarray | None, ch
     return (h_n * S.sum(axis=1) - np.einsum("bg,bg->b", S, q)) / n
 
 
+def cluster_mean_ci(values, clusters, n_boot: int = 200, seed: int = 0,
+                    level: float = 0.95) -> tuple[float, float]:
+    """Percentile bootstrap interval of the mean of ``values``, resampling whole clusters with replacement.
+
+    ``values`` (N,) finite (e.g. 0/1 coverage per agent); ``clusters`` (N,)
+    labels (tracks: a track's agents overlap in time and are not independent).
+    Each replicate draws as many clusters as there are, with replacement, and
+    takes the mean over all their members. Seeded ``numpy.random.default_rng(seed)``;
+    ``(nan, nan)`` for N = 0 or ``n_boot <= 0``.
+    """
+    v = np.asarray(values, dtype=np.float64)
+    c = np.asarray(clusters)
+    if v.ndim != 1 or c.shape != v.shape:
+        raise ValueError(f"values, clusters: expected equal shapes (N,), got {v.shape}, {c.shape}")
+    if not np.isfinite(v).all():
+        raise ValueError("values: non-finite values")
+    if n_boot <= 0 or v.size == 0:
+        return float("nan"), float("nan")
+    inv = np.unique(c, return_inverse=True)[1].reshape(v.size)
+    k = int(inv.max()) + 1
+    tot, cnt = np.bincount(inv, weights=v, minlength=k), np.bincount(inv, minlength=k).astype(np.float64)
+    draws = np.random.default_rng(seed).integers(0, k, size=(n_boot, k))
+    means = tot[draws].sum(axis=1) / cnt[draws].sum(axis=1)
+    lo, hi = np.percentile(means, [50 * (1 - level), 100 - 50 * (1 - level)])
+    return float(lo), float(hi)
+
+
 def sas_bootstrap(errors, scores, n_boot: int = 200, seed: int = 0, level: float = 0.95) -> tuple[float, float]:
     """Percentile bootstrap interval (default 95 %) of SAS, resampling agents with replacement.
 

@@ -232,6 +232,12 @@ def operating_table(alarms: pl.DataFrame) -> str:
             "achieves on the test split. Per-group rows are in <code>alarms.parquet</code>.</p>")
 
 
+def _ci(row: dict) -> str:
+    """The coverage's bootstrap interval over test tracks, '[lo, hi]' ('-' where absent)."""
+    lo, hi = row.get("joint_coverage_lo"), row.get("joint_coverage_hi")
+    return "-" if lo is None or hi is None else f"[{_fmt(lo)}, {_fmt(hi)}]"
+
+
 def coverage_table(cov: pl.DataFrame, alpha: float) -> str:
     c = cov.filter((pl.col("mode") == "joint") & (pl.col("agent_group") == "all")
                    & ((pl.col("alpha") - alpha).abs() < 1e-9))
@@ -243,8 +249,9 @@ def coverage_table(cov: pl.DataFrame, alpha: float) -> str:
         for m, v in _order(d.select("method", "variant").rows()):
             g = {r["calibration"]: r for r in d.filter((pl.col("method") == m) & (pl.col("variant") == v))
                  .iter_rows(named=True)}
-            cells = "".join(f"<td>{_fmt(g[k]['joint_coverage'])}</td><td>{_fmt(g[k]['mean_radius'], 2)}</td>"
-                            f"<td>{_fmt(g[k]['area'], 1)}</td>" if k in g else "<td>-</td>" * 3 for k in ("global",))
+            cells = "".join(f"<td>{_fmt(g[k]['joint_coverage'])}</td><td>{_ci(g[k])}</td>"
+                            f"<td>{_fmt(g[k]['mean_radius'], 2)}</td>"
+                            f"<td>{_fmt(g[k]['area'], 1)}</td>" if k in g else "<td>-</td>" * 4 for k in ("global",))
             mo = g.get("mondrian")
             cells += (f"<td>{_fmt(mo['joint_coverage'])}</td><td>{_fmt(mo['mean_finite_radius'], 2)}</td>"
                       f"<td>{100 * mo['inf_fraction']:.1f}%</td>" if mo else "<td>-</td>" * 3)
@@ -254,13 +261,17 @@ def coverage_table(cov: pl.DataFrame, alpha: float) -> str:
                         f"<th class='rowh'>{escape(_label(m, v))}</th><td>{n['n']}</td><td>{n['n_calib']}</td>"
                         f"{cells}</tr>")
     return ("<table><thead><tr><th rowspan='2'>dataset</th><th rowspan='2'>method</th><th rowspan='2'>n test</th>"
-            "<th rowspan='2'>n calib</th><th colspan='3'>global quantile</th><th colspan='3'>Mondrian (per agent "
-            "group)</th></tr><tr><th>joint coverage</th><th>mean radius (m)</th><th>area (m²)</th>"
+            "<th rowspan='2'>n calib</th><th colspan='4'>global quantile</th><th colspan='3'>Mondrian (per agent "
+            "group)</th></tr><tr><th>joint coverage</th><th>95% interval (tracks)</th><th>mean radius (m)</th>"
+            "<th>area (m²)</th>"
             "<th>joint coverage</th><th>mean finite radius (m)</th><th>infinite</th></tr></thead><tbody>"
             + "".join(rows) + "</tbody></table>"
             f"<p class='cap'>Joint mode at alpha = {alpha:g} (target {1 - alpha:g}): one quantile of "
             "max_t e(t)/ê(t), so the tube r(t) = Q ê(t) holds the whole 3 s future at once. Area = Σ_t π r(t)², "
-            "mean over agents. Mondrian: one quantile per agent group; a group with fewer than 1/alpha - 1 calibration "
+            "mean over agents. The 95% interval resamples the test tracks with the calibration fixed (a track's "
+            "agents overlap in time and move together): it shows how much a coverage on a few test records moves "
+            "by chance, so a coverage outside 1 - alpha ± 0.02 whose interval holds 1 - alpha is not evidence of a "
+            "broken guarantee. Mondrian: one quantile per agent group; a group with fewer than 1/alpha - 1 calibration "
             "agents gets an infinite radius (column infinite: share of cells), so its mean radius is over the finite "
             "bounds. Constant radius = conformal without an estimator (ê ≡ 1): a useful estimator gives "
             "a smaller radius at the same coverage. Per-step and Bonferroni modes, every alpha and every group are "

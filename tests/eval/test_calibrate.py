@@ -111,6 +111,7 @@ def test_joint_coverage_recomputed_independently(cal, method, file, pfile, datas
             & (pl.col("agent_group") == "all")).row(0, named=True)
         assert row["n"] == len(err_t) and row["n_calib"] == len(err_c)
         assert row["joint_coverage"] == (err_t <= r).all(1).mean()
+        assert row["joint_coverage_lo"] <= row["joint_coverage"] <= row["joint_coverage_hi"]
         assert row["mean_step_coverage"] == pytest.approx((err_t <= r).mean(), abs=1e-15)
         assert row["mean_radius"] == pytest.approx(r.mean(), rel=1e-12)
         assert row["area"] == pytest.approx((np.pi * r**2).sum(1).mean(), rel=1e-12)

@@ -207,3 +207,42 @@ def test_bootstrap_undefined_cases():
     # perfect diagnostic: every defined resample has SAS 1
     lo, hi = M.sas_bootstrap(np.arange(10.0), np.arange(10.0), n_boot=50)
     assert lo == pytest.approx(1.0, abs=1e-9) and hi == pytest.approx(1.0, abs=1e-9)
+
+
+# -- cluster bootstrap of a mean (coverage intervals) ----------------------------------------------
+
+
+def test_cluster_mean_ci_equals_a_loop_over_replicates():
+    v = np.array([1.0, 1.0, 0.0, 1.0, 0.0, 0.0, 1.0])
+    c = np.array(["a", "a", "b", "c", "c", "d", "e"])
+    lo, hi = M.cluster_mean_ci(v, c, n_boot=500, seed=7)
+    uniq = ["a", "b", "c", "d", "e"]
+    draws = np.random.default_rng(7).integers(0, 5, size=(500, 5))
+    means = []
+    for row in draws:  # one replicate: the members of every drawn cluster, duplicates kept
+        members = np.concatenate([v[c == uniq[k]] for k in row])
+        means.append(members.mean())
+    assert (lo, hi) == tuple(np.percentile(means, [2.5, 97.5]))
+
+
+def test_cluster_mean_ci_hand_worked_and_degenerate_cases():
+    # two clusters of two: replicate means are 1 (aa), 1/2 (ab, ba) or 0 (bb)
+    lo, hi = M.cluster_mean_ci([1, 1, 0, 0], ["a", "a", "b", "b"], n_boot=4000, seed=0)
+    assert (lo, hi) == (0.0, 1.0)
+    assert M.cluster_mean_ci([0.9] * 6, [1, 1, 2, 3, 3, 3], n_boot=50) == pytest.approx((0.9, 0.9))
+    assert all(np.isnan(M.cluster_mean_ci([], [], n_boot=10)))
+    assert all(np.isnan(M.cluster_mean_ci([1.0], [0], n_boot=0)))
+    with pytest.raises(ValueError, match="equal shapes"):
+        M.cluster_mean_ci([1.0, 0.0], [0], n_boot=10)
+    with pytest.raises(ValueError, match="non-finite"):
+        M.cluster_mean_ci([np.nan], [0], n_boot=10)
+
+
+def test_cluster_mean_ci_is_wider_when_clusters_are_correlated():
+    rng = np.random.default_rng(1)
+    per_cluster = rng.random(40) < 0.9  # 40 tracks of 25 agents, each track all covered or all missed
+    v = np.repeat(per_cluster, 25).astype(float)
+    tracks = np.repeat(np.arange(40), 25)
+    lo_c, hi_c = M.cluster_mean_ci(v, tracks, n_boot=400, seed=0)
+    lo_i, hi_i = M.cluster_mean_ci(v, np.arange(v.size), n_boot=400, seed=0)
+    assert lo_c <= v.mean() <= hi_c and hi_c - lo_c > 3 * (hi_i - lo_i)
