@@ -1,6 +1,6 @@
 """How much does a calibrated run's test coverage move with the records it happens to test on?
 
-Usage: python tools/coverage_check.py RUN_DIR [--alpha 0.1] [--mode joint] [--boot 1000]
+Usage: python tools/coverage_check.py RUN_DIR [--alpha 0.1] [--mode joint] [--boot 1000] [--detail METHOD:VARIANT ...]
 
 For every method and variant of ``RUN_DIR/coverage.parquet``'s in-distribution
 rows (global calibration, agent group ``all``), on the datasets that have calib
@@ -44,6 +44,7 @@ def main() -> None:
     ap.add_argument("--mode", default="joint")
     ap.add_argument("--eps", type=float, default=1e-3)
     ap.add_argument("--boot", type=int, default=1000)
+    ap.add_argument("--detail", nargs="*", default=[], help="method:variant to list per left-out record")
     a = ap.parse_args()
     rows = load_rows(a.run, ("calib", "test"))
     cal_ds = set(rows.filter(pl.col("split") == "calib")["dataset"].unique().to_list())
@@ -71,8 +72,8 @@ def main() -> None:
         per_rec = {r: float(cov[rec[t] == r].mean()) for r in sorted(set(rec[t]))}
         # leave one record out over calib + test records
         pool = c | t
-        loro = []
-        for r in sorted(set(rec[pool])):
+        loro, loro_rec = [], sorted(set(rec[pool]))
+        for r in loro_rec:
             fit, app = pool & (rec != r), pool & (rec == r)
             qr = C.fit_bounds(err[fit], est[fit], a.alpha, a.mode, a.eps)
             loro.append(float(_covered(err[app], C.radius(est[app], qr, a.eps)).mean()))
@@ -80,6 +81,9 @@ def main() -> None:
         recs = " ".join(f"{k}={v:.3f}" for k, v in per_rec.items())
         print(f"{name:34s} {cov.mean():6.3f} [{lo:.3f}, {hi:.3f}]  {recs:24s} "
               f"{np.mean(loro):.3f} [{min(loro):.3f}, {max(loro):.3f}] ({len(loro)} records)")
+        if name in a.detail:
+            roles = {r: ("calib" if (c & (rec == r)).any() else "test") for r in loro_rec}
+            print("    leave one record out: " + ", ".join(f"{r} ({roles[r]}) {v:.3f}" for r, v in zip(loro_rec, loro)))
 
 
 if __name__ == "__main__":
