@@ -17,6 +17,7 @@ def replay_cmd(
     device: str = typer.Option("cpu", "--device", help="cpu, cuda or auto"),
     threads: int = typer.Option(2, "--threads", help="torch intra-op threads"),
     alpha: float = typer.Option(0.1, "--alpha", help="miscoverage level of the conformal radius"),
+    mondrian: bool = typer.Option(False, "--mondrian", help="one conformal multiplier per agent group"),
     max_frames: Optional[int] = typer.Option(None, "--max-frames", help="stop after this many raw frames"),
     no_html: bool = typer.Option(False, "--no-html", help="skip the animation"),
 ) -> None:
@@ -36,7 +37,7 @@ def replay_cmd(
     if (run_dir / "run").is_dir() and not (run_dir / "run.json").exists():
         run_dir = run_dir / "run"
     res = replay(run_dir, raw_record, method=method, variant=variant, out_dir=out, device=device, threads=threads,
-                 alpha=alpha, max_frames=max_frames, animate=not no_html)
+                 alpha=alpha, max_frames=max_frames, animate=not no_html, mondrian=mondrian)
     r = res["latency"].row(0, named=True)
     p = res["predicting"]
     typer.echo(f"{res['dataset']}/{res['record']}: {r['frames']} frames, {r['agents_mean']:.1f} agents/frame, "

@@ -112,6 +112,9 @@ def session(device: str = "auto") -> Iterator[str]:
     cuda = device.startswith("cuda") or (device == "auto" and torch.cuda.is_available())
     if cuda:
         local = int(os.environ.get("LOCAL_RANK", "0"))
+        if local >= torch.cuda.device_count():
+            raise ValueError(f"process {local} of this node has no GPU of its own ({torch.cuda.device_count()} "
+                             f"visible): use --nproc {torch.cuda.device_count()} or --device cpu")
         torch.cuda.set_device(local)
         device = f"cuda:{local}"
     dist.init_process_group("nccl" if cuda else "gloo")

@@ -11,6 +11,10 @@ covers a whole future with probability >= 1 - alpha. The alarm threshold is
 the ``threshold`` column of ``RUN_DIR/alarms.parquet`` (agent_group ``all``,
 the dataset's row); an agent is flagged when its ``score_fde`` = est(T_f) >= it.
 The plain predictor gets the constant-radius tube (method ``constant``: est = 1, r = Q m).
+``mondrian=True``: one Q per agent group (:func:`satp.eval.conformal.fit_mondrian`,
+the stage's ``mondrian`` calibration), so the tube covers with probability
+>= 1 - alpha within each group; a group without calibration rows gets an
+infinite radius, the conformal answer.
 """
 
 from __future__ import annotations
@@ -37,12 +41,21 @@ class Calibration:
     threshold: float
     dataset: str | None
     n_calib: int
+    q_group: dict | None = None  # Mondrian: {agent_group: q}; None = one global q
 
-    def radius(self, est: np.ndarray) -> np.ndarray:
-        """(N, T_f) metres from est (N, T_f) metres (:func:`satp.eval.conformal.radius`)."""
-        from satp.eval.conformal import radius
+    def radius(self, est: np.ndarray, groups: np.ndarray | None = None) -> np.ndarray:
+        """(N, T_f) metres from est (N, T_f) metres (:func:`satp.eval.conformal.radius`); with a Mondrian
+        calibration each agent's group's q (``groups`` (N,) agent_group labels)."""
+        from satp.eval.conformal import radius, radius_mondrian
 
-        return radius(est, np.full(est.shape[1], self.q), self.eps) if est.size else np.zeros(est.shape)
+        if not est.size:
+            return np.zeros(est.shape)
+        if self.q_group is None:
+            return radius(est, np.full(est.shape[1], self.q), self.eps)
+        if groups is None:
+            raise ValueError("a Mondrian calibration needs the agents' groups")
+        q_by = {g: np.full(est.shape[1], q) for g, q in self.q_group.items()}
+        return radius_mondrian(est, np.asarray(groups).astype(str), q_by, self.eps, missing="inf")
 
     def alarm(self, est: np.ndarray) -> np.ndarray:
         """(N,) bool: score_fde = est[:, -1] >= threshold (never with a NaN threshold)."""
@@ -52,7 +65,7 @@ class Calibration:
 
 
 def load_calibration(run_dir: str | Path, method: str, variant: str, dataset: str | None = None,
-                     alpha: float = 0.1) -> Calibration | None:
+                     alpha: float = 0.1, mondrian: bool = False) -> Calibration | None:
     """The calibration of (method, variant) for ``dataset`` (None: the first with calib rows); None when uncalibrated.
 
     ``method`` / ``variant`` are the diagnostics table's names; the plain predictor is
@@ -81,6 +94,10 @@ def load_calibration(run_dir: str | Path, method: str, variant: str, dataset: st
     err = rows["err"].to_numpy().reshape(-1, T)
     est = rows["est"].to_numpy().reshape(-1, T)
     q = float(C.fit_bounds(err, est, alpha, "joint", eps)[0])
+    q_group = None
+    if mondrian:
+        groups = rows["agent_group"].to_numpy()[::T].astype(str)
+        q_group = {str(g): float(v[0]) for g, v in C.fit_mondrian(err, est, groups, alpha, "joint", eps).items()}
     thr = float("nan")
     if (run / "alarms.parquet").exists():
         a = pl.read_parquet(run / "alarms.parquet").filter(
@@ -88,4 +105,4 @@ def load_calibration(run_dir: str | Path, method: str, variant: str, dataset: st
             & (pl.col("dataset") == ds))
         if a.height and a["threshold"][0] is not None:
             thr = float(a.sort("failure")["threshold"][0])
-    return Calibration(float(alpha), q, eps, shift, thr, ds, err.shape[0])
+    return Calibration(float(alpha), q, eps, shift, thr, ds, err.shape[0], q_group)

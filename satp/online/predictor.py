@@ -107,10 +107,11 @@ class SelfAwarePredictor:
     @classmethod
     def from_run(cls, run_dir: str | Path, method: str = "sa", variant: str | None = None, device: str = "auto",
                  dataset: str | None = None, alpha: float = 0.1, min_history: int | None = None,
-                 data_dir: str | Path | None = None) -> "SelfAwarePredictor":
+                 data_dir: str | Path | None = None, mondrian: bool = False) -> "SelfAwarePredictor":
         """Load RUN_DIR's frozen predictor and ``method`` once (``sa`` with ``variant``, ``predictor``, or a baseline:
         mu_nmap, mu_entropy, mc_dropout, ensemble, ae). ``dataset`` picks the calibration rows (None: the first
-        calibrated dataset); ``alpha``: the tube's miscoverage level. A pipeline ``--out`` folder is accepted."""
+        calibrated dataset); ``alpha``: the tube's miscoverage level; ``mondrian``: one conformal multiplier per
+        agent group (coverage within each group) instead of one for all. A pipeline ``--out`` folder is accepted."""
         run = Path(run_dir)
         if not run.exists():
             raise FileNotFoundError(f"{run}: no such run folder")
@@ -124,7 +125,7 @@ class SelfAwarePredictor:
         m = load_method(run, method, variant, device)
         cal_key = ("constant", "predictor") if m.method == "predictor" else (
             ("mu_nmap" if m.method == "mu_nmap" else m.method), m.variant)
-        cal = load_calibration(run, *cal_key, dataset=dataset, alpha=alpha)
+        cal = load_calibration(run, *cal_key, dataset=dataset, alpha=alpha, mondrian=mondrian)
         rs = data / "tracks_2hz" / "manifest.json"
         max_gap = float(read_json(rs).get("summary", {}).get("max_gap", 0.5)) if rs.exists() else 0.5
         from satp.device import resolve
@@ -167,7 +168,8 @@ class SelfAwarePredictor:
         est = out["est"].detach().cpu().double().numpy() if out["est"] is not None else None
         radius = alarm = None
         if self.calibration is not None:
-            radius = self.calibration.radius(est if est is not None else np.ones(pred.shape[:2]))
+            radius = self.calibration.radius(est if est is not None else np.ones(pred.shape[:2]),
+                                             w.agent_group[idx].astype(str))
             alarm = self.calibration.alarm(est) if est is not None else None
         return StepResult(f.t, k / self.hz, w.ids[idx].astype(str), w.agent_type[idx].astype(str),
                           w.agent_group[idx].astype(str), idx, pos, pred, est, radius, alarm,

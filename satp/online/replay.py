@@ -82,11 +82,11 @@ def _stats(ms: np.ndarray) -> dict[str, float]:
 
 def replay(run_dir: str | Path, raw_record: str | Path, method: str = "sa", variant: str | None = None,
            out_dir: str | Path | None = None, device: str = "cpu", threads: int = 2, alpha: float = 0.1,
-           max_frames: int | None = None, animate: bool = True) -> dict:
+           max_frames: int | None = None, animate: bool = True, mondrian: bool = False) -> dict:
     """Stream ``raw_record`` through RUN_DIR's method; returns {latency (1-row frame), predicting (stats), paths}.
 
     ``out_dir`` default: ``RUN_DIR/../replay/<record>``; ``threads``: torch intra-op threads;
-    ``max_frames``: stop after that many raw frames.
+    ``max_frames``: stop after that many raw frames; ``mondrian``: per-agent-group conformal radii.
     """
     from satp.online import SelfAwarePredictor
 
@@ -95,7 +95,7 @@ def replay(run_dir: str | Path, raw_record: str | Path, method: str = "sa", vari
     torch.set_num_threads(int(threads))
     try:
         p = SelfAwarePredictor.from_run(run_dir, method=method, variant=variant, device=device, dataset=dataset,
-                                        alpha=alpha)
+                                        alpha=alpha, mondrian=mondrian)
         frames = raw_frames(tracks)[:max_frames]
         if not frames:
             raise ValueError(f"{raw_record}: no frames")
@@ -119,7 +119,7 @@ def replay(run_dir: str | Path, raw_record: str | Path, method: str = "sa", vari
     out = Path(out_dir) if out_dir is not None else Path(run_dir).parent / "replay" / record
     out.mkdir(parents=True, exist_ok=True)
     meta = {"dataset": dataset, "record": record, "raw_record": str(raw_record), "predicting_steps": predicting,
-            "calibrated": p.calibration is not None, "alpha": alpha, "torch": torch.__version__}
+            "calibrated": p.calibration is not None, "alpha": alpha, "mondrian": mondrian, "torch": torch.__version__}
     paths = {"latency": out / "latency.parquet"}
     write_parquet(latency.to_arrow(), paths["latency"], metadata=meta)
     if results:

@@ -161,3 +161,30 @@ def test_the_inference_plan_is_within_1e5_m_of_the_float64_predictor(smoke_out, 
     assert frames > 50
     assert err_plan < 1e-5  # measured 4.6e-6 m; the eager float32 path: 1.4e-5 m
     assert err_plan < err_eager
+
+
+def test_mondrian_radius_matches_calibrate(smoke_out, smoke_run):
+    """mondrian=True: one q per agent group; the tube over the test record's agents has calibrate's
+    Mondrian mean finite radius and share of infinite cells (a group without calib rows: infinite)."""
+    ds, record, tracks = read_raw_record(_raw(smoke_out, "sind"))
+    p = SelfAwarePredictor.from_run(smoke_run, method="sa", device="cpu", dataset=ds, alpha=0.1, mondrian=True)
+    assert p.calibration.q_group and set(p.calibration.q_group) <= {"pedestrian", "two_wheeler", "small_vehicle",
+                                                                     "big_vehicle", "unknown"}
+    res, _ = _stream(p, tracks)
+    off = _offline(smoke_run, smoke_out / "data", record, "sa", "concat-lstm-distance", "predictor")
+    agents = off.group_by(["sample_id", "slot"], maintain_order=True).agg(pl.col("t0", "track_id").first())
+    radii = []
+    for a in agents.iter_rows(named=True):
+        r = res[round(a["t0"], 6)]
+        i = int(np.flatnonzero(r.track_id == a["track_id"])[0])
+        q = p.calibration.q_group.get(r.agent_group[i], np.inf)
+        np.testing.assert_allclose(r.radius[i], q * np.maximum(r.est[i], p.calibration.eps), rtol=1e-12)
+        radii.append(r.radius[i])
+    radii = np.concatenate(radii)
+    row = pl.read_parquet(smoke_run / "coverage.parquet").filter(
+        (pl.col("method") == "sa") & (pl.col("variant") == "concat-lstm-distance") & (pl.col("dataset") == ds)
+        & (pl.col("alpha") == 0.1) & (pl.col("mode") == "joint") & (pl.col("calibration") == "mondrian")
+        & (pl.col("agent_group") == "all")).row(0, named=True)
+    fin = np.isfinite(radii)
+    assert 1.0 - fin.mean() == pytest.approx(row["inf_fraction"], abs=1e-12)
+    assert radii[fin].mean() == pytest.approx(row["mean_finite_radius"], rel=1e-5)
