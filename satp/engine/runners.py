@@ -46,31 +46,28 @@ def flat_idx(mask: torch.Tensor) -> torch.Tensor:
     return mask.reshape(-1).nonzero(as_tuple=False).squeeze(1)
 
 
-def predictor_runner(run_dir: str | Path, device: str = "auto", planned: bool = False) -> Runner:
-    """The plain stage-1 predictor (trajectories only); ``planned``: through its :func:`inference_plan`."""
+def predictor_runner(run_dir: str | Path, device: str = "auto") -> Runner:
+    """The plain stage-1 predictor (trajectories only)."""
     adapter, meta = load_predictor(run_dir, device)
-    plan = inference_plan(adapter) if planned else None
 
     def fn(batch: dict, slots: str = "target") -> dict:
         with torch.no_grad():
-            out = adapter.predict(batch, slots) if plan is None else predict_planned(adapter, plan, batch, slots)
+            out = adapter.predict(batch, slots)
             return {"pred_rel": out.pred_rel, "idx": out.idx}
 
     return Runner("predictor", count_parameters(adapter.model), fn, {"predictor": meta["checkpoint_hash"]})
 
 
-def sa_runner(run_dir: str | Path, variant: str, device: str = "auto", planned: bool = False) -> Runner:
+def sa_runner(run_dir: str | Path, variant: str, device: str = "auto") -> Runner:
     """Predictor + self-awareness module (:func:`satp.engine.frozen.load_sa`): ``est`` (N, T_f) is the
-    module's per-step error estimate (m, :func:`satp.models.sa.step_estimates`), as its diagnostics hold.
-    ``planned``: through the pair's :func:`inference_plan`."""
+    module's per-step error estimate (m, :func:`satp.models.sa.step_estimates`), as its diagnostics hold."""
     adapter, pmeta = load_predictor(run_dir, device)
     module = load_sa(run_dir, variant, device)
     label = module.cfg.label
-    plan = inference_plan(adapter, module) if planned else None
 
     def fn(batch: dict, slots: str = "target") -> dict:
         with torch.no_grad():
-            out, raw = predict_with_sa(adapter, module, batch, slots, plan)
+            out, raw = predict_with_sa(adapter, module, batch, slots)
             return {"pred_rel": out.pred_rel, "idx": out.idx, "est": step_estimates(raw, label)}
 
     params = count_parameters(adapter.model) + count_parameters(module)

@@ -4,9 +4,12 @@ A *frame* is one test sample with all its present agents, as a batch of one:
 the timed region covers moving the (CPU) inputs to the device, building the fixed
 graph, the predictor's trajectories for every present agent and the method's
 diagnostics (the runners of :mod:`satp.stages.baselines`; ``sa`` = predictor +
-self-awareness module). The predictor and ``sa`` run through the frozen models'
-inference plan (:mod:`satp.models.fast`), as the online API does; the eager
-path is timed beside it in ``benchmarks/bench_online.py``. Frames are gathered from the memory-mapped windows
+self-awareness module). Every method runs its eager modules, so the
+comparison is like for like: the frozen predictor's inference plan
+(:mod:`satp.models.fast`, which the online API uses) has no counterpart for
+the baselines (MC dropout samples its decoders, MU decodes per maneuver), and
+timing only the predictor and ``sa`` through it would flatter them against the
+baselines. ``benchmarks/bench_online.py`` times the plan beside the eager path. Frames are gathered from the memory-mapped windows
 before timing. All methods run round-robin on the same frame before the next
 frame, so background load on a shared CPU affects them alike. After
 ``warmup`` frames, ``frames`` frames (test samples, cycled when there are
@@ -132,7 +135,7 @@ def bench_inference(run_dir: str | Path, frames: int = 200, threads: int = 2, de
     try:
         torch.set_num_threads(threads)
         for dev in _devices(device):
-            runners = {m: load_runner(run_dir, m, str(dev), planned=True) for m in names}
+            runners = {m: load_runner(run_dir, m, str(dev)) for m in names}
             times = _time_device(runners, cpu_batches, dev, warmup)
             dname = "cpu" if dev.type == "cpu" else f"cuda:{torch.cuda.get_device_name(dev)}"
             for m, t in times.items():

@@ -83,17 +83,12 @@ def available_methods(run_dir: str | Path) -> list[str]:
     return out + [b.name for b in REGISTRY.values() if b.checkpoints(lay)]
 
 
-def load_runner(run_dir: str | Path, method: str, device: str = "auto", planned: bool = False) -> Runner:
-    """A runner by name: predictor, a baseline of ``REGISTRY`` or sa:<variant>.
-
-    ``planned``: the predictor and SA runners go through the frozen models' inference plan
-    (:mod:`satp.models.fast`, as the online API runs them; equal to float rounding); the batch
-    pipeline keeps the eager modules. Baselines have no plan and ignore it.
-    """
+def load_runner(run_dir: str | Path, method: str, device: str = "auto") -> Runner:
+    """A runner by name: predictor, a baseline of ``REGISTRY`` or sa:<variant>."""
     if method.startswith("sa:"):  # variant names keep their dashes
-        return sa_runner(run_dir, method[3:], device, planned)
+        return sa_runner(run_dir, method[3:], device)
     if canonical(method) == "predictor":
-        return predictor_runner(run_dir, device, planned)
+        return predictor_runner(run_dir, device)
     if canonical(method) not in REGISTRY:
         raise ValueError(f"unknown method {method!r}; expected one of {sorted(['predictor', *REGISTRY])} or sa:<variant>")
     return REGISTRY[canonical(method)].runner(run_dir, device)
