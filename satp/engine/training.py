@@ -253,8 +253,6 @@ def fit(
     params = params if params is not None else [p for p in model.parameters() if p.requires_grad]
     opt, sched, history, best, start, stopped = _start(model, params, cfg, out / "last.pt", "cpu",
                                                        None if quiet else f"[{desc}] resuming")
-    last_path = out / "last.pt"
-    log = out / "train_log.jsonl"
     for epoch in range(start, cfg.epochs):
         if stopped:
             break
@@ -285,25 +283,36 @@ def fit(
         improved, stopped = _early_stop(rec, best, metric, cfg)
         if improved:
             best = dict(rec)
-            save_checkpoint(out / "best.pt", {"model": model.state_dict(), "epoch": epoch + 1, "metrics": rec,
-                                              "meta": meta or {}, "train_config": cfg.to_dict()})
-        save_checkpoint(last_path, {"model": model.state_dict(), "optimizer": opt.state_dict(),
-                                    "scheduler": sched.state_dict(), "rng": _rng_state(), "epoch": epoch,
-                                    "history": history, "best": best, "meta": meta or {},
-                                    "train_config": cfg.to_dict(), "stopped_early": stopped})
-        with open(log, "a") as f:
-            f.write(json.dumps(rec) + "\n")
-        faults.point(f"train.epoch:{epoch + 1}")
-        if not quiet:
-            say(f"[{desc}] epoch {epoch + 1}/{cfg.epochs} " +
-                " ".join(f"{k}={v:.4f}" for k, v in rec.items() if isinstance(v, float)))
-        write_json(out / "budget.json", {"desc": desc, "metric": metric,
-                                         **budget(history, best, cfg, stopped, metric)})
-        if stopped:
-            say(f"[{desc}] stopped early after epoch {epoch + 1}: no improvement of {metric} for "
-                f"{cfg.patience} epochs (best epoch {best['epoch']})")
+        _commit_epoch(out, model.state_dict(), opt, sched, {"rng": _rng_state()}, rec, history, best, improved,
+                      stopped, cfg, meta, metric, desc, quiet)
     return {"best": best, "history": history, "epochs_run": len(history) - start,
             "budget": budget(history, best, cfg, stopped, metric)}
+
+
+def _commit_epoch(out: Path, state: dict, opt, sched, extra: dict, rec: dict, history: list[dict], best: dict,
+                  improved: bool, stopped: bool, cfg: TrainConfig, meta: dict | None, metric: str, desc: str,
+                  quiet: bool, world: int | None = None) -> None:
+    """Write what one finished epoch leaves on disk, in both loops of :func:`fit`: ``best.pt`` when it
+    ``improved``, ``last.pt`` (with ``extra``: the RNG state(s), under DDP the world size), the log line,
+    ``budget.json``, and the status lines (``world``: the DDP process count, named in them)."""
+    if improved:
+        save_checkpoint(out / "best.pt", {"model": state, "epoch": rec["epoch"], "metrics": rec,
+                                          "meta": meta or {}, "train_config": cfg.to_dict()})
+    save_checkpoint(out / "last.pt", {"model": state, "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                                      "epoch": rec["epoch"] - 1, "history": history, "best": best, "meta": meta or {},
+                                      "train_config": cfg.to_dict(), "stopped_early": stopped, **extra})
+    with open(out / "train_log.jsonl", "a") as f:
+        f.write(json.dumps(rec) + "\n")
+    faults.point(f"train.epoch:{rec['epoch']}")
+    procs = f" ({world} processes)" if world else ""
+    if not quiet:
+        say(f"[{desc}] epoch {rec['epoch']}/{cfg.epochs}{procs} " +
+            " ".join(f"{k}={v:.4f}" for k, v in rec.items() if isinstance(v, float)))
+    write_json(out / "budget.json", {"desc": desc, "metric": metric, **({"world_size": world} if world else {}),
+                                     **budget(history, best, cfg, stopped, metric)})
+    if stopped:
+        say(f"[{desc}] stopped early after epoch {rec['epoch']}: no improvement of {metric} for "
+            f"{cfg.patience} epochs (best epoch {best['epoch']})")
 
 
 def _start(model: nn.Module, params, cfg: TrainConfig, last_path: Path, map_location, resume_msg: str | None,
@@ -397,7 +406,6 @@ def _fit_ddp(model, train_set, loss_fn, val_fn, out_dir, cfg: TrainConfig, metri
     opt, sched, history, best, start, stopped = _start(model, params, cfg, out / "last.pt", dev,
                                                        None if quiet or rank else f"[{desc}] resuming",
                                                        f" ({world} processes)", rank)
-    last_path = out / "last.pt"
     if dev.type == "cuda":
         model = nn.SyncBatchNorm.convert_sync_batchnorm(model)
     # find_unused_parameters: which parameters a batch uses can depend on the batch (the predictor's
@@ -405,7 +413,6 @@ def _fit_ddp(model, train_set, loss_fn, val_fn, out_dir, cfg: TrainConfig, metri
     wrapped = DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None,
                                       find_unused_parameters=True)
     sampler = GlobalBatchSampler(train_set, cfg.batch_size, cfg.seed, world, rank)
-    log = out / "train_log.jsonl"
     for epoch in range(start, cfg.epochs):
         if stopped:
             break
@@ -447,26 +454,8 @@ def _fit_ddp(model, train_set, loss_fn, val_fn, out_dir, cfg: TrainConfig, metri
         rngs = [None] * world  # every rank's RNG state: a resumed run draws what an uninterrupted one would
         dist.all_gather_object(rngs, _rng_state())
         if rank == 0:
-            state = model.state_dict()
-            if improved:
-                save_checkpoint(out / "best.pt", {"model": state, "epoch": epoch + 1, "metrics": rec,
-                                                  "meta": meta or {}, "train_config": cfg.to_dict()})
-            save_checkpoint(last_path, {"model": state, "optimizer": opt.state_dict(),
-                                        "scheduler": sched.state_dict(), "rng": rngs[0], "rng_ranks": rngs,
-                                        "epoch": epoch, "history": history, "best": best, "meta": meta or {},
-                                        "train_config": cfg.to_dict(), "stopped_early": stopped,
-                                        "world_size": world})
-            with open(log, "a") as f:
-                f.write(json.dumps(rec) + "\n")
-            faults.point(f"train.epoch:{epoch + 1}")
-            if not quiet:
-                say(f"[{desc}] epoch {epoch + 1}/{cfg.epochs} ({world} processes) " +
-                    " ".join(f"{k}={v:.4f}" for k, v in rec.items() if isinstance(v, float)))
-            write_json(out / "budget.json", {"desc": desc, "metric": metric, "world_size": world,
-                                             **budget(history, best, cfg, stopped, metric)})
-            if stopped:
-                say(f"[{desc}] stopped early after epoch {epoch + 1}: no improvement of {metric} for "
-                    f"{cfg.patience} epochs (best epoch {best['epoch']})")
+            _commit_epoch(out, model.state_dict(), opt, sched, {"rng": rngs[0], "rng_ranks": rngs, "world_size": world},
+                          rec, history, best, improved, stopped, cfg, meta, metric, desc, quiet, world)
     dist.barrier()  # rank 0's checkpoints are on disk before any rank returns
     return {"best": best, "history": history, "epochs_run": len(history) - start,
             "budget": budget(history, best, cfg, stopped, metric)}
