@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import functools
 import importlib
-import os
 import sys
 from typing import Callable, Optional
 
@@ -116,7 +115,9 @@ DISTRIBUTED = (("train", "predictor"), ("train", "sa"), ("train", "baseline"))
 
 
 def main() -> None:
-    if int(os.environ.get("WORLD_SIZE", "1")) > 1:  # started by torchrun with several processes
+    from satp.engine.distributed import launched
+
+    if launched():  # started by torchrun with several processes
         words = tuple(a for a in sys.argv[1:] if not a.startswith("-"))[:2]
         if words not in DISTRIBUTED:
             typer.echo(f"error: under torchrun only `satp {'`, `satp '.join(' '.join(d) for d in DISTRIBUTED)}` "

@@ -43,9 +43,16 @@ def fixed_graph(pos: torch.Tensor, present: torch.Tensor, radius: float, max_hop
     pair = pres[:, :, None] & pres[:, None, :]
     a1 = ((dist < radius) & pair).float()  # self-loops: dist 0 < radius
     B, V, _ = a1.shape
-    hop = torch.full((B, V, V), max_hop + 1, dtype=torch.long, device=pos.device)
     eye = torch.eye(V, dtype=torch.bool, device=pos.device).expand(B, V, V)
-    hop[eye if empty_self_loops else eye & pair] = 0
+    return _split_by_hop(a1, eye if empty_self_loops else eye & pair, max_hop)
+
+
+def _split_by_hop(a1: torch.Tensor, hop0: torch.Tensor, max_hop: int) -> torch.Tensor:
+    """(B, n, n) 0/1 neighbour matrix and (B, n, n) bool hop-0 entries -> (B, max_hop + 1, n, n) normalised
+    hop matrices (hop distances from powers of ``a1``; columns divided by the agents within ``max_hop``)."""
+    B, n, _ = a1.shape
+    hop = torch.full((B, n, n), max_hop + 1, dtype=torch.long, device=a1.device)
+    hop[hop0] = 0
     reach = a1 > 0
     power = a1
     for d in range(1, max_hop + 1):
@@ -54,7 +61,7 @@ def fixed_graph(pos: torch.Tensor, present: torch.Tensor, radius: float, max_hop
             power = torch.bmm(power, a1).clamp_(max=1.0)
             reach = power > 0
     within = hop <= max_hop
-    deg = within.float().sum(dim=1)  # column sums (B, V)
+    deg = within.float().sum(dim=1)  # column sums (B, n)
     inv = torch.where(deg > 0, 1.0 / deg.clamp(min=1.0), torch.zeros_like(deg))
     ad = within.float() * inv[:, None, :]
     return torch.stack([ad * (hop == k) for k in range(max_hop + 1)], dim=1)
@@ -82,19 +89,9 @@ def fixed_graph_one(pos: torch.Tensor, present: torch.Tensor, radius: float, max
     p = pos[:, P].float()
     dist = torch.cdist(p, p, compute_mode=_cdist_mode(V))
     a1 = (dist < radius).float()
-    hop = torch.full((1, n, n), max_hop + 1, dtype=torch.long, device=pos.device)
-    hop[:, torch.arange(n), torch.arange(n)] = 0
-    reach, power = a1 > 0, a1
-    for d in range(1, max_hop + 1):
-        hop[reach & (hop > d)] = d
-        if d < max_hop:
-            power = torch.bmm(power, a1).clamp_(max=1.0)
-            reach = power > 0
-    within = hop <= max_hop
-    inv = 1.0 / within.float().sum(dim=1).clamp(min=1.0)
-    ad = within.float() * inv[:, None, :]
+    sub = _split_by_hop(a1, torch.eye(n, dtype=torch.bool, device=pos.device)[None], max_hop)
     out = torch.zeros(1, max_hop + 1, V, V, device=pos.device)
-    out[0][:, P[:, None], P[None, :]] = torch.stack([ad[0] * (hop[0] == k) for k in range(max_hop + 1)])
+    out[0][:, P[:, None], P[None, :]] = sub[0]
     if empty_self_loops:
         e = (~present[0].bool()).nonzero(as_tuple=False).squeeze(1)
         out[0, 0, e, e] = 1.0

@@ -22,8 +22,6 @@ import os
 from contextlib import contextmanager
 from typing import Any, Iterator
 
-import torch
-
 
 def world() -> tuple[int, int] | None:
     """(rank, world size) of an initialised process group of more than one process, else None."""
@@ -60,7 +58,8 @@ def broadcast(obj: Any) -> Any:
 
 
 def launched() -> bool:
-    """True when this process was started by ``torchrun`` with more than one process."""
+    """True when this process was started by ``torchrun`` with more than one process (no torch import:
+    the CLI asks before it loads anything)."""
     return int(os.environ.get("WORLD_SIZE", "1")) > 1
 
 
@@ -107,6 +106,7 @@ def session(device: str = "auto") -> Iterator[str]:
     if not launched():
         yield device
         return
+    import torch
     import torch.distributed as dist
 
     cuda = device.startswith("cuda") or (device == "auto" and torch.cuda.is_available())

@@ -102,7 +102,7 @@ def _graph(batch: dict):
 def predict_planned(adapter, plan: InferencePlan, batch: dict, slots: str = "target") -> PredictorOutput:
     """``adapter.predict(batch, slots)`` of a frozen GRIP++ predictor through its plan (inference)."""
     x, A, _ = adapter.inputs(batch, _graph(batch))
-    idx = slot_mask(batch, slots).to(x.device).reshape(-1).nonzero(as_tuple=False).squeeze(1)
+    idx = flat_idx(slot_mask(batch, slots).to(x.device))
     feat = plan.features(x, A, idx)
     disp = plan.decode(feat, GripPredictor.pack(x[:, :2, -1:], idx))[:plan.n_decoders].mean(0)
     return PredictorOutput(disp.cumsum(1), feat, idx)
@@ -126,7 +126,7 @@ def predict_with_sa(adapter, module: SAModule, batch: dict, slots: str = "target
         hist = packed_hist(batch, out.idx) if module.cfg.needs_hist else None
         return out, module(out.feature, out.pred_rel, hist)
     x, A, _ = adapter.inputs(batch) if plan is None else adapter.inputs(batch, _graph(batch))
-    idx = slot_mask(batch, slots).to(x.device).reshape(-1).nonzero(as_tuple=False).squeeze(1)
+    idx = flat_idx(slot_mask(batch, slots).to(x.device))
     feat = plan.features(x, A, idx) if plan is not None else model.pack(model.encode(x, A), idx)
     last = model.pack(x[:, :2, -1:], idx)
     D = len(model.decoders)

@@ -37,7 +37,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from satp.models.grip import GripPredictor, GraphConvBlock, seq2seq_loop, stack_seq2seq
+from satp.models.grip import GripPredictor, GraphConvBlock, fused_seq2seq, seq2seq_loop, stack_seq2seq
 
 
 @functools.lru_cache(maxsize=1)
@@ -152,8 +152,4 @@ class InferencePlan:
 
         feat (N, T_h, F) or (D, N, T_h, F), last (N, 1, 2) or (D, N, 1, 2) -> (D, N, T_f, 2).
         """
-        D = len(self.decoders)
-        N, T, F = feat.shape[-3:]
-        enc, dec, w_out, b_out = self.weights
-        return _scripted_loop()(feat.expand(D, N, T, F), last.expand(D, N, 1, last.shape[-1]), enc, dec, w_out,
-                                b_out, self.future, True)
+        return fused_seq2seq(self.decoders, feat, last, self.future, self.weights, lean=True, loop=_scripted_loop())

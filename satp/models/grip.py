@@ -244,7 +244,7 @@ def gru_step_lean(gi: torch.Tensor, h: torch.Tensor, w_hh: torch.Tensor, b_hh: t
 
 
 def fused_seq2seq(decoders, feat: torch.Tensor, last: torch.Tensor, steps: int, weights: tuple | None = None,
-                  lean: bool = False) -> torch.Tensor:
+                  lean: bool = False, loop=None) -> torch.Tensor:
     """Run D same-shaped :class:`Seq2Seq` modules at once (inference) with batched matmuls.
 
     Args:
@@ -252,14 +252,15 @@ def fused_seq2seq(decoders, feat: torch.Tensor, last: torch.Tensor, steps: int, 
         last: (N, 1, 2) or (D, N, 1, 2): each module's first decoder input.
         weights: :func:`stack_seq2seq` of ``decoders``, when already stacked (frozen modules).
         lean: the GRU step :func:`gru_step_lean` instead of :func:`_gru_step`.
+        loop: :func:`seq2seq_loop` (default) or a compiled form of it.
 
     Returns: (D, N, steps, 2), module d's output at [d] (equal to ``decoders[d](...)``).
     """
     D = len(decoders)
     N, T, F = feat.shape[-3:]
     enc, dec, w_out, b_out = weights if weights is not None else stack_seq2seq(decoders)
-    return seq2seq_loop(feat.expand(D, N, T, F), last.expand(D, N, 1, last.shape[-1]), enc, dec, w_out, b_out,
-                        steps, lean)
+    return (loop or seq2seq_loop)(feat.expand(D, N, T, F), last.expand(D, N, 1, last.shape[-1]), enc, dec, w_out,
+                                  b_out, steps, lean)
 
 
 def seq2seq_loop(x: torch.Tensor, last: torch.Tensor, enc: List[List[torch.Tensor]], dec: List[List[torch.Tensor]],
