@@ -28,6 +28,7 @@ from typing import List
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 
 @dataclass
@@ -51,7 +52,14 @@ class GripConfig:
 
 
 class ConvTemporalGraphical(nn.Module):
-    """1x1 convolution to K * C_out channels, then aggregation over the K hop matrices."""
+    """GRIP++'s graph convolution: a 1x1 convolution to K * C_out channels, then aggregation over
+    the K hop matrices: out[:, o, :, w] = sum_k sum_v (W_k x[:, :, :, v] + b_k)[o] A[:, k, v, w].
+
+    Both steps are linear, so when C_in < C_out (the first block: 4 input channels, 64 out)
+    the aggregation runs first, on the C_in channels, and the convolution after it (the bias
+    times A's column sums): the same function with 16x fewer multiply-adds in the
+    aggregation (float rounding differs; ``tests/models/test_grip_order.py``).
+    """
 
     def __init__(self, c_in: int, c_out: int, k: int):
         super().__init__()
@@ -59,10 +67,28 @@ class ConvTemporalGraphical(nn.Module):
         self.conv = nn.Conv2d(c_in, c_out * k, kernel_size=(1, 1))
 
     def forward(self, x: torch.Tensor, A: torch.Tensor) -> torch.Tensor:
+        """x (B, C_in, T, V), A (B, K, V, V) -> (B, C_out, T, V)."""
+        if x.shape[1] < self.conv.out_channels // self.k:
+            return self.aggregate_first(x, A)
+        return self.conv_first(x, A)
+
+    def conv_first(self, x: torch.Tensor, A: torch.Tensor) -> torch.Tensor:
+        """GRIP++'s own order: convolution, then aggregation."""
         x = self.conv(x)
         n, kc, t, v = x.shape
         x = x.view(n, self.k, kc // self.k, t, v)
         return torch.einsum("nkctv,nkvw->nctw", x, A).contiguous()
+
+    def aggregate_first(self, x: torch.Tensor, A: torch.Tensor) -> torch.Tensor:
+        """Aggregation over the C_in channels, then the convolution, with weights (C_out, K * C_in)."""
+        n, c, t, v = x.shape
+        k = self.k
+        w = self.conv.weight.view(k, -1, c)  # (K, C_out, C_in)
+        co = w.shape[1]
+        z = torch.einsum("nctv,nkvw->nkctw", x, A).reshape(n, k * c, t, v)
+        out = F.conv2d(z, w.permute(1, 0, 2).reshape(co, k * c, 1, 1))
+        bias = torch.einsum("ko,nkw->now", self.conv.bias.view(k, co), A.sum(2))  # b_k times column sums
+        return out + bias[:, :, None, :]
 
 
 class GraphConvBlock(nn.Module):
