@@ -1,14 +1,17 @@
 """Benchmark the GRIP++-style predictor: training throughput and per-frame inference latency.
 
-Compares our packed decoding (the GRU decoders run over the occupied /
-target slots only) with all-slots decoding of the same model in the same run
-(GRIP++'s way: the decoders run over all V = 120 slots), and prints ratios.
+Compares, in the same run, our training step (the first graph convolution
+aggregates before it convolves; the GRU decoders run over the target slots
+only) with GRIP++'s computation of the same function (convolution before
+aggregation in every block, the decoders over all V = 120 slots) and with
+all-slots decoding alone, and prints ratios. Frame latency: packed against
+all-slots decoding.
 
 Data: tests/_dummies.make_windows with 48 slots (12..48 agents per sample),
 zero-padded to V = 120 slots, so a sample looks like a SinD frame with a
 realistic number of agents in GRIP++'s 120-slot tensor.
 
-Usage: .venv/bin/python benchmarks/bench_predictor.py [--threads 2] [--steps 6] [--runs 200] [--device cpu]
+Usage: .venv/bin/python benchmarks/bench_predictor.py [--threads 2] [--steps 6] [--repeats 3] [--runs 200] [--device cpu]
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from satp.device import resolve  # noqa: E402
-from satp.models.grip import GripConfig, count_parameters  # noqa: E402
+from satp.models.grip import ConvTemporalGraphical, GripConfig, count_parameters  # noqa: E402
 from satp.eval.bench import predictor_frame_fn
 from satp.engine.frozen import build_adapter
 from satp.engine.batches import gather_batch, masked_errors
@@ -52,7 +55,18 @@ def padded_windows(out: Path, n: int, v_small: int = 48, V: int = 120, seed: int
     return write_windows(out / "windows", arrays, st.index, st.samples, meta)
 
 
-def train_throughput(adapter, store, ids, batch_size, steps, all_slots) -> float:
+def train_throughput(adapter, store, ids, batch_size, steps, all_slots, grip_order=False) -> float:
+    """Training samples/s; ``grip_order``: every graph convolution in GRIP++'s order (conv, then aggregate)."""
+    own = ConvTemporalGraphical.forward
+    if grip_order:
+        ConvTemporalGraphical.forward = ConvTemporalGraphical.conv_first
+    try:
+        return _train_throughput(adapter, store, ids, batch_size, steps, all_slots)
+    finally:
+        ConvTemporalGraphical.forward = own
+
+
+def _train_throughput(adapter, store, ids, batch_size, steps, all_slots) -> float:
     adapter.train()
     opt = torch.optim.Adam(adapter.parameters(), lr=1e-3)
     batches = [gather_batch(store, ids[i * batch_size:(i + 1) * batch_size]) for i in range(steps + 2)]
@@ -96,6 +110,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--steps", type=int, default=6)
+    ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--runs", type=int, default=200)
     ap.add_argument("--agents", type=int, default=40)
@@ -114,11 +129,16 @@ def main() -> None:
         print(f"device={dev} threads={args.threads} params={count_parameters(adapter.model)} V=120 "
               f"agents/sample={present.sum(1).mean():.1f} targets/sample={target.sum(1).mean():.1f} "
               f"loadavg(1 min)={os.getloadavg()[0]:.1f}")
-        sps = {k: train_throughput(adapter, store, ids, args.batch_size, args.steps, k == "all")
-               for k in ("packed", "all")}
-        print(f"train  samples/s  packed={sps['packed']:.1f}  all-slots={sps['all']:.1f}  "
-              f"ratio={sps['packed'] / sps['all']:.2f}x  (GRIP++ code reference {GRIPPP_TRAIN_SPS}: "
-              f"{sps['packed'] / GRIPPP_TRAIN_SPS:.2f}x)")
+        modes = {"ours": (False, False), "all-slots": (True, False), "grip++": (True, True)}
+        runs = {k: [] for k in modes}
+        for _ in range(args.repeats):  # interleaved, so that a busy machine slows every mode alike
+            for k, (all_slots, order) in modes.items():
+                runs[k].append(train_throughput(adapter, store, ids, args.batch_size, args.steps, all_slots, order))
+        sps = {k: statistics.median(v) for k, v in runs.items()}
+        print(f"train  samples/s (median of {args.repeats})  ours={sps['ours']:.1f}  "
+              f"all-slots decoding={sps['all-slots']:.1f}  GRIP++'s computation={sps['grip++']:.1f}  "
+              f"ratio={sps['ours'] / sps['grip++']:.2f}x  (GRIP++'s own code, measured in issue 6 on another "
+              f"machine: {GRIPPP_TRAIN_SPS} samples/s)")
         s = int(np.argmin(np.abs(present.sum(1) - args.agents)))
         batch = gather_batch(store, np.array([s]))
         n_ag = int(present[s].sum())
