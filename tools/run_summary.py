@@ -31,7 +31,7 @@ def budgets(run: Path) -> list[str]:
 
 def trajectories(run: Path, split: str = "test") -> list[str]:
     """ADE / FDE (m) per dataset of the predictor, constant velocity, the ensemble mean and MU."""
-    rows = ["| method | " + " | ".join(["dataset", "ADE / FDE (m)"]) + " |", "|---|---|---|"]
+    rows = ["| method | dataset | ADE / FDE (m) |", "|---|---|---|"]
     for m in TRAJ:
         p = run / "predictions" / f"{m}__default.parquet"
         if not p.exists():

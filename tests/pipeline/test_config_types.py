@@ -89,6 +89,17 @@ def test_every_shipped_config_passes():
         load_config(p)
 
 
+def test_the_converged_run_is_the_demo_with_a_higher_cap():
+    """converged.toml copies demo.toml; only its name, the predictor's cap and patience and the title differ."""
+    demo, conv = load_config(PIPELINE_DIR / "demo.toml"), load_config(PIPELINE_DIR / "converged.toml")
+    assert conv["predictor"] == {**demo["predictor"], "epochs": 60, "patience": 4}
+    assert conv["run"] == {**demo["run"], "name": "converged"}
+    rest = set(demo) - {"predictor", "run", "report"}
+    assert set(conv) == set(demo) and all(conv[k] == demo[k] for k in rest)
+    assert {k: v for k, v in conv["report"].items() if k != "title"} == {
+        k: v for k, v in demo["report"].items() if k != "title"}
+
+
 def test_ranges_are_in_one_table_and_read_well():
     assert RANGES["epochs"] == {"ge": 1} and RANGES["lr"] == {"gt": 0} and RANGES["hz"] == {"gt": 0}
     assert range_text("alphas") == "in (0, 1)" and range_text("recall") == "in (0, 1]"
