@@ -31,6 +31,9 @@ def train_baseline_cmd(
     epochs: Optional[int] = typer.Option(None, help="Epochs (default: the stage-1 predictor's)."),
     batch_size: Optional[int] = typer.Option(None, "--batch-size", help="Samples per batch (default: predictor's)."),
     lr: Optional[float] = typer.Option(None, help="Adam learning rate (default: predictor's)."),
+    step_size: Optional[int] = typer.Option(None, "--step-size",
+                                            help="Epochs between StepLR halvings (default: predictor's)."),
+    patience: Optional[int] = typer.Option(None, help="Early-stopping patience, epochs (default: predictor's)."),
     seed: int = typer.Option(0, help="Base seed (ensemble member k uses 1000 (k + 1) + seed)."),
     members: int = typer.Option(5, help="Ensemble members."),
     device: str = typer.Option("auto", help="auto (CUDA if available, else CPU), cpu or cuda."),
@@ -54,7 +57,7 @@ def train_baseline_cmd(
 
     with distributed.session(device) as dev:
         res = train_baseline(name, data_dir, run, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
-                             device=dev, members=members, force=force)
+                             device=dev, members=members, patience=patience, step_size=step_size, force=force)
         if distributed.is_main():
             typer.echo(json.dumps(res, indent=2, default=str))
 

@@ -90,11 +90,13 @@ def test_every_shipped_config_passes():
 
 
 def test_the_converged_run_is_the_demo_with_a_higher_cap():
-    """converged.toml copies demo.toml; only its name, the predictor's cap and patience and the title differ."""
+    """converged.toml copies demo.toml; only its name, the predictor's and the AE's caps and patience and the
+    title differ."""
     demo, conv = load_config(PIPELINE_DIR / "demo.toml"), load_config(PIPELINE_DIR / "converged.toml")
     assert conv["predictor"] == {**demo["predictor"], "epochs": 60, "patience": 4}
+    assert conv["baselines"] == {**demo["baselines"], "ae": {**demo["baselines"]["ae"], "epochs": 60, "patience": 4}}
     assert conv["run"] == {**demo["run"], "name": "converged"}
-    rest = set(demo) - {"predictor", "run", "report"}
+    rest = set(demo) - {"predictor", "baselines", "run", "report"}
     assert set(conv) == set(demo) and all(conv[k] == demo[k] for k in rest)
     assert {k: v for k, v in conv["report"].items() if k != "title"} == {
         k: v for k, v in demo["report"].items() if k != "title"}

@@ -105,13 +105,14 @@ def train_baseline(
     device: str = "auto",
     members: int = N_SAMPLES,
     patience: int | None = None,
+    step_size: int | None = None,
     force: bool = False,
     quiet: bool = False,
 ) -> dict:
     """Train baseline ``name`` (mu, mc_dropout, ensemble, ae; ``mc-dropout`` is an alias) into RUN_DIR/baselines/<name>/.
 
-    The training budget (epochs, batch size, lr, StepLR) defaults to the stage-1
-    predictor's; ``mc_dropout`` trains nothing (it is the stage-1 predictor,
+    The training budget (epochs, batch size, lr, StepLR step in epochs, early-stopping
+    patience) defaults to the stage-1 predictor's, each value overridable; ``mc_dropout`` trains nothing (it is the stage-1 predictor,
     trained with dropout 0.5 in its decoders) and records its config;
     ``ensemble`` trains ``members`` GripPredictors with seeds 1000 (k + 1) + seed
     (initialisation and shuffle), none of them the stage-1 predictor; ``mu``
@@ -130,7 +131,7 @@ def train_baseline(
     data_dir, run_dir = Path(data_dir), Path(run_dir)
     job = TrainJob(store=WindowStore(windows_path(data_dir)), run_dir=run_dir, device=resolve(device), force=force,
                    quiet=quiet, seed=seed, members=members,
-                   tcfg=budget(run_dir, epochs, batch_size, lr, seed, patience))
+                   tcfg=budget(run_dir, epochs, batch_size, lr, seed, patience, step_size))
     RunLayout(run_dir).baseline(n).mkdir(parents=True, exist_ok=True)
     result = REGISTRY[n].train(job)
     say(f"[baseline {n}] total parameters: {result['parameters']:,}")

@@ -83,8 +83,8 @@ def entropy_tables(name: str) -> Callable[[dict, int], Tables]:
     return tables
 
 
-def budget(run_dir: Path, epochs, batch_size, lr, seed, patience=None) -> TrainConfig:
-    """The stage-1 predictor's training budget (epoch cap, batch, lr, schedule, early stopping) unless overridden."""
+def budget(run_dir: Path, epochs, batch_size, lr, seed, patience=None, step_size=None) -> TrainConfig:
+    """The stage-1 predictor's training budget (epoch cap, batch, lr, StepLR step, early stopping) unless overridden."""
     base = TrainConfig()
     p = RunLayout(run_dir).predictor_checkpoint()
     if p.exists():
@@ -92,7 +92,7 @@ def budget(run_dir: Path, epochs, batch_size, lr, seed, patience=None) -> TrainC
         base = TrainConfig(**{k: v for k, v in tc.items() if k in TrainConfig.__dataclass_fields__})
     d = base.to_dict()
     d.update({k: v for k, v in dict(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
-                                    patience=patience).items() if v is not None})
+                                    patience=patience, step_size=step_size).items() if v is not None})
     return TrainConfig(**d)
 
 
