@@ -86,8 +86,13 @@ class RunLayout:
         return self.baselines / canonical(name)
 
     def ensemble_members(self) -> list[Path]:
-        """RUN_DIR/baselines/ensemble/member_<k>/best.pt in member order."""
-        return sorted(self.baseline("ensemble").glob("member_*/best.pt"), key=lambda p: int(p.parent.name[7:]))
+        """The deep ensemble's checkpoints in member order: member 0 is the stage-1 predictor
+        (RUN_DIR/predictor/best.pt), members k >= 1 RUN_DIR/baselines/ensemble/member_<k>/best.pt.
+        Empty until both the predictor and member 1 are trained."""
+        trained = sorted((p for p in self.baseline("ensemble").glob("member_*/best.pt") if int(p.parent.name[7:]) >= 1),
+                         key=lambda p: int(p.parent.name[7:]))
+        pred = self.predictor_checkpoint()
+        return [pred, *trained] if trained and pred.exists() else []
 
     # -- tables ---------------------------------------------------------------------------
     @property

@@ -39,7 +39,7 @@ RANGES: dict[str, dict[str, float]] = {
     "grad_clip": {"gt": 0},
     "patience": {"ge": 1},
     "lam": {"ge": 0},
-    "members": {"ge": 1},
+    "members": {"ge": 2},  # the ensemble: the stage-1 predictor is member 0
     "seed": {"ge": 0},
     # synthetic data
     "records": {"ge": 1},

@@ -55,7 +55,8 @@ def render_budgets(df: pl.DataFrame | None) -> str:
             f"<td>{r['epochs']} / {r['max_epochs']}</td><td>{r['best_epoch']}</td><td>{r['steps']:,}</td>"
             f"<td>{r['batch_size']}</td><td>{r['lr']:g}</td><td>{r['patience'] or '-'}</td>"
             f"<td>{r['seconds']:.1f}</td><td>{'yes' if r['stopped_early'] else 'no'}</td><td>{conv}</td></tr>")
-    cap = ("<p class='cap'>Every learned method's training (MC dropout is the stage-1 predictor; the no-learning "
+    cap = ("<p class='cap'>Every learned method's training (MC dropout is the stage-1 predictor, and so is the deep "
+           "ensemble's member 0, so the predictor's row is that member's budget; the no-learning "
            "floors train nothing except the fitted floor, a gradient-boosted regression). Converged: the best "
            "validation epoch is before the last, or the validation metric moved less than 1 % over the last five "
            "epochs. A method marked 'no' was still improving when its epoch cap ended it.</p>")

@@ -114,7 +114,9 @@ def train_predictor(
 
     # trains beside the old model (RUN_DIR/.predictor.new/, resumable); it replaces predictor/ when done
     result = train_or_skip(pdir, manifest, force, work, tcfg,
-                           lambda: [*outputs_of(run_dir), *outputs_of(run_dir, "mc_dropout")],
+                           # MC dropout samples this predictor and the ensemble's member 0 is it
+                           lambda: [*outputs_of(run_dir), *outputs_of(run_dir, "mc_dropout"),
+                                    *outputs_of(run_dir, "ensemble")],
                            stale_meta=(meta, ("grip_config", "data_hash")), require="best.pt")
     return {**result, "manifest": str(pdir / "manifest.json")}
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
+import polars as pl
 import pytest
 import torch
 
@@ -81,6 +82,9 @@ def _raise_on_second_epoch(monkeypatch, module, name: str, per_epoch: int) -> No
 
 def test_killed_predictor_retrain_keeps_old_model_then_resumes(root, monkeypatch):
     run = root / "run"
+    ens = [run / "predictions" / "ensemble__default.parquet", run / "diagnostics" / "ensemble__default.parquet"]
+    for p in ens:  # the ensemble's tables: its member 0 is this predictor
+        pl.DataFrame({"pred_method": ["ensemble"]}).write_parquet(p)
     before = snapshot(run)
     n_train = len(B.split_ids(P.WindowStore(B.windows_path(root / "data")), "train"))
     _raise_on_second_epoch(monkeypatch, P, "batch_loss", -(-n_train // 6))
@@ -98,6 +102,7 @@ def test_killed_predictor_retrain_keeps_old_model_then_resumes(root, monkeypatch
     # the old predictor's predictions and the diagnostics of its trajectories went with it
     assert not (run / "predictions" / "predictor__default.parquet").exists()
     assert not (run / "diagnostics" / f"sa__{VARIANT}.parquet").exists()
+    assert not any(p.exists() for p in ens)
 
 
 def test_killed_sa_retrain_keeps_old_variant_then_replaces_diagnostics(root, monkeypatch):

@@ -71,7 +71,7 @@ def tiny(tmp_path_factory):
         for d in mu.decoders:  # a clearly different trajectory per maneuver
             d.encoder.weight_ih_l0[:, -K:].mul_(8.0)
     _save(run / "baselines" / "mu" / "best.pt", mu, {"mu_config": MCFG.to_dict(), **geo})
-    for k in range(MEMBERS):
+    for k in range(1, MEMBERS):  # member 0 is the predictor
         torch.manual_seed(100 + k)
         _save(run / "baselines" / "ensemble" / f"member_{k}" / "best.pt", GripPredictor(GCFG),
               {"grip_config": GCFG.to_dict(), **geo})
@@ -164,8 +164,9 @@ def true_future(batch: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def ensemble_reference(run: Path, batch: dict) -> dict:
-    pos = np.stack([predictor_positions(load(run / "baselines" / "ensemble" / f"member_{k}" / "best.pt",
-                                             GripPredictor(GCFG)), batch) for k in range(MEMBERS)], 1)
+    paths = [run / "predictor" / "best.pt"] + [run / "baselines" / "ensemble" / f"member_{k}" / "best.pt"
+                                                for k in range(1, MEMBERS)]
+    pos = np.stack([predictor_positions(load(p, GripPredictor(GCFG)), batch) for p in paths], 1)
     return {"pos": pos, "pred": pos.mean(1), "ent": R.entropy_ref(pos)}
 
 

@@ -90,10 +90,10 @@ def test_torchrun_trains_sa_and_an_ensemble_member(root, two):
     assert json.loads((run / sub / "budget.json").read_text())["world_size"] == 2
     assert len(_curve(run, sub)) == 2
     assert (run / "diagnostics" / f"sa__{res['variant']}.parquet").exists()
-    ens = _ok(_run([*SATP, "train", "baseline", "ensemble", "data", "--run", "sa_run", "--members", "1",
+    ens = _ok(_run([*SATP, "train", "baseline", "ensemble", "data", "--run", "sa_run", "--members", "2",
                     "--epochs", "1", "--batch-size", "3", "--device", "cpu", "--nproc", "2"], root))
-    assert ens["members"][0]["skipped"] is False
-    member = run / "baselines" / "ensemble" / "member_0"
+    assert ens["members"][0]["skipped"] is True and ens["members"][1]["skipped"] is False  # member 0: the predictor
+    member = run / "baselines" / "ensemble" / "member_1"
     assert json.loads((member / "budget.json").read_text())["world_size"] == 2
 
 

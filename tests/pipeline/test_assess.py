@@ -132,7 +132,7 @@ def test_windows_use_the_runs_settings(assessed, trained):
     assert a["checkpoints"]["predictor"] == file_hash(trained / "run" / "predictor" / "best.pt")
     assert a["checkpoints"]["sa/concat-lstm-distance"] == file_hash(
         trained / "run" / "sa" / "concat-lstm-distance" / "best.pt")
-    assert {"ensemble/member_0", "ensemble/member_1", "mu", "ae", "mc_dropout", "joint"} <= set(a["checkpoints"])
+    assert {"ensemble/predictor", "ensemble/member_1", "mu", "ae", "mc_dropout", "joint"} <= set(a["checkpoints"])
 
 
 def test_predictor_and_sa_equal_running_them_directly(assessed, trained, tmp_path):

@@ -281,16 +281,34 @@ def test_mc_dropout_keeps_batchnorm_in_eval(tiny_run):
     assert not any(m.training for m in model.modules() if isinstance(m, torch.nn.BatchNorm2d))
 
 
-def test_ensemble_members_differ(tiny_run):
+def test_ensemble_member_0_is_the_predictor_and_the_others_differ(tiny_run):
     _, run = tiny_run
-    sds = [load_checkpoint(run / "baselines" / "ensemble" / f"member_{k}" / "best.pt")["model"] for k in range(MEMBERS)]
-    pred = load_checkpoint(run / "predictor" / "best.pt")["model"]
+    from satp.contracts.layout import RunLayout
+
+    paths = RunLayout(run).ensemble_members()
+    assert paths == [run / "predictor" / "best.pt"] + [run / "baselines" / "ensemble" / f"member_{k}" / "best.pt"
+                                                       for k in range(1, MEMBERS)]
+    assert not (run / "baselines" / "ensemble" / "member_0").exists()
     w = "decoders.0.linear.weight"
-    assert not torch.equal(sds[0][w], sds[1][w])
-    assert not torch.equal(sds[0][w], pred[w])
-    seeds = [load_checkpoint(run / "baselines" / "ensemble" / f"member_{k}" / "best.pt")["meta"]["member_seed"]
-             for k in range(MEMBERS)]
-    assert seeds == [1000, 2000]
+    sds = [load_checkpoint(p)["model"] for p in paths]
+    assert all(not torch.equal(sds[0][w], sd[w]) for sd in sds[1:])
+    assert [load_checkpoint(p)["meta"]["member_seed"] for p in paths[1:]] == [1000 * (k + 1) for k in range(1, MEMBERS)]
+    runner = B.REGISTRY["ensemble"].runner(run, "cpu")
+    assert set(runner.checkpoints) == {"predictor", *(f"member_{k}" for k in range(1, MEMBERS))}
+
+
+def test_an_ensemble_needs_two_members_and_no_member_0_folder(tiny_run, tmp_path):
+    data, run = tiny_run
+    with pytest.raises(ValueError, match="at least 2 members"):
+        B.train_baseline("ensemble", data, run, device="cpu", members=1, quiet=True)
+    (run / "baselines" / "ensemble" / "member_0").mkdir()
+    try:
+        with pytest.raises(ValueError, match="member_0: member 0 is the stage-1 predictor; remove it"):
+            B.train_baseline("ensemble", data, run, device="cpu", members=MEMBERS, quiet=True)
+    finally:
+        (run / "baselines" / "ensemble" / "member_0").rmdir()
+    with pytest.raises(FileNotFoundError, match="member 0 is the stage-1 predictor; train it first"):
+        B.train_baseline("ensemble", data, tmp_path / "fresh", device="cpu", members=MEMBERS, quiet=True)
 
 
 def test_retrain_is_skipped_by_manifest(tiny_run):

@@ -114,8 +114,8 @@ def train_baseline(
     The training budget (epochs, batch size, lr, StepLR step in epochs, early-stopping
     patience) defaults to the stage-1 predictor's, each value overridable; ``mc_dropout`` trains nothing (it is the stage-1 predictor,
     trained with dropout 0.5 in its decoders) and records its config;
-    ``ensemble`` trains ``members`` GripPredictors with seeds 1000 (k + 1) + seed
-    (initialisation and shuffle), none of them the stage-1 predictor; ``mu``
+    ``ensemble`` has ``members`` GripPredictors: member 0 is the stage-1 predictor, members
+    k >= 1 train with seeds 1000 (k + 1) + seed (initialisation and shuffle); ``mu``
     trains the maneuver-based MU (:mod:`satp.models.mu`: K = 4 fixed semantic
     maneuver classes labelled from the true future, so there is no number of
     modes to choose); ``ae`` needs the stage-1 predictor (frozen).

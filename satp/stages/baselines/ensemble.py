@@ -1,7 +1,10 @@
 """Deep ensemble (Sec. IV-C): independently seeded GripPredictors; entropy across members.
 
-Member k trains with seed 1000 (k + 1) + seed (initialisation and shuffle) and the predictor's
-budget into ``RUN_DIR/baselines/ensemble/member_<k>/``; none of them is the stage-1 predictor.
+Member 0 is the stage-1 predictor: a GripPredictor trained from a random initialisation and
+shuffle (the run seed) under the predictor's budget, which is what every member is. Members
+k = 1 .. M-1 train with seed 1000 (k + 1) + seed (initialisation and shuffle) and the same
+budget into ``RUN_DIR/baselines/ensemble/member_<k>/``. Reusing the predictor saves one of the
+M trainings (about 95 s of the demo's 15 minutes) and changes no member's distribution.
 Trajectory: the members' mean; diagnostic: their predictive entropy.
 """
 
@@ -52,14 +55,24 @@ def ensemble_runner(run_dir: str | Path, device: str = "auto") -> Runner:
 
 
 def train(job: TrainJob) -> dict:
-    """Train ``job.members`` members (each skipped when its manifest matches)."""
+    """Train members 1 .. ``job.members`` - 1 (each skipped when its manifest matches); member 0 is the predictor."""
+    if job.members < 2:
+        raise ValueError(f"ensemble: --members {job.members}: an ensemble needs at least 2 members "
+                         "(member 0 is the stage-1 predictor)")
+    pred = job.layout.predictor_checkpoint()
+    if not pred.exists():
+        raise FileNotFoundError(f"{pred}: the ensemble's member 0 is the stage-1 predictor; train it first "
+                                "(satp train predictor)")
     gcfg = predictor_grip(job.run_dir, job.store.meta)
     out = job.layout.baseline("ensemble")
     for stale in out.glob("member_*"):
-        if int(stale.name[7:]) >= job.members:
-            raise ValueError(f"{stale}: ensemble has more members than --members {job.members}; remove it")
-    members = []
-    for k in range(job.members):
+        k = int(stale.name[7:])
+        if k == 0 or k >= job.members:
+            why = "member 0 is the stage-1 predictor" if k == 0 else f"more members than --members {job.members}"
+            raise ValueError(f"{stale}: {why}; remove it")
+    members = [{"member": 0, "checkpoint": str(pred), "parameters": count_parameters(GripPredictor(gcfg)),
+                "skipped": True}]
+    for k in range(1, job.members):
         kcfg = TrainConfig(**{**job.tcfg.to_dict(), "seed": 1000 * (k + 1) + job.seed})
         man = make_manifest("baseline-ensemble", {"windows": job.windows_hash},
                             {"grip": gcfg.to_dict(), "train": kcfg.to_dict()})
@@ -76,4 +89,4 @@ def train(job: TrainJob) -> dict:
 
 
 METHOD = Baseline("ensemble", train, ensemble_runner, entropy_tables("ensemble"), RunLayout.ensemble_members,
-                  diagnostics=("ensemble",), extra={"sigma0_m": SIGMA0})
+                  diagnostics=("ensemble",), uses_predictor=True, extra={"sigma0_m": SIGMA0})
