@@ -46,6 +46,7 @@ def train_or_skip(out_dir: Path, manifest: dict, force: bool, work: Callable[[Pa
         return decision
     stage = Path(decision)
     result = work(stage)
+    distributed.barrier()  # every rank is done reading the staging folder (work may load its best.pt) before it moves
     if distributed.is_main():
         write_json(stage / "manifest.json", {**manifest, "result": result})
         (stage / "pending.json").unlink()

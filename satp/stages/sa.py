@@ -47,6 +47,7 @@ import polars as pl
 import torch
 
 from satp.contracts.layout import RunLayout
+from satp import faults
 from satp.console import progress, say
 from satp.contracts.cache_store import CacheStore
 from satp.contracts.methods import SA_DEFAULT, SOURCES, parse_variant, variant_name
@@ -308,6 +309,8 @@ def train_sa(
         res = fit(module, IndexDataset(fit_rows), loss_fn, val_fn, folder, tcfg,
                   metric="val_neg_sas" if select == "sas" else "val_loss",
                   params=list(module.parameters()), meta=meta, desc=f"sa {variant}", quiet=quiet)
+        w = distributed.world()
+        faults.point(f"sa.trained:rank{w[0] if w else 0}")  # a test holds a rank here: the commit must wait for it
         est_of_best.append(estimate(load_sa(run_dir, variant, device, folder=folder), store))
         if distributed.is_main():
             write_json(folder / "config.json", {k: v for k, v in meta.items() if k != "git_commit"})

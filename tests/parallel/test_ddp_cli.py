@@ -13,6 +13,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -95,6 +96,34 @@ def test_torchrun_trains_sa_and_an_ensemble_member(root, two):
     assert ens["members"][0]["skipped"] is True and ens["members"][1]["skipped"] is False  # member 0: the predictor
     member = run / "baselines" / "ensemble" / "member_1"
     assert json.loads((member / "budget.json").read_text())["world_size"] == 2
+
+
+def test_the_commit_waits_for_every_rank_to_finish_with_the_staging_folder(root, two):
+    """Rank 1 held after training, before it loads best.pt from the staging folder: rank 0 must not commit
+    (move that folder) until rank 1 is done, or rank 1 fails on a missing file (a CI flake of 2026-12-18)."""
+    run = root / "held_run"
+    shutil.copytree(two[0], run)
+    _ok(_run([*SATP, "cache", "held_run", "--device", "cpu"], root))
+    flag = root / "held.flag"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "SATP_PAUSE_AT": "sa.trained:rank1", "SATP_PAUSE_FILE": str(flag)}
+    p = subprocess.Popen([*TORCHRUN, "train", "sa", "held_run", "--epochs", "1", "--device", "cpu"], cwd=root,
+                         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        for _ in range(1200):
+            if flag.exists() or p.poll() is not None:
+                break
+            time.sleep(0.1)
+        assert flag.exists(), "rank 1 never reached the pause point"
+        time.sleep(3.0)  # rank 0 has long finished its own work
+        assert not list((run / "sa").glob("concat-*/best.pt"))  # nothing committed while rank 1 is held
+        flag.unlink()
+        out, err = p.communicate(timeout=300)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0, err[-3000:]
+    assert json.loads(out)["skipped"] is False
+    assert list((run / "sa").glob("concat-*/best.pt"))
 
 
 @pytest.mark.parametrize("args", [
