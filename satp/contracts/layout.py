@@ -41,6 +41,11 @@ class DataLayout:
         return self.root / "ingest_report.json"
 
 
+def member_index(folder: Path) -> int:
+    """k of an ensemble member's folder ``member_<k>``."""
+    return int(folder.name.removeprefix("member_"))
+
+
 @dataclass(frozen=True)
 class RunLayout:
     """RUN_DIR: trained models, the stage-1 cache and the result tables."""
@@ -89,8 +94,8 @@ class RunLayout:
         """The deep ensemble's checkpoints in member order: member 0 is the stage-1 predictor
         (RUN_DIR/predictor/best.pt), members k >= 1 RUN_DIR/baselines/ensemble/member_<k>/best.pt.
         Empty until both the predictor and member 1 are trained."""
-        trained = sorted((p for p in self.baseline("ensemble").glob("member_*/best.pt") if int(p.parent.name[7:]) >= 1),
-                         key=lambda p: int(p.parent.name[7:]))
+        trained = sorted((p for p in self.baseline("ensemble").glob("member_*/best.pt") if member_index(p.parent) >= 1),
+                         key=lambda p: member_index(p.parent))
         pred = self.predictor_checkpoint()
         return [pred, *trained] if trained and pred.exists() else []
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import torch
 
-from satp.contracts.layout import RunLayout
+from satp.contracts.layout import RunLayout, member_index
 from satp.contracts.outputs import outputs_of
 from satp.device import resolve
 from satp.engine.batches import batch_loss
@@ -66,7 +66,7 @@ def train(job: TrainJob) -> dict:
     gcfg = predictor_grip(job.run_dir, job.store.meta)
     out = job.layout.baseline("ensemble")
     for stale in out.glob("member_*"):
-        k = int(stale.name[7:])
+        k = member_index(stale)
         if k == 0 or k >= job.members:
             why = "member 0 is the stage-1 predictor" if k == 0 else f"more members than --members {job.members}"
             raise ValueError(f"{stale}: {why}; remove it")
