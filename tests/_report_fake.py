@@ -155,6 +155,7 @@ def make_fake_run(out: str | Path, n_samples: int = 48, V: int = 8, seed: int = 
         if var.startswith("concat-lstm-"):
             rows += _metric_rows("III", "sa", var, pa, ("ade", "fde"), seed=seed)
     eff = [("predictor", 496202, 4.0), ("sa", 615645, 4.6)]
+    plan = [("predictor", 496202, 2.5), ("sa", 615645, 3.0)]  # the same two through the inference plan
     if baselines:
         for pm in ("mu", "mc_dropout", "ensemble", "joint"):
             var = SA if pm == "joint" else "default"
@@ -172,10 +173,12 @@ def make_fake_run(out: str | Path, n_samples: int = 48, V: int = 8, seed: int = 
                 ("ensemble", 2481510, 20.3), ("ae", 615545, 4.4)]
     msch = schemas.load("metrics")
     write_parquet(msch.conform(pl.DataFrame(rows, infer_schema_length=None)).to_arrow(), run / "metrics.parquet", metadata=meta)
+    paths = ["eager"] * len(eff) + ["plan"] * len(plan)
+    eff = eff + plan
     edf = pl.DataFrame({
-        "method": [e[0] for e in eff], "params": [e[1] for e in eff], "ms_per_frame": [e[2] for e in eff],
-        "ms_p90": [e[2] * 1.3 for e in eff], "device": ["cpu"] * len(eff), "threads": [2] * len(eff),
-        "agents_per_frame": [7.25] * len(eff),
+        "method": [e[0] for e in eff], "path": paths, "params": [e[1] for e in eff],
+        "ms_per_frame": [e[2] for e in eff], "ms_p90": [e[2] * 1.3 for e in eff], "device": ["cpu"] * len(eff),
+        "threads": [2] * len(eff), "agents_per_frame": [7.25] * len(eff),
     })
     write_parquet(schemas.load("efficiency").conform(edf).to_arrow(), run / "efficiency.parquet", metadata=meta)
     return out

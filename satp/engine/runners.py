@@ -36,6 +36,8 @@ class Runner:
     params: int
     fn: Callable[[dict, str], dict]
     checkpoints: dict
+    #: "plan": the frozen predictor runs through its :class:`~satp.models.fast.InferencePlan` (online path)
+    path: str = "eager"
 
 
 def want_slots(batch: dict, slots: str, dev: torch.device) -> torch.Tensor:
@@ -46,32 +48,37 @@ def flat_idx(mask: torch.Tensor) -> torch.Tensor:
     return mask.reshape(-1).nonzero(as_tuple=False).squeeze(1)
 
 
-def predictor_runner(run_dir: str | Path, device: str = "auto") -> Runner:
-    """The plain stage-1 predictor (trajectories only)."""
+def predictor_runner(run_dir: str | Path, device: str = "auto", plan: bool = False) -> Runner:
+    """The plain stage-1 predictor (trajectories only); ``plan=True``: through its inference plan where one
+    applies (GRIP++; ``runner.path`` says which path runs)."""
     adapter, meta = load_predictor(run_dir, device)
+    p = inference_plan(adapter) if plan else None
 
     def fn(batch: dict, slots: str = "target") -> dict:
         with torch.no_grad():
-            out = adapter.predict(batch, slots)
+            out = adapter.predict(batch, slots) if p is None else predict_planned(adapter, p, batch, slots)
             return {"pred_rel": out.pred_rel, "idx": out.idx}
 
-    return Runner("predictor", count_parameters(adapter.model), fn, {"predictor": meta["checkpoint_hash"]})
+    return Runner("predictor", count_parameters(adapter.model), fn, {"predictor": meta["checkpoint_hash"]},
+                  "eager" if p is None else "plan")
 
 
-def sa_runner(run_dir: str | Path, variant: str, device: str = "auto") -> Runner:
+def sa_runner(run_dir: str | Path, variant: str, device: str = "auto", plan: bool = False) -> Runner:
     """Predictor + self-awareness module (:func:`satp.engine.frozen.load_sa`): ``est`` (N, T_f) is the
-    module's per-step error estimate (m, :func:`satp.models.sa.step_estimates`), as its diagnostics hold."""
+    module's per-step error estimate (m, :func:`satp.models.sa.step_estimates`), as its diagnostics hold.
+    ``plan=True``: the frozen pair through its inference plan where one applies (the online path)."""
     adapter, pmeta = load_predictor(run_dir, device)
     module = load_sa(run_dir, variant, device)
     label = module.cfg.label
+    p = inference_plan(adapter, module) if plan else None
 
     def fn(batch: dict, slots: str = "target") -> dict:
         with torch.no_grad():
-            out, raw = predict_with_sa(adapter, module, batch, slots)
+            out, raw = predict_with_sa(adapter, module, batch, slots, p)
             return {"pred_rel": out.pred_rel, "idx": out.idx, "est": step_estimates(raw, label)}
 
     params = count_parameters(adapter.model) + count_parameters(module)
-    return Runner("sa", params, fn, {"predictor": pmeta["checkpoint_hash"]})
+    return Runner("sa", params, fn, {"predictor": pmeta["checkpoint_hash"]}, "eager" if p is None else "plan")
 
 
 def _fusable(model, module: SAModule) -> bool:

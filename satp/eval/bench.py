@@ -1,24 +1,28 @@
-"""Parameters and time per frame of every method in a run (Table I, last two columns; issue 5).
+"""Parameters and time per frame of every method in a run (Table I, last two columns; issues 5 and 19).
 
 A *frame* is one test sample with all its present agents, as a batch of one:
 the timed region covers moving the (CPU) inputs to the device, building the fixed
 graph, the predictor's trajectories for every present agent and the method's
 diagnostics (the runners of :mod:`satp.stages.baselines`; ``sa`` = predictor +
-self-awareness module). Every method runs its eager modules, so the
-comparison is like for like: the frozen predictor's inference plan
-(:mod:`satp.models.fast`, which the online API uses) has no counterpart for
-the baselines (MC dropout samples its decoders, MU decodes per maneuver), and
-timing only the predictor and ``sa`` through it would flatter them against the
-baselines. ``benchmarks/bench_online.py`` times the plan beside the eager path. Frames are gathered from the memory-mapped windows
-before timing. All methods run round-robin on the same frame before the next
-frame, so background load on a shared CPU affects them alike. After
-``warmup`` frames, ``frames`` frames (test samples, cycled when there are
-fewer) are timed with ``time.perf_counter`` (CUDA: ``torch.cuda.synchronize``
-before the clock stops); median and 90th percentile in ms are reported.
-CPU runs use ``torch.set_num_threads(threads)``.
+self-awareness module).
+
+Two paths (column ``path``): ``plan``, the predictor and every SA variant through
+the frozen predictor's inference plan (:mod:`satp.models.fast`; the online API's
+path, the same function to float rounding), and ``eager``, every method's eager
+modules. Table I reports the plan for the predictor and ``sa``; the eager rows
+stay in the table for the like-for-like comparison with the baselines, which
+have no plan (MC dropout samples its decoders, MU decodes per maneuver), and
+each row's ratio is to the predictor on the same path. Frames are gathered
+from the memory-mapped windows before timing. All methods and paths run
+round-robin on the same frame before the next frame, so background load on a
+shared CPU affects them alike. After ``warmup`` frames, ``frames`` frames
+(test samples, cycled when there are fewer) are timed with
+``time.perf_counter`` (CUDA: ``torch.cuda.synchronize`` before the clock
+stops); median and 90th percentile in ms are reported. CPU runs use
+``torch.set_num_threads(threads)``.
 
 Output: ``RUN_DIR/efficiency.parquet`` (schema ``efficiency``) and a printed
-table of ratios to the predictor alone on the same device.
+table of ratios to the predictor alone on the same device and path.
 """
 
 from __future__ import annotations
@@ -90,8 +94,8 @@ def _frames(store: WindowStore, n: int) -> np.ndarray:
     return np.resize(np.sort(ids), n)
 
 
-def _time_device(runners: dict[str, Runner], batches: list[dict], dev: torch.device, warmup: int) -> dict[str, np.ndarray]:
-    """Round-robin timing: per frame, every runner once. Returns {method: (frames,) ms}."""
+def _time_device(runners: dict, batches: list[dict], dev: torch.device, warmup: int) -> dict:
+    """Round-robin timing: per frame, every runner once. Returns {key: (frames,) ms}, runners' keys."""
     times = {m: [] for m in runners}
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda *_: None)
     for i, batch in enumerate(progress(batches, desc=f"bench {dev.type}", leave=False)):
@@ -120,7 +124,9 @@ def bench_inference(run_dir: str | Path, frames: int = 200, threads: int = 2, de
         sa_variant: the SA variant labelled ``sa`` (the paper's by default); when the run has SA variants
             but not this one, the default method list raises ValueError naming it.
 
-    Returns: the efficiency table (method, params, ms_per_frame, ms_p90, device, threads, agents_per_frame).
+    Returns: the efficiency table (method, path, params, ms_per_frame, ms_p90, device, threads,
+    agents_per_frame): one row per method and path (``plan`` for the predictor and SA variants where
+    the predictor has an inference plan, ``eager`` for every method).
     """
     run_dir = Path(run_dir)
     store = WindowStore(windows_path(run_data_dir(run_dir)))
@@ -135,11 +141,16 @@ def bench_inference(run_dir: str | Path, frames: int = 200, threads: int = 2, de
     try:
         torch.set_num_threads(threads)
         for dev in _devices(device):
-            runners = {m: load_runner(run_dir, m, str(dev)) for m in names}
+            runners = {(m, "eager"): load_runner(run_dir, m, str(dev)) for m in names}
+            for m in names:
+                if m == "predictor" or m.startswith("sa:"):
+                    r = load_runner(run_dir, m, str(dev), plan=True)
+                    if r.path == "plan":
+                        runners[(m, "plan")] = r
             times = _time_device(runners, cpu_batches, dev, warmup)
             dname = "cpu" if dev.type == "cpu" else f"cuda:{torch.cuda.get_device_name(dev)}"
-            for m, t in times.items():
-                rows.append({"method": _label(m, sa_variant), "params": runners[m].params,
+            for (m, path), t in times.items():
+                rows.append({"method": _label(m, sa_variant), "path": path, "params": runners[(m, path)].params,
                              "ms_per_frame": float(np.median(t)), "ms_p90": float(np.percentile(t, 90)),
                              "device": dname, "threads": threads, "agents_per_frame": agents})
     finally:
@@ -156,20 +167,27 @@ def bench_inference(run_dir: str | Path, frames: int = 200, threads: int = 2, de
     return df
 
 
+def with_paths(df: pl.DataFrame) -> pl.DataFrame:
+    """``df`` with a ``path`` column: tables written before issue 19 have none and are all eager."""
+    return df if "path" in df.columns else df.with_columns(pl.lit("eager").alias("path"))
+
+
 def format_ratios(df: pl.DataFrame) -> str:
-    """A printable table of each method's time and parameter ratios to the predictor on the same device."""
+    """A printable table of each method's time and parameter ratios to the predictor on the same device
+    and path (the eager predictor for the baselines, which have no plan)."""
+    df = with_paths(df)
     ref = df.filter(pl.col("method") == "predictor").select(
-        "device", pl.col("ms_per_frame").alias("ref_ms"), pl.col("params").alias("ref_params"))
-    t = df.join(ref, on="device").with_columns(
+        "device", "path", pl.col("ms_per_frame").alias("ref_ms"), pl.col("params").alias("ref_params"))
+    t = df.join(ref, on=["device", "path"]).with_columns(
         (pl.col("ms_per_frame") / pl.col("ref_ms")).alias("time_x"),
         (pl.col("params") / pl.col("ref_params")).alias("params_x"))
-    lines = [f"{'method':<28}{'device':<28}{'params':>11}{'x':>6}{'ms/frame':>10}{'p90':>8}{'x':>7}"]
+    lines = [f"{'method':<28}{'path':<7}{'device':<28}{'params':>11}{'x':>6}{'ms/frame':>10}{'p90':>8}{'x':>7}"]
     for r in t.iter_rows(named=True):
-        lines.append(f"{r['method']:<28}{r['device'][:27]:<28}{r['params']:>11,}{r['params_x']:>6.2f}"
+        lines.append(f"{r['method']:<28}{r['path']:<7}{r['device'][:27]:<28}{r['params']:>11,}{r['params_x']:>6.2f}"
                      f"{r['ms_per_frame']:>11.2f}{r['ms_p90']:>11.2f}{r['time_x']:>7.2f}")
     for r in t.filter(pl.col("method") == "sa").iter_rows(named=True):
         ok = r["time_x"] <= SA_MAX_RATIO and r["ms_per_frame"] <= SA_MAX_MS
-        lines.append(f"target sa on {r['device']}: <= {SA_MAX_RATIO}x and <= {SA_MAX_MS} ms -> "
+        lines.append(f"target sa ({r['path']}) on {r['device']}: <= {SA_MAX_RATIO}x and <= {SA_MAX_MS} ms -> "
                      f"{r['time_x']:.2f}x, {r['ms_per_frame']:.2f} ms: {'met' if ok else 'NOT met'}")
     return "\n".join(lines)
 

@@ -23,6 +23,7 @@ import polars as pl
 import satp
 from satp.contracts.layout import DataLayout, RunLayout
 from satp.contracts.methods import SA_DEFAULT
+from satp.eval.bench import with_paths
 from satp.eval.evaluate import read_metrics
 from satp.io import atomic_path, file_hash, git_commit, make_manifest, tree_hash, write_json
 from satp.report import figures, paper
@@ -145,17 +146,24 @@ def _efficiency_section(eff: pl.DataFrame | None) -> str:
     if eff is None or eff.height == 0:
         body = NOT_COMPUTED
     else:
+        eff = with_paths(eff)
         rank = {"predictor": -1, **{m: i for i, m in enumerate(METHOD_ORDER)}}
-        eff = eff.with_columns(pl.col("method").replace_strict(rank, default=99, return_dtype=pl.Int64).alias("_r"))
-        eff = eff.sort("_r", "method", "device").drop("_r")
-        base = {r["device"]: r["ms_per_frame"] for r in eff.filter(pl.col("method") == "predictor").iter_rows(named=True)}
+        eff = eff.with_columns(pl.col("method").replace_strict(rank, default=99, return_dtype=pl.Int64).alias("_r"),
+                               (pl.col("path") == "eager").alias("_e"))
+        eff = eff.sort("_r", "method", "_e", "device").drop("_r", "_e")
+        planned = set(eff.filter(pl.col("path") == "plan")["method"].to_list())
+        base = {(r["device"], r["path"]): r["ms_per_frame"]
+                for r in eff.filter(pl.col("method") == "predictor").iter_rows(named=True)}
         rows = []
         for r in eff.iter_rows(named=True):
-            ratio = r["ms_per_frame"] / base[r["device"]] if r["device"] in base and base[r["device"]] > 0 else None
+            ref = base.get((r["device"], r["path"]))
+            ratio = r["ms_per_frame"] / ref if ref else None
             pp = paper.TABLE_I.get(r["method"])
-            key = escape(f"{r['method']}|{r['device']}")
+            key = escape(f"{r['method']}|{r['path']}|{r['device']}")
+            name = display(r["method"]) + (" (inference plan)" if r["path"] == "plan" else
+                                           " (eager)" if r["method"] in planned else "")
             rows.append(
-                f"<tr data-e='{key}'><th class='rowh'>{escape(display(r['method']))}</th>"
+                f"<tr data-e='{key}'><th class='rowh'>{escape(name)}</th>"
                 f"<td><span class='v' data-field='params'>{r['params']:,}</span></td>"
                 f"<td><span class='v' data-field='ms_per_frame'>{r['ms_per_frame']:.2f}</span></td>"
                 f"<td><span class='v' data-field='ms_p90'>{r['ms_p90']:.2f}</span></td>"
@@ -169,7 +177,10 @@ def _efficiency_section(eff: pl.DataFrame | None) -> str:
                 "<th>ms/frame (p90)</th><th>vs predictor</th><th>device</th><th>threads</th><th>agents/frame</th>"
                 "<th>parameters</th><th>ms/frame</th></tr></thead><tbody>" + "".join(rows) + "</tbody></table>"
                 "<p class='cap'>One frame = one test sample with all its agents, batch of one, trajectories and "
-                "diagnostics. Parameters include the predictor.</p>")
+                "diagnostics. Parameters include the predictor. <em>Inference plan</em>: the frozen predictor "
+                "(and the SA module's graph-feature Seq2Seq) through <code>satp.models.fast</code>, the path the "
+                "online API runs, the same function to float rounding; <em>eager</em>: the modules themselves, "
+                "the only path of the baselines. Each ratio is to the predictor on the same path.</p>")
     return section("Parameters and time per frame", body, "efficiency")
 
 

@@ -30,7 +30,9 @@ def test_efficiency_table_schema_and_methods(bench):
     disk = pl.read_parquet(run / "efficiency.parquet")
     schemas.load("efficiency").validate(disk)
     assert disk.columns == schemas.load("efficiency").names
-    assert disk["method"].to_list() == ["predictor", "mu", "mc_dropout", "ensemble", "ae"]
+    assert disk["method"].to_list() == ["predictor", "mu", "mc_dropout", "ensemble", "ae", "predictor"]
+    # every method eagerly (like for like), then the predictor through its inference plan (the online path)
+    assert disk["path"].to_list() == ["eager"] * 5 + ["plan"]
     assert set(disk["device"]) == {"cpu"} and set(disk["threads"]) == {1}
     assert (disk["ms_p90"] >= disk["ms_per_frame"]).all() and (disk["ms_per_frame"] > 0).all()
     assert read_parquet_metadata(run / "efficiency.parquet")["frames"] == 4
@@ -39,6 +41,7 @@ def test_efficiency_table_schema_and_methods(bench):
 def test_parameter_counts_exact(bench):
     _, run, df = bench
     p = dict(zip(df["method"], df["params"]))
+    assert df.filter(pl.col("method") == "predictor")["params"].n_unique() == 1  # both paths: one model
     ck = load_checkpoint(run / "predictor" / "best.pt")
     n_pred = count_parameters(GripPredictor(GripConfig(**ck["meta"]["grip_config"])))
     mu_cfg = MUConfig.from_dict(load_checkpoint(run / "baselines" / "mu" / "best.pt")["meta"]["mu_config"])
@@ -60,3 +63,20 @@ def test_agents_per_frame_is_mean_present_of_timed_frames(bench):
 
 def test_threads_restored(bench):
     assert torch.get_num_threads() == 1  # build_run set 1; bench_inference restores it
+
+
+@pytest.mark.parametrize("method", ["predictor"])
+def test_plan_runner_is_the_eager_runners_function(bench, method):
+    """load_runner(plan=True) runs the inference plan (path "plan") and returns the eager runner's outputs."""
+    from satp.engine.batches import gather_batch
+    from satp.stages.baselines import load_runner
+
+    data, run, _ = bench
+    store = WindowStore(data / "windows")
+    eager, planned = load_runner(run, method, "cpu"), load_runner(run, method, "cpu", plan=True)
+    assert (eager.path, planned.path) == ("eager", "plan")
+    for sid in np.sort(store.sample_ids("test"))[:3]:
+        b = gather_batch(store, np.array([sid]))
+        a, p = eager.fn(b, "present"), planned.fn(b, "present")
+        assert torch.equal(a["idx"], p["idx"])
+        torch.testing.assert_close(p["pred_rel"], a["pred_rel"], rtol=0, atol=1e-5)

@@ -121,14 +121,16 @@ def test_efficiency_numbers_equal_the_table(built):
     out, html = built
     e = pl.read_parquet(out / "run" / "efficiency.parquet")
     page = _parse(html)
-    assert set(page.eff) == {f"{r['method']}|{r['device']}" for r in e.iter_rows(named=True)}
+    assert set(page.eff) == {f"{r['method']}|{r['path']}|{r['device']}" for r in e.iter_rows(named=True)}
     for r in e.iter_rows(named=True):
-        f = page.eff[f"{r['method']}|{r['device']}"]
+        f = page.eff[f"{r['method']}|{r['path']}|{r['device']}"]
         assert f == {"params": f"{r['params']:,}", "ms_per_frame": f"{r['ms_per_frame']:.2f}",
                      "ms_p90": f"{r['ms_p90']:.2f}", "threads": str(r["threads"]),
                      "agents_per_frame": f"{r['agents_per_frame']:.1f}"}
     text = html.read_text()
-    assert "1.15x" in text  # sa 4.6 ms / predictor 4.0 ms
+    assert "1.15x" in text  # sa 4.6 ms / predictor 4.0 ms, both eager
+    assert "1.20x" in text  # through the plan: sa 3.0 ms / predictor 2.5 ms
+    assert "Ours (self-awareness) (inference plan)" in text and "Ours (self-awareness) (eager)" in text
 
 
 def test_paper_tables_beside_and_labelled(built):

@@ -83,12 +83,16 @@ def available_methods(run_dir: str | Path) -> list[str]:
     return out + [b.name for b in REGISTRY.values() if b.checkpoints(lay)]
 
 
-def load_runner(run_dir: str | Path, method: str, device: str = "auto") -> Runner:
-    """A runner by name: predictor, a baseline of ``REGISTRY`` or sa:<variant>."""
+def load_runner(run_dir: str | Path, method: str, device: str = "auto", plan: bool = False) -> Runner:
+    """A runner by name: predictor, a baseline of ``REGISTRY`` or sa:<variant>.
+
+    ``plan=True``: the predictor and sa:<variant> run through the frozen predictor's inference plan
+    where one applies (``runner.path == "plan"``); baselines have none and run eagerly.
+    """
     if method.startswith("sa:"):  # variant names keep their dashes
-        return sa_runner(run_dir, method[3:], device)
+        return sa_runner(run_dir, method[3:], device, plan)
     if canonical(method) == "predictor":
-        return predictor_runner(run_dir, device)
+        return predictor_runner(run_dir, device, plan)
     if canonical(method) not in REGISTRY:
         raise ValueError(f"unknown method {method!r}; expected one of {sorted(['predictor', *REGISTRY])} or sa:<variant>")
     return REGISTRY[canonical(method)].runner(run_dir, device)
