@@ -9,7 +9,8 @@ model call alone on the online batch. Checks that the online trajectories and
 estimates equal the eager runner's for the reported agents (to 1e-5).
 ``torch.set_num_threads(--threads)``; CPU. Prints p50 / p95 / p99 / max (ms),
 the ratios online / eager and the load average (other processes on a 2-core
-machine inflate multi-thread timings badly).
+machine inflate multi-thread timings badly), and the model call's arithmetic floor: its matmul and
+convolution FLOPs (``FlopCounterMode``) over this CPU's measured float32 GEMM rate.
 
 Then, for the predictor + SA module alone (eager against the frozen
 inference plan of :mod:`satp.models.fast`, round-robin): one frame with every
@@ -62,7 +63,7 @@ def main() -> None:
     p = SelfAwarePredictor.from_run(run, method=a.method, variant=a.variant, device="cpu", dataset=ds)
     name = f"sa:{p.method.variant}" if p.method.method == "sa" else (
         "predictor" if p.method.method == "predictor" else baseline(p.method.method).name)
-    eager = load_runner(run, name, "cpu")
+    eager = load_runner(run, name, "cpu", plan=False)
     frames = raw_frames(tracks)[: a.frames]
     load0 = os.getloadavg()
     t_all, t_pred, t_eager, t_model, n_agents, maxdiff = [], [], [], [], [], 0.0
@@ -108,10 +109,40 @@ def main() -> None:
         print(f"ratio online/eager (predicting frames): p50 {r50:.2f}x, p99 {r99:.2f}x")
         ok = np.median(t_pred) <= 3.0 and np.percentile(t_pred, 99) <= 5.0
         print(f"target p50 <= 3 ms and p99 <= 5 ms per predicting frame: {'met' if ok else 'NOT met'}")
-    # the plan is a reordering of the eager sums, 3x closer to the float64 function (tests/online/test_equality.py)
-    print(f"max |online - eager| over trajectories and estimates: {maxdiff:.2e} m (tolerance 2.5e-5)")
+    # the plan is a reordering of the eager sums (tests/models/test_fast.py); the batch pipeline runs it too
+    print(f"max |online - eager| over trajectories and estimates: {maxdiff:.2e} m (float rounding of the eager "
+          "path; online = the batch pipeline's tables to 1e-5 m: tests/online/test_equality.py)")
+    if t_model:
+        _arithmetic(p, np.median(t_model), a.threads)
     if p.method.method == "sa":
         _model_only(run, p.method.variant)
+
+
+def _arithmetic(p, model_ms: float, threads: int) -> None:
+    """The model call's arithmetic against this CPU's float32 GEMM rate: the floor a faster path cannot pass.
+
+    FLOPs of the last online batch by ``torch.utils.flop_counter.FlopCounterMode`` (matmuls and
+    convolutions only; elementwise work is not counted, so the floor is an underestimate), and the
+    GEMM rate of one 1024 x 1024 x 1024 float32 product on ``threads`` threads (MKL), the best case;
+    the model's small products (22 x 60 x 180 per GRU step) run below it.
+    """
+    from torch.utils.flop_counter import FlopCounterMode
+
+    fc = FlopCounterMode(display=False)
+    with fc, torch.inference_mode():
+        p.method.fn(p.last_batch)
+    flops = fc.get_total_flops()
+    x, y = torch.randn(1024, 1024), torch.randn(1024, 1024)
+    for _ in range(3):
+        x @ y
+    t0, reps = time.perf_counter(), 20
+    for _ in range(reps):
+        x @ y
+    peak = 2 * 1024 ** 3 * reps / (time.perf_counter() - t0)
+    print(f"arithmetic of the last predicting frame ({int(p.last_batch['present'].sum())} agents, V = {p.V}): "
+          f"{flops / 1e6:.0f} MFLOP in matmuls and convolutions; float32 GEMM peak here ({threads} threads, "
+          f"1024^3): {peak / 1e9:.1f} GFLOP/s, so >= {flops / peak * 1e3:.2f} ms at peak; the model call "
+          f"(p50 {model_ms:.2f} ms) runs at {flops / model_ms / 1e6:.1f} GFLOP/s")
 
 
 def _full_frame(batch: dict) -> dict:

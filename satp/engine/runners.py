@@ -48,9 +48,9 @@ def flat_idx(mask: torch.Tensor) -> torch.Tensor:
     return mask.reshape(-1).nonzero(as_tuple=False).squeeze(1)
 
 
-def predictor_runner(run_dir: str | Path, device: str = "auto", plan: bool = False) -> Runner:
-    """The plain stage-1 predictor (trajectories only); ``plan=True``: through its inference plan where one
-    applies (GRIP++; ``runner.path`` says which path runs)."""
+def predictor_runner(run_dir: str | Path, device: str = "auto", plan: bool = True) -> Runner:
+    """The plain stage-1 predictor (trajectories only), through its inference plan where one applies
+    (GRIP++; ``plan=False``: the eager modules, for the benchmark; ``runner.path`` says which runs)."""
     adapter, meta = load_predictor(run_dir, device)
     p = inference_plan(adapter) if plan else None
 
@@ -63,10 +63,11 @@ def predictor_runner(run_dir: str | Path, device: str = "auto", plan: bool = Fal
                   "eager" if p is None else "plan")
 
 
-def sa_runner(run_dir: str | Path, variant: str, device: str = "auto", plan: bool = False) -> Runner:
+def sa_runner(run_dir: str | Path, variant: str, device: str = "auto", plan: bool = True) -> Runner:
     """Predictor + self-awareness module (:func:`satp.engine.frozen.load_sa`): ``est`` (N, T_f) is the
     module's per-step error estimate (m, :func:`satp.models.sa.step_estimates`), as its diagnostics hold.
-    ``plan=True``: the frozen pair through its inference plan where one applies (the online path)."""
+    The frozen pair runs through its inference plan where one applies (the online API's path too);
+    ``plan=False``: the eager modules, for the benchmark's comparison."""
     adapter, pmeta = load_predictor(run_dir, device)
     module = load_sa(run_dir, variant, device)
     label = module.cfg.label
@@ -104,6 +105,30 @@ def inference_plan(adapter, module: SAModule | None = None) -> InferencePlan | N
 def _graph(batch: dict):
     """The fixed-graph function for the plan's path: one sample's from its present agents only (equal)."""
     return fixed_graph_one if batch["present"].shape[0] == 1 else fixed_graph
+
+
+class PlannedPredictor:
+    """A frozen GRIP++ adapter whose ``predict`` runs through its :class:`~satp.models.fast.InferencePlan`.
+
+    Every other attribute is the adapter's. The cache stage predicts through it, and the online
+    API does too, so the batch pipeline's trajectories and the online ones are one function
+    (equal to float rounding, ``tests/online/test_equality.py``).
+    """
+
+    def __init__(self, adapter, plan: InferencePlan):
+        self.adapter, self.plan = adapter, plan
+
+    def predict(self, batch: dict, slots: str = "target") -> PredictorOutput:
+        return predict_planned(self.adapter, self.plan, batch, slots)
+
+    def __getattr__(self, name: str):
+        return getattr(self.adapter, name)
+
+
+def frozen_predictor(adapter):
+    """``adapter`` for frozen inference: a :class:`PlannedPredictor` where a plan applies, else ``adapter``."""
+    plan = inference_plan(adapter)
+    return adapter if plan is None else PlannedPredictor(adapter, plan)
 
 
 def predict_planned(adapter, plan: InferencePlan, batch: dict, slots: str = "target") -> PredictorOutput:

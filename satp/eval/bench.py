@@ -40,7 +40,7 @@ from satp.contracts.layout import RunLayout
 from satp.contracts.methods import SA_DEFAULT
 from satp.contracts import schemas
 from satp.console import progress, say
-from satp.stages.baselines import Runner, available_methods, load_runner
+from satp.stages.baselines import available_methods, load_runner
 from satp.io import git_commit, write_parquet
 from satp.contracts.paths import run_data_dir
 from satp.engine.batches import data_hash, gather_batch, windows_path
@@ -141,7 +141,7 @@ def bench_inference(run_dir: str | Path, frames: int = 200, threads: int = 2, de
     try:
         torch.set_num_threads(threads)
         for dev in _devices(device):
-            runners = {(m, "eager"): load_runner(run_dir, m, str(dev)) for m in names}
+            runners = {(m, "eager"): load_runner(run_dir, m, str(dev), plan=False) for m in names}
             for m in names:
                 if m == "predictor" or m.startswith("sa:"):
                     r = load_runner(run_dir, m, str(dev), plan=True)

@@ -1,9 +1,11 @@
 """Inference plan of a frozen :class:`~satp.models.grip.GripPredictor`: the same function, less work.
 
-The online predictor (:mod:`satp.online`) and the inference benchmark run the
-frozen predictor once per frame (one sample, V = 120 slots, a few dozen of them
-occupied). There the encoder is bound by arithmetic, the decoders by per-call
-overhead. :class:`InferencePlan` is built once from the eval-mode weights and
+The online predictor (:mod:`satp.online`) runs the frozen predictor once per
+frame (one sample, V = 120 slots, a few dozen of them occupied). Both halves
+are mostly arithmetic there, not per-operator overhead: a 22-agent frame is
+about 196 MFLOP of matmuls and convolutions (``FlopCounterMode``), and the
+stacked decoders took 0.9 ms at 1 agent and 3.6 ms at 22 (2 threads,
+2026-12-18). :class:`InferencePlan` is built once from the eval-mode weights and
 computes the encoder and decoders exactly as :meth:`GripPredictor.encode` and
 :func:`~satp.models.grip.fused_seq2seq` do, up to float rounding
 (the online tests hold it to 1e-5 m against the batch pipeline), with:
@@ -24,8 +26,11 @@ computes the encoder and decoders exactly as :meth:`GripPredictor.encode` and
   step loop compiled by TorchScript.
 
 The plan holds copies of the weights: build it after the weights are final
-(frozen models only) and build it again if they change. Training, MC dropout
-and the batch pipeline use the modules themselves.
+(frozen models only) and build it again if they change. The frozen predictor's
+inference runs through it everywhere (the cache stage, the predictor and SA
+runners of the diagnostics stages, the online API), so batch and online numbers
+are one function; training, MC dropout, MU, the ensemble and the AE use the
+modules themselves, and the benchmarks time both paths.
 """
 
 from __future__ import annotations

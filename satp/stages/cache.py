@@ -37,6 +37,7 @@ from satp.models.cv import ConstantVelocity
 from satp.contracts.outputs import table_path, write_predictions
 from satp.contracts.paths import run_data_dir
 from satp.engine.frozen import load_predictor
+from satp.engine.runners import frozen_predictor
 from satp.engine.batches import agent_rows, data_hash, gather_batch, packed_hist, to_world
 from satp.contracts.window_store import WindowStore
 
@@ -155,15 +156,17 @@ def build_cache_for(run_dir: str | Path, data_dir: str | Path, out_run_dir: str 
     run_dir, out_run_dir = Path(run_dir), Path(out_run_dir)
     windows = DataLayout(data_dir).windows
     adapter, pmeta = load_predictor(run_dir, device)
+    predictor = frozen_predictor(adapter)  # the online API's path: one function, batch and online
     cache_dir = RunLayout(out_run_dir).cache
     manifest = make_manifest("cache", {"windows": data_hash(windows), "predictor": pmeta["checkpoint_hash"]},
-                             {"batch_size": batch_size, "device": adapter.device.type})
+                             {"batch_size": batch_size, "device": adapter.device.type,
+                              "inference": "eager" if predictor is adapter else "plan"})
     outputs = [table_path(out_run_dir, "predictions", m) for m in ("predictor", "cv")]
     if not force and manifest_matches(cache_dir / "manifest.json", manifest) and all(p.exists() for p in outputs):
         return {**read_json(cache_dir / "manifest.json").get("result", {}), "skipped": True}
     prov = {"predictor_checkpoint_hash": pmeta["checkpoint_hash"], "predictor_git_commit": pmeta.get("git_commit"),
             "predictor_epoch": pmeta.get("epoch"), "grip_config": pmeta["grip_config"]}
-    res = cache_predictor(adapter, windows, cache_dir, out_run_dir, "predictor", "default", batch_size, prov, quiet)
+    res = cache_predictor(predictor, windows, cache_dir, out_run_dir, "predictor", "default", batch_size, prov, quiet)
     cv = cache_predictor(ConstantVelocity(int(pmeta["grip_config"]["future"])), windows, None, out_run_dir, "cv",
                          "default", batch_size, {"baseline": "constant velocity"}, quiet)
     manifest["result"] = {"predictor": res, "cv": cv}

@@ -67,13 +67,13 @@ def test_threads_restored(bench):
 
 @pytest.mark.parametrize("method", ["predictor"])
 def test_plan_runner_is_the_eager_runners_function(bench, method):
-    """load_runner(plan=True) runs the inference plan (path "plan") and returns the eager runner's outputs."""
+    """load_runner runs the inference plan by default (path "plan"): the eager runner's outputs."""
     from satp.engine.batches import gather_batch
     from satp.stages.baselines import load_runner
 
     data, run, _ = bench
     store = WindowStore(data / "windows")
-    eager, planned = load_runner(run, method, "cpu"), load_runner(run, method, "cpu", plan=True)
+    eager, planned = load_runner(run, method, "cpu", plan=False), load_runner(run, method, "cpu")
     assert (eager.path, planned.path) == ("eager", "plan")
     for sid in np.sort(store.sample_ids("test"))[:3]:
         b = gather_batch(store, np.array([sid]))

@@ -3,8 +3,7 @@
 For every window of the record (t0 = its last history frame), the step that
 closes t0 must report each target agent of the window with the trajectory of
 ``predictions/<pred_method>__default.parquet`` and the estimate of
-``diagnostics/<method>__<variant>.parquet`` to 1e-5 m (trajectories of the
-GRIP++ predictor to 2.5e-5 m, see ``TOL_PRED``), and build the same model
+``diagnostics/<method>__<variant>.parquet`` to 1e-5 m, and build the same model
 inputs as ``DATA_DIR/windows`` (features, positions, slots, origin).
 """
 
@@ -18,12 +17,10 @@ from satp.contracts.window_store import WindowStore
 from satp.online import SelfAwarePredictor
 from satp.online.replay import raw_frames, read_raw_record
 
+#: the batch pipeline's cache stage and the online API both run the frozen predictor through its inference
+#: plan (satp.models.fast), so their trajectories are one function (an eager float32 path is 1.4e-5 m from
+#: the float64 function on an AVX-512 CPU, the plan 4.6e-6 m: tests/models/test_fast.py)
 TOL = 1e-5
-#: online, the frozen predictor runs through its inference plan (satp.models.fast), a reordering of the same
-#: sums: measured on 115 frames of this record, the batch pipeline's float32 trajectories are 1.4e-5 m from the
-#: float64 function and the plan's 4.6e-6 m, so the two float32 results may differ by their sum
-#: (tests/models/test_fast.py holds the plan to 1e-5 m of float64)
-TOL_PRED = 2.5e-5
 
 
 def _raw(smoke_out, dataset: str):
@@ -70,7 +67,7 @@ def _compare(res: dict, off: pl.DataFrame, has_est: bool) -> int:
         assert r.slot[i] == a["slot"]
         want = np.stack([a["pred_x"], a["pred_y"]], axis=1)
         assert r.pred.shape[1:] == (T, 2)
-        np.testing.assert_allclose(r.pred[i], want, rtol=0, atol=TOL_PRED)
+        np.testing.assert_allclose(r.pred[i], want, rtol=0, atol=TOL)
         if has_est:
             np.testing.assert_allclose(r.est[i], np.asarray(a["est"]), rtol=0, atol=TOL)
         n += 1

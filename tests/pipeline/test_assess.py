@@ -143,8 +143,10 @@ def test_predictor_and_sa_equal_running_them_directly(assessed, trained, tmp_pat
     from satp.engine.frozen import load_sa
 
     out, _, _ = assessed
-    adapter, _ = load_predictor(trained / "run", "cpu")
-    cache_predictor(adapter, out / "data" / "windows", tmp_path / "cache", tmp_path, quiet=True)
+    from satp.engine.runners import frozen_predictor
+
+    adapter, _ = load_predictor(trained / "run", "cpu")  # frozen inference: through its plan, as the cache stage
+    cache_predictor(frozen_predictor(adapter), out / "data" / "windows", tmp_path / "cache", tmp_path, quiet=True)
     mine = pl.read_parquet(out / "run" / "predictions" / "predictor__default.parquet")
     direct = pl.read_parquet(tmp_path / "predictions" / "predictor__default.parquet")
     assert mine.equals(direct)

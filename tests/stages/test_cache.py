@@ -51,7 +51,9 @@ def test_cache_equals_fresh_forward_pass(run):
     with torch.no_grad():
         out = model.predict(batch, "target")
     np.testing.assert_allclose(cache.array("pred"), out.pred_rel.numpy(), rtol=0, atol=1e-5)
-    np.testing.assert_allclose(cache.array("graph_features"), out.feature.numpy(), rtol=0, atol=1e-5)
+    # the cache runs the frozen predictor's inference plan (BatchNorm folded, aggregation first): the eager
+    # modules' function to float rounding, relative for features of magnitude ~10 (measured 1.4e-6)
+    np.testing.assert_allclose(cache.array("graph_features"), out.feature.numpy(), rtol=1e-5, atol=1e-5)
     assert cache.array("graph_features").dtype == np.float32 and cache.array("graph_features").shape[1:] == (6, 64)
     last = np.asarray(store.array("hist_xy"))[s, :, -1, v]  # (M, 2)
     gt = np.asarray(store.array("fut_xy"))[s, :, :, v].transpose(0, 2, 1) - last[:, None]

@@ -83,11 +83,12 @@ def available_methods(run_dir: str | Path) -> list[str]:
     return out + [b.name for b in REGISTRY.values() if b.checkpoints(lay)]
 
 
-def load_runner(run_dir: str | Path, method: str, device: str = "auto", plan: bool = False) -> Runner:
+def load_runner(run_dir: str | Path, method: str, device: str = "auto", plan: bool = True) -> Runner:
     """A runner by name: predictor, a baseline of ``REGISTRY`` or sa:<variant>.
 
-    ``plan=True``: the predictor and sa:<variant> run through the frozen predictor's inference plan
-    where one applies (``runner.path == "plan"``); baselines have none and run eagerly.
+    The predictor and sa:<variant> run through the frozen predictor's inference plan where one
+    applies (``runner.path == "plan"``; ``plan=False``: eagerly, for the benchmark); baselines have
+    none and run eagerly.
     """
     if method.startswith("sa:"):  # variant names keep their dashes
         return sa_runner(run_dir, method[3:], device, plan)
