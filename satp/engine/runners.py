@@ -52,15 +52,15 @@ def predictor_runner(run_dir: str | Path, device: str = "auto", plan: bool = Tru
     """The plain stage-1 predictor (trajectories only), through its inference plan where one applies
     (GRIP++; ``plan=False``: the eager modules, for the benchmark; ``runner.path`` says which runs)."""
     adapter, meta = load_predictor(run_dir, device)
-    p = inference_plan(adapter) if plan else None
+    predictor = frozen_predictor(adapter) if plan else adapter
 
     def fn(batch: dict, slots: str = "target") -> dict:
         with torch.no_grad():
-            out = adapter.predict(batch, slots) if p is None else predict_planned(adapter, p, batch, slots)
+            out = predictor.predict(batch, slots)
             return {"pred_rel": out.pred_rel, "idx": out.idx}
 
     return Runner("predictor", count_parameters(adapter.model), fn, {"predictor": meta["checkpoint_hash"]},
-                  "eager" if p is None else "plan")
+                  "eager" if predictor is adapter else "plan")
 
 
 def sa_runner(run_dir: str | Path, variant: str, device: str = "auto", plan: bool = True) -> Runner:

@@ -36,7 +36,7 @@ import torch
 
 from satp.contracts.methods import SA_DEFAULT, canonical, parse_variant
 from satp.engine.frozen import load_joint_adapter, load_predictor, load_sa
-from satp.engine.runners import inference_plan, predict_planned, predict_with_sa
+from satp.engine.runners import frozen_predictor, inference_plan, predict_with_sa
 from satp.models.sa import step_estimates
 from satp.stages.baselines import DIAG_METHODS, REGISTRY, baseline, load_runner
 
@@ -84,12 +84,11 @@ def load_method(run_dir: str | Path, method: str = "sa", variant: str | None = N
     if variant not in (None, "default"):
         raise ValueError(f"method {m} has no variants (got variant {variant!r}); variants are for method sa")
     if m == "predictor":
-        adapter, _ = load_predictor(run_dir, device)
-        plan = inference_plan(adapter)
+        predictor = frozen_predictor(load_predictor(run_dir, device)[0])
 
         def fn_p(batch: dict) -> dict:
             with torch.inference_mode():
-                out = adapter.predict(batch, "target") if plan is None else predict_planned(adapter, plan, batch)
+                out = predictor.predict(batch, "target")
             return {"pred_rel": out.pred_rel, "idx": out.idx, "est": None}
 
         return Method("predictor", "default", "predictor", fn_p, False)
