@@ -56,33 +56,37 @@ def test_plan_features_equal_the_encoder(B, n):
     scale = exact.abs().max()
     err_plan, err_eager = (got.double() - exact).abs().max() / scale, (want.double() - exact).abs().max() / scale
     print(f"relative error vs float64: plan {err_plan:.2e}, eager {err_eager:.2e}")
-    assert err_plan < 1e-6  # float32 rounding only
-    assert err_plan <= 1.5 * err_eager  # at least as close to the function as the eager encoder
+    # float32 rounding only (eps32 = 1.2e-7; measured 4-6e-7 on an AVX2 and an AVX-512 CPU, eager alike): the bound
+    # is against float64, never against the eager float32 path, whose rounding differs from CPU to CPU
+    assert err_plan < 1e-6
 
 
-def test_plan_predictions_match_float64_to_1e5_m_and_the_sa_module_fuses():
+def test_plan_decoding_matches_float64_to_1e5_m_and_the_sa_module_fuses():
+    """The plan's stacked decoders (three predictor decoders + the SA module's) against the same decoders in
+    float64, fed the plan's own features at a trained predictor's scale (|feature| <= 20).
+
+    Random weights give features of ~5e4, where one float32 rounding of a feature (~3e-3) alone moves a
+    trajectory by 1e-5..1e-4 m depending on the CPU's kernels; the encoder's rounding is bounded relative to
+    float64 in test_plan_features_equal_the_encoder, the end-to-end 1e-5 m on a trained predictor in
+    tests/online/test_equality.py. Measured here: <= 1.5e-6 m over 8 frames (float32 rounding of 6 GRU steps)."""
     m = _model()
     sa = SAModule(SAConfig(feature_dim=64, history=T, future=6)).eval()
     x, A, present = _frame(1, 30)
     idx = present.reshape(-1).nonzero().squeeze(1)
     plan = InferencePlan(m, (sa.gf,))
-    m64 = copy.deepcopy(m).double()
+    decoders64 = [copy.deepcopy(d).double() for d in [*m.decoders, sa.gf]]
     with torch.no_grad():
-        disp64, _, _ = m64(x.double(), A.double(), present)
         feat = plan.features(x, A, idx)
+        feat = feat * (20.0 / feat.abs().max())
         last = m.pack(x[:, :2, -1:], idx)
-        outs = plan.decode(torch.stack([feat] * 3 + [feat]), torch.stack([last] * 4))
-        eager = fused_seq2seq([*m.decoders, sa.gf], torch.stack([m.pack(m.encode(x, A), idx)] * 4),
-                              torch.stack([last] * 4), 6)
+        outs = plan.decode(torch.stack([feat] * 4), torch.stack([last] * 4))
+        exact = fused_seq2seq(decoders64, torch.stack([feat.double()] * 4), torch.stack([last.double()] * 4), 6)
     assert outs.shape == (4, 30, 6, 2)
-    exact = disp64.cumsum(1)
-    err_plan = (outs[:3].mean(0).cumsum(1).double() - exact).abs().max()
-    err_eager = (eager[:3].mean(0).cumsum(1).double() - exact).abs().max()
-    print(f"trajectory error vs float64: plan {err_plan:.2e} m, eager {err_eager:.2e} m")
-    # random weights give features of ~300 (a trained predictor's are ~20), where float32 rounding is
-    # amplified: same order as eager here; tests/online/test_equality.py checks a trained predictor to 1e-5 m
-    assert err_plan <= 2 * err_eager
-    torch.testing.assert_close(outs, eager, rtol=1e-3, atol=1e-3)
+    err_traj = (outs[:3].mean(0).cumsum(1).double() - exact[:3].mean(0).cumsum(1)).abs().max()
+    err_sa = (outs[3].double() - exact[3]).abs().max()
+    print(f"error vs float64: trajectory {err_traj:.2e} m, SA decoder {err_sa:.2e}")
+    assert err_traj < 1e-5
+    assert err_sa < 1e-5
 
 
 def test_lean_gru_step_is_the_gru_step():

@@ -157,9 +157,10 @@ def test_the_inference_plan_is_within_1e5_m_of_the_float64_predictor(smoke_out, 
             frames += 1
     assert frames > 50
     # measured: plan 4.6e-6 m, eager float32 1.4e-5 m on an AVX-512 Intel CPU; 5.1e-6 and 4.9e-6 m
-    # on an AVX2 AMD EPYC (the kernels round differently): the plan's rounding is of the eager path's order
+    # on an AVX2 AMD EPYC (the kernels round differently). Only the bound against float64 is asserted:
+    # one float32 path's rounding against another's differs from CPU to CPU
+    print(f"max error vs float64 over {frames} frames: plan {err_plan:.2e} m, eager {err_eager:.2e} m")
     assert err_plan < 1e-5
-    assert err_plan < 2 * err_eager
 
 
 def test_mondrian_radius_matches_calibrate(smoke_out, smoke_run):
