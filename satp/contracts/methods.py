@@ -31,6 +31,31 @@ METHOD_ORDER = ("sa", "mu_nmap", "mu_entropy", "mc_dropout", "ensemble", "ae",
                 "floor_speed", "floor_accel", "floor_path", "floor_fitted")
 
 
+#: Suffix of a variant trained with one seed of a multi-seed run (``[sa] seeds = [0, 1, 2]``): the SA
+#: variant ``concat-lstm-distance`` trained with seed 1 is ``concat-lstm-distance-seed1``, a baseline's
+#: ``default`` variant ``seed1``. A run without ``seeds`` trains once with the run seed, unsuffixed.
+SEED_PREFIX = "seed"
+
+
+def with_seed(variant: str, seed: int | None) -> str:
+    """The variant name of one seed's training (``None``: the unsuffixed single-seed name)."""
+    if seed is None:
+        return variant
+    if seed < 0:
+        raise ValueError(f"seed {seed}: expected an integer >= 0")
+    return f"{SEED_PREFIX}{seed}" if variant == DEFAULT_VARIANT else f"{variant}-{SEED_PREFIX}{seed}"
+
+
+def split_seed(variant: str) -> tuple[str, int | None]:
+    """Inverse of :func:`with_seed`: ``(variant without its seed, seed or None)``."""
+    head, _, tail = variant.rpartition("-")
+    if not head:
+        head, tail = DEFAULT_VARIANT, variant
+    if tail.startswith(SEED_PREFIX) and tail[len(SEED_PREFIX):].isdigit():
+        return head, int(tail[len(SEED_PREFIX):])
+    return variant, None
+
+
 def canonical(name: str) -> str:
     """A method name as stored (``mc-dropout`` is accepted for ``mc_dropout``)."""
     return name.strip().lower().replace("-", "_")
@@ -54,12 +79,15 @@ def variant_name(fusion: str = "concat", estimator: str = "lstm", label: str = "
 
 
 def parse_variant(variant: str) -> dict:
-    """Inverse of :func:`variant_name` -> {fusion, estimator, label, source, joint, frame, kinematics}."""
+    """Inverse of :func:`variant_name` -> {fusion, estimator, label, source, joint, frame, kinematics, seed}.
+
+    A seed suffix (:func:`with_seed`) is accepted and returned as ``seed`` (``None`` without one)."""
+    variant, seed = split_seed(variant)
     parts = variant.split("-")
     if len(parts) < 3:
         raise ValueError(f"SA variant {variant!r}: expected <fusion>-<estimator>-<label>[-src_X][-joint]")
     out = {"fusion": parts[0], "estimator": parts[1], "label": parts[2], "source": "train", "joint": False,
-           "frame": "world", "kinematics": False}
+           "frame": "world", "kinematics": False, "seed": seed}
     for p in parts[3:]:
         if p == "joint":
             out["joint"] = True
