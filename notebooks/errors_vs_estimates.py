@@ -98,15 +98,27 @@ for ds, s in summary.items():
 # %% [markdown]
 # ## True FDE against estimated FDE, per agent
 
+# %% [markdown]
+# The axes stop at the 99th percentile of each quantity (`SCATTER_Q`), so a few
+# outliers do not squeeze the bulk into a corner; the points beyond are counted
+# in the title, not dropped from any number above.
+
 # %%
+SCATTER_Q = 0.99
+x_lim = float(np.quantile(agents["score_fde"], SCATTER_Q)) * 1.05
+y_lim = float(np.quantile(agents["fde"], SCATTER_Q)) * 1.05
+n_out = int(((agents["score_fde"] > x_lim) | (agents["fde"] > y_lim)).sum())
 fig, ax = plt.subplots(figsize=(6, 5.5))
 for ds, g in agents.groupby("dataset"):
     ax.scatter(g["score_fde"], g["fde"], s=10, alpha=0.6, label=f"{ds} (n = {len(g)})")
-hi = float(max(agents["fde"].max(), agents["score_fde"].max())) * 1.05
+hi = max(x_lim, y_lim)
 ax.plot([0, hi], [0, hi], color="0.4", ls="--", lw=1, label="estimate = truth")
+ax.set_xlim(0, x_lim)
+ax.set_ylim(0, y_lim)
 ax.set_xlabel("estimated FDE (m)")
 ax.set_ylabel("true FDE (m)")
-ax.set_title(f"True vs estimated FDE - sa [{SA}]")
+ax.set_title(f"True vs estimated FDE - sa [{SA}]\n{n_out} of {len(agents)} agents beyond the "
+             f"{100 * SCATTER_Q:g}th percentile, off the axes")
 ax.legend()
 OUT.mkdir(parents=True, exist_ok=True)
 fig.savefig(OUT / "fde_scatter.png", dpi=90)

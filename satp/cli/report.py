@@ -10,16 +10,25 @@ import typer
 
 def report(
     run_dir: Path = typer.Argument(..., help="RUN_DIR (or the pipeline's out DIR with run/ inside)"),
-    out: Path = typer.Option(..., "--out", help="output folder; index.html is written inside"),
+    out: Optional[Path] = typer.Option(None, "--out", help="output folder; index.html is written inside"),
+    markdown: Optional[Path] = typer.Option(None, "--markdown", help="also (or only) write the results as "
+                                            "Markdown to this file (e.g. docs/results.md)"),
 ) -> None:
-    """Write a self-contained HTML report (Tables I-VI beside the paper's, figures, efficiency).
+    """Write a self-contained HTML report (verdict, Tables I-VI beside the paper's, figures, efficiency) and/or
+    the results as Markdown.
 
-    Example: satp report runs/demo/run --out reports/demo
+    Example: satp report runs/demo/run --out reports/demo --markdown docs/results.md
     """
-    from satp.report import build_report
+    if out is None and markdown is None:
+        raise ValueError("give --out DIR (HTML report) and/or --markdown FILE")
+    if out is not None:
+        from satp.report import build_report
 
-    path = build_report(run_dir, out)
-    typer.echo(str(path))
+        typer.echo(str(build_report(run_dir, out)))
+    if markdown is not None:
+        from satp.report.markdown import write_markdown
+
+        typer.echo(str(write_markdown(run_dir, markdown)))
 
 
 def query(

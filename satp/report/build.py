@@ -22,10 +22,12 @@ import polars as pl
 
 import satp
 from satp.contracts.layout import DataLayout, RunLayout
-from satp.contracts.methods import SA_DEFAULT
+from satp.contracts.methods import SA_DEFAULT, split_seed
 from satp.eval.bench import with_paths
 from satp.eval.evaluate import read_metrics
-from satp.io import atomic_path, file_hash, git_commit, make_manifest, tree_hash, write_json
+from satp.io import (
+    atomic_path, file_hash, git_commit, make_manifest, read_parquet_metadata, tree_hash, write_json,
+)
 from satp.report import figures, paper
 from satp.report.guarantees import guarantees_section
 from satp.report.budget import render_budgets, training_budgets
@@ -34,6 +36,9 @@ from satp.report.data import (
     run_facts,
 )
 from satp.report.page import img, json_details, kv_table, page, section
+from satp.report.calibration import calibration_html
+from satp.report.results import headline
+from satp.report.verdict import headline_section, verdict_html
 from satp.report.tables import NOT_COMPUTED, TABLES, TITLES, render_paper, render_table
 from satp.contracts.window_store import WindowStore
 
@@ -55,12 +60,20 @@ def primary_sa_variant(metrics: pl.DataFrame | None, scores: pl.DataFrame | None
 
 
 def curve_methods(metrics: pl.DataFrame | None, scores: pl.DataFrame, sa_variant: str | None) -> list[tuple[str, str]]:
-    """(method, variant) pairs drawn in the cutoff figures: Table I's rows, the self-awareness module first."""
+    """(method, variant) pairs drawn in the cutoff figures: Table I's rows, the self-awareness module first; of a
+    multi-seed method, one seed (the unsuffixed one, else the lowest)."""
     have = set(scores.select("method", "variant").unique().rows())
     if metrics is not None and metrics.filter(pl.col("paper_table") == "I").height:
         pairs = set(metrics.filter(pl.col("paper_table") == "I").select("method", "variant").unique().rows()) & have
     else:
         pairs = {(m, v) for m, v in have if m != "sa" or v == sa_variant}
+    first: dict[tuple[str, str], tuple[int, str]] = {}  # one seed per (method, variant without seed): the lowest
+    for m, v in pairs:
+        base, seed = split_seed(v)
+        key = (-1 if seed is None else seed, v)
+        if (m, base) not in first or key < first[(m, base)]:
+            first[(m, base)] = key
+    pairs = {(m, k[1]) for (m, _), k in first.items()}
     return sorted(pairs, key=lambda p: (p[0] != "sa", method_rank(p[0]), p[1]))
 
 
@@ -98,7 +111,7 @@ def _run_section(run_dir: Path, facts: dict, date: str) -> str:
     return section("The run", "".join(out), "run")
 
 
-def _tables_section(metrics: pl.DataFrame | None, budgets: pl.DataFrame | None = None) -> str:
+def _tables_section(metrics: pl.DataFrame | None, budgets: pl.DataFrame | None = None, after_v: str = "") -> str:
     parts = []
     for t in TABLES:
         ours = render_table(metrics, t)
@@ -108,18 +121,39 @@ def _tables_section(metrics: pl.DataFrame | None, budgets: pl.DataFrame | None =
         )
         if t == "I":
             parts.append(f"<h3>Training budgets of the methods in Table I</h3>{render_budgets(budgets)}")
+        if t == "V" and after_v:
+            parts.append(after_v)
     cap = ("<p class='cap'>Cells of this run: AUCOC (m) / SAS as in the paper, then the bootstrap 95% CI of SAS, "
            "the mean error of the method's own trajectories and the number of agents. The paper's values were "
            "measured on the real SinD and INTERACTION VA data and are shown for reference only.</p>")
     return section("Tables I-VI", cap + "".join(parts), "tables")
 
 
+def replay_latency(folder: Path) -> dict:
+    """The latency of one replay folder over the frames that predicted: the ``predicting_steps`` statistics of
+    ``latency.parquet``'s metadata (:func:`satp.online.replay.replay`), with ``frames_all`` (raw frames streamed),
+    ``empty`` (frames where nothing was predicted) and ``over`` ('predicting' or, for a file without those
+    statistics, 'all': every frame, empty ones included)."""
+    lat = pl.read_parquet(folder / "latency.parquet").row(0, named=True)
+    pred = read_parquet_metadata(folder / "latency.parquet").get("predicting_steps")
+    out = dict(lat, frames_all=int(lat["frames"]), over="all", empty=None)
+    if isinstance(pred, dict) and "frames" in pred:
+        out.update({k: pred[k] for k in ("p50_ms", "p95_ms", "p99_ms", "max_ms", "agents_mean") if k in pred},
+                   frames=int(pred["frames"]), over="predicting", empty=int(lat["frames"]) - int(pred["frames"]))
+    return out
+
+
+def _ms(x) -> str:
+    return "n/a" if x is None or (isinstance(x, float) and np.isnan(x)) else f"{x:.2f}"
+
+
 def _replay_section(run_dir: Path, out_dir: Path) -> str:
     """Online replays (RUN_DIR/replay/<record>/, ``satp replay``): each animation is copied beside the report
-    (``replay/<record>.html``, self-contained) and linked, with its measured per-frame latency."""
+    (``replay/<record>.html``, self-contained) and linked, with its per-frame latency over the frames that
+    predicted (frames with nothing to predict are counted, not timed)."""
     rows = []
     for folder in sorted(p for p in RunLayout(run_dir).replay_root.glob("*") if (p / "latency.parquet").exists()):
-        lat = pl.read_parquet(folder / "latency.parquet").row(0, named=True)
+        lat = replay_latency(folder)
         link = "-"
         if (folder / "replay.html").exists():
             dest = out_dir / "replay" / f"{folder.name}.html"
@@ -127,19 +161,23 @@ def _replay_section(run_dir: Path, out_dir: Path) -> str:
             with atomic_path(dest) as tmp:
                 tmp.write_bytes((folder / "replay.html").read_bytes())
             link = f"<a href='replay/{escape(folder.name)}.html'>animation</a>"
-        rows.append(f"<tr><th class='rowh'>{escape(folder.name)}</th><td>{escape(str(lat['method']))} "
-                    f"{escape(str(lat['variant']))}</td><td>{lat['frames']}</td><td>{lat['agents_mean']:.1f}</td>"
-                    f"<td>{lat['p50_ms']:.2f}</td><td>{lat['p95_ms']:.2f}</td><td>{lat['p99_ms']:.2f}</td>"
-                    f"<td>{lat['max_ms']:.2f}</td><td>{escape(str(lat['device']))}, {lat['threads']} threads</td>"
+        empty = "not recorded (all frames timed)" if lat["empty"] is None else str(lat["empty"])
+        rows.append(f"<tr data-r='{escape(folder.name)}'><th class='rowh'>{escape(folder.name)}</th>"
+                    f"<td>{escape(str(lat['method']))} {escape(str(lat['variant']))}</td><td>{lat['frames_all']}</td>"
+                    f"<td>{empty}</td><td>{lat['frames']}</td><td>{lat['agents_mean']:.1f}</td>"
+                    f"<td>{_ms(lat['p50_ms'])}</td><td>{_ms(lat['p95_ms'])}</td><td>{_ms(lat['p99_ms'])}</td>"
+                    f"<td>{_ms(lat['max_ms'])}</td><td>{escape(str(lat['device']))}, {lat['threads']} threads</td>"
                     f"<td>{link}</td></tr>")
     if not rows:
         return ""
     body = ("<p>A raw record streamed frame by frame through the online API (<code>satp.online</code>; "
             "predicted paths, conformal radii, alarms, then the true future). Latency of every "
-            "<code>.step</code>, in ms, on this run's machine.</p><table class='eff'><thead><tr><th>record</th>"
-            "<th>method</th><th>raw frames</th><th>agents/frame</th><th>p50</th><th>p95</th><th>p99</th>"
+            "<code>.step</code> that predicted, in ms, on this run's machine; frames where no agent had enough "
+            "history to predict return at once and are counted (column 'empty'), not timed.</p>"
+            "<table class='eff'><thead><tr><th>record</th><th>method</th><th>raw frames</th><th>empty</th>"
+            "<th>predicting frames</th><th>agents predicted/frame</th><th>p50</th><th>p95</th><th>p99</th>"
             "<th>max</th><th>device</th><th></th></tr></thead><tbody>" + "".join(rows) + "</tbody></table>")
-    return section("Online replay", body)
+    return section("Online replay", body, "replay")
 
 
 def _efficiency_section(eff: pl.DataFrame | None) -> str:
@@ -235,7 +273,9 @@ def _figures_section(run_dir: Path, facts: dict, metrics, scores, sa_variant) ->
         out.append("<p class='cap'>Test split. Agents are removed in descending order of each method's score; the "
                    "curve is the mean error of those left. Random (the mean error) and optimal (score = true error) "
                    f"are for the trajectories diagnosed by {escape(display(ref[0])) if ref else '-'}; methods that "
-                   "diagnose their own trajectories (MU, MC dropout, ensemble) start at their own mean error.</p>")
+                   "diagnose their own trajectories (MU, MC dropout, ensemble) start at their own mean error. One colour "
+                   "per method family (floors brown), one line style per variant; a multi-seed method is drawn "
+                   "for one seed (its spread is in the headline table).</p>")
     out.append("<h3>SAS per future step</h3>")
     out.append(img(figures.sas_step_figure(metrics), "SAS per step"))
     out.append("<h3>SAS per agent group</h3>")
@@ -275,7 +315,11 @@ def build_report(run_dir: str | Path, out_dir: str | Path) -> Path:
     eff = read_optional(RunLayout(run_dir).efficiency)
     scores = agent_scores(run_dir)
     sa_variant = primary_sa_variant(metrics, scores)
-    body = (_run_section(run_dir, facts, date) + _tables_section(metrics, training_budgets(run_dir)) + _efficiency_section(eff)
+    budgets = training_budgets(run_dir)
+    head = headline(run_dir, metrics, budgets)
+    body = (verdict_html(head) + headline_section(head)
+            + _run_section(run_dir, facts, date) + _tables_section(metrics, budgets, calibration_html(run_dir))
+            + _efficiency_section(eff)
             + _figures_section(run_dir, facts, metrics, scores, sa_variant) + guarantees_section(run_dir, sa_variant)
             + _replay_section(run_dir, out_dir))
     meta = (f"Run <code>{escape(str(run_dir))}</code> · satp {escape(satp.__version__)} · commit "

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import base64
 import io
+import re
 
 import matplotlib
 
@@ -33,6 +34,42 @@ MAX_POINTS = 1500
 YELLOW = "#ffe98a"  # opaque, so overlapping circles read as one region
 COLORS = {"sa": "#d62728", "mu_nmap": "#9467bd", "mu_entropy": "#8c564b", "mc_dropout": "#1f77b4",
           "ensemble": "#2ca02c", "ae": "#ff7f0e", "joint": "#e377c2"}
+#: Fig. 4: one colour per method family; the variants (and members) of a family differ by line style.
+FAMILY_COLORS = {"sa": "#d62728", "joint": "#e377c2", "mu": "#9467bd", "mc_dropout": "#1f77b4",
+                 "ensemble": "#2ca02c", "ae": "#ff7f0e", "floor": "#8c564b"}
+#: Colours of families not listed above, in order of first appearance.
+EXTRA_COLORS = ("#17becf", "#bcbd22", "#7f7f7f", "#1a55a0", "#a05a2c", "#006d5b")
+LINE_STYLES = ("-", "--", "-.", ":", (0, (5, 1, 1, 1, 1, 1)), (0, (8, 2)), (0, (1, 1)), (0, (3, 1, 3, 3)),
+               (0, (6, 1, 1, 1)), (0, (2, 3)))
+
+
+def family(method: str, variant: str) -> str:
+    """The method family of a Fig. 4 series: ``floor`` (every ``floor_*``), ``mu`` (MU's NMaP and entropy),
+    ``joint`` (the single-stage SA variant), else the method itself (``sa``, ``mc_dropout``, ...)."""
+    if method.startswith("floor_"):
+        return "floor"
+    if method.startswith("mu_"):
+        return "mu"
+    if method == "joint" or (method == "sa" and variant.endswith("-joint")):
+        return "joint"
+    return method
+
+
+def series_styles(methods: list[tuple[str, str]]) -> dict[tuple[str, str], dict]:
+    """(method, variant) -> matplotlib kwargs (color, ls, lw): the family's colour, the i-th line style for the
+    i-th series of that family (in the order given). Distinct families never share a colour, and no two series
+    share a (colour, line style) pair while a family has at most ``len(LINE_STYLES)`` series."""
+    out, seen, extra = {}, {}, iter(EXTRA_COLORS * 4)
+    colors = dict(FAMILY_COLORS)
+    for m, v in methods:
+        fam = family(m, v)
+        if fam not in colors:
+            colors[fam] = next(extra)
+        i = seen.get(fam, 0)
+        seen[fam] = i + 1
+        out[(m, v)] = {"color": colors[fam], "ls": LINE_STYLES[i % len(LINE_STYLES)],
+                       "lw": 2.2 if fam == "sa" and i == 0 else 1.5}
+    return out
 
 
 def png_b64(fig: Figure, dpi: int = 110) -> str:
@@ -54,37 +91,47 @@ def _label(method: str, variant: str) -> str:
 
 
 def cutoff_figure(scores: pl.DataFrame, dataset: str, methods: list[tuple[str, str]]) -> str | None:
-    """Fig. 4 for one dataset: ADE and FDE panels; None when no method has agents there.
+    """Fig. 4 for one dataset as base64 PNG (:func:`cutoff_fig`); None when no method has agents there."""
+    fig = cutoff_fig(scores, dataset, methods)
+    return None if fig is None else png_b64(fig)
+
+
+def cutoff_fig(scores: pl.DataFrame, dataset: str, methods: list[tuple[str, str]]) -> Figure | None:
+    """Fig. 4 for one dataset: ADE and FDE panels, the legend below them (outside the axes).
 
     ``scores``: :func:`satp.report.data.agent_scores` rows. Random (the mean
     error, exactly) and optimal are drawn for the trajectories the first
     listed method diagnoses (the predictor's, for the self-awareness module);
     methods that diagnose their own trajectories start at their own mean error.
+    Colours and line styles: :func:`series_styles`.
     """
     d = scores.filter(pl.col("dataset") == dataset)
     present = [(m, v) for m, v in methods if d.filter((pl.col("method") == m) & (pl.col("variant") == v)).height]
     if not present:
         return None
-    fig = Figure(figsize=(11, 4.2), layout="constrained")
+    styles = series_styles(present)
+    fig = Figure(figsize=(11, 4.6 + 0.2 * ((len(present) + 2 + 2) // 3)), layout="constrained")
     axes = fig.subplots(1, 2)
     ref = d.filter((pl.col("method") == present[0][0]) & (pl.col("variant") == present[0][1]))
     for ax, kind in zip(axes, ("ade", "fde")):
         e = ref[kind].to_numpy()
         fr, opt = cutoff_curve(e, e)
-        ax.plot(*_thin(fr, opt), color="0.35", ls="--", lw=1.5, label="optimal")
-        ax.axhline(float(e.mean()), color="0.55", ls=":", lw=1.5, label="random")
+        ax.plot(*_thin(fr, opt), color="0.35", ls="--", lw=1.2, label="optimal", alpha=0.7)
+        ax.axhline(float(e.mean()), color="0.55", ls=":", lw=1.2, label="random")
         for m, v in present:
             g = d.filter((pl.col("method") == m) & (pl.col("variant") == v))
             fr, c = cutoff_curve(g[kind].to_numpy(), g[f"score_{kind}"].to_numpy())
-            ax.plot(*_thin(fr, c), lw=1.8, color=COLORS.get(m), label=_label(m, v))
+            lab = re.sub(r" \((no learning, )?beyond the paper\)", "", _label(m, v))
+            ax.plot(*_thin(fr, c), label=lab, **styles[(m, v)])
         ax.set_xlabel("fraction of agents removed (highest score first)")
         ax.set_ylabel(f"mean {kind.upper()} of the remaining agents (m)")
         ax.set_title(f"{DATASET_DISPLAY.get(dataset, dataset)} - {kind.upper()} (n = {ref.height})")
         ax.set_xlim(0, 1)
         ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
-    axes[1].legend(loc="upper right", fontsize=8)
-    return png_b64(fig)
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=3, fontsize=7.5)
+    return fig
 
 
 def sas_step_figure(metrics: pl.DataFrame | None) -> str | None:

@@ -318,11 +318,13 @@ def slice_table(sl: pl.DataFrame, method: str, variant: str) -> str:
 
 
 def guarantees_section(run_dir: Path, sa_variant: str | None = None) -> str:
-    """The "Guarantees and alarms" section of the report (a note when ``satp calibrate`` has not run)."""
+    """The "Guarantees and alarms" section of the report (a note when ``satp calibrate`` has not run). The
+    coverage table carries the anchor ``coverage`` (the verdict links to it)."""
     paths = {t: run_dir / f"{t}.parquet" for t in ("coverage", "alarms", "slices")}
-    if not all(p.exists() for p in paths.values()):
-        return section("Guarantees and alarms", NOT_RUN, "guarantees")
-    cov, al, sl = (pl.read_parquet(p) for p in paths.values())
+    if not paths["coverage"].exists():
+        return section("Guarantees and alarms", NOT_RUN.replace("<p ", "<p id='coverage' ", 1), "guarantees")
+    cov = pl.read_parquet(paths["coverage"])
+    al, sl = (pl.read_parquet(paths[t]) if paths[t].exists() else None for t in ("alarms", "slices"))
     alpha = ALPHA if (cov["alpha"] - ALPHA).abs().min() < 1e-9 else float(cov["alpha"].min())
     out = ["<p class='cap'>Conformal error bounds and failure alarms fitted on the calib split (held out from both "
            "training stages) and evaluated on the test split. Split conformal guarantees coverage of at least "
@@ -337,8 +339,11 @@ def guarantees_section(run_dir: Path, sa_variant: str | None = None) -> str:
            "<h3>Radius against coverage</h3>", img(radius_figure(cov, sa_variant), "radius against coverage"),
            "<p class='cap'>Each point is one alpha. Lower is tighter at the same coverage; black dashed: "
            "constant-radius conformal around the predictor's trajectories.</p>",
-           f"<h3>Bounds at alpha = {alpha:g}</h3>", coverage_table(cov, alpha),
-           "<h3>Failure detection</h3>"]
+           f"<h3 id='coverage'>Bounds at alpha = {alpha:g}</h3>", coverage_table(cov, alpha)]
+    if al is None or sl is None:
+        out.append('<p class="note">Failure alarms and scenario slices: not computed in this run.</p>')
+        return section("Guarantees and alarms", "".join(out), "guarantees")
+    out.append("<h3>Failure detection</h3>")
     scores = failure_scores(run_dir)
     if scores:
         for ds, shift in _datasets(al):

@@ -19,6 +19,11 @@ thead th{background:#e9edf2} th.rowh{text-align:left;background:#f3f5f8;font-wei
 td .main{display:block;font-weight:600;font-variant-numeric:tabular-nums;white-space:nowrap}
 td .ci{display:block;font-size:10.5px;color:#5d6875;white-space:nowrap}
 td.na{color:#9aa3ad}
+tr.na>td,tr.na>th{color:#9aa3ad;background:#f1f2f4}
+tr.under>td,tr.under>th{background:#fdeeee}
+b.bad{color:#b00020}
+section.verdict{background:#fff;border:2px solid #2d5f8a;border-radius:6px;padding:4px 18px 8px;margin:12px 0 18px}
+section.verdict h2{border:none;margin:10px 0 4px} section.verdict li{margin:3px 0;font-size:13.5px}
 .pair{display:flex;flex-wrap:wrap;gap:22px;align-items:flex-start}
 .pair>div{min-width:0}
 .lbl{font-size:11.5px;font-weight:700;text-transform:uppercase;letter-spacing:.04em;color:#2d5f8a;margin:2px 0}

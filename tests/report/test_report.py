@@ -39,6 +39,7 @@ class Page(HTMLParser):
         self.paper_tables: list[str] = []
         self.run_tables: list[str] = []
         self.links: list[str] = []
+        self.ids: set[str] = set()
         self._cell = self._eff = None
         self._field = None
         self._text = ""
@@ -59,6 +60,8 @@ class Page(HTMLParser):
             self.paper_tables.append(a["data-paper"])
         if tag == "table" and "data-table" in a:
             self.run_tables.append(a["data-table"])
+        if "id" in a:
+            self.ids.add(a["id"])
         for k in ("href", "src"):
             if k in a and tag not in ("img",):
                 self.links.append(a[k])
@@ -155,7 +158,9 @@ def test_images_present_and_decode(built):
         arr = mpimg.imread(io.BytesIO(base64.b64decode(src.split(",", 1)[1])), format="png")
         assert arr.ndim == 3 and arr.shape[0] > 200 and arr.shape[1] > 300
         assert arr.std() > 0.01  # not blank
-    assert page.links == []  # no scripts, stylesheets or links: self-contained
+    # no scripts, stylesheets or external links: self-contained; in-page links go to an element of the page
+    assert all(link.startswith("#") for link in page.links), page.links
+    assert page.links and {link[1:] for link in page.links} <= page.ids
 
 
 def test_run_section_counts(built):
