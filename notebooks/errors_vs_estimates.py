@@ -99,14 +99,15 @@ for ds, s in summary.items():
 # ## True FDE against estimated FDE, per agent
 
 # %% [markdown]
-# The axes stop at the 99th percentile of each quantity (`SCATTER_Q`), so a few
-# outliers do not squeeze the bulk into a corner; the points beyond are counted
-# in the title, not dropped from any number above.
+# The axes stop at the 99th percentile of each quantity (`SCATTER_Q`; numpy's
+# "lower" method, an observed value, so a single outlier never sets the limit),
+# so a few outliers do not squeeze the bulk into a corner; the points beyond are
+# counted in the title, not dropped from any number above.
 
 # %%
 SCATTER_Q = 0.99
-x_lim = float(np.quantile(agents["score_fde"], SCATTER_Q)) * 1.05
-y_lim = float(np.quantile(agents["fde"], SCATTER_Q)) * 1.05
+x_lim = float(np.quantile(agents["score_fde"], SCATTER_Q, method="lower")) * 1.05
+y_lim = float(np.quantile(agents["fde"], SCATTER_Q, method="lower")) * 1.05
 n_out = int(((agents["score_fde"] > x_lim) | (agents["fde"] > y_lim)).sum())
 fig, ax = plt.subplots(figsize=(6, 5.5))
 for ds, g in agents.groupby("dataset"):
@@ -122,6 +123,7 @@ ax.set_title(f"True vs estimated FDE - sa [{SA}]\n{n_out} of {len(agents)} agent
 ax.legend()
 OUT.mkdir(parents=True, exist_ok=True)
 fig.savefig(OUT / "fde_scatter.png", dpi=90)
+scatter_limits = (ax.get_xlim(), ax.get_ylim())
 
 # %% [markdown]
 # ## Mean true and estimated error per future step and agent group
