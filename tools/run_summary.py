@@ -1,6 +1,9 @@
 """Print a finished run's figures as Markdown: budgets, trajectories, headline SAS, coverage at one alpha.
 
-The README's result tables are made with it, so that every number there is one a run wrote.
+The README's result tables were made with it, so that every number there is one a run wrote. The
+seed-aware results document (verdict, headline with mean and spread over seeds, budgets with the
+under-trained flag, coverage; commit, machine, seeds and date) is ``satp report RUN --markdown FILE``
+(satp/report/markdown.py), which docs/results.md is generated with.
 
 Usage: python tools/run_summary.py RUN_DIR [--alpha 0.1]
   e.g. python tools/run_summary.py runs/demo/run

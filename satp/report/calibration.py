@@ -47,6 +47,25 @@ def step_calibration(run_dir: Path, split: str = "test") -> pl.DataFrame | None:
     return df if df.height else None
 
 
+def _overall(rows) -> tuple[float, float]:
+    """(mean estimate, mean error) over every agent-step of a row's per-step groups (weighted by ``n``)."""
+    rows = list(rows)
+    n = sum(r["n"] for r in rows)
+    return sum(r["est"] * r["n"] for r in rows) / n, sum(r["err"] * r["n"] for r in rows) / n
+
+
+def overall_calibration(run_dir: Path) -> list[dict]:
+    """One dict per (method, variant, dataset): mean estimate and mean error (m) over every test agent-step."""
+    df = step_calibration(run_dir)
+    if df is None:
+        return []
+    g = (df.group_by("method", "variant", "dataset")
+         .agg(((pl.col("est") * pl.col("n")).sum() / pl.col("n").sum()).alias("est"),
+              ((pl.col("err") * pl.col("n")).sum() / pl.col("n").sum()).alias("err")))
+    return sorted(g.iter_rows(named=True), key=lambda r: (method_rank(r["method"]), r["variant"],
+                                                          dataset_rank(r["dataset"])))
+
+
 def calibration_html(run_dir: Path) -> str:
     """The calibration table (id ``calibration``): one row per (method, variant, dataset), per step
     'estimate / true error' in m, and the ratio of the mean estimate to the mean error at the last step (FDE)."""
@@ -57,7 +76,7 @@ def calibration_html(run_dir: Path) -> str:
     steps = sorted(df["step"].unique().to_list())
     last = steps[-1]
     head = ("<tr><th>method</th><th>dataset</th>" + "".join(f"<th>step {k} ({0.5 * k:.1f} s)</th>" for k in steps)
-            + f"<th>estimate / error at step {last}</th></tr>")
+            + f"<th>estimate / error at step {last}</th><th>all steps: mean estimate / mean error</th></tr>")
     keys = sorted(df.select("method", "variant", "dataset").unique().rows(),
                   key=lambda k: (method_rank(k[0]), k[1], dataset_rank(k[2])))
     body = []
@@ -68,8 +87,10 @@ def calibration_html(run_dir: Path) -> str:
         r = g.get(last)
         ratio = "-" if r is None or not r["err"] else f"{r['est'] / r['err']:.2f}x"
         name = m if v == "default" else f"{m} [{v}]"
+        est, err = _overall(g.values())
         body.append(f"<tr data-cal='{escape(m)}|{escape(v)}|{escape(ds)}'><th class='rowh'>{escape(name)}</th>"
-                    f"<td>{escape(DATASET_DISPLAY.get(ds, ds))}</td>{cells}<td><b>{ratio}</b></td></tr>")
+                    f"<td>{escape(DATASET_DISPLAY.get(ds, ds))}</td>{cells}<td><b>{ratio}</b></td>"
+                    f"<td>{est:.2f} / {err:.2f} m ({est / err:.2f}x)</td></tr>")
     cap = ("<p class='cap'>Test split, mean over agent-steps: the method's raw estimate / the true error of the "
            "trajectory it diagnoses, in metres. SAS (Tables I-V) depends only on the order of the estimates, not on "
            "their scale, so it cannot show this: a ratio below 1 means the raw estimate underestimates the error "

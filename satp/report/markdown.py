@@ -10,7 +10,6 @@ the training budgets and the coverage at alpha = 0.1. Every number is read from 
 from __future__ import annotations
 
 import datetime as _dt
-import json
 import os
 import platform
 from pathlib import Path
@@ -21,6 +20,8 @@ from satp.contracts.layout import RunLayout
 from satp.eval.evaluate import read_metrics
 from satp.io import atomic_path, git_commit, read_parquet_metadata
 from satp.report.budget import training_budgets
+from satp.report.calibration import overall_calibration
+from satp.report.data import run_facts
 from satp.report.results import Headline, headline, spread
 from satp.report.verdict import _md_cell, headline_tables, label, table_md, verdict_items
 
@@ -36,22 +37,22 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine() or "unknown"
 
 
-def _seeds_line(h: Headline, run_json: dict) -> str:
+def _seeds_line(h: Headline, recorded: dict) -> str:
+    """The seeds: those recorded in run.json and the config.json files, then the methods with several."""
     multi = []
     if h.sas is not None:
         s = h.sas.filter(pl.col("n_seeds") > 1).select("method", "base", "seeds").unique(["method", "base"])
         for r in s.sort("method", "base").iter_rows(named=True):
             seeds = ", ".join("run seed" if x is None else str(x) for x in r["seeds"])
             multi.append(f"{label(r['method'], r['base'])}: {seeds}")
-    run_seed = run_json.get("seed", "not recorded")
+    rec = ", ".join(f"{k} = {v}" for k, v in sorted(recorded.items())) or "none recorded"
     if not multi:
-        return f"run seed {run_seed}; every method trained with one seed (one seed: no spread)"
-    return f"run seed {run_seed}; several seeds: " + "; ".join(multi) + "; every other method one seed"
+        return f"{rec}; every method trained with one seed (one seed: no spread)"
+    return f"{rec}; several seeds: " + "; ".join(multi) + "; every other method one seed"
 
 
 def provenance(run_dir: Path, h: Headline, date: str) -> list[tuple[str, str]]:
     """(field, value) rows of the document's provenance table."""
-    run_json = json.loads((run_dir / "run.json").read_text()) if (run_dir / "run.json").exists() else {}
     eff = RunLayout(run_dir).efficiency
     meta = read_parquet_metadata(eff) if eff.exists() else {}
     rows = [("run", str(run_dir.resolve())), ("document generated (UTC)", date),
@@ -64,7 +65,7 @@ def provenance(run_dir: Path, h: Headline, date: str) -> list[tuple[str, str]]:
         e = pl.read_parquet(eff).select("device", "threads").unique().sort("device")
         devs = ", ".join(f"{r['device']} ({r['threads']} threads)" for r in e.iter_rows(named=True))
         rows.append(("machine (the run's timings)", f"{meta.get('machine', 'unknown')}; {devs}"))
-    rows.append(("seeds", _seeds_line(h, run_json)))
+    rows.append(("seeds", _seeds_line(h, run_facts(run_dir)["seeds"])))
     return rows
 
 
@@ -93,6 +94,19 @@ def _budget_md(h: Headline) -> list[str]:
     return lines + ["", "Under-trained: fewer than half the predictor's optimiser steps.", ""]
 
 
+def _calibration_md(run_dir: Path) -> list[str]:
+    rows = overall_calibration(run_dir)
+    if not rows:
+        return ["Not computed in this run (no error estimates in metres).", ""]
+    lines = ["Mean over every test agent-step; SAS ignores this scale (ratio below 1: the raw estimate "
+             "underestimates the error; the conformal radius rescales it).", "",
+             "| method | dataset | mean estimate (m) | mean error (m) | estimate / error |", "|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {_md_cell(label(r['method'], r['variant']))} | {r['dataset']} | {r['est']:.3f} | "
+                     f"{r['err']:.3f} | {r['est'] / r['err']:.2f}x |")
+    return lines + [""]
+
+
 def results_markdown(run_dir: str | Path, date: str | None = None) -> str:
     """The Markdown document of RUN_DIR (or a pipeline out DIR with ``run/`` inside)."""
     run_dir = Path(run_dir)
@@ -111,6 +125,7 @@ def results_markdown(run_dir: str | Path, date: str | None = None) -> str:
         lines += table_md(t)
     lines += ["## Training budgets", ""] + _budget_md(h)
     lines += ["## Conformal coverage", ""] + _coverage_md(h)
+    lines += ["## Raw estimate against the true error", ""] + _calibration_md(run_dir)
     return "\n".join(lines).rstrip() + "\n"
 
 

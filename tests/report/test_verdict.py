@@ -233,7 +233,7 @@ def test_budget_table_marks_under_trained(seeded):
 
 def test_raw_estimate_calibration_per_step(seeded):
     out, _, p = seeded
-    cal = next(t for t in p.tables.values() if t and t[0][0] == "method" and t[0][-1].startswith("estimate / error"))
+    cal = next(t for t in p.tables.values() if t and t[0][0] == "method" and t[0][-2].startswith("estimate / error"))
     pr = pl.read_parquet(out / "run" / "predictions" / "predictor__default.parquet")
     d = pl.read_parquet(out / "run" / "diagnostics" / f"sa__{SA}.parquet")
     j = d.join(pr.select("sample_id", "slot", "step", "err"), on=["sample_id", "slot", "step"])
@@ -242,6 +242,9 @@ def test_raw_estimate_calibration_per_step(seeded):
     assert row[2:8] == [f"{e:.2f} / {r:.2f}" for e, r in g.select("est", "err").rows()]
     last = g.row(-1, named=True)
     assert row[8] == f"{last['est'] / last['err']:.2f}x"
+    s = j.filter(pl.col("dataset") == "sind")
+    est, err = float(s["est"].mean()), float(s["err"].mean())
+    assert row[9] == f"{est:.2f} / {err:.2f} m ({est / err:.2f}x)"
     assert {r[0].split(" [")[0] for r in cal[1:]} == {"sa", "floor_fitted"}  # estimates in metres only
 
 
@@ -289,16 +292,23 @@ def test_markdown_document(seeded, tmp_path):
     assert f"| commit (code that wrote this document) | {git_commit()} |" in text
     assert f"{cpu_model()}, " in text and " cores, " in text
     assert re.search(r"\| document generated \(UTC\) \| \d{4}-\d\d-\d\d \d\d:\d\d:\d\d \|", text)
-    assert (f"| seeds | run seed 0; several seeds: MU (NMaP): run seed, 1, 2; Ours (self-awareness) [{SA}]: "
-            "run seed, 1, 2; every other method one seed |") in text
+    assert (f"| seeds | predictor/config.json.seed = 1, run.json.seed = 0, sa/{SA}/config.json.seed = 2; several "
+            f"seeds: MU (NMaP): run seed, 1, 2; Ours (self-awareness) [{SA}]: run seed, 1, 2; every other method "
+            "one seed |") in text
     # the same headline rows as the HTML table, as Markdown rows
     for row in p.tables["headline-sas"][1:] + p.tables["trajectories"][1:]:
         cells = [c.replace("|", "\\|") for c in row]
         if "(under-trained)" in row[-1]:
             cells[0] = f"**{cells[0]}**"
         assert "| " + " | ".join(cells) + " |" in text, row
-    for sec in ("## Verdict", "## Headline", "## Training budgets", "## Conformal coverage"):
+    for sec in ("## Verdict", "## Headline", "## Training budgets", "## Conformal coverage",
+                "## Raw estimate against the true error"):
         assert sec in text
+    pr = pl.read_parquet(out / "run" / "predictions" / "predictor__default.parquet")
+    d = pl.read_parquet(out / "run" / "diagnostics" / f"sa__{SA}.parquet").filter(pl.col("dataset") == "interaction")
+    j = d.join(pr.select("sample_id", "slot", "step", "err"), on=["sample_id", "slot", "step"])
+    est, err = float(j["est"].mean()), float(j["err"].mean())
+    assert (f"| Ours (self-awareness) [{SA}] | interaction | {est:.3f} | {err:.3f} | {est / err:.2f}x |") in text
     assert text.count("\n- ") == 2 * 3 + 2 + 1
 
 
@@ -315,7 +325,8 @@ def test_markdown_single_seed_run(tmp_path):
 
     out = make_fake_run(tmp_path / "fake", n_samples=24, baselines=False)
     text = results_markdown(out / "run", date="2026-01-01 00:00:00")
-    assert "| seeds | run seed 0; every method trained with one seed (one seed: no spread) |" in text
+    assert (f"| seeds | predictor/config.json.seed = 1, run.json.seed = 0, sa/{SA}/config.json.seed = 2; every "
+            "method trained with one seed (one seed: no spread) |") in text
     assert "| document generated (UTC) | 2026-01-01 00:00:00 |" in text
     assert "No training budgets recorded in this run." in text
     assert np.isfinite(float(re.search(r"\| Ours \(self-awareness\) \[[\w-]+\] \| learned \| ([\d.]+) \|",
