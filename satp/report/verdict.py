@@ -96,7 +96,22 @@ def verdict_items(h: Headline) -> list[tuple[str, str]]:
                               ANCHORS["trajectories"]))
     items += _coverage_items(h)
     items.append(_under_item(h))
+    items.append(_seeds_item(h))
     return items
+
+
+def _seeds_item(h: Headline) -> tuple[str, str]:
+    """How many seeds the orders above rest on."""
+    if h.sas is None:
+        return "Seeds: no self-awareness metrics in this run.", ANCHORS["sas"]
+    k = h.sas.group_by("method", "base").agg(pl.col("n_seeds").max()).sort("method", "base")
+    multi = k.filter(pl.col("n_seeds") > 1)
+    if multi.height == 0:
+        return ("Seeds: one seed for every method, so no order above is established across seeds (a single-seed "
+                "order can flip with the seed or the CPU).", ANCHORS["sas"])
+    names = ", ".join(f"{label(r['method'], r['base'])} ({r['n_seeds']})" for r in multi.iter_rows(named=True))
+    return (f"Seeds: {multi.height} of {k.height} methods with several seeds: {names}; the others one seed.",
+            ANCHORS["sas"])
 
 
 def _coverage_items(h: Headline) -> list[tuple[str, str]]:

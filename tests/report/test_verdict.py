@@ -122,7 +122,9 @@ def test_verdict_is_first_and_every_item_links_to_a_table(seeded):
     links = re.findall(r"href='#([\w-]+)'", box)
     assert set(links) == {"headline-sas", "trajectories", "coverage", "budget"}
     assert set(links) <= p.ids
-    assert box.count("<li>") == 2 * 3 + 2 + 1  # per test split: ADE, FDE, trajectories; 2 coverage; under-trained
+    assert box.count("<li>") == 2 * 3 + 2 + 1 + 1  # per test split: ADE, FDE, trajectories; 2 coverage; budget; seeds
+    assert (f"Seeds: 2 of 15 methods with several seeds: MU (NMaP) (3), Ours (self-awareness) [{SA}] (3); the "
+            "others one seed.") in box
 
 
 def test_verdict_numbers_equal_the_tables(seeded):
@@ -176,9 +178,11 @@ def test_single_seed_run_says_one_seed(tmp_path):
     text = build_report(out / "run", tmp_path / "r").read_text()
     box = text[text.index("<section id='verdict'"):text.index("</ul>")]
     assert box.count("(one seed)") >= 4 and box.count("; no floor evaluated.") == 4
-    assert "established" not in box and "[" not in re.sub(r"\[(table|[\w-]+)\]", "", box)
+    assert "(established" not in box and "not established" not in box
+    assert "[" not in re.sub(r"\[(table|[\w-]+)\]", "", box)  # no spreads
     assert "Training budgets: none recorded in this run." in box
     assert "Conformal coverage: not computed in this run" in box
+    assert "Seeds: one seed for every method, so no order above is established across seeds" in box
 
 
 # ------------------------------------------------------------------ headline and budget tables
@@ -309,7 +313,7 @@ def test_markdown_document(seeded, tmp_path):
     j = d.join(pr.select("sample_id", "slot", "step", "err"), on=["sample_id", "slot", "step"])
     est, err = float(j["est"].mean()), float(j["err"].mean())
     assert (f"| Ours (self-awareness) [{SA}] | interaction | {est:.3f} | {err:.3f} | {est / err:.2f}x |") in text
-    assert text.count("\n- ") == 2 * 3 + 2 + 1
+    assert text.count("\n- ") == 2 * 3 + 2 + 1 + 1
 
 
 def test_markdown_needs_an_output_and_a_run(tmp_path):
