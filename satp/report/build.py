@@ -125,7 +125,9 @@ def _tables_section(metrics: pl.DataFrame | None, budgets: pl.DataFrame | None =
             parts.append(after_v)
     cap = ("<p class='cap'>Cells of this run: AUCOC (m) / SAS as in the paper, then the bootstrap 95% CI of SAS, "
            "the mean error of the method's own trajectories and the number of agents. The paper's values were "
-           "measured on the real SinD and INTERACTION VA data and are shown for reference only.</p>")
+           "measured on the real SinD and INTERACTION VA data and are shown for reference only. In a multi-seed "
+           "run each seed's variant (<code>-seedN</code>) is its own row here; the Headline section folds them "
+           "into one row per method (mean [min-max]).</p>")
     return section("Tables I-VI", cap + "".join(parts), "tables")
 
 
