@@ -31,10 +31,11 @@ DISPLAY = {
     "floor_accel": "Floor: last-step acceleration (no learning, beyond the paper)",
     "floor_path": "Floor: predicted path length (no learning, beyond the paper)",
     "floor_fitted": "Floor: gradient-boosted kinematic regression (beyond the paper)",
+    "floor_gbt": "Floor: gradient-boosted trees, full-history kinematics and neighbours (beyond the paper)",
 }
 #: Row order of Table I (others follow alphabetically).
 METHOD_ORDER = ("mu_nmap", "mu_entropy", "mc_dropout", "ensemble", "ae", "sa", "joint",
-                "floor_speed", "floor_accel", "floor_path", "floor_fitted")
+                "floor_speed", "floor_accel", "floor_path", "floor_fitted", "floor_gbt")
 GROUP_DISPLAY = {
     "small_vehicle": "Small vehicle",
     "big_vehicle": "Big vehicle",
@@ -47,6 +48,9 @@ DATASET_DISPLAY = {"sind": "SinD", "interaction": "INTERACTION"}
 
 
 def display(method: str) -> str:
+    """The report's name of a method; an unlisted ``floor_*`` is named as a floor."""
+    if method not in DISPLAY and method.startswith("floor_"):
+        return f"Floor: {method.removeprefix('floor_')} (beyond the paper)"
     return DISPLAY.get(method, method)
 
 

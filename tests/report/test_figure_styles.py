@@ -89,3 +89,11 @@ def test_notebook_scatter_uses_quantile_limits(tmp_path, monkeypatch):
     assert x1 < x.max() / 100  # the outlier does not set the axis
     assert ns["n_out"] == int(((a["score_fde"] > want_x) | (a["fde"] > want_y)).sum()) >= 1
     assert os.path.getsize(tmp_path / "figs" / "fde_scatter.png") > 1000
+
+
+def test_every_floor_is_named_as_a_floor():
+    from satp.report.data import display
+
+    assert display("floor_gbt").startswith("Floor: gradient-boosted trees")
+    assert display("floor_new") == "Floor: new (beyond the paper)"
+    assert display("sa") == "Ours (self-awareness)" and display("something") == "something"
