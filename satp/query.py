@@ -19,7 +19,10 @@ second decoding is applied here), ``windows`` (=
 ``predictions``, ``diagnostics`` (all ``<method>__<variant>.parquet`` files,
 columns unioned by name), ``metrics``, ``efficiency``, and the tables of
 ``satp calibrate``: ``bounds``, ``coverage``, ``alarms``, ``slices``. Units are those of the
-schemas in ``schemas/*.json`` (metres, seconds, ms).
+schemas in ``schemas/*.json`` (metres, seconds, ms). A run holding further predictors
+(``RUN_DIR/predictors/<NAME>/``, ``satp import-predictions``) also has ``predictor_summary``
+(per predictor and split: ADE, FDE, SAS; :func:`satp.eval.predictors.predictor_summary`) and
+``predictor_metrics`` (every predictor's metrics rows, column ``predictor``).
 
 Example::
 
@@ -42,7 +45,7 @@ __all__ = ["resolve", "connect", "views", "query", "schema", "VIEWS"]
 
 #: Every view name, in the order ``--schema`` lists them.
 VIEWS = ("tracks", "tracks_2hz", "windows", "samples", "predictions", "diagnostics", "metrics", "efficiency",
-         "bounds", "coverage", "alarms", "slices")
+         "bounds", "coverage", "alarms", "slices", "predictor_summary", "predictor_metrics")
 
 
 def _is_run_dir(p: Path) -> bool:
@@ -118,7 +121,23 @@ def connect(path: str | Path) -> duckdb.DuckDBPyConnection:
     con = duckdb.connect(":memory:")
     for name, expr in _view_sources(data, run).items():
         con.execute(f"CREATE VIEW {name} AS SELECT * FROM {expr}")
+    if run is not None and (RunLayout(run).predictors_root).is_dir():
+        _predictor_views(con, run)
     return con
+
+
+def _predictor_views(con: duckdb.DuckDBPyConnection, run: Path) -> None:
+    """``predictor_summary`` and ``predictor_metrics`` of a run that holds further predictors."""
+    from satp.eval.predictors import predictor_summary
+    from satp.stages.imported import imported_names
+
+    con.register("__predictor_summary", predictor_summary(run).to_arrow())
+    con.execute("CREATE VIEW predictor_summary AS SELECT * FROM __predictor_summary")
+    parts = [("predictor", RunLayout(run).metrics)] + [(n, RunLayout(RunLayout(run).imported(n)).metrics)
+                                                        for n in imported_names(run)]
+    sel = [f"SELECT '{n}' AS predictor, * FROM read_parquet({_sql_str(p)})" for n, p in parts if p.exists()]
+    if sel:
+        con.execute("CREATE VIEW predictor_metrics AS " + " UNION ALL BY NAME ".join(sel))
 
 
 def views(con: duckdb.DuckDBPyConnection) -> list[str]:

@@ -30,7 +30,8 @@ _state = {"verbose": False}
 
 #: ``satp --help`` lists the commands in the order a user runs them (others follow).
 COMMAND_ORDER = ("synth", "ingest", "resample", "build-windows", "train", "cache", "diagnose", "evaluate",
-                 "calibrate", "bench-inference", "replay", "report", "assess", "query", "status", "run", "demo")
+                 "calibrate", "bench-inference", "replay", "report", "export-targets",
+                 "import-predictions", "assess", "query", "status", "run", "demo")
 
 
 class _PipelineOrder(TyperGroup):
@@ -94,7 +95,8 @@ def _one_line(e: BaseException) -> str:
     return " ".join(msg.split())
 
 
-_AREAS = ["run", "synth", "ingest", "windows", "train", "evaluate", "calibrate", "report", "assess", "status", "replay"]
+_AREAS = ["run", "synth", "ingest", "windows", "train", "evaluate", "calibrate", "report", "assess", "status", "replay",
+          "predictors"]
 
 for _area in _AREAS:
     importlib.import_module(f"satp.cli.{_area}").register(app)

@@ -72,6 +72,21 @@ class RunLayout:
         return self.root / "cache"
 
     @property
+    def predictor_source(self) -> Path:
+        """RUN_DIR/predictor_source.json: where a stage-1 predictor that satp did not train came from
+        (``satp import-predictions``, a ``module:Class`` predictor): name, source, file hash, features."""
+        return self.root / "predictor_source.json"
+
+    @property
+    def predictors_root(self) -> Path:
+        return self.root / "predictors"
+
+    def imported(self, name: str) -> Path:
+        """RUN_DIR/predictors/<name>/: a further predictor of this run, a run folder of its own (its
+        run.json names the same DATA_DIR; cache/, predictions/, sa/, diagnostics/, metrics, calibrate)."""
+        return self.predictors_root / name
+
+    @property
     def sa_root(self) -> Path:
         return self.root / "sa"
 

@@ -47,6 +47,73 @@ class Predictor(Protocol):
     def predict(self, batch: dict, slots: str = "target") -> PredictorOutput: ...
 
 
+class TrajectoryPredictor(Protocol):
+    """The small protocol a predictor of your own implements (``[predictors.NAME] source = "module:Class"``).
+
+    ``predict(batch)`` receives a batch of B window samples with V agent slots (T_h = 6
+    history and T_f = 6 future steps, 0.5 s apart; positions relative to each sample's
+    ``origin``, metres):
+
+    ========== ========================= ====================================================
+    key        shape, dtype              meaning
+    ========== ========================= ====================================================
+    features   (B, 4, T_h, V) float32    dx, dy (m per step), heading (rad), mask (1 = observed)
+    hist_xy    (B, 2, T_h, V) float64    history positions (m, relative to origin; 0 unobserved)
+    present    (B, V) bool               slot occupied at t0 (the last history step)
+    target     (B, V) bool               the agents to predict
+    origin     (B, 2) float64            world position of the sample's reference point (m)
+    group      (B, V) int64              agent group (``satp.contracts.agents.AGENT_GROUPS``)
+    sample_id  (B,) int64                window sample id
+    ========== ========================= ====================================================
+
+    (``fut_xy`` and ``fut_mask`` are in the dict too: the truth, never to be used for predicting.)
+    It returns the N target agents' trajectories in flat slot order ``b * V + v``
+    (ascending, i.e. ``batch["target"].reshape(-1).nonzero()``): a tensor (N, T_f, 2) of
+    future positions relative to each agent's last observed position (metres), or a
+    tuple (trajectories, features) with per-agent features (N, F) or (N, T_h, F) for the
+    self-awareness module, or a :class:`PredictorOutput`. The built-in GRIP++
+    (:class:`GripAdapter`) and constant velocity (:class:`satp.models.cv.ConstantVelocity`)
+    implement it (their ``predict(batch)`` returns a :class:`PredictorOutput`).
+    """
+
+    def predict(self, batch: dict): ...
+
+
+def as_predictor_output(out, batch: dict, slots: str, future: int, history: int) -> PredictorOutput:
+    """What a :class:`TrajectoryPredictor` returned, checked and packed as a :class:`PredictorOutput`.
+
+    Features: (N, F) are repeated over the T_h history steps; none (or F = 0) become one
+    all-zero channel (N, T_h, 1). Raises ValueError naming the expected and actual shapes.
+    """
+    idx = slot_mask(batch, slots).reshape(-1).nonzero(as_tuple=False).squeeze(1)
+    feat = None
+    if isinstance(out, PredictorOutput):
+        pred, feat, idx_out = out.pred_rel, out.feature, out.idx
+        if not torch.equal(idx_out.cpu(), idx.cpu()):
+            raise ValueError(f"predict(batch): idx of {len(idx_out)} agents; expected the {len(idx)} {slots} slots")
+    elif isinstance(out, (tuple, list)):
+        if len(out) != 2:
+            raise ValueError(f"predict(batch) returned {len(out)} values; expected trajectories [, features]")
+        pred, feat = out
+    else:
+        pred = out
+    pred = torch.as_tensor(pred).detach().cpu()
+    if tuple(pred.shape) != (len(idx), future, 2):
+        raise ValueError(f"predict(batch): trajectories of shape {tuple(pred.shape)}; expected ({len(idx)}, {future}, 2) "
+                         f"(N {slots} agents in flat slot order, T_f steps, x/y metres)")
+    if not torch.isfinite(pred).all():
+        raise ValueError("predict(batch): trajectories hold NaN or inf")
+    if feat is None or torch.as_tensor(feat).shape[-1] == 0:
+        feat = pred.new_zeros((len(idx), history, 1), dtype=torch.float32)
+    feat = torch.as_tensor(feat).detach().cpu().float()
+    if feat.dim() == 2:
+        feat = feat[:, None, :].expand(-1, history, -1)
+    if feat.dim() != 3 or feat.shape[0] != len(idx) or feat.shape[1] != history:
+        raise ValueError(f"predict(batch): features of shape {tuple(feat.shape)}; expected ({len(idx)}, F) or "
+                         f"({len(idx)}, {history}, F)")
+    return PredictorOutput(pred, feat.contiguous(), idx.cpu())
+
+
 def slot_mask(batch: dict, slots: str) -> torch.Tensor:
     """(B, V) bool: the slots to decode, ``"present"`` (occupied at t0) or ``"target"``."""
     if slots not in ("present", "target"):

@@ -232,6 +232,21 @@ def _report(ctx: Ctx) -> None:
     build_report(ctx.run, ctx.report_dir)
 
 
+def _predictors(ctx: Ctx) -> None:
+    """``[predictors.NAME]``: further predictors (a predictions file or ``module:Class``), each assessed like the
+    built-in one into RUN_DIR/predictors/NAME (satp.pipeline.predictors)."""
+    from satp.pipeline.predictors import add_predictors
+
+    add_predictors(ctx.run, ctx.section("predictors"), ctx.config_path.parent, ctx.device, ctx.seed,
+                   _kw(ctx, "evaluate"), ctx.section("calibrate"), quiet=console.is_quiet())
+
+
+def _predictor_files(ctx: Ctx) -> dict[str, Path]:
+    from satp.pipeline.predictors import predictor_files
+
+    return predictor_files(ctx.section("predictors"), ctx.config_path.parent)
+
+
 def _has(section: str) -> Callable[[Ctx], bool]:
     return lambda ctx: section in ctx.config
 
@@ -273,11 +288,14 @@ STAGES: list[Stage] = [
     Stage("calibrate", ("cache", "sa", "floors", "joint", *_BASELINES, "evaluate"), _calibrate,
           _has("calibrate"), lambda c: [c.run / f"{t}.parquet" for t in ("bounds", "coverage", "alarms", "slices")],
           help="conformal error bounds, failure alarms, scenario slices"),
+    Stage("predictors", ("cache", "sa", "floors", "evaluate", "calibrate"), _predictors, _has("predictors"),
+          lambda c: [RunLayout(c.run).predictors_root], raw_inputs=_predictor_files,
+          help="further predictors (a predictions file or module:Class), assessed side by side"),
     Stage("replay", ("calibrate",), _replay, _has("replay"), lambda c: [RunLayout(c.run).replay_root],
           help="stream one raw record through the online API: latency and an animation"),
     Stage("bench", ("cache", "sa", *_BASELINES), _bench, _has("bench"),
           lambda c: [RunLayout(c.run).efficiency], help="parameters and time per frame"),
-    Stage("report", ("evaluate", "calibrate", "replay", "bench"), _report, _has("report"), lambda c: [c.report_dir],
+    Stage("report", ("evaluate", "calibrate", "predictors", "replay", "bench"), _report, _has("report"), lambda c: [c.report_dir],
           help="self-contained HTML report"),
 ]
 STAGE_NAMES = [s.name for s in STAGES]
@@ -322,6 +340,7 @@ _TOP = {
     "ingest": {"sind", "interaction"},
     "baselines": {"methods", *_BASELINES},
     "report": {"title"},
+    "predictors": None,  # [predictors.NAME] tables: satp.pipeline.predictors.check_predictors
 }
 _EXTRA = {"windows": {"splits"}, "sa": {"variants"}, "replay": {"record"}}
 
@@ -354,6 +373,13 @@ def validate_config(path: Path, cfg: dict, origin: dict[str, dict[str, str]] | N
             _check_keys(path, table, cfg[table], keys)
             check_table(path, table, {k: v for k, v in cfg[table].items() if k in TOP_TYPES.get(table, {})},
                         types_=TOP_TYPES.get(table), origin=origin.get(table))
+    if "predictors" in cfg:
+        from satp.pipeline.predictors import check_predictors
+
+        try:
+            check_predictors(str(path), cfg["predictors"])
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
     bl = cfg.get("baselines", {}).get("methods", [])
     bad = sorted(set(bl) - set(_BASELINE_METHODS))
     if bad:

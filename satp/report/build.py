@@ -34,6 +34,7 @@ from satp.report.data import (
     run_facts,
 )
 from satp.report.page import img, json_details, kv_table, page, section
+from satp.report.predictors import predictor_title, predictors_section
 from satp.report.tables import NOT_COMPUTED, TABLES, TITLES, render_paper, render_table
 from satp.contracts.window_store import WindowStore
 
@@ -277,10 +278,10 @@ def build_report(run_dir: str | Path, out_dir: str | Path) -> Path:
     sa_variant = primary_sa_variant(metrics, scores)
     body = (_run_section(run_dir, facts, date) + _tables_section(metrics, training_budgets(run_dir)) + _efficiency_section(eff)
             + _figures_section(run_dir, facts, metrics, scores, sa_variant) + guarantees_section(run_dir, sa_variant)
-            + _replay_section(run_dir, out_dir))
+            + _replay_section(run_dir, out_dir) + predictors_section(run_dir))
     meta = (f"Run <code>{escape(str(run_dir))}</code> · satp {escape(satp.__version__)} · commit "
             f"{escape(git_commit()[:12])} · {date} UTC · self-contained, opens from disk")
-    html = page("Self-aware trajectory prediction: run report", meta, body)
+    html = page(predictor_title(run_dir) or "Self-aware trajectory prediction: run report", meta, body)
     out = out_dir / "index.html"
     with atomic_path(out) as tmp:
         tmp.write_text(html, encoding="utf-8")

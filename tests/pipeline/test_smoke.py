@@ -63,7 +63,7 @@ def test_changed_sa_parameter_reruns_only_stage2_onward(smoke_run, tmp_path):
     h_pred = file_hash(pred)
     res = run_pipeline(cfg, out, quiet=True)
     ran = {k for k, v in res["status"].items() if v == "ran"}
-    assert ran == {"sa", "evaluate", "calibrate", "replay", "bench", "report"}
+    assert ran == {"sa", "evaluate", "calibrate", "predictors", "replay", "bench", "report"}
     assert file_hash(pred) == h_pred
 
 

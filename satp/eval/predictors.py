@@ -1,0 +1,96 @@
+"""Every predictor of a run side by side: ADE / FDE and self-awareness results per predictor.
+
+A run holds its own stage-1 predictor (``RUN_DIR/predictions/predictor__default.parquet``:
+GRIP++, or an imported one when the run was built from a file), constant velocity
+(``cv``) and any further predictors ``RUN_DIR/predictors/<NAME>/`` (:mod:`satp.stages.imported`,
+each a run folder of its own with its own SA variants, metrics and calibration).
+:func:`predictor_summary` is the table the run's report (:mod:`satp.report.predictors`)
+and ``satp query`` (view ``predictor_summary``) show.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import polars as pl
+
+from satp.contracts.layout import RunLayout
+from satp.contracts.methods import SA, SA_DEFAULT
+from satp.io import read_json
+from satp.stages.imported import imported_names
+
+
+def _predictions_summary(path: Path, label: str) -> pl.DataFrame:
+    p = pl.scan_parquet(path).filter(pl.col("step") == 1)
+    return p.group_by("split").agg(pl.len().alias("n_agents"), pl.col("ade").mean(), pl.col("fde").mean()) \
+        .with_columns(pl.lit(label).alias("predictor")).collect()
+
+
+def _sa_of(run: Path, label: str) -> pl.DataFrame | None:
+    """The paper's SA variant (else the first) of a run: Table I SAS rows on the test split, per error kind."""
+    m = RunLayout(run).metrics
+    if not m.exists():
+        return None
+    df = pl.read_parquet(m)
+    df = df.rename({"table": "paper_table"}) if "table" in df.columns else df
+    t = df.filter((pl.col("method") == SA) & (pl.col("agent_group") == "all") & (pl.col("paper_table") == "I")
+                  & pl.col("error_kind").is_in(["ade", "fde"]))
+    if t.height == 0:
+        return None
+    vs = sorted(t["variant"].unique().to_list())
+    best = t.group_by("variant").agg(pl.col("sas").mean()).sort("sas", descending=True, nulls_last=True)
+    pick = SA_DEFAULT if SA_DEFAULT in vs else vs[0]
+    top = best["variant"][0]
+    rows = []
+    for v, what in ((pick, "sa"), (top, "sa_best")):
+        r = t.filter(pl.col("variant") == v).group_by("split").agg(
+            pl.col("sas").filter(pl.col("error_kind") == "ade").mean().alias(f"{what}_sas_ade"),
+            pl.col("sas").filter(pl.col("error_kind") == "fde").mean().alias(f"{what}_sas_fde"),
+            pl.lit(v).alias(f"{what}_variant"))
+        rows.append(r)
+    return rows[0].join(rows[1], on="split", how="full", coalesce=True).with_columns(pl.lit(label).alias("predictor"))
+
+
+def predictor_summary(run_dir: str | Path) -> pl.DataFrame:
+    """One row per predictor of RUN_DIR and split: predictor (``predictor`` = the run's own, ``cv``, then each
+    imported NAME), source, n_agents, ade, fde (m, mean over the split's target agents), and the SA results on
+    the test split (Table I, all agents): the paper's variant (``sa_variant``, ``sa_sas_ade``, ``sa_sas_fde``;
+    the first trained when the paper's is absent) and the best one by mean SAS (``sa_best_*``); null where
+    not computed. Mean SAS is over datasets."""
+    run_dir = Path(run_dir)
+    lay = RunLayout(run_dir)
+    parts, sas = [], []
+    own = lay.table("predictions", "predictor")
+    own_src = read_json(lay.predictor_source).get("source", "file") if lay.predictor_source.exists() else "built-in"
+    if own.exists():
+        parts.append(_predictions_summary(own, "predictor").with_columns(pl.lit(own_src).alias("source")))
+        s = _sa_of(run_dir, "predictor")
+        if s is not None:
+            sas.append(s)
+    cv = lay.table("predictions", "cv")
+    if cv.exists():
+        parts.append(_predictions_summary(cv, "cv").with_columns(pl.lit("built-in").alias("source")))
+    for name in imported_names(run_dir):
+        sub = lay.imported(name)
+        p = RunLayout(sub).table("predictions", "predictor")
+        if not p.exists():
+            continue
+        src = read_json(RunLayout(sub).predictor_source).get("source", "file")
+        parts.append(_predictions_summary(p, name).with_columns(pl.lit(src).alias("source")))
+        s = _sa_of(sub, name)
+        if s is not None:
+            sas.append(s)
+    cols = ["predictor", "source", "split", "n_agents", "ade", "fde", "sa_variant", "sa_sas_ade", "sa_sas_fde",
+            "sa_best_variant", "sa_best_sas_ade", "sa_best_sas_fde"]
+    if not parts:
+        return pl.DataFrame(schema={c: pl.String if c in ("predictor", "source", "split") or c.endswith("variant")
+                                    else pl.Float64 for c in cols})
+    df = pl.concat(parts, how="diagonal_relaxed")
+    if sas:
+        df = df.join(pl.concat(sas, how="diagonal_relaxed"), on=["predictor", "split"], how="left")
+    for c in cols:
+        if c not in df.columns:
+            df = df.with_columns(pl.lit(None, dtype=pl.String if c.endswith("variant") else pl.Float64).alias(c))
+    order = {"predictor": 0, "cv": 1}
+    return df.select(cols).with_columns(pl.col("n_agents").cast(pl.Int64)).sort(
+        pl.col("predictor").replace_strict(order, default=2, return_dtype=pl.Int64), "predictor", "split")
