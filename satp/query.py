@@ -41,11 +41,13 @@ import pyarrow.parquet as pq
 from satp.contracts.layout import DataLayout, RunLayout
 from satp.contracts.paths import run_data_dir
 
-__all__ = ["resolve", "connect", "views", "query", "schema", "VIEWS"]
+__all__ = ["resolve", "connect", "views", "query", "schema", "VIEWS", "PREDICTOR_VIEWS"]
 
 #: Every view name, in the order ``--schema`` lists them.
 VIEWS = ("tracks", "tracks_2hz", "windows", "samples", "predictions", "diagnostics", "metrics", "efficiency",
-         "bounds", "coverage", "alarms", "slices", "predictor_summary", "predictor_metrics")
+         "bounds", "coverage", "alarms", "slices")
+#: The views of a run that holds further predictors (``RUN_DIR/predictors/``), listed after :data:`VIEWS`.
+PREDICTOR_VIEWS = ("predictor_summary", "predictor_metrics")
 
 
 def _is_run_dir(p: Path) -> bool:
@@ -143,7 +145,7 @@ def _predictor_views(con: duckdb.DuckDBPyConnection, run: Path) -> None:
 def views(con: duckdb.DuckDBPyConnection) -> list[str]:
     """Names of the satp views defined on ``con``, in :data:`VIEWS` order."""
     have = {r[0] for r in con.execute("SELECT view_name FROM duckdb_views() WHERE NOT internal").fetchall()}
-    return [v for v in VIEWS if v in have]
+    return [v for v in VIEWS + PREDICTOR_VIEWS if v in have]
 
 
 def _format(cols: list[str], rows: list[tuple], fmt: str) -> str:

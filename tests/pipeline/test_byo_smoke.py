@@ -1,0 +1,88 @@
+"""Bring your own predictor on the smoke run (issue 32): an imported predictor goes through floors, the SA
+variants, evaluate, calibrate and report with no code change, beside the built-in ones.
+
+The worked example of docs/byo_predictor.md (constant acceleration in polars) is run as written.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import polars as pl
+import pytest
+from typer.testing import CliRunner
+
+from satp.cli import app
+from satp.contracts import schemas
+from satp.contracts.layout import RunLayout
+
+DOC = Path(__file__).resolve().parents[2] / "docs" / "byo_predictor.md"
+
+
+@pytest.fixture(scope="module")
+def smoke(smoke_copy):
+    return smoke_copy
+
+
+def test_the_config_form_assessed_a_python_predictor_like_the_builtin_one(smoke):
+    out, res = smoke
+    assert res["status"]["predictors"] == "ran"
+    sub = RunLayout(out / "run").imported("cv_python")
+    m = pl.read_parquet(RunLayout(sub).metrics)
+    t1 = m.filter(pl.col("paper_table") == "I")
+    assert set(t1["method"]) == {"sa", "floor_speed", "floor_accel", "floor_path", "floor_fitted"}
+    assert set(t1["dataset"]) == {"sind", "interaction"}
+    for t in ("bounds", "coverage", "alarms", "slices"):
+        df = pl.read_parquet(sub / f"{t}.parquet")
+        schemas.load(t).validate(df, source=t)
+        assert df.height > 0, t
+    html = (sub / "report" / "index.html").read_text()
+    assert "<h1>cv_python: self-awareness report (imported predictor)</h1>" in html
+    main = (out / "report" / "index.html").read_text()
+    assert "Predictors side by side" in main and ">cv_python</th>" in main
+
+
+def _doc_example() -> str:
+    code = re.findall(r"```python\n(.*?)```", DOC.read_text(), re.S)
+    ex = [c for c in code if "write_parquet(\"ca.parquet\")" in c]
+    assert len(ex) == 1
+    return ex[0]
+
+
+def test_worked_example_export_constant_acceleration_import_report(smoke, tmp_path, monkeypatch):
+    out, _ = smoke
+    monkeypatch.chdir(tmp_path)
+    r = CliRunner().invoke(app, ["export-targets", str(out), "--out", "targets.parquet"])
+    assert r.exit_code == 0, r.output
+    exec(compile(_doc_example(), str(DOC), "exec"), {})
+    ca = pl.read_parquet("ca.parquet")
+    assert ca.columns == ["dataset", "record", "track_id", "t0_ms", "step", "pred_x", "pred_y"]
+    before = {p.name for p in (out / "run").iterdir()}
+    r = CliRunner().invoke(app, ["import-predictions", str(out), "ca.parquet", "--name", "const-accel", "--quiet"])
+    assert r.exit_code == 0, r.output
+    sub = RunLayout(out / "run").imported("const-accel")
+    assert r.output.strip().splitlines()[-1] == f"report: {sub / 'report' / 'index.html'}"
+    assert {p.name for p in (out / "run").iterdir()} == before  # predictors/ held cv_python already
+    assert (sub / "coverage.parquet").exists() and (sub / "alarms.parquet").exists()
+    assert "const-accel: self-awareness report" in (sub / "report" / "index.html").read_text()
+    r = CliRunner().invoke(app, ["query", str(out), "SELECT predictor, round(ade, 6) FROM predictor_summary "
+                                 "WHERE split = 'test' ORDER BY predictor", "--format", "csv"])
+    assert r.exit_code == 0, r.output
+    rows = dict(line.split(",") for line in r.output.strip().splitlines()[1:])
+    assert set(rows) == {"predictor", "cv", "cv_python", "const-accel"}
+    assert rows["cv_python"] == rows["cv"]
+    r = CliRunner().invoke(app, ["query", str(out), "SELECT DISTINCT predictor FROM predictor_metrics ORDER BY 1",
+                                 "--format", "csv"])
+    assert r.output.strip().splitlines()[1:] == ["const-accel", "cv_python", "predictor"]
+
+
+def test_a_graph_feature_variant_is_skipped_with_a_note(smoke):
+    from satp.pipeline.predictors import assess_predictor
+
+    out, _ = smoke
+    res = assess_predictor(out / "run", "cv_python", sa_variants=[{"fusion": "gf", "epochs": 1}], floors=False,
+                           report_dir="", quiet=True)
+    assert res["sa"] == [] and res["report"] is None
+    assert res["notes"] == ["[cv_python] SA variant gf-lstm-distance skipped: it reads only the predictor's graph "
+                            "feature, and satp.models.cv:ConstantVelocity has no feature columns"]
