@@ -47,6 +47,7 @@ class Predictor(Protocol):
     def predict(self, batch: dict, slots: str = "target") -> PredictorOutput: ...
 
 
+@runtime_checkable
 class TrajectoryPredictor(Protocol):
     """The small protocol a predictor of your own implements (``[predictors.NAME] source = "module:Class"``).
 

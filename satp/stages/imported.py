@@ -294,6 +294,8 @@ class ProtocolPredictor:
 
     def __init__(self, obj, future: int, history: int):
         self.obj, self.future, self.history = obj, int(future), int(history)
+        if isinstance(obj, torch.nn.Module):
+            obj.eval()  # the cache writer runs it under no_grad
         self.feature_dim = int(getattr(obj, "feature_dim", 0) or 0)
 
     def predict(self, batch: dict, slots: str = "target") -> PredictorOutput:

@@ -281,3 +281,19 @@ def test_the_config_form_is_checked_before_any_stage(tmp_path):
         with pytest.raises(ConfigError) as e:
             load_config(smoke, [item])
         assert want in str(e.value), (item, str(e.value))
+
+
+def test_the_builtin_predictors_implement_the_protocol(run):
+    from satp.engine.frozen import load_predictor
+    from satp.engine.batches import gather_batch
+    from satp.models.base import TrajectoryPredictor
+    from satp.models.cv import ConstantVelocity
+    from satp.contracts.paths import run_data_dir
+
+    adapter, _ = load_predictor(run, "cpu")
+    store = WindowStore(run_data_dir(run) / "windows")
+    batch = gather_batch(store, np.arange(4))
+    for p in (adapter, ConstantVelocity(6)):
+        assert isinstance(p, TrajectoryPredictor)
+        out = as_predictor_output(p.predict(batch), batch, "target", 6, 6)
+        assert out.pred_rel.shape == (int(batch["target"].sum()), 6, 2)
