@@ -46,11 +46,16 @@ def import_predictions_cmd(
 
     Example: satp import-predictions runs/demo ca.parquet --name const-accel
     """
+    import contextlib
+
     from satp import console
+    from satp.locks import folder_lock
     from satp.pipeline.predictors import assess_predictor
     from satp.stages.imported import import_predictions
 
-    with console.quiet(quiet):
+    # a `satp run` out folder has one writer at a time: hold its lock as `satp run` does
+    out_dir = next((d for d in (run, run.parent) if (d / "manifests").is_dir() and (d / "run").is_dir()), None)
+    with folder_lock(out_dir) if out_dir else contextlib.nullcontext(), console.quiet(quiet):
         res = import_predictions(run, file, name, force=force, quiet=quiet)
         test = res["metrics"].get("test")
         if test:
