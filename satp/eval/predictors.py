@@ -26,37 +26,61 @@ def _predictions_summary(path: Path, label: str) -> pl.DataFrame:
         .with_columns(pl.lit(label).alias("predictor")).collect()
 
 
+def _sas(t: pl.DataFrame, method: str, variant: str, what: str) -> pl.DataFrame:
+    """One row per split: {what}_variant (or method), mean SAS over datasets for ADE and FDE."""
+    r = t.filter((pl.col("method") == method) & (pl.col("variant") == variant))
+    name = variant if what.startswith("sa") else method
+    return r.group_by("split").agg(
+        pl.lit(name).alias(f"{what}_variant" if what.startswith("sa") else what),
+        pl.col("sas").filter(pl.col("error_kind") == "ade").mean().alias(f"{what}_sas_ade"),
+        pl.col("sas").filter(pl.col("error_kind") == "fde").mean().alias(f"{what}_sas_fde"))
+
+
 def _sa_of(run: Path, label: str) -> pl.DataFrame | None:
-    """The paper's SA variant (else the first) of a run: Table I SAS rows on the test split, per error kind."""
+    """A run's self-awareness results on the test split (all agents; SAS averaged over datasets): the
+    paper's SA variant (else the first), the best SA variant and the best no-learning floor by mean SAS."""
     m = RunLayout(run).metrics
     if not m.exists():
         return None
     df = pl.read_parquet(m)
     df = df.rename({"table": "paper_table"}) if "table" in df.columns else df
-    t = df.filter((pl.col("method") == SA) & (pl.col("agent_group") == "all") & (pl.col("paper_table") == "I")
-                  & pl.col("error_kind").is_in(["ade", "fde"]))
+    t = df.filter(((pl.col("method") == SA) | pl.col("method").str.starts_with("floor_"))
+                  & (pl.col("agent_group") == "all") & pl.col("error_kind").is_in(["ade", "fde"])) \
+        .unique(["method", "variant", "dataset", "split", "error_kind"], keep="first", maintain_order=True)
     if t.height == 0:
         return None
-    vs = sorted(t["variant"].unique().to_list())
-    best = t.group_by("variant").agg(pl.col("sas").mean()).sort("sas", descending=True, nulls_last=True)
-    pick = SA_DEFAULT if SA_DEFAULT in vs else vs[0]
-    top = best["variant"][0]
-    rows = []
-    for v, what in ((pick, "sa"), (top, "sa_best")):
-        r = t.filter(pl.col("variant") == v).group_by("split").agg(
-            pl.col("sas").filter(pl.col("error_kind") == "ade").mean().alias(f"{what}_sas_ade"),
-            pl.col("sas").filter(pl.col("error_kind") == "fde").mean().alias(f"{what}_sas_fde"),
-            pl.lit(v).alias(f"{what}_variant"))
-        rows.append(r)
-    return rows[0].join(rows[1], on="split", how="full", coalesce=True).with_columns(pl.lit(label).alias("predictor"))
+    mean = t.group_by("method", "variant").agg(pl.col("sas").mean()).sort("sas", "method", "variant",
+                                                                          descending=[True, False, False],
+                                                                          nulls_last=True)
+    parts = []
+    sa = mean.filter(pl.col("method") == SA)
+    if sa.height:
+        vs = sorted(sa["variant"].to_list())
+        parts += [_sas(t, SA, SA_DEFAULT if SA_DEFAULT in vs else vs[0], "sa"), _sas(t, SA, sa["variant"][0], "sa_best")]
+    fl = mean.filter(pl.col("method") != SA)
+    if fl.height:
+        parts.append(_sas(t, fl["method"][0], fl["variant"][0], "floor_best"))
+    if not parts:
+        return None
+    out = parts[0]
+    for p in parts[1:]:
+        out = out.join(p, on="split", how="full", coalesce=True)
+    return out.with_columns(pl.lit(label).alias("predictor"))
+
+
+def _dtype(c: str):
+    if c == "n_agents":
+        return pl.Int64
+    return pl.String if c in ("predictor", "source", "split", "floor_best") or c.endswith("variant") else pl.Float64
 
 
 def predictor_summary(run_dir: str | Path) -> pl.DataFrame:
     """One row per predictor of RUN_DIR and split: predictor (``predictor`` = the run's own, ``cv``, then each
     imported NAME), source, n_agents, ade, fde (m, mean over the split's target agents), and the SA results on
-    the test split (Table I, all agents): the paper's variant (``sa_variant``, ``sa_sas_ade``, ``sa_sas_fde``;
-    the first trained when the paper's is absent) and the best one by mean SAS (``sa_best_*``); null where
-    not computed. Mean SAS is over datasets."""
+    the test split (all agents, SAS averaged over the test datasets): the paper's variant (``sa_variant``,
+    ``sa_sas_ade``, ``sa_sas_fde``; the first trained when the paper's is absent), the best SA variant by mean
+    SAS (``sa_best_*``) and the best no-learning floor (``floor_best``, ``floor_best_sas_*``); null where not
+    computed."""
     run_dir = Path(run_dir)
     lay = RunLayout(run_dir)
     parts, sas = [], []
@@ -81,16 +105,16 @@ def predictor_summary(run_dir: str | Path) -> pl.DataFrame:
         if s is not None:
             sas.append(s)
     cols = ["predictor", "source", "split", "n_agents", "ade", "fde", "sa_variant", "sa_sas_ade", "sa_sas_fde",
-            "sa_best_variant", "sa_best_sas_ade", "sa_best_sas_fde"]
+            "sa_best_variant", "sa_best_sas_ade", "sa_best_sas_fde", "floor_best", "floor_best_sas_ade",
+            "floor_best_sas_fde"]
     if not parts:
-        return pl.DataFrame(schema={c: pl.String if c in ("predictor", "source", "split") or c.endswith("variant")
-                                    else pl.Float64 for c in cols})
+        return pl.DataFrame(schema={c: _dtype(c) for c in cols})
     df = pl.concat(parts, how="diagonal_relaxed")
     if sas:
         df = df.join(pl.concat(sas, how="diagonal_relaxed"), on=["predictor", "split"], how="left")
     for c in cols:
         if c not in df.columns:
-            df = df.with_columns(pl.lit(None, dtype=pl.String if c.endswith("variant") else pl.Float64).alias(c))
+            df = df.with_columns(pl.lit(None, dtype=_dtype(c)).alias(c))
     order = {"predictor": 0, "cv": 1}
     return df.select(cols).with_columns(pl.col("n_agents").cast(pl.Int64)).sort(
         pl.col("predictor").replace_strict(order, default=2, return_dtype=pl.Int64), "predictor", "split")

@@ -46,13 +46,15 @@ def predictors_section(run_dir: str | Path) -> str:
         rows.append(f"<tr><th class='rowh'>{escape(r['predictor'])}</th><td>{escape(r['source'])}</td>"
                     f"<td>{r['n_agents']}</td>{_num(r['ade'])}{_num(r['fde'])}<td>{escape(sa)}</td>"
                     f"{_num(r['sa_sas_ade'])}{_num(r['sa_sas_fde'])}<td>{escape(best)}</td>"
-                    f"{_num(r['sa_best_sas_ade'])}{_num(r['sa_best_sas_fde'])}</tr>")
+                    f"{_num(r['sa_best_sas_ade'])}{_num(r['sa_best_sas_fde'])}<td>{escape(r['floor_best'] or '-')}</td>"
+                    f"{_num(r['floor_best_sas_ade'])}{_num(r['floor_best_sas_fde'])}</tr>")
     head = ("<thead><tr><th>predictor</th><th>source</th><th>test agents</th><th>ADE (m)</th><th>FDE (m)</th>"
             "<th>SA variant</th><th>SAS ADE</th><th>SAS FDE</th><th>best SA variant</th><th>SAS ADE</th>"
-            "<th>SAS FDE</th></tr></thead>")
+            "<th>SAS FDE</th><th>best no-learning floor</th><th>SAS ADE</th><th>SAS FDE</th></tr></thead>")
     cap = ("<p class='cap'>Every predictor of this run on the test split: its own ADE / FDE, and the "
            "self-awareness module trained on its cache (the paper's variant, else the first trained, and the "
-           "variant with the highest mean SAS; Table I, all agents, SAS averaged over the test datasets). "
+           "variant with the highest mean SAS) beside the best no-learning floor on the same trajectories (all "
+           "agents, SAS averaged over the test datasets). "
            "Imported predictors have their own report in <code>predictors/NAME/report/</code>; "
            "<code>satp query RUN \"SELECT * FROM predictor_summary\"</code> has every split.</p>")
     return section("Predictors side by side", cap + f"<table>{head}<tbody>{''.join(rows)}</tbody></table>",
