@@ -27,7 +27,7 @@ def smoke(smoke_copy):
 
 def test_the_config_form_assessed_a_python_predictor_like_the_builtin_one(smoke):
     out, res = smoke
-    assert res["status"]["predictors"] == "ran"
+    assert not res or res["status"]["predictors"] == "ran"  # res is {} with SATP_TEST_SMOKE_OUT (conftest.py)
     sub = RunLayout(out / "run").imported("cv_python")
     m = pl.read_parquet(RunLayout(sub).metrics)
     t1 = m.filter(pl.col("paper_table") == "I")
