@@ -58,6 +58,11 @@ def target_keys(store: WindowStore) -> pl.DataFrame:
     if bad.height:
         raise ValueError(f"{store.path / 'index.parquet'}: no row for target agents (sample_id, slot) "
                          f"{bad.select('sample_id', 'slot').head(5).rows()} (column track_id)")
+    dup = df.select(pl.struct(list(KEY)).is_duplicated()).to_series()
+    if dup.any():  # one track in two slots of a window: the import key would be ambiguous
+        first = df.filter(dup).select(KEY).head(3).rows()
+        raise ValueError(f"{store.path / 'index.parquet'}: {int(dup.sum())} target agents share a key "
+                         f"({', '.join(KEY)}), first: {first}")
     return df.select("sample_id", "slot", *KEY, "split", "agent_type", "agent_group")
 
 
