@@ -110,3 +110,26 @@ def test_real_interaction(tmp_path):
     assert tr.height == 11939 + 740 and set(tr["record"]) == {"DR_DEU_Roundabout_OF_000"}
     assert tr.filter(pl.col("track_id").str.starts_with("P"))["agent_type"].unique().to_list() == ["pedestrian_bicycle"]
     assert tr["agent_type"].is_in(["unknown"]).sum() == 0
+
+
+def test_scenario_without_pedestrians_gives_one_line(tmp_path, capsys):
+    """A scenario with no pedestrian file at all (INTERACTION GL, EP0) says so once, not once per recording;
+    a file one recording alone lacks keeps that recording's own line; the report lists every record's."""
+    gl = tmp_path / "raw" / "recorded_trackfiles" / "DR_GL"
+    for n in range(4):
+        write(gl / f"vehicle_tracks_{n:03d}.csv", VEH + f"1,1,100,car,{n},2,3,4,0.25,4,2\n")
+    of = tmp_path / "raw" / "recorded_trackfiles" / "DR_OF"
+    write(of / "vehicle_tracks_000.csv", VEH + "1,1,100,car,1,2,3,4,0.25,4,2\n")
+    write(of / "pedestrian_tracks_000.csv", PED + "P1,1,100,pedestrian/bicycle,5,6,1,1\n")
+    write(of / "vehicle_tracks_001.csv", VEH + "1,1,100,car,1,2,3,4,0.25,4,2\n")
+    out = ingest_interaction(tmp_path / "raw", tmp_path / "data")
+    assert out["records"] == 6 and out["rows_written"] == 7
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("note: interaction")]
+    assert lines == [
+        "note: interaction DR_GL: 4 of 4 records have no pedestrian_tracks_NNN.csv (DR_GL_000 .. DR_GL_003); "
+        "ingested tracks (every record's missing files: ingest_report.json)",
+        "note: interaction record DR_OF_001: missing pedestrian_tracks_001.csv; ingested tracks",
+    ]
+    rep = json.loads((tmp_path / "data" / "ingest_report.json").read_text())
+    assert [rep["records"][f"interaction/DR_GL_{n:03d}"]["missing"] for n in range(4)] == [
+        [f"pedestrian_tracks_{n:03d}.csv"] for n in range(4)]

@@ -217,6 +217,7 @@ def _ingest_records(adapter, records: list[RawRecord], raw_dir: Path, hashes: di
         results.append(_ingest_record(adapter, rec, raw_dir, hashes, stage.write, strict, code_version()))
         if results[-1][2] is None:
             _tell(adapter.dataset, rec, results[-1][1]["tables"])
+    _tell_missing(adapter.dataset, records, results)
     return _merge_records(adapter, records, results)
 
 
@@ -260,6 +261,7 @@ def _ingest_parallel(adapter, records: list[RawRecord], raw_dir: Path, stage: St
         if err is None:
             _tell(adapter.dataset, rec, info["tables"])
     hashes = {f.path: hashes[f.path] for r in records for f in r.files}  # the order of the serial manifest
+    _tell_missing(adapter.dataset, records, [o[:3] for o in out])
     reports, rec_info = _merge_records(adapter, records, [o[:3] for o in out])
     return reports, rec_info, hashes
 
@@ -285,12 +287,40 @@ def _merge_records(adapter, records: list[RawRecord], results):
 
 
 def _tell(dataset: str, rec: RawRecord, tables: list[str]) -> None:
-    """Say on the terminal what a record lacks (the report has it too)."""
+    """Warn on the terminal about a record that yields no tracks (the report has it too)."""
     if "tracks" not in tables:
         say(f"warning: {dataset} record {rec.record}: no tracks written (tables: {', '.join(tables) or 'none'}); "
             f"missing: {', '.join(rec.missing) or 'nothing'}")
-    elif rec.missing:
-        say(f"note: {dataset} record {rec.record}: missing {', '.join(rec.missing)}; ingested {', '.join(tables)}")
+
+
+def _tell_missing(dataset: str, records: list[RawRecord], results) -> None:
+    """Say what the ingested records (with tracks) lack: one line per location and kind of missing file.
+
+    A kind is the file name with its digits as ``NNN`` (``pedestrian_tracks_NNN.csv``): an INTERACTION
+    scenario without pedestrians gives one line, not one per recording. A kind one record alone lacks
+    keeps that record's own line (``note: sind record R: missing F; ingested T``). The report lists every
+    record's ``missing`` files either way.
+    """
+    groups: dict[tuple[str, str], list[tuple[RawRecord, list[str]]]] = {}
+    n_loc: dict[str, int] = {}
+    for rec, (_, info, err) in zip(records, results):
+        n_loc[rec.location] = n_loc.get(rec.location, 0) + 1
+        if err is not None or "tracks" not in info["tables"]:
+            continue  # skipped or trackless: warned about already
+        for name in rec.missing:
+            groups.setdefault((rec.location, re.sub(r"\d+", "NNN", name)), []).append((rec, info["tables"]))
+    alone: dict[str, tuple[RawRecord, list[str], list[str]]] = {}
+    for (loc, kind), hits in groups.items():
+        if len(hits) == 1:
+            rec, tables = hits[0]
+            names = [n for n in rec.missing if re.sub(r"\d+", "NNN", n) == kind]
+            alone.setdefault(rec.record, (rec, tables, []))[2].extend(names)
+        else:
+            say(f"note: {dataset} {loc}: {len(hits)} of {n_loc[loc]} records have no {kind} "
+                f"({hits[0][0].record} .. {hits[-1][0].record}); ingested {', '.join(hits[0][1])} "
+                f"(every record's missing files: {REPORT_NAME})")
+    for rec, tables, names in alone.values():
+        say(f"note: {dataset} record {rec.record}: missing {', '.join(names)}; ingested {', '.join(tables)}")
 
 
 def hidden_folders(raw_dir: Path) -> list[Path]:

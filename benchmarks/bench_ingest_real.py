@@ -1,0 +1,97 @@
+"""Benchmark (not a test): satp's ingest of the real INTERACTION intersections vs a bare polars read.
+
+Reads every ``vehicle_tracks_NNN.csv`` under ``../shared/data/interaction_full/recorded_trackfiles``
+(DR_USA_Intersection_GL, 60 recordings, and DR_USA_Intersection_EP0, 8: 1,785,400 rows in 68 files)
+and times, in the same run, each in its own subprocess (wall time inside the child; peak RSS from
+``resource.getrusage(RUSAGE_SELF).ru_maxrss``), ``--repeats`` times interleaved (medians):
+
+(a) ``satp.data.ingest.ingest_interaction`` of the folder (every check, repair, report, commit),
+(b) the bare read: ``pl.read_csv(f)`` of every file (the same 68 CSVs, nothing written),
+(c) the bare conversion: ``pl.scan_csv(f).sink_parquet(...)`` of every file,
+(d) once, after (a): ``resample`` (2 Hz) + ``build_windows`` (stride 1, 40 slots: the science run's
+    windows, pipeline/interaction_gl.toml) of what (a) wrote, for their peak RSS (target: < 4 GB).
+
+Prints rows/s of each, the ratios a/b and a/c (target a/b <= 2) and the peak RSS. The machine is
+shared: only the ratios of one run mean anything. Exits 0 with one line when the data is absent.
+Usage: python benchmarks/bench_ingest_real.py [--raw DIR] [--repeats 3] [--no-windows]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_RAW = REPO.parent / "shared" / "data" / "interaction_full" / "recorded_trackfiles"
+
+CHILD = {
+    "a_satp_ingest": "from satp.data.ingest import ingest_interaction\n"
+                     "ingest_interaction(RAW, OUT + '/data', force=True)",
+    "b_polars_read": "import polars as pl\nfor f in FILES: pl.read_csv(f)",
+    "c_polars_parquet": "import polars as pl\n"
+                        "for i, f in enumerate(FILES): pl.scan_csv(f).sink_parquet(OUT + f'/{i}.parquet')",
+    "d_resample_windows": "from satp.data.resample import resample_tracks\nfrom satp.data.windows import build_windows\n"
+                          "resample_tracks(OUT + '/data', hz=2.0, max_gap=0.5, force=True)\n"
+                          "build_windows(OUT + '/data', stride=1, max_agents=40, force=True,\n"
+                          "              splits={'test_only': [], 'fractions': {'train': 0.6, 'val': 0.1, 'test': 0.3}})",
+}
+WRAP = """
+import json, resource, sys, time
+RAW, OUT = sys.argv[1], sys.argv[2]
+FILES = json.loads(sys.argv[3])
+t0 = time.perf_counter()
+{body}
+dt = time.perf_counter() - t0
+print(json.dumps({{"s": dt, "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}}))
+"""
+
+
+def run_child(name: str, raw: Path, out: Path, files: list[str]) -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    code = WRAP.format(body=CHILD[name])
+    p = subprocess.run([sys.executable, "-c", code, str(raw), str(out), json.dumps(files)], capture_output=True,
+                       text=True, cwd=REPO)
+    if p.returncode:
+        raise SystemExit(f"{name} failed:\n{p.stderr}")
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--raw", type=Path, default=DEFAULT_RAW)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--no-windows", action="store_true", help="skip (d)")
+    args = ap.parse_args()
+    if not args.raw.is_dir():
+        print(f"skipped: {args.raw} not present (the real INTERACTION intersections, ../shared/data)")
+        return
+    files = sorted(str(p) for p in args.raw.glob("*/vehicle_tracks_*.csv"))
+    import polars as pl
+
+    rows = sum(pl.scan_csv(f).select(pl.len()).collect().item() for f in files)
+    mb = sum(Path(f).stat().st_size for f in files) / 1e6
+    res: dict[str, list[dict]] = {k: [] for k in ("a_satp_ingest", "b_polars_read", "c_polars_parquet")}
+    with tempfile.TemporaryDirectory() as td:
+        for i in range(args.repeats):
+            for name in res:  # interleaved: a load change hits every method alike
+                res[name].append(run_child(name, args.raw, Path(td) / f"{name}_{i}", files))
+        med = {k: statistics.median(r["s"] for r in v) for k, v in res.items()}
+        rss = {k: max(r["maxrss_mb"] for r in v) for k, v in res.items()}
+        print(f"{len(files)} files, {rows:,} rows, {mb:.0f} MB CSV; medians of {args.repeats} interleaved repeats")
+        for k in res:
+            print(f"  {k:18s} {med[k]:7.2f} s  {rows / med[k]:12,.0f} rows/s  peak RSS {rss[k]:7.0f} MB")
+        print(f"  ratio satp ingest / bare polars read:     {med['a_satp_ingest'] / med['b_polars_read']:.2f}x "
+              "(target <= 2x)")
+        print(f"  ratio satp ingest / polars CSV->Parquet:  {med['a_satp_ingest'] / med['c_polars_parquet']:.2f}x")
+        if not args.no_windows:
+            d = run_child("d_resample_windows", args.raw, Path(td) / "a_satp_ingest_0", files)
+            print(f"  d_resample_windows {d['s']:7.2f} s  peak RSS {d['maxrss_mb']:7.0f} MB (target < 4096 MB)")
+
+
+if __name__ == "__main__":
+    main()
