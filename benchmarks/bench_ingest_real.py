@@ -2,7 +2,7 @@
 
 Reads every ``vehicle_tracks_NNN.csv`` under ``../shared/data/interaction_full/recorded_trackfiles``
 (DR_USA_Intersection_GL, 60 recordings, and DR_USA_Intersection_EP0, 8: 1,785,400 rows in 68 files)
-and times, in the same run, each in its own subprocess (wall time inside the child; peak RSS from
+and times, in the same run, each in its own subprocess (wall time inside the child, imports excluded; peak RSS from
 ``resource.getrusage(RUSAGE_SELF).ru_maxrss``), ``--repeats`` times interleaved (medians):
 
 (a) ``satp.data.ingest.ingest_interaction`` of the folder (every check, repair, report, commit),
@@ -29,21 +29,23 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_RAW = REPO.parent / "shared" / "data" / "interaction_full" / "recorded_trackfiles"
 
+#: name -> (imports, untimed; the timed body)
 CHILD = {
-    "a_satp_ingest": "from satp.data.ingest import ingest_interaction\n"
-                     "ingest_interaction(RAW, OUT + '/data', force=True)",
-    "b_polars_read": "import polars as pl\nfor f in FILES: pl.read_csv(f)",
-    "c_polars_parquet": "import polars as pl\n"
-                        "for i, f in enumerate(FILES): pl.scan_csv(f).sink_parquet(OUT + f'/{i}.parquet')",
-    "d_resample_windows": "from satp.data.resample import resample_tracks\nfrom satp.data.windows import build_windows\n"
-                          "resample_tracks(OUT + '/data', hz=2.0, max_gap=0.5, force=True)\n"
-                          "build_windows(OUT + '/data', stride=1, max_agents=40, force=True,\n"
-                          "              splits={'test_only': [], 'fractions': {'train': 0.6, 'val': 0.1, 'test': 0.3}})",
+    "a_satp_ingest": ("from satp.data.ingest import ingest_interaction",
+                      "ingest_interaction(RAW, OUT + '/data', force=True)"),
+    "b_polars_read": ("import polars as pl", "for f in FILES: pl.read_csv(f)"),
+    "c_polars_parquet": ("import polars as pl",
+                         "for i, f in enumerate(FILES): pl.scan_csv(f).sink_parquet(OUT + f'/{i}.parquet')"),
+    "d_resample_windows": ("from satp.data.resample import resample\nfrom satp.data.windows import build_windows",
+                           "resample(OUT + '/data', hz=2.0, max_gap=0.5, force=True)\n"
+                           "build_windows(OUT + '/data', stride=1, max_agents=40, force=True,\n"
+                           "              splits={'test_only': [], 'fractions': {'train': 0.6, 'val': 0.1, 'test': 0.3}})"),
 }
 WRAP = """
 import json, resource, sys, time
 RAW, OUT = sys.argv[1], sys.argv[2]
 FILES = json.loads(sys.argv[3])
+{setup}
 t0 = time.perf_counter()
 {body}
 dt = time.perf_counter() - t0
@@ -53,7 +55,8 @@ print(json.dumps({{"s": dt, "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF
 
 def run_child(name: str, raw: Path, out: Path, files: list[str]) -> dict:
     out.mkdir(parents=True, exist_ok=True)
-    code = WRAP.format(body=CHILD[name])
+    setup, body = CHILD[name]
+    code = WRAP.format(setup=setup, body=body)
     p = subprocess.run([sys.executable, "-c", code, str(raw), str(out), json.dumps(files)], capture_output=True,
                        text=True, cwd=REPO)
     if p.returncode:
