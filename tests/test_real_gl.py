@@ -119,3 +119,24 @@ def test_every_view_answers_and_the_splits_are_the_records(gl_run):
     assert {"sa", "floor_speed", "floor_accel", "floor_path", "floor_fitted"} <= methods
     n = con.execute("SELECT count(*) FROM metrics WHERE method = 'sa' AND split = 'test'").fetchone()[0]
     assert n > 0
+
+
+OF = SHARED / "interaction" / "recorded_trackfiles" / "DR_DEU_Roundabout_OF"
+
+
+@pytest.mark.skipif(not OF.is_dir(), reason=f"{OF} not present")
+def test_assess_goes_through_on_a_roundabout_never_trained_on(gl_run, tmp_path):
+    """`satp assess` of the GL-trained run on DR_DEU_Roundabout_OF (other geometry, pedestrians and cyclists
+    the run never saw) with the run's own settings: every view answers, the new agent group is scored."""
+    from satp.pipeline.assess import assess
+
+    _, out, _ = gl_run
+    res = assess(out, OF, "interaction", tmp_path / "of", quiet=True)
+    assert res["status"]["report"] == "ran" and Path(res["report"]).stat().st_size > 10_000
+    con = connect(tmp_path / "of")
+    for v in ("tracks", "samples", "predictions", "diagnostics", "metrics"):
+        assert con.execute(f"SELECT count(*) FROM {v}").fetchone()[0] > 0, v
+    assert {r[0] for r in con.execute("SELECT DISTINCT split FROM samples").fetchall()} == {"test"}
+    assert {r[0] for r in con.execute("SELECT DISTINCT location FROM samples").fetchall()} == {"DR_DEU_Roundabout_OF"}
+    groups = {r[0] for r in con.execute("SELECT DISTINCT agent_group FROM diagnostics WHERE method = 'sa'").fetchall()}
+    assert "pedestrian" in groups
