@@ -140,3 +140,29 @@ def test_assess_goes_through_on_a_roundabout_never_trained_on(gl_run, tmp_path):
     assert {r[0] for r in con.execute("SELECT DISTINCT location FROM samples").fetchall()} == {"DR_DEU_Roundabout_OF"}
     groups = {r[0] for r in con.execute("SELECT DISTINCT agent_group FROM diagnostics WHERE method = 'sa'").fetchall()}
     assert "pedestrian" in groups
+
+
+def test_per_test_set_tool_equals_evaluate_on_one_location(gl_run):
+    """tools/test_sets.py groups by location what `satp evaluate` groups by dataset: with one test
+    location (GL 002) its SAS and mean errors are the metrics table's."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("test_sets", REPO / "tools" / "test_sets.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    _, out, _ = gl_run
+    got = tool.sas_by_location(out / "run", out / "data", n_boot=0)
+    assert set(got["dataset"]) == {"DR_USA_Intersection_GL"}
+    want = pl.read_parquet(out / "run" / "metrics.parquet").filter(
+        (pl.col("paper_table") == "I") & (pl.col("agent_group") == "all") & pl.col("error_kind").is_in(["ade", "fde"]))
+    key = ["method", "variant", "error_kind"]
+    j = got.select(*key, "n", "sas", "mean_error").join(want.select(*key, "n", "sas", "mean_error"), on=key)
+    assert j.height == want.height > 0
+    assert (j["n"] == j["n_right"]).all() and (j["sas"] == j["sas_right"]).all()
+    assert (j["mean_error"] == j["mean_error_right"]).all()
+    traj = tool.trajectory_errors(out / "run", out / "data")
+    assert set(traj["method"]) == {"predictor", "cv"} and set(traj["location"]) == {"DR_USA_Intersection_GL"}
+    con = connect(out)
+    n = con.execute("SELECT count(DISTINCT (sample_id, slot)) FROM predictions WHERE split = 'test' "
+                    "AND method = 'predictor'").fetchone()[0]
+    assert traj.filter(pl.col("method") == "predictor")["agents"].item() == n
