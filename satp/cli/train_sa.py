@@ -17,7 +17,9 @@ def _echo(res: dict) -> None:
 
 def train_sa_cmd(
     run_dir: Path = typer.Argument(..., help="RUN_DIR with cache/ (from `satp cache RUN_DIR`)."),
-    fusion: str = typer.Option("concat", help="Fusion: concat (paper), add or gf (graph feature only)."),
+    fusion: str = typer.Option("concat", help="Fusion: concat (paper), add, gf (graph feature only) or full (beyond "
+                               "the paper: whole graph feature + agent-frame inputs + kinematics into one MLP; with "
+                               "--estimator mlp --frame agent --kinematics)."),
     estimator: str = typer.Option("lstm", help="Error-estimation model: lstm (paper), mlp, conv or none."),
     label: str = typer.Option("distance", help="Output form: distance (paper), position or velocity."),
     source: str = typer.Option("train", help="Rows stage 2 learns from: train (paper) or val (kfold: not implemented)."),
@@ -32,6 +34,9 @@ def train_sa_cmd(
     frame: str = typer.Option("world", help="Beyond the paper: 'agent' rotates the inputs into the agent's heading frame."),
     kinematics: bool = typer.Option(False, "--kinematics", help="Beyond the paper: the agent's own history as an input."),
     patience: int = typer.Option(None, help="Early stopping: epochs without improvement (default: none)."),
+    no_graph: bool = typer.Option(False, "--no-graph", help="Fusion full: zero the graph feature (the -nograph ablation)."),
+    min_steps: str = typer.Option(None, "--min-steps", help="Train at least N optimiser steps, or 'predictor': the "
+                                  "predictor's steps (epochs past --epochs; early stopping waits)."),
     force: bool = typer.Option(False, "--force", help="Retrain even when the manifest matches."),
     nproc: int = typer.Option(1, "--nproc", help=NPROC_HELP),
 ) -> None:
@@ -48,7 +53,8 @@ def train_sa_cmd(
     with distributed.session(device) as dev:
         res = train_sa(run_dir, fusion=fusion, estimator=estimator, label=label, source=source, epochs=epochs,
                        batch_size=batch_size, lr=lr, step_size=step_size, gamma=gamma, seed=seed, device=dev,
-                       select=select, frame=frame, kinematics=kinematics, patience=patience, force=force)
+                       select=select, frame=frame, kinematics=kinematics, patience=patience, graph=not no_graph,
+                       min_steps=int(min_steps) if min_steps and min_steps.isdigit() else min_steps, force=force)
         if distributed.is_main():
             _echo(res)
 

@@ -17,6 +17,10 @@ DEFAULT_VARIANT = "default"
 
 #: SA variant parts (Sec. III-C), paper default first.
 FUSIONS = ("concat", "add", "gf")
+#: Beyond the paper (issue 29): ``full`` feeds the whole graph feature, the agent-frame history and
+#: prediction and the agent's kinematics to one MLP (no Seq2Seq squeeze); only ``full-mlp-distance-agent-kin``.
+FULL = "full"
+ALL_FUSIONS = (*FUSIONS, FULL)
 ESTIMATORS = ("lstm", "mlp", "conv", "none")
 LABELS = ("distance", "position", "velocity")
 FRAMES = ("world", "agent")
@@ -62,24 +66,35 @@ def canonical(name: str) -> str:
 
 
 def variant_name(fusion: str = "concat", estimator: str = "lstm", label: str = "distance",
-                 source: str = "train", joint: bool = False, frame: str = "world", kinematics: bool = False) -> str:
-    """``concat-lstm-distance`` [``-agent``] [``-kin``] [``-src_val`` | ``-src_kfold``] [``-joint``]."""
-    for what, value, allowed in (("fusion", fusion, FUSIONS), ("estimator", estimator, ESTIMATORS),
+                 source: str = "train", joint: bool = False, frame: str = "world", kinematics: bool = False,
+                 graph: bool = True) -> str:
+    """``concat-lstm-distance`` [``-agent``] [``-kin``] [``-nograph``] [``-src_val`` | ``-src_kfold``] [``-joint``].
+
+    ``graph=False`` (``-nograph``): the ablation of the ``full`` module with its graph feature zeroed."""
+    for what, value, allowed in (("fusion", fusion, ALL_FUSIONS), ("estimator", estimator, ESTIMATORS),
                                  ("label", label, LABELS), ("frame", frame, FRAMES), ("source", source, SOURCES)):
         if value not in allowed:
             raise ValueError(f"{what} {value!r}; expected one of {allowed}")
     if frame == "agent" and label != "distance":
         raise ValueError(f"frame 'agent' needs label 'distance' (rotation invariant), got {label!r}")
+    if fusion == FULL and (estimator, label, frame, kinematics) != ("mlp", "distance", "agent", True):
+        raise ValueError(f"fusion {FULL!r} is only full-mlp-distance-agent-kin (estimator 'mlp', label 'distance', "
+                         f"frame 'agent', kinematics true), got {estimator}/{label}/{frame}/kinematics={kinematics}")
+    if not graph and fusion != FULL:
+        raise ValueError(f"graph = false (the zeroed-graph ablation) needs fusion {FULL!r}, got {fusion!r}")
+    if joint and fusion == FULL:
+        raise ValueError(f"fusion {FULL!r} has no joint (single-stage) variant")
     name = f"{fusion}-{estimator}-{label}"
     name += "-agent" if frame == "agent" else ""
     name += "-kin" if kinematics else ""
+    name += "" if graph else "-nograph"
     if source != "train":
         name += f"-src_{source}"
     return name + ("-joint" if joint else "")
 
 
 def parse_variant(variant: str) -> dict:
-    """Inverse of :func:`variant_name` -> {fusion, estimator, label, source, joint, frame, kinematics, seed}.
+    """Inverse of :func:`variant_name` -> {fusion, estimator, label, source, joint, frame, kinematics, graph, seed}.
 
     A seed suffix (:func:`with_seed`) is accepted and returned as ``seed`` (``None`` without one)."""
     variant, seed = split_seed(variant)
@@ -87,7 +102,7 @@ def parse_variant(variant: str) -> dict:
     if len(parts) < 3:
         raise ValueError(f"SA variant {variant!r}: expected <fusion>-<estimator>-<label>[-src_X][-joint]")
     out = {"fusion": parts[0], "estimator": parts[1], "label": parts[2], "source": "train", "joint": False,
-           "frame": "world", "kinematics": False, "seed": seed}
+           "frame": "world", "kinematics": False, "graph": True, "seed": seed}
     for p in parts[3:]:
         if p == "joint":
             out["joint"] = True
@@ -95,6 +110,8 @@ def parse_variant(variant: str) -> dict:
             out["frame"] = "agent"
         elif p == "kin":
             out["kinematics"] = True
+        elif p == "nograph":
+            out["graph"] = False
         elif p.startswith("src_"):
             out["source"] = p[4:]
         else:

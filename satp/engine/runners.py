@@ -83,8 +83,9 @@ def sa_runner(run_dir: str | Path, variant: str, device: str = "auto", plan: boo
 
 
 def _fusable(model, module: SAModule) -> bool:
-    """True when the module's graph-feature Seq2Seq has the predictor decoders' shapes."""
-    if not isinstance(model, GripPredictor):
+    """True when the module's graph-feature Seq2Seq has the predictor decoders' shapes (never for a module
+    without one: fusion ``full``)."""
+    if not isinstance(model, GripPredictor) or module.gf is None:
         return False
     a, b = model.decoders[0], module.gf
     return all(getattr(a.encoder, k) == getattr(b.encoder, k) for k in ("input_size", "hidden_size", "num_layers")) \

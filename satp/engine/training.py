@@ -58,6 +58,7 @@ from torch.utils.data import DataLoader, Dataset, RandomSampler
 from torch.utils.data.distributed import DistributedSampler
 
 from satp import faults
+from satp.contracts.layout import RunLayout
 from satp.console import progress, say
 from satp.engine import distributed
 from satp.io import atomic_path, write_json
@@ -75,6 +76,9 @@ class TrainConfig:
     seed: int = 0
     num_workers: int = 0
     patience: int | None = None  # early stopping: epochs without improvement of the validation metric
+    # fair budget (issue 29): keep training epochs past ``epochs``, and never stop early, until at least
+    # this many optimiser steps are done (None: no floor; the pipeline sets it to the predictor's steps)
+    min_steps: int | None = None
 
     def __post_init__(self) -> None:
         for name in ("epochs", "batch_size"):
@@ -85,9 +89,42 @@ class TrainConfig:
             raise ValueError(f"lr = {self.lr!r}: must be a number > 0")
         if self.patience is not None and (not isinstance(self.patience, int) or self.patience < 1):
             raise ValueError(f"patience = {self.patience!r}: must be an integer >= 1, or None (no early stopping)")
+        if self.min_steps is not None and (isinstance(self.min_steps, bool) or not isinstance(self.min_steps, int)
+                                           or self.min_steps < 1):
+            raise ValueError(f"min_steps = {self.min_steps!r}: must be an integer >= 1, or None (no step floor)")
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """The fields; ``min_steps`` only when set, so configs without it hash and resume as before it existed."""
+        d = asdict(self)
+        if d["min_steps"] is None:
+            del d["min_steps"]
+        return d
+
+    def epoch_cap(self, n_samples: int) -> int:
+        """Epochs the loop may run on ``n_samples`` training samples: ``epochs``, raised to the epochs that
+        ``min_steps`` steps of ``ceil(n_samples / batch_size)`` per epoch need."""
+        per_epoch = -(-int(n_samples) // self.batch_size)
+        if self.min_steps is None or per_epoch < 1:
+            return self.epochs
+        return max(self.epochs, -(-self.min_steps // per_epoch))
+
+
+#: ``min_steps = "predictor"``: the step floor is the stage-1 predictor's optimiser steps (its budget.json)
+PREDICTOR_STEPS = "predictor"
+
+
+def resolve_min_steps(run_dir: str | Path, min_steps: int | str | None) -> int | None:
+    """A ``min_steps`` setting as a number: ``"predictor"`` -> the steps in RUN_DIR/predictor/budget.json
+    (ValueError naming the file when it is missing); an int or None as given."""
+    if min_steps is None or isinstance(min_steps, int) and not isinstance(min_steps, bool):
+        return min_steps
+    if min_steps != PREDICTOR_STEPS:
+        raise ValueError(f"min_steps = {min_steps!r}: expected an integer >= 1, {PREDICTOR_STEPS!r} or None")
+    path = RunLayout(run_dir).predictor / "budget.json"
+    if not path.exists():
+        raise ValueError(f"{path}: no predictor budget, needed for min_steps = {PREDICTOR_STEPS!r} "
+                         "(train the predictor first)")
+    return max(1, int(json.loads(path.read_text())["steps"]))
 
 
 def seed_everything(seed: int) -> None:
@@ -229,6 +266,7 @@ def fit(
     desc: str = "train",
     quiet: bool = False,
     on_epoch_start: Callable[[nn.Module, int], None] | None = None,
+    val_rows: int | None = None,
 ) -> dict:
     """Train ``model`` and keep the best checkpoint by ``val_fn(model)[metric]`` (lower is better).
 
@@ -239,6 +277,11 @@ def fit(
         meta: stored in both checkpoints (config, data hash, git commit, ...).
         on_epoch_start: called as (model, epoch) before each epoch's first batch (e.g. to refit
             normalisation buffers, which the checkpoints then hold).
+        val_rows: agent rows ``val_fn`` validates on, recorded in ``budget.json`` (the fair-budget rule:
+            a method with fewer steps than the predictor must have stopped on >= 5,000 of them).
+
+    ``cfg.min_steps``: the loop runs past ``cfg.epochs`` (up to :meth:`TrainConfig.epoch_cap`) and early
+    stopping waits until that many optimiser steps are done.
 
     Returns: {"best": {...metrics of the best epoch}, "history": [...], "epochs_run": int
     (in this call), "budget": :func:`budget` of the whole training}.
@@ -247,13 +290,14 @@ def fit(
     """
     if (world := distributed.world()) is not None:
         return _fit_ddp(model, train_set, loss_fn, val_fn, out_dir, cfg, metric, params, meta, desc, quiet,
-                        on_epoch_start, *world)
+                        on_epoch_start, *world, val_rows=val_rows)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     params = params if params is not None else [p for p in model.parameters() if p.requires_grad]
     opt, sched, history, best, start, stopped = _start(model, params, cfg, out / "last.pt", "cpu",
                                                        None if quiet else f"[{desc}] resuming")
-    for epoch in range(start, cfg.epochs):
+    cap = cfg.epoch_cap(len(train_set))
+    for epoch in range(start, cap):
         if stopped:
             break
         if on_epoch_start is not None:
@@ -262,7 +306,7 @@ def fit(
         loader = make_loader(train_set, cfg, epoch)
         t0 = time.perf_counter()
         total, n = 0.0, 0
-        bar = progress(loader, desc=f"{desc} {epoch + 1}/{cfg.epochs}", leave=False, disable=quiet)
+        bar = progress(loader, desc=f"{desc} {epoch + 1}/{cap}", leave=False, disable=quiet)
         for batch in bar:
             opt.zero_grad(set_to_none=True)
             loss = loss_fn(model, batch)
@@ -280,18 +324,19 @@ def fit(
         rec = {"epoch": epoch + 1, "train_loss": total / max(n, 1), **val,
                "seconds": time.perf_counter() - t0, "samples": len(train_set), "steps": n}
         history.append(rec)
-        improved, stopped = _early_stop(rec, best, metric, cfg)
+        improved, stopped = _early_stop(rec, best, metric, cfg, history)
         if improved:
             best = dict(rec)
         _commit_epoch(out, model.state_dict(), opt, sched, {"rng": _rng_state()}, rec, history, best, improved,
-                      stopped, cfg, meta, metric, desc, quiet)
+                      stopped, cfg, meta, metric, desc, quiet, val_rows=val_rows, cap=cap)
     return {"best": best, "history": history, "epochs_run": len(history) - start,
-            "budget": budget(history, best, cfg, stopped, metric)}
+            "budget": budget(history, best, cfg, stopped, metric, val_rows, cap)}
 
 
 def _commit_epoch(out: Path, state: dict, opt, sched, extra: dict, rec: dict, history: list[dict], best: dict,
                   improved: bool, stopped: bool, cfg: TrainConfig, meta: dict | None, metric: str, desc: str,
-                  quiet: bool, world: int | None = None) -> None:
+                  quiet: bool, world: int | None = None, val_rows: int | None = None,
+                  cap: int | None = None) -> None:
     """Write what one finished epoch leaves on disk, in both loops of :func:`fit`: ``best.pt`` when it
     ``improved``, ``last.pt`` (with ``extra``: the RNG state(s), under DDP the world size), the log line,
     ``budget.json``, and the status lines (``world``: the DDP process count, named in them)."""
@@ -306,10 +351,10 @@ def _commit_epoch(out: Path, state: dict, opt, sched, extra: dict, rec: dict, hi
     faults.point(f"train.epoch:{rec['epoch']}")
     procs = f" ({world} processes)" if world else ""
     if not quiet:
-        say(f"[{desc}] epoch {rec['epoch']}/{cfg.epochs}{procs} " +
+        say(f"[{desc}] epoch {rec['epoch']}/{cap or cfg.epochs}{procs} " +
             " ".join(f"{k}={v:.4f}" for k, v in rec.items() if isinstance(v, float)))
     write_json(out / "budget.json", {"desc": desc, "metric": metric, **({"world_size": world} if world else {}),
-                                     **budget(history, best, cfg, stopped, metric)})
+                                     **budget(history, best, cfg, stopped, metric, val_rows, cap)})
     if stopped:
         say(f"[{desc}] stopped early after epoch {rec['epoch']}: no improvement of {metric} for "
             f"{cfg.patience} epochs (best epoch {best['epoch']})")
@@ -345,10 +390,14 @@ def _start(model: nn.Module, params, cfg: TrainConfig, last_path: Path, map_loca
     return opt, sched, history, best, start, stopped
 
 
-def _early_stop(rec: dict, best: dict | None, metric: str, cfg: TrainConfig) -> tuple[bool, bool]:
-    """-> (this epoch improved ``metric`` on the best so far, training stops: ``cfg.patience`` epochs without)."""
+def _early_stop(rec: dict, best: dict | None, metric: str, cfg: TrainConfig,
+                history: list[dict] | None = None) -> tuple[bool, bool]:
+    """-> (this epoch improved ``metric`` on the best so far, training stops: ``cfg.patience`` epochs without,
+    and, with ``cfg.min_steps``, at least that many optimiser steps done over ``history``)."""
     improved = best is None or rec[metric] < best[metric]
-    return improved, (not improved and cfg.patience is not None and rec["epoch"] - int(best["epoch"]) >= cfg.patience)
+    enough = cfg.min_steps is None or sum(h.get("steps", 0) for h in (history or [rec])) >= cfg.min_steps
+    return improved, (not improved and enough and cfg.patience is not None
+                      and rec["epoch"] - int(best["epoch"]) >= cfg.patience)
 
 
 class GlobalBatchSampler(DistributedSampler):
@@ -388,7 +437,7 @@ class GlobalBatchSampler(DistributedSampler):
 
 
 def _fit_ddp(model, train_set, loss_fn, val_fn, out_dir, cfg: TrainConfig, metric, params, meta, desc, quiet,
-             on_epoch_start, rank: int, world: int) -> dict:
+             on_epoch_start, rank: int, world: int, val_rows: int | None = None) -> dict:
     """:func:`fit` on ``world`` processes with DistributedDataParallel (see the module docstring).
 
     ``loss_fn`` gets the DDP-wrapped model: it must run the forward pass through it (the gradient
@@ -413,7 +462,8 @@ def _fit_ddp(model, train_set, loss_fn, val_fn, out_dir, cfg: TrainConfig, metri
     wrapped = DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None,
                                       find_unused_parameters=True)
     sampler = GlobalBatchSampler(train_set, cfg.batch_size, cfg.seed, world, rank)
-    for epoch in range(start, cfg.epochs):
+    cap = cfg.epoch_cap(len(train_set))
+    for epoch in range(start, cap):
         if stopped:
             break
         if on_epoch_start is not None:
@@ -423,7 +473,7 @@ def _fit_ddp(model, train_set, loss_fn, val_fn, out_dir, cfg: TrainConfig, metri
         loader = DataLoader(train_set, batch_sampler=sampler, num_workers=cfg.num_workers)
         t0 = time.perf_counter()
         total, n = 0.0, 0
-        bar = progress(loader, desc=f"{desc} {epoch + 1}/{cfg.epochs}", leave=False, disable=quiet or rank != 0)
+        bar = progress(loader, desc=f"{desc} {epoch + 1}/{cap}", leave=False, disable=quiet or rank != 0)
         for batch in bar:
             mine, whole = sampler.shares[n]
             opt.zero_grad(set_to_none=True)
@@ -448,22 +498,28 @@ def _fit_ddp(model, train_set, loss_fn, val_fn, out_dir, cfg: TrainConfig, metri
         rec = {"epoch": epoch + 1, "train_loss": total / max(n, 1), **val,
                "seconds": time.perf_counter() - t0, "samples": len(train_set), "steps": n}
         history.append(rec)
-        improved, stopped = _early_stop(rec, best, metric, cfg)
+        improved, stopped = _early_stop(rec, best, metric, cfg, history)
         if improved:
             best = dict(rec)
         rngs = [None] * world  # every rank's RNG state: a resumed run draws what an uninterrupted one would
         dist.all_gather_object(rngs, _rng_state())
         if rank == 0:
             _commit_epoch(out, model.state_dict(), opt, sched, {"rng": rngs[0], "rng_ranks": rngs, "world_size": world},
-                          rec, history, best, improved, stopped, cfg, meta, metric, desc, quiet, world)
+                          rec, history, best, improved, stopped, cfg, meta, metric, desc, quiet, world,
+                          val_rows=val_rows, cap=cap)
     dist.barrier()  # rank 0's checkpoints are on disk before any rank returns
     return {"best": best, "history": history, "epochs_run": len(history) - start,
-            "budget": budget(history, best, cfg, stopped, metric)}
+            "budget": budget(history, best, cfg, stopped, metric, val_rows, cap)}
 
 
 def budget(history: list[dict], best: dict | None, cfg: TrainConfig, stopped_early: bool,
-           metric: str = "val_loss") -> dict:
+           metric: str = "val_loss", val_rows: int | None = None, cap: int | None = None) -> dict:
     """What a training got: epochs run (of the ``max_epochs`` cap), best epoch, optimiser steps, wall seconds.
+
+    ``max_epochs``: ``cap`` (the loop's, :meth:`TrainConfig.epoch_cap`) or ``cfg.epochs``; ``min_steps``: the
+    step floor it trained under (None: none); ``val_rows``: the validation set's agent rows (None: not recorded).
+    A report marks a method under-trained against the predictor's ``steps`` (issue 29's rule: at least the
+    predictor's steps, or stopped early on >= 5,000 validation rows with patience >= 10).
 
     ``converged``: the best epoch is not the last one (the validation metric
     stopped improving), or ``metric`` moved by less than 1 % of its level over
@@ -474,8 +530,8 @@ def budget(history: list[dict], best: dict | None, cfg: TrainConfig, stopped_ear
     vals = [h.get(metric) for h in history[-5:]]
     flat = (len(vals) == 5 and all(v is not None for v in vals)
             and max(vals) - min(vals) <= 0.01 * max(abs(v) for v in vals))
-    return {"epochs": epochs, "max_epochs": cfg.epochs, "best_epoch": best_epoch,
+    return {"epochs": epochs, "max_epochs": cap or cfg.epochs, "best_epoch": best_epoch,
             "steps": int(sum(h.get("steps", 0) for h in history)), "samples_per_epoch": int(history[-1]["samples"])
             if history else 0, "seconds": round(float(sum(h["seconds"] for h in history)), 3),
             "batch_size": cfg.batch_size, "lr": cfg.lr, "patience": cfg.patience, "stopped_early": stopped_early,
-            "converged": bool(best_epoch < epochs or flat)}
+            "converged": bool(best_epoch < epochs or flat), "min_steps": cfg.min_steps, "val_rows": val_rows}

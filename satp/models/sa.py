@@ -63,6 +63,27 @@ configuration stays the reference row):
 
 Both need ``hist`` in :meth:`SAModule.forward` (the stage-1 cache holds it).
 
+The module that uses what it is given (``fusion="full"``, variant
+``full-mlp-distance-agent-kin``; issue 29): the paper squeezes the 64-d graph
+feature through a Seq2Seq to 2 values per step before it meets the
+prediction. ``full`` has no Seq2Seq: one vector per agent (:func:`full_inputs`)
+of
+
+* the whole normalised graph feature at the agent's slot, (T_h, F) flattened;
+* the history and the prediction in the agent's heading frame, divided by ``pos_scale``;
+* the agent's kinematics from them: step lengths (m per step: speed), their
+  differences (acceleration) and the turning angle at every step (rad), of
+  the history and of the prediction, and the predicted path length,
+
+standardised with buffers fitted on the training rows (``rich_mean`` /
+``rich_std``; the graph part is already standardised), goes through an MLP
+(``rich_layers`` Linear(., ``rich_hidden``) + ReLU layers, then Linear(., T_f D)),
+a ReLU and ``out_scale`` as above: per-step estimates, trained with the same
+L1 loss (Eq. 2). ``graph=False`` (suffix ``-nograph``) is its ablation: the
+graph-feature part of the input is zeros, whatever the feature holds, so the
+estimate does not depend on it at all; what the full variant gains over it
+is what the graph feature carries.
+
 Parameter count with the paper's configuration (concat-lstm-distance, F = 64):
 Seq2Seq 78,242 + encoder 250 + LSTM 40,800 + decoder 51 = **119,343**, which with
 the 496,302-parameter GRIP++ predictor gives Table I's 615,645.
@@ -75,7 +96,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-from satp.contracts.methods import ESTIMATORS, FRAMES, FUSIONS, LABELS
+from satp.contracts.methods import ALL_FUSIONS, ESTIMATORS, FRAMES, FULL, LABELS, variant_name
 
 from satp.models.grip import Seq2Seq
 
@@ -99,14 +120,33 @@ class SAConfig:
     dropout: float = 0.0
     frame: str = "world"  # beyond the paper: "agent" rotates inputs into the heading frame
     kinematics: bool = False  # beyond the paper: the agent's own history as an input
+    graph: bool = True  # fusion "full": False zeroes the graph feature (the -nograph ablation)
+    rich_hidden: int = 256  # fusion "full": MLP width
+    rich_layers: int = 2  # fusion "full": hidden layers
 
     def __post_init__(self):
-        for name, allowed in (("fusion", FUSIONS), ("estimator", ESTIMATORS), ("label", LABELS),
+        for name, allowed in (("fusion", ALL_FUSIONS), ("estimator", ESTIMATORS), ("label", LABELS),
                               ("frame", FRAMES)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"SAConfig.{name} = {getattr(self, name)!r}; expected one of {allowed}")
         if self.frame == "agent" and self.label != "distance":
             raise ValueError(f"SAConfig.frame = 'agent' needs label 'distance' (rotation invariant), got {self.label!r}")
+        if self.fusion == FULL:  # the one combination variant_name spells; raises with the reason otherwise
+            variant_name(self.fusion, self.estimator, self.label, frame=self.frame, kinematics=self.kinematics,
+                         graph=self.graph)
+        elif not self.graph:
+            raise ValueError(f"SAConfig.graph = False needs fusion {FULL!r}, got {self.fusion!r}")
+
+    @property
+    def full(self) -> bool:
+        return self.fusion == FULL
+
+    @property
+    def full_dim(self) -> int:
+        """Length of :func:`full_inputs`'s vector: graph T_h F + history 2 T_h + prediction 2 T_f + kinematics."""
+        th, tf = self.history, self.future
+        kin = (th - 1) + (th - 2) + (th - 2) + tf + (tf - 1) + 1
+        return th * self.feature_dim + 2 * th + 2 * tf + kin
 
     @property
     def needs_hist(self) -> bool:
@@ -163,9 +203,21 @@ class SAModule(nn.Module):
     def __init__(self, cfg: SAConfig | None = None):
         super().__init__()
         self.cfg = cfg = cfg or SAConfig()
-        self.gf = Seq2Seq(cfg.feature_dim, 2, cfg.gf_hidden, cfg.gf_layers, cfg.dropout)
         c, w, d = cfg.fused_dim, cfg.hidden, cfg.out_dim
-        if cfg.estimator == "none":
+        # fusion "full": no Seq2Seq (gf None: the runners then never fuse it with the predictor's decoders)
+        self.gf = None if cfg.full else Seq2Seq(cfg.feature_dim, 2, cfg.gf_hidden, cfg.gf_layers, cfg.dropout)
+        if cfg.full:
+            mods: list[nn.Module] = []
+            width = cfg.full_dim
+            for _ in range(cfg.rich_layers):
+                mods += [nn.Linear(width, cfg.rich_hidden), nn.ReLU()]
+                width = cfg.rich_hidden
+            self.encoder, self.temporal = nn.Sequential(*mods), nn.Identity()
+            self.decoder = nn.Linear(width, cfg.future * d)
+            n_rest = cfg.full_dim - cfg.history * cfg.feature_dim
+            self.register_buffer("rich_mean", torch.zeros(n_rest))
+            self.register_buffer("rich_std", torch.ones(n_rest))
+        elif cfg.estimator == "none":
             self.encoder, self.temporal, self.decoder = nn.Identity(), nn.Identity(), nn.Linear(c, d)
         else:
             self.encoder = nn.Sequential(nn.Linear(c, w), nn.ReLU())
@@ -181,13 +233,38 @@ class SAModule(nn.Module):
         self.register_buffer("out_scale", torch.ones(d))
 
     @torch.no_grad()
-    def fit_normalisation(self, feature: torch.Tensor, pred: torch.Tensor, label: torch.Tensor) -> None:
-        """Set the buffers from training rows: feature (N,T_h,F), pred (N,T_f,2), label (N,T_f,D)."""
+    def fit_normalisation(self, feature: torch.Tensor, pred: torch.Tensor, label: torch.Tensor,
+                          hist: torch.Tensor | None = None) -> None:
+        """Set the buffers from training rows: feature (N,T_h,F), pred (N,T_f,2), label (N,T_f,D);
+        ``hist`` (N,T_h,2) for fusion ``full`` (its ``rich_mean`` / ``rich_std``)."""
         f = feature.double().reshape(-1, feature.shape[-1])
         self.feat_mean.copy_(f.mean(0).float())
         self.feat_std.copy_(f.std(0, unbiased=False).clamp(min=1e-3).float())
         self.pos_scale.copy_(pred.double().pow(2).mean().sqrt().clamp(min=1e-3).float())
         self.out_scale.copy_(label.double().reshape(-1, label.shape[-1]).mean(0).clamp(min=1e-3).float())
+        if self.cfg.full:
+            if hist is None:
+                raise ValueError("SA fusion 'full' needs hist to fit its normalisation")
+            rest = self._rest_inputs(pred.double(), hist.double())
+            self.rich_mean.copy_(rest.mean(0).float())
+            self.rich_std.copy_(rest.std(0, unbiased=False).clamp(min=1e-3).float())
+
+    def _rest_inputs(self, pred: torch.Tensor, hist: torch.Tensor) -> torch.Tensor:
+        """Fusion ``full``'s non-graph inputs (N, full_dim - T_h F), unstandardised (module docstring)."""
+        rot = heading_rotation(hist)
+        return full_inputs(pred @ rot.to(pred.dtype), hist @ rot.to(hist.dtype), self.pos_scale.to(pred.dtype))
+
+    def forward_full(self, feature: torch.Tensor, pred: torch.Tensor, hist: torch.Tensor | None) -> torch.Tensor:
+        """Fusion ``full``: (N,T_h,F), (N,T_f,2), (N,T_h,2) -> (N, T_f, D) metres (module docstring)."""
+        if hist is None:
+            raise ValueError("SA fusion 'full' needs hist")
+        dt = feature.dtype
+        rest = (self._rest_inputs(pred.to(dt), hist.to(dt)) - self.rich_mean) / self.rich_std
+        g = self.normalise(feature).flatten(1) if self.cfg.graph else feature.new_zeros(
+            (feature.shape[0], self.cfg.history * self.cfg.feature_dim))
+        h = self.encoder(torch.cat([g, rest], dim=-1))
+        out = self.decoder(h).reshape(-1, self.cfg.future, self.cfg.out_dim)
+        return torch.relu(out) * self.out_scale
 
     def process_feature(self, feature: torch.Tensor) -> torch.Tensor:
         """(N, T_h, F) -> (N, T_f, 2): the Seq2Seq with first decoding input 0."""
@@ -227,7 +304,30 @@ class SAModule(nn.Module):
         return torch.relu(self.decoder(h)) * self.out_scale
 
     def forward(self, feature: torch.Tensor, pred: torch.Tensor, hist: torch.Tensor | None = None) -> torch.Tensor:
+        if self.cfg.full:
+            return self.forward_full(feature, pred, hist)
         return self.estimate(self.process_feature(feature), pred, hist)
+
+
+def _turns(steps: torch.Tensor) -> torch.Tensor:
+    """(N, K, 2) consecutive displacements -> (N, K - 1) signed turning angles between them (rad)."""
+    a, b = steps[:, :-1], steps[:, 1:]
+    cross = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    dot = (a * b).sum(-1)
+    return torch.atan2(cross, dot)
+
+
+def full_inputs(pred: torch.Tensor, hist: torch.Tensor, pos_scale: torch.Tensor) -> torch.Tensor:
+    """Fusion ``full``'s non-graph inputs: pred (N,T_f,2) and hist (N,T_h,2) in the agent frame (m,
+    relative to the last observed position) -> (N, 2 T_h + 2 T_f + kinematics): hist / pos_scale,
+    pred / pos_scale, history step lengths (T_h - 1, m), their differences (T_h - 2), history turning
+    angles (T_h - 2, rad), predicted step lengths (T_f, from p_0 = 0), predicted turning angles
+    (T_f - 1) and the predicted path length (m)."""
+    hs = torch.diff(hist, dim=1)
+    ps = _steps(pred)
+    hlen, plen = torch.linalg.vector_norm(hs, dim=-1), torch.linalg.vector_norm(ps, dim=-1)
+    return torch.cat([(hist / pos_scale).flatten(1), (pred / pos_scale).flatten(1), hlen, torch.diff(hlen, dim=1),
+                      _turns(hs), plen, _turns(ps), plen.sum(1, keepdim=True)], dim=-1)
 
 
 def heading_rotation(hist: torch.Tensor) -> torch.Tensor:

@@ -38,9 +38,11 @@ RANGES: dict[str, dict[str, float]] = {
     "gamma": {"gt": 0},
     "grad_clip": {"gt": 0},
     "patience": {"ge": 1},
+    "min_steps": {"ge": 1},  # an integer, or "predictor" (the predictor's steps)
     "lam": {"ge": 0},
     "members": {"ge": 2},  # the ensemble: the stage-1 predictor is member 0
     "seed": {"ge": 0},
+    "seeds": {"ge": 0},  # [sa] / [joint] / [baselines.<name>] seeds: one training per seed (runner)
     # synthetic data
     "records": {"ge": 1},
     "minutes": {"gt": 0},
@@ -79,6 +81,9 @@ TOP_TYPES: dict[str, dict[str, Any]] = {
     "baselines": {"methods": list[str]},
     "report": {"title": str},
 }
+
+#: Keys the runner reads itself from a function's table (no parameter of the function): their types.
+RUNNER_TYPES: dict[str, Any] = {"seeds": list[int]}
 
 _STRICT = ConfigDict(arbitrary_types_allowed=True, strict=True)
 _LAX = ConfigDict(arbitrary_types_allowed=True)
@@ -216,7 +221,7 @@ def check_table(path: Path, table: str, items: dict[str, Any], fn: Callable | No
 
     hints = _hints(fn) if fn is not None else dict(types_ or {})
     for key, value in items.items():
-        ann = hints.get(key)
+        ann = hints.get(key, RUNNER_TYPES.get(key))
         if isinstance(value, dict) and not _takes_table(ann):
             continue  # a sub-table (e.g. [predictor.config]): not this function's keyword value
         try:

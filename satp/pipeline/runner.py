@@ -164,10 +164,17 @@ def _sa(ctx: Ctx) -> None:
     from satp.stages import sa
 
     cfg = ctx.section("sa")
-    common = {"seed": ctx.seed, **{k: v for k, v in cfg.items() if k != "variants"}}
+    common = {"seed": ctx.seed, **{k: v for k, v in cfg.items() if k not in ("variants", "seeds")}}
     variants = cfg.get("variants") or [{}]
     for v in variants:
-        sa.train_sa(ctx.run, device=ctx.device, **{**common, **v})
+        for seed in _seeds(cfg):  # [sa] seeds: each variant once per seed, named <variant>-seed<k>
+            kw = {} if seed is None else {"seed": seed, "name_seed": True}
+            sa.train_sa(ctx.run, device=ctx.device, **{**common, **v, **kw})
+
+
+def _seeds(cfg: dict) -> list[int | None]:
+    """A table's ``seeds`` list (one training per seed, seed-suffixed names), or [None]: once, unsuffixed."""
+    return list(cfg["seeds"]) if cfg.get("seeds") else [None]
 
 
 def _joint(ctx: Ctx) -> None:
@@ -323,7 +330,7 @@ _TOP = {
     "baselines": {"methods", *_BASELINES},
     "report": {"title"},
 }
-_EXTRA = {"windows": {"splits"}, "sa": {"variants"}, "replay": {"record"}}
+_EXTRA = {"windows": {"splits"}, "sa": {"variants", "seeds"}, "replay": {"record"}}
 
 
 def _check_keys(path: Path, where: str, got: dict, allowed: set[str] | None) -> None:

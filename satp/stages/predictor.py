@@ -101,8 +101,10 @@ def train_predictor(
             return {"val_ade": r["ade"], "val_fde": r["fde"]}
 
         t0 = time.perf_counter()
+        idx = store.index
+        val_rows = int(idx.filter(idx["sample_id"].is_in(val_ids.tolist()) & idx["is_target"]).height)
         res = fit(adapter.model, IndexDataset(train_ids), loss_fn, val_fn, folder, tcfg, metric="val_ade",
-                  meta=meta, desc="predictor", quiet=quiet)
+                  meta=meta, desc="predictor", quiet=quiet, val_rows=val_rows)
         wall = time.perf_counter() - t0
         train_s = sum(h["seconds"] for h in res["history"][-res["epochs_run"]:]) if res["epochs_run"] else 0.0
         if distributed.is_main():

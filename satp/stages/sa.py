@@ -50,7 +50,7 @@ from satp.contracts.layout import RunLayout
 from satp import faults
 from satp.console import progress, say
 from satp.contracts.cache_store import CacheStore
-from satp.contracts.methods import SA_DEFAULT, SOURCES, parse_variant, variant_name
+from satp.contracts.methods import SA_DEFAULT, SOURCES, parse_variant, variant_name, with_seed
 from satp.device import resolve
 from satp.engine import distributed
 from satp.io import file_hash, git_commit, make_manifest, params_hash, write_json
@@ -59,7 +59,8 @@ from satp.models.sa import (SAConfig, SAModule, count_parameters, make_label, sa
 from satp.contracts.outputs import write_diagnostics
 from satp.engine.skip import train_or_skip
 from satp.engine.frozen import load_sa
-from satp.engine.training import (IndexDataset, TrainConfig, fit, load_checkpoint, seed_everything)
+from satp.engine.training import (IndexDataset, TrainConfig, fit, load_checkpoint, resolve_min_steps,
+                                  seed_everything)
 from satp.contracts.outputs import table_path
 
 NORM_ROWS = 100_000  # rows sampled to fit the normalisation buffers
@@ -241,6 +242,9 @@ def train_sa(
     frame: str = "world",
     kinematics: bool = False,
     patience: int | None = None,
+    graph: bool = True,
+    min_steps: int | str | None = None,
+    name_seed: bool = False,
     force: bool = False,
     quiet: bool = False,
 ) -> dict:
@@ -255,6 +259,14 @@ def train_sa(
     Args:
         config: module sizes (fusion/estimator/label and feature_dim/steps are set from the
             other arguments and the cache); None = the paper's.
+        fusion: also ``"full"`` (beyond the paper: the whole graph feature, agent-frame history and
+            prediction and kinematics into one MLP, :mod:`satp.models.sa`; with estimator ``mlp``,
+            frame ``agent``, kinematics true); ``graph=False``: its zeroed-graph ablation (``-nograph``).
+        min_steps: train at least this many optimiser steps (epochs past ``epochs``, early stopping
+            held until then; :class:`~satp.engine.training.TrainConfig`); ``"predictor"``: the stage-1
+            predictor's steps (RUN_DIR/predictor/budget.json), the fair-budget rule of issue 29.
+        name_seed: the variant's name carries ``-seed<seed>`` (:func:`satp.contracts.methods.with_seed`;
+            one seed of a multi-seed run, ``[sa] seeds``).
 
     Returns {"variant", "skipped", "parameters", "best" (val_loss in m), "history",
     "diagnostics" (path), "summary" ({split: sas_ade, sas_fde, est/err per step}), "manifest"}.
@@ -263,16 +275,17 @@ def train_sa(
     # every argument is checked before anything in RUN_DIR is touched
     dev = resolve(device)
     tcfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, step_size=step_size, gamma=gamma, seed=seed,
-                       patience=patience)
+                       patience=patience, min_steps=resolve_min_steps(run_dir, min_steps))
     if select not in ("sas", "loss"):
         raise ValueError(f"select {select!r}; expected 'sas' or 'loss'")
-    variant = variant_name(fusion, estimator, label, source, frame=frame, kinematics=kinematics)
+    variant = with_seed(variant_name(fusion, estimator, label, source, frame=frame, kinematics=kinematics,
+                                     graph=graph), seed if name_seed else None)
     store = CacheStore(RunLayout(run_dir).cache)
     shp = store.meta.get("shapes", {})
     T_h, F = (shp.get("graph_features") or list(store.array("graph_features").shape))[1:]
     base = (config or SAConfig()).to_dict()
     base.update(fusion=fusion, estimator=estimator, label=label, feature_dim=int(F), history=int(T_h),
-                future=int(store.array("err").shape[1]), frame=frame, kinematics=kinematics)
+                future=int(store.array("err").shape[1]), frame=frame, kinematics=kinematics, graph=graph)
     cfg = SAConfig(**base)
     chash = cache_hash(store.path)
     out = sa_dir(run_dir, variant)
@@ -289,7 +302,7 @@ def train_sa(
         module = SAModule(cfg)
         norm_rows = np.sort(np.random.default_rng(seed).permutation(fit_rows)[:NORM_ROWS])
         nb = gather_rows(store, norm_rows, label)
-        module.fit_normalisation(nb["feature"], nb["pred"], nb["label"])
+        module.fit_normalisation(nb["feature"], nb["pred"], nb["label"], nb["hist"])
         module.to(dev)
         n_params = count_parameters(module)
         if not quiet:
@@ -308,7 +321,8 @@ def train_sa(
 
         res = fit(module, IndexDataset(fit_rows), loss_fn, val_fn, folder, tcfg,
                   metric="val_neg_sas" if select == "sas" else "val_loss",
-                  params=list(module.parameters()), meta=meta, desc=f"sa {variant}", quiet=quiet)
+                  params=list(module.parameters()), meta=meta, desc=f"sa {variant}", quiet=quiet,
+                  val_rows=len(val_rows))
         w = distributed.world()
         faults.point(f"sa.trained:rank{w[0] if w else 0}")  # a test holds a rank here: the commit must wait for it
         est_of_best.append(estimate(load_sa(run_dir, variant, device, folder=folder), store))

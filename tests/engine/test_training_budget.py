@@ -11,13 +11,14 @@ from torch import nn
 from satp.engine.training import IndexDataset, TrainConfig, budget, fit, load_checkpoint
 
 
-def _fit(tmp_path, vals, patience, epochs=10, out="m"):
+def _fit(tmp_path, vals, patience, epochs=10, out="m", min_steps=None, val_rows=None):
     torch.manual_seed(0)
     model = nn.Linear(1, 1)
     calls = iter(vals)
     res = fit(model, IndexDataset(range(10)), lambda m, b: m(b.float()[:, None]).pow(2).mean(),
               lambda m: {"val_loss": next(calls)}, tmp_path / out,
-              TrainConfig(epochs=epochs, batch_size=4, patience=patience), quiet=True)
+              TrainConfig(epochs=epochs, batch_size=4, patience=patience, min_steps=min_steps), quiet=True,
+              val_rows=val_rows)
     return model, res
 
 
@@ -28,7 +29,7 @@ def test_stops_after_patience_epochs_without_improvement(tmp_path):
     assert [h["epoch"] for h in res["history"]] == [1, 2, 3, 4, 5, 6]  # 3 epochs after the best (3) without gain
     assert b == {"epochs": 6, "max_epochs": 10, "best_epoch": 3, "steps": 18, "samples_per_epoch": 10,
                  "seconds": b["seconds"], "batch_size": 4, "lr": 1e-3, "patience": 3, "stopped_early": True,
-                 "converged": True}
+                 "converged": True, "min_steps": None, "val_rows": None}
     assert load_checkpoint(tmp_path / "m" / "best.pt")["epoch"] == 3
     assert json.loads((tmp_path / "m" / "budget.json").read_text())["best_epoch"] == 3
 
@@ -54,7 +55,32 @@ def test_a_stopped_run_does_not_resume_training(tmp_path):
     assert again["epochs_run"] == 0 and again["budget"]["epochs"] == 4 and again["budget"]["stopped_early"]
 
 
+def test_min_steps_trains_past_the_epoch_cap_and_holds_early_stopping(tmp_path):
+    # 10 samples at batch 4: 3 steps per epoch; min_steps 20 needs 7 epochs although epochs = 2, and the
+    # patience-1 stop that would come after epoch 2 waits until epoch 7 (21 steps)
+    vals = [5.0, 6.0, 7.0, 8.0, 9.0, 9.5, 9.9, 1.0]
+    _, res = _fit(tmp_path, vals, patience=1, epochs=2, min_steps=20, val_rows=123)
+    b = res["budget"]
+    assert [h["epoch"] for h in res["history"]] == [1, 2, 3, 4, 5, 6, 7]
+    assert (b["steps"], b["max_epochs"], b["best_epoch"], b["min_steps"], b["val_rows"]) == (21, 7, 1, 20, 123)
+    assert json.loads((tmp_path / "m" / "budget.json").read_text())["min_steps"] == 20
+
+
+def test_min_steps_lets_early_stopping_fire_once_reached(tmp_path):
+    vals = [5.0, 6.0, 7.0, 8.0, 9.0, 9.5]
+    _, res = _fit(tmp_path, vals, patience=2, epochs=10, min_steps=6)
+    assert [h["epoch"] for h in res["history"]] == [1, 2, 3]  # 9 steps >= 6 by the patience stop after epoch 3
+
+
+def test_min_steps_is_left_out_of_the_config_dict_when_unset():
+    assert "min_steps" not in TrainConfig().to_dict()
+    assert TrainConfig(min_steps=5).to_dict()["min_steps"] == 5
+    assert TrainConfig(epochs=2, batch_size=4, min_steps=20).epoch_cap(10) == 7
+    assert TrainConfig(epochs=9, batch_size=4, min_steps=20).epoch_cap(10) == 9
+
+
 @pytest.mark.parametrize("kw,msg", [
+    ({"min_steps": 0}, "min_steps = 0"), ({"min_steps": 2.5}, "min_steps = 2.5"),
     ({"epochs": 0}, "epochs = 0"), ({"epochs": "two"}, "epochs = 'two'"), ({"batch_size": 0}, "batch_size = 0"),
     ({"lr": -1.0}, "lr = -1.0"), ({"patience": 0}, "patience = 0"),
 ])

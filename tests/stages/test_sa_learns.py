@@ -47,3 +47,20 @@ def test_module_learns_a_known_error_function(tmp_path):
     test = split == "test"
     assert sas(err[test].mean(1), d["score_ade"].to_numpy()[test]) > 0.9
     assert sas(err[test, -1], d["score_fde"].to_numpy()[test]) > 0.9
+
+
+def test_full_module_learns_and_its_nograph_ablation_misses_the_graph_part(tmp_path):
+    """The error's factor (1 + 0.5 tanh(feature channel 0)) is visible only in the graph feature: the full
+    module ranks it (SAS > 0.9), the zeroed-graph ablation cannot (clearly lower)."""
+    torch.set_num_threads(1)
+    split = _cache(tmp_path)
+    err = np.load(tmp_path / "cache" / "err.npy")
+    test = split == "test"
+    got = {}
+    for graph in (True, False):
+        res = train_sa(tmp_path, fusion="full", estimator="mlp", frame="agent", kinematics=True, graph=graph,
+                       epochs=3, min_steps=200, batch_size=128, lr=1e-3, device="cpu", quiet=True)
+        assert res["history"][-1]["epoch"] == 13 and sum(h["steps"] for h in res["history"]) == 208
+        d = pl.read_parquet(res["diagnostics"]).filter(pl.col("step") == 6).sort("sample_id")
+        got[graph] = sas(err[test].mean(1), d["score_ade"].to_numpy()[test])
+    assert got[True] > 0.9 and got[True] - got[False] > 0.05, got

@@ -103,3 +103,74 @@ def test_time_block_holdout_is_per_record():
                       "t0": [0.0, 10, 20, 30, 40] * 2})
     parts = time_block_holdout(s, 0.2, hz=2.0, history=6, future=6).sort("sample_id")["part"].to_list()
     assert parts == ["fit", "fit", "fit", "gap", "hold"] * 2
+
+
+# -- the full module (fusion "full", issue 29) and its zeroed-graph ablation ------------------------------------
+FULL_KW = {"fusion": "full", "estimator": "mlp", "frame": "agent", "kinematics": True}
+
+
+def _inputs(n=5, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    feat, pred = torch.randn(n, 6, 64, generator=g), torch.randn(n, 6, 2, generator=g) * 3
+    hist = torch.cumsum(torch.randn(n, 6, 2, generator=g), 1)
+    return feat, pred, hist - hist[:, -1:]
+
+
+def test_full_module_shapes_and_parameters():
+    m = _module(**FULL_KW)
+    assert m.gf is None and m.cfg.full_dim == 6 * 64 + 12 + 12 + (5 + 4 + 4 + 6 + 5 + 1)
+    out = m(*_inputs())
+    assert out.shape == (5, 6, 1) and bool((out >= 0).all())
+    n = sum(p.numel() for p in m.parameters())
+    assert n == (433 * 256 + 256) + (256 * 256 + 256) + (256 * 6 + 6)
+    with pytest.raises(ValueError, match="needs hist"):
+        m(torch.randn(2, 6, 64), torch.randn(2, 6, 2))
+
+
+def test_nograph_ignores_the_graph_feature_exactly_and_full_does_not():
+    feat, pred, hist = _inputs()
+    other = torch.randn(feat.shape, generator=torch.Generator().manual_seed(9)) * 10
+    with torch.no_grad():
+        full, nog = _module(**FULL_KW), _module(**FULL_KW, graph=False)
+        assert torch.equal(nog(feat, pred, hist), nog(other, pred, hist))
+        assert not torch.allclose(full(feat, pred, hist), full(other, pred, hist))
+
+
+def test_full_module_is_rotation_invariant():
+    feat, pred, hist = _inputs()
+    R = _rot(-0.8)
+    m = _module(**FULL_KW)
+    with torch.no_grad():
+        torch.testing.assert_close(m(feat, pred, hist), m(feat, pred @ R, hist @ R), atol=1e-5, rtol=1e-5)
+
+
+def test_full_inputs_kinematics_hand_worked():
+    from satp.models.sa import full_inputs
+
+    # history along +x at 1 m per step, then a 90 degree left turn at 2 m per step in the prediction
+    hist = torch.tensor([[[-5.0, 0], [-4, 0], [-3, 0], [-2, 0], [-1, 0], [0, 0]]])
+    pred = torch.tensor([[[2.0, 0], [2, 2], [2, 4], [2, 6], [2, 8], [2, 10]]])
+    v = full_inputs(pred, hist, torch.tensor(2.0))[0]
+    assert v.shape == (12 + 12 + 25,)
+    torch.testing.assert_close(v[:12], (hist / 2).flatten())
+    torch.testing.assert_close(v[12:24], (pred / 2).flatten())
+    k = v[24:]
+    torch.testing.assert_close(k[:5], torch.ones(5))  # history step lengths
+    torch.testing.assert_close(k[5:13], torch.zeros(8))  # no acceleration, no turn
+    torch.testing.assert_close(k[13:19], torch.full((6,), 2.0))  # predicted step lengths
+    torch.testing.assert_close(k[19:24], torch.tensor([math.pi / 2, 0, 0, 0, 0]))
+    assert float(k[24]) == pytest.approx(12.0)  # predicted path length
+
+
+def test_full_variant_names_and_refusals():
+    assert variant_name(**FULL_KW) == "full-mlp-distance-agent-kin"
+    assert variant_name(**FULL_KW, graph=False) == "full-mlp-distance-agent-kin-nograph"
+    p = parse_variant("full-mlp-distance-agent-kin-nograph-seed2")
+    assert (p["fusion"], p["graph"], p["seed"], p["frame"], p["kinematics"]) == ("full", False, 2, "agent", True)
+    assert parse_variant("full-mlp-distance-agent-kin")["graph"] is True
+    with pytest.raises(ValueError, match="only full-mlp-distance-agent-kin"):
+        variant_name("full", "lstm", frame="agent", kinematics=True)
+    with pytest.raises(ValueError, match="needs fusion 'full'"):
+        variant_name(graph=False)
+    with pytest.raises(ValueError, match="needs fusion 'full'"):
+        SAConfig(graph=False)

@@ -54,6 +54,7 @@ from satp.device import resolve
 from satp.engine import distributed
 from satp.engine.batches import data_hash, gather_batch, to_world, windows_path
 from satp.engine.runners import Runner, predictor_runner, sa_runner
+from satp.engine.training import resolve_min_steps
 from satp.io import git_commit
 from satp.models.base import PredictorOutput
 from satp.stages.baselines import ae, ensemble, mc_dropout, mu
@@ -111,6 +112,7 @@ def train_baseline(
     members: int = N_SAMPLES,
     patience: int | None = None,
     step_size: int | None = None,
+    min_steps: int | str | None = None,
     force: bool = False,
     quiet: bool = False,
 ) -> dict:
@@ -123,7 +125,9 @@ def train_baseline(
     k >= 1 train with seeds 1000 (k + 1) + seed (initialisation and shuffle); ``mu``
     trains the maneuver-based MU (:mod:`satp.models.mu`: K = 4 fixed semantic
     maneuver classes labelled from the true future, so there is no number of
-    modes to choose); ``ae`` needs the stage-1 predictor (frozen).
+    modes to choose); ``ae`` needs the stage-1 predictor (frozen). ``min_steps``: at least that many
+    optimiser steps per trained model (``"predictor"``: the predictor's, from its budget.json; the
+    fair-budget rule, :class:`~satp.engine.training.TrainConfig`).
 
     Returns {"name", "parameters" (total, predictor included), "skipped", ...}; prints the parameter count.
     """
@@ -136,7 +140,8 @@ def train_baseline(
     data_dir, run_dir = Path(data_dir), Path(run_dir)
     job = TrainJob(store=WindowStore(windows_path(data_dir)), run_dir=run_dir, device=resolve(device), force=force,
                    quiet=quiet, seed=seed, members=members,
-                   tcfg=budget(run_dir, epochs, batch_size, lr, seed, patience, step_size))
+                   tcfg=budget(run_dir, epochs, batch_size, lr, seed, patience, step_size,
+                               resolve_min_steps(run_dir, min_steps)))
     RunLayout(run_dir).baseline(n).mkdir(parents=True, exist_ok=True)
     result = REGISTRY[n].train(job)
     say(f"[baseline {n}] total parameters: {result['parameters']:,}")

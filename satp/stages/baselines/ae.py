@@ -97,7 +97,8 @@ def _train_ae(run_dir: Path, store: WindowStore, out_dir: Path, tcfg: TrainConfi
 
     meta = {"kind": "ae", "ae_config": cfg.to_dict(), "train_config": tcfg.to_dict(),
             "predictor_hash": pmeta["checkpoint_hash"], "git_commit": git_commit()}
-    res = fit(dec, _Rows(*tr), loss_fn, val_fn, out_dir, tcfg, metric="val_recon", meta=meta, desc="ae", quiet=quiet)
+    res = fit(dec, _Rows(*tr), loss_fn, val_fn, out_dir, tcfg, metric="val_recon", meta=meta, desc="ae", quiet=quiet,
+              val_rows=int(len(va[0])))
     total = count_parameters(adapter.model) + count_parameters(dec)
     return {"best": res["best"], "parameters": total, "decoder_parameters": count_parameters(dec),
             "epochs_run": res["epochs_run"]}

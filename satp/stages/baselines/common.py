@@ -83,16 +83,19 @@ def entropy_tables(name: str) -> Callable[[dict, int], Tables]:
     return tables
 
 
-def budget(run_dir: Path, epochs, batch_size, lr, seed, patience=None, step_size=None) -> TrainConfig:
-    """The stage-1 predictor's training budget (epoch cap, batch, lr, StepLR step, early stopping) unless overridden."""
+def budget(run_dir: Path, epochs, batch_size, lr, seed, patience=None, step_size=None,
+           min_steps: int | None = None) -> TrainConfig:
+    """The stage-1 predictor's training budget (epoch cap, batch, lr, StepLR step, early stopping) unless overridden;
+    ``min_steps``: the step floor (:class:`TrainConfig`), never inherited from the predictor."""
     base = TrainConfig()
     p = RunLayout(run_dir).predictor_checkpoint()
     if p.exists():
         tc = load_checkpoint(p).get("train_config") or {}
-        base = TrainConfig(**{k: v for k, v in tc.items() if k in TrainConfig.__dataclass_fields__})
+        base = TrainConfig(**{k: v for k, v in tc.items() if k in TrainConfig.__dataclass_fields__ and k != "min_steps"})
     d = base.to_dict()
     d.update({k: v for k, v in dict(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
-                                    patience=patience, step_size=step_size).items() if v is not None})
+                                    patience=patience, step_size=step_size, min_steps=min_steps).items()
+              if v is not None})
     return TrainConfig(**d)
 
 
@@ -114,8 +117,10 @@ def fit_adapter(adapter: GripAdapter, store: WindowStore, out_dir: Path, tcfg: T
         r = evaluate(adapter, store, val_ids, batch_size=max(64, tcfg.batch_size))
         return {"val_ade": r["ade"], "val_fde": r["fde"]}
 
+    idx = store.index
+    val_rows = int(idx.filter(idx["sample_id"].is_in(val_ids.tolist()) & idx["is_target"]).height)
     return fit(adapter.model, IndexDataset(train_ids), loss_fn, val_fn, out_dir, tcfg, metric="val_ade",
-               meta=meta, desc=desc, quiet=quiet)
+               meta=meta, desc=desc, quiet=quiet, val_rows=val_rows)
 
 
 def train_grip_like(kind: str, model: nn.Module, store: WindowStore, out_dir: Path, tcfg: TrainConfig,
