@@ -38,6 +38,7 @@ from typing import Any, Callable
 
 from satp import console
 from satp.contracts.layout import DataLayout, OutFolders, OutLayout, RunLayout
+from satp.contracts.methods import DEFAULT_VARIANT, with_seed
 from satp.contracts.paths import record_path
 from satp.io import code_version, make_manifest, read_json, tree_hash, write_json
 from satp.locks import data_folder, folder_lock
@@ -187,10 +188,16 @@ def _baseline(name: str) -> Callable[[Ctx], None]:
     def body(ctx: Ctx) -> None:
         from satp.stages import baselines
 
-        kw = {"seed": ctx.seed, **ctx.section("baselines").get(name, {})}
-        baselines.train_baseline(name, ctx.data, ctx.run, device=ctx.device, **kw)
-        for method in _BASELINE_METHODS[name]:  # evaluation reads the test split, calibration the calib split
-            baselines.diagnose(ctx.run, method, device=ctx.device, splits=["calib", "test"])
+        cfg = ctx.section("baselines").get(name, {})
+        kw = {"seed": ctx.seed, **{k: v for k, v in cfg.items() if k != "seeds"}}
+        for seed in _seeds(cfg):  # seeds: one training per seed in its own folder, tables variant seed<k>
+            extra = {} if seed is None else {"seed": seed, "name_seed": True}
+            res = baselines.train_baseline(name, ctx.data, ctx.run, device=ctx.device, **{**kw, **extra})
+            where = {} if seed is None else {"data_dir": ctx.data, "out_dir": ctx.run,
+                                             "variant": with_seed(DEFAULT_VARIANT, seed)}
+            for method in _BASELINE_METHODS[name]:  # evaluation reads the test split, calibration the calib split
+                baselines.diagnose(res.get("run_dir", ctx.run), method, device=ctx.device, splits=["calib", "test"],
+                                   **where)
 
     return body
 
@@ -330,7 +337,8 @@ _TOP = {
     "baselines": {"methods", *_BASELINES},
     "report": {"title"},
 }
-_EXTRA = {"windows": {"splits"}, "sa": {"variants", "seeds"}, "replay": {"record"}}
+_EXTRA = {"windows": {"splits"}, "sa": {"variants", "seeds"}, "replay": {"record"},
+          **{f"baselines.{b}": {"seeds"} for b in _BASELINES}}
 
 
 def _check_keys(path: Path, where: str, got: dict, allowed: set[str] | None) -> None:

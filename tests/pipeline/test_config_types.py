@@ -90,16 +90,37 @@ def test_every_shipped_config_passes():
 
 
 def test_the_converged_run_is_the_demo_with_a_higher_cap():
-    """converged.toml copies demo.toml; only its name, the predictor's and the AE's caps and patience and the
-    title differ."""
+    """converged.toml copies demo.toml; only its name, the epoch caps and patience, the SA variants and seeds,
+    the baselines' seeds and ensemble size, the bench / replay variants (seed 0) and the title differ."""
     demo, conv = load_config(PIPELINE_DIR / "demo.toml"), load_config(PIPELINE_DIR / "converged.toml")
     assert conv["predictor"] == {**demo["predictor"], "epochs": 60, "patience": 4}
-    assert conv["baselines"] == {**demo["baselines"], "ae": {**demo["baselines"]["ae"], "epochs": 60, "patience": 4}}
+    seeds = [0, 1, 2]
+    assert {k: v for k, v in conv["sa"].items() if k != "variants"} == {
+        **{k: v for k, v in demo["sa"].items() if k != "variants"}, "epochs": 60, "patience": 10, "seeds": seeds}
+    assert all(v in conv["sa"]["variants"] for v in demo["sa"]["variants"])
+    bl = demo["baselines"]
+    assert conv["baselines"] == {**bl, "mu": {**bl["mu"], "seeds": seeds},
+                                 "ensemble": {**bl["ensemble"], "members": 5, "seeds": seeds},
+                                 "ae": {**bl["ae"], "epochs": 60, "patience": 10, "seeds": seeds}}
     assert conv["run"] == {**demo["run"], "name": "converged"}
-    rest = set(demo) - {"predictor", "baselines", "run", "report"}
+    assert conv["replay"] == {**demo["replay"], "variant": "concat-lstm-distance-seed0"}
+    assert conv["bench"] == {**demo["bench"], "sa_variant": "concat-lstm-distance-seed0",
+                             "methods": ["predictor", "sa", "mu:seed0", "mc_dropout", "ensemble:seed0", "ae:seed0"]}
+    rest = set(demo) - {"predictor", "baselines", "run", "report", "sa", "replay", "bench"}
     assert set(conv) == set(demo) and all(conv[k] == demo[k] for k in rest)
     assert {k: v for k, v in conv["report"].items() if k != "title"} == {
         k: v for k, v in demo["report"].items() if k != "title"}
+
+
+def test_the_demo_trains_every_sa_variant_at_least_the_predictors_steps():
+    """Issue 29's rule in the shipped configs: every SA variant and the trained baselines get min_steps =
+    "predictor" (the AE trains on agent rows at batch 32: thousands of steps), 4 val records."""
+    for name in ("demo", "converged", "ablations"):
+        cfg = load_config(PIPELINE_DIR / f"{name}.toml")
+        assert cfg["sa"]["min_steps"] == "predictor" and cfg["sa"]["batch_size"] <= 128
+        assert all(cfg["baselines"][b]["min_steps"] == "predictor" for b in ("mu", "ensemble"))
+        val = [r for r, s in cfg["windows"]["splits"]["records"].items() if s == "val"]
+        assert len(val) >= 3, name
 
 
 def test_ranges_are_in_one_table_and_read_well():

@@ -358,3 +358,28 @@ def test_changed_windows_retrain_the_baseline_never_resume_it(tmp_path):
     # resuming the finished stale last.pt would have trained nothing and kept the old weights
     assert (run / "baselines" / "mu" / "best.pt").read_bytes() != old_best
     assert not staged.exists()
+
+
+def test_a_seed_trains_in_its_own_folder_and_writes_seed_tables(tiny_run, tmp_path):
+    """[baselines.<name>] seeds: seed k trains in RUN_DIR/baselines/<name>/seed<k>/ (the predictor linked,
+    not retrained) and its diagnostics are the variant seed<k> beside the default ones."""
+    data, run0 = tiny_run
+    run = tmp_path / "run"
+    shutil.copytree(run0, run, symlinks=True)
+    res = B.train_baseline("mu", data, run, device="cpu", seed=1, name_seed=True, epochs=1, min_steps=5, quiet=True)
+    sub = run / "baselines" / "mu" / "seed1"
+    assert Path(res["run_dir"]) == sub and (sub / "predictor").is_symlink()
+    assert (sub / "predictor" / "best.pt").resolve() == (run / "predictor" / "best.pt").resolve()
+    budget = json.loads((sub / "baselines" / "mu" / "budget.json").read_text())
+    assert budget["min_steps"] == 5 and budget["steps"] >= 5 and budget["val_rows"] > 0
+    assert load_checkpoint(sub / "baselines" / "mu" / "best.pt")["train_config"]["seed"] == 1
+    out = B.diagnose(sub, "mu", device="cpu", data_dir=data, out_dir=run, variant="seed1")
+    d = pl.read_parquet(out["diagnostics/mu_nmap"])
+    assert Path(out["diagnostics/mu_nmap"]).name == "mu_nmap__seed1.parquet"
+    assert set(d["variant"].unique()) == {"seed1"} and set(d["pred_variant"].unique()) == {"seed1"}
+    default = pl.read_parquet(run / "diagnostics" / "mu_nmap__default.parquet")
+    assert d.height == default.height and not np.allclose(d["score_ade"].to_numpy(), default["score_ade"].to_numpy())
+    with pytest.raises(ValueError, match="no seeds"):
+        B.train_baseline("mc_dropout", data, run, device="cpu", seed=1, name_seed=True, quiet=True)
+    assert "mu:seed1" in B.available_methods(run)
+    assert B.load_runner(run, "mu:seed1", device="cpu").checkpoints["mu"] != B.load_runner(run, "mu", "cpu").checkpoints["mu"]

@@ -46,9 +46,9 @@ import polars as pl
 
 from satp.console import progress, say
 from satp.contracts.layout import RunLayout
-from satp.contracts.methods import canonical
+from satp.contracts.methods import DEFAULT_VARIANT, SEED_PREFIX, canonical, with_seed
 from satp.contracts.outputs import AGENT_COLUMNS, write_diagnostics, write_predictions
-from satp.contracts.paths import run_data_dir
+from satp.contracts.paths import run_data_dir, write_run_json
 from satp.contracts.window_store import WindowStore
 from satp.device import resolve
 from satp.engine import distributed
@@ -77,11 +77,16 @@ def baseline(name: str) -> Baseline:
 
 
 def available_methods(run_dir: str | Path) -> list[str]:
-    """Methods with what they need in RUN_DIR (predictor first; sa variants as ``sa:<variant>``)."""
+    """Methods with what they need in RUN_DIR (predictor first; sa variants as ``sa:<variant>``; one seed of a
+    multi-seed baseline, :func:`seed_run_dir`, as ``<name>:seed<k>``)."""
     lay = RunLayout(run_dir)
     out = ["predictor"] if lay.predictor_checkpoint().exists() else []
     out += [f"sa:{p.parent.name}" for p in sorted(lay.sa_root.glob("*/best.pt")) if not p.parent.name.startswith(".")]
-    return out + [b.name for b in REGISTRY.values() if b.checkpoints(lay)]
+    for b in REGISTRY.values():
+        out += [b.name] if b.checkpoints(lay) else []
+        out += [f"{b.name}:{d.name}" for d in sorted(lay.baseline(b.name).glob(f"{SEED_PREFIX}*"))
+                if d.is_dir() and b.checkpoints(RunLayout(d))]
+    return out
 
 
 def load_runner(run_dir: str | Path, method: str, device: str = "auto", plan: bool = True) -> Runner:
@@ -95,6 +100,9 @@ def load_runner(run_dir: str | Path, method: str, device: str = "auto", plan: bo
         return sa_runner(run_dir, method[3:], device, plan)
     if canonical(method) == "predictor":
         return predictor_runner(run_dir, device, plan)
+    name, _, seed_variant = method.partition(":")  # <baseline>:seed<k>: that seed's run folder
+    if seed_variant and canonical(name) in REGISTRY:
+        return REGISTRY[canonical(name)].runner(RunLayout(run_dir).baseline(name) / seed_variant, device)
     if canonical(method) not in REGISTRY:
         raise ValueError(f"unknown method {method!r}; expected one of {sorted(['predictor', *REGISTRY])} or sa:<variant>")
     return REGISTRY[canonical(method)].runner(run_dir, device)
@@ -113,6 +121,7 @@ def train_baseline(
     patience: int | None = None,
     step_size: int | None = None,
     min_steps: int | str | None = None,
+    name_seed: bool = False,
     force: bool = False,
     quiet: bool = False,
 ) -> dict:
@@ -127,7 +136,10 @@ def train_baseline(
     maneuver classes labelled from the true future, so there is no number of
     modes to choose); ``ae`` needs the stage-1 predictor (frozen). ``min_steps``: at least that many
     optimiser steps per trained model (``"predictor"``: the predictor's, from its budget.json; the
-    fair-budget rule, :class:`~satp.engine.training.TrainConfig`).
+    fair-budget rule, :class:`~satp.engine.training.TrainConfig`). ``name_seed``: one seed of a
+    multi-seed run (``[baselines.<name>] seeds``): it trains in :func:`seed_run_dir` (its own run
+    folder, whose predictor and cache are RUN_DIR's), and :func:`diagnose` with that folder,
+    ``out_dir=RUN_DIR`` and ``variant="seed<k>"`` writes its tables beside the others.
 
     Returns {"name", "parameters" (total, predictor included), "skipped", ...}; prints the parameter count.
     """
@@ -138,6 +150,10 @@ def train_baseline(
         raise ValueError(f"baseline {n} does not train data-parallel (its loss bypasses the DDP forward); "
                          "run it without torchrun (only ensemble does)")
     data_dir, run_dir = Path(data_dir), Path(run_dir)
+    if name_seed:
+        if n == "mc_dropout":
+            raise ValueError("baseline mc_dropout trains nothing (it is the fixed stage-1 predictor): no seeds")
+        run_dir = seed_run_dir(run_dir, n, seed, data_dir)
     job = TrainJob(store=WindowStore(windows_path(data_dir)), run_dir=run_dir, device=resolve(device), force=force,
                    quiet=quiet, seed=seed, members=members,
                    tcfg=budget(run_dir, epochs, batch_size, lr, seed, patience, step_size,
@@ -145,7 +161,25 @@ def train_baseline(
     RunLayout(run_dir).baseline(n).mkdir(parents=True, exist_ok=True)
     result = REGISTRY[n].train(job)
     say(f"[baseline {n}] total parameters: {result['parameters']:,}")
-    return {"name": n, **result}
+    return {"name": n, "run_dir": str(run_dir), **result}
+
+
+def seed_run_dir(run_dir: str | Path, name: str, seed: int, data_dir: str | Path) -> Path:
+    """RUN_DIR/baselines/<name>/seed<k>/: the run folder one seed of baseline ``name`` trains in.
+
+    Its ``predictor`` and ``cache`` are links to RUN_DIR's (relative; the stage-1 predictor is fixed
+    across seeds), its run.json names ``data_dir``; the baseline's checkpoints go to
+    ``<it>/baselines/<name>/`` as in any run. Created when missing; returns its path.
+    """
+    lay = RunLayout(run_dir)
+    sub = lay.baseline(name) / with_seed(DEFAULT_VARIANT, seed)
+    sub.mkdir(parents=True, exist_ok=True)
+    for target in (lay.predictor, lay.cache):
+        link = sub / target.name
+        if not link.is_symlink() and not link.exists():
+            link.symlink_to(Path("..") / ".." / ".." / target.name, target_is_directory=True)
+    write_run_json(sub, data_dir)
+    return sub
 
 
 # -- diagnose ------------------------------------------------------------------------------
@@ -177,13 +211,14 @@ def _agents(store: WindowStore, sample_id: np.ndarray, slot: np.ndarray) -> pl.D
 
 def diagnose(run_dir: str | Path, method: str, device: str = "auto", splits: tuple[str, ...] | None = None,
              batch_size: int = 64, data_dir: str | Path | None = None,
-             out_dir: str | Path | None = None) -> dict[str, str]:
+             out_dir: str | Path | None = None, variant: str = DEFAULT_VARIANT) -> dict[str, str]:
     """Write a baseline's predictions and diagnostics tables for the target agents of ``splits`` (all by default).
 
     ``method``: mu (also mu_nmap / mu_entropy: writes predictions ``mu`` and both
     diagnostics), mc_dropout, ensemble or ae (see the module docstring).
     ``data_dir``: whose windows (default: RUN_DIR/run.json's); ``out_dir``: the run
-    folder the tables go to (default ``run_dir``; the checkpoints are always read from ``run_dir``).
+    folder the tables go to (default ``run_dir``; the checkpoints are always read from ``run_dir``);
+    ``variant``: the tables' variant (``seed<k>`` for one seed's :func:`seed_run_dir`).
     Returns {table name: path}.
     """
     if canonical(method) not in DIAG_METHODS:
@@ -203,10 +238,11 @@ def diagnose(run_dir: str | Path, method: str, device: str = "auto", splits: tup
             "parameters": runner.params, "git_commit": git_commit(), "splits": list(splits or [])}
     out = {}
     if spec.predictions:
-        out[f"predictions/{base}"] = str(write_predictions(dest, base, "default", index, r["pred_world"],
+        out[f"predictions/{base}"] = str(write_predictions(dest, base, variant, index, r["pred_world"],
                                                             r["gt_world"], {**meta, **spec.extra}))
     for name, (est, ade, fde, pred_method) in spec.tables(r, T).items():
-        out[f"diagnostics/{name}"] = str(write_diagnostics(dest, name, "default", pred_method, "default", index,
+        pv = variant if pred_method == base else DEFAULT_VARIANT  # ae diagnoses the predictor's trajectory
+        out[f"diagnostics/{name}"] = str(write_diagnostics(dest, name, variant, pred_method, pv, index,
                                                            est, ade, fde, meta))
     say(f"[diagnose {base}] {len(index)} agents, parameters {runner.params:,}")
     return out
