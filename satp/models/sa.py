@@ -96,7 +96,8 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-from satp.contracts.methods import ALL_FUSIONS, ESTIMATORS, FRAMES, FULL, LABELS, variant_name
+from satp.contracts.methods import (ALL_FUSIONS, ESTIMATORS, FRAMES, FULL, FUSIONS, LABELS,  # noqa: F401 (FUSIONS: re-exported)
+                                   variant_name)
 
 from satp.models.grip import Seq2Seq
 
