@@ -256,3 +256,29 @@ def test_fused_self_aware_inference_equals_the_two_calls(tmp_path):
     assert torch.equal(out.idx, ref.idx)
     assert torch.allclose(out.pred_rel, ref.pred_rel, atol=1e-5, rtol=0)
     assert torch.allclose(est, ref_est, atol=1e-5, rtol=0)
+
+
+def test_the_full_module_runs_eagerly_beside_the_predictor(tmp_path):
+    """fusion "full" has no Seq2Seq: no inference plan fuses it, and predict_with_sa = predict, then the module
+    on the packed history (the online API's and the runners' path)."""
+    import torch
+
+    from satp.models.base import GripAdapter
+    from satp.models.grip import GripConfig, GripPredictor
+    from satp.models.sa import SAConfig, SAModule
+    from satp.engine.batches import gather_batch, packed_hist
+    from satp.engine.runners import inference_plan, predict_with_sa
+    from satp.contracts.window_store import WindowStore
+    from tests._dummies import make_windows
+
+    torch.manual_seed(0)
+    store = WindowStore(make_windows(tmp_path / "w", n_samples=4, V=16))
+    adapter = GripAdapter(GripPredictor(GripConfig(num_node=16)), 15.0, 2).eval()
+    module = SAModule(SAConfig(fusion="full", estimator="mlp", frame="agent", kinematics=True)).eval()
+    assert module.gf is None and inference_plan(adapter, module) is None
+    batch = gather_batch(store, [0, 1, 2])
+    with torch.no_grad():
+        out, est = predict_with_sa(adapter, module, batch, "present")
+        ref = adapter.predict(batch, "present")
+        ref_est = module(ref.feature, ref.pred_rel, packed_hist(batch, ref.idx))
+    assert est.shape == (len(ref.idx), 6, 1) and torch.equal(est, ref_est)
