@@ -23,7 +23,7 @@ from satp.device import resolve
 from satp.engine.batches import data_hash, gather_batch, masked_errors, split_ids, windows_path
 from satp.engine.frozen import build_adapter, grip_config_for
 from satp.engine.training import (IndexDataset, TrainConfig, begin_staging, checkpoint_stale, commit_staging, fit,
-                                  load_checkpoint, seed_everything)
+                                  load_checkpoint, resolve_min_steps, seed_everything)
 from satp.io import file_hash, git_commit, make_manifest, manifest_matches, read_json, write_json
 from satp.models.sa import SAConfig, SAModule, count_parameters, sa_loss
 from satp.stages.cache import cache_predictor
@@ -67,6 +67,7 @@ def train_joint(
     grip_config=None,
     sa_config: SAConfig | None = None,
     patience: int | None = None,
+    min_steps: int | str | None = None,
     force: bool = False,
     quiet: bool = False,
 ) -> dict:
@@ -82,13 +83,15 @@ def train_joint(
     Best checkpoint: lowest val L_tp + lam * L_sa. Writes RUN_DIR/joint/ (best.pt, last.pt,
     train_log.jsonl, manifest.json, cache/), predictions/joint__default.parquet (world metres)
     and diagnostics/sa__<fusion>-<estimator>-<label>-joint.parquet (pred_method joint).
+    ``min_steps``: at least that many optimiser steps (``"predictor"``: the stage-1 predictor's, from
+    RUN_DIR/predictor/budget.json; :class:`~satp.engine.training.TrainConfig`).
     """
 
     data_dir, run_dir = Path(data_dir), Path(run_dir)
     # every argument is checked before anything in RUN_DIR is touched
     dev = resolve(device)
     tcfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, step_size=step_size, gamma=gamma, seed=seed,
-                       patience=patience)
+                       patience=patience, min_steps=resolve_min_steps(run_dir, min_steps))
     store = WindowStore(windows_path(data_dir))
     wm = store.meta
     gcfg = grip_config_for(wm, grip_config)
@@ -165,8 +168,10 @@ def train_joint(
         tp, sa_l = tp / len(val_ids), sa_l / len(val_ids)
         return {"val_loss": tp + lam * sa_l, "val_tp": tp, "val_sa": sa_l}
 
+    idx = store.index
+    val_rows = int(idx.filter(idx["sample_id"].is_in(val_ids.tolist()) & idx["is_target"]).height)
     res = fit(joint, IndexDataset(train_ids), loss_fn, val_fn, work, tcfg, metric="val_loss", meta=meta,
-              desc="joint", quiet=quiet, on_epoch_start=refit_normalisation)
+              desc="joint", quiet=quiet, on_epoch_start=refit_normalisation, val_rows=val_rows)
     joint.load_state_dict(load_checkpoint(work / "best.pt", map_location=dev)["model"])
     joint.eval()
     result = {"variant": variant, "best": res["best"], "history": res["history"], "epochs_run": res["epochs_run"],

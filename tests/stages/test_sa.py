@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import duckdb
 import numpy as np
 import polars as pl
@@ -203,7 +205,9 @@ def test_frame_fn_estimates_every_present_agent(run, trained):
 def test_joint_training_writes_predictions_and_diagnostics(run):
     r = run / "run"
     res = J.train_joint(run / "data", r, lam=0.1, epochs=1, batch_size=6, device="cpu", grip_config=TINY,
-                        sa_config=SMALL_SA, quiet=True)
+                        sa_config=SMALL_SA, min_steps=2, quiet=True)
+    budget = json.loads((r / "joint" / "budget.json").read_text())
+    assert budget["min_steps"] == 2 and budget["steps"] >= 2 and budget["val_rows"] > 0
     p = pl.read_parquet(r / "predictions" / "joint__default.parquet")
     d = pl.read_parquet(r / "diagnostics" / "sa__concat-lstm-distance-joint.parquet")
     M = CacheStore(r / "cache").array("err").shape[0]
