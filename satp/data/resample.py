@@ -58,11 +58,15 @@ def resample_frame(df: pl.DataFrame, hz: float = 2.0, max_gap: float = 0.5) -> p
         return pl.DataFrame(schema=cols)
     raw = df.select("track_id", "t", *LINEAR, "heading", *CARRY).sort("t")
     span = raw.group_by("track_id").agg(pl.col("t").min().alias("t0"), pl.col("t").max().alias("t1"))
+    # candidate grid indices floor(t0 hz) .. ceil(t1 hz): one wider than the span on each side, so that a first
+    # (last) sample lying exactly on a grid time t_k = k * (1 / hz) is never lost when t0 * hz rounds just above
+    # (t1 * hz just below) the integer k (10 Hz: t0 = 12.700000000000001 s = 127 * 0.1, t0 * 10 = 127.00000000000001);
+    # the as-of rule below drops the candidates outside [t0, t1] (no extrapolation)
     grid = (
-        span.select("track_id", pl.int_ranges((pl.col("t0") * hz).ceil().cast(pl.Int64),
-                                             (pl.col("t1") * hz).floor().cast(pl.Int64) + 1).alias("frame"))
+        span.select("track_id", pl.int_ranges((pl.col("t0") * hz).floor().cast(pl.Int64),
+                                             (pl.col("t1") * hz).ceil().cast(pl.Int64) + 1).alias("frame"))
         .explode("frame").drop_nulls("frame")
-        .with_columns((pl.col("frame") / hz).alias("t")).sort("t")
+        .with_columns(grid_time(pl.col("frame"), hz).alias("t")).sort("t")
     )
     prev = raw.rename({c: f"{c}_0" for c in raw.columns if c != "track_id"}).with_columns(pl.col("t_0").alias("t"))
     nxt = raw.select("track_id", "t", *LINEAR, "heading").rename({c: f"{c}_1" for c in ["t", *LINEAR, "heading"]})
@@ -79,6 +83,16 @@ def resample_frame(df: pl.DataFrame, hz: float = 2.0, max_gap: float = 0.5) -> p
         *[pl.col(f"{c}_0").alias(c) for c in CARRY],
     )
     return schemas.load("tracks").conform(out, exclude_partitions=True).sort(["track_id", "frame"])
+
+
+def grid_time(k, hz: float):
+    """Grid time t_k = k * (1 / hz) s of grid index ``k`` (a polars expression or a numpy array).
+
+    One formula for the offline and the online resampler: polars evaluates ``k / hz`` as ``k * (1 / hz)``
+    and numpy divides, which differ in the last bit for hz = 10 (127 / 10 = 12.7, 127 * 0.1 =
+    12.700000000000001); at 2 Hz both are exact.
+    """
+    return k * (1.0 / hz)
 
 
 def _wrap_np(a: np.ndarray) -> np.ndarray:
@@ -103,12 +117,12 @@ def resample_step(t_a: np.ndarray, a: dict[str, np.ndarray], t_b: np.ndarray, b:
     """
     has_a = ~np.isnan(t_a)
     first = np.where(has_a, t_a, t_b)
-    lo = np.maximum(np.ceil(first * hz), k_lo).astype(np.int64)
-    hi = np.minimum(np.floor(t_b * hz), k_hi).astype(np.int64)
+    lo = np.maximum(np.floor(first * hz), k_lo).astype(np.int64)  # candidates, as resample_frame's
+    hi = np.minimum(np.ceil(t_b * hz), k_hi).astype(np.int64)
     n = np.maximum(hi - lo + 1, 0)
     track = np.repeat(np.arange(len(t_b)), n)
     frame = lo[track] + (np.arange(len(track)) - np.repeat(np.cumsum(n) - n, n))
-    t = frame / hz
+    t = grid_time(frame, hz)
     ta, tb, ha = t_a[track], t_b[track], has_a[track]
     # backward as-of: the latest sample at or before t; forward: the earliest at or after t
     prev_b, prev_a = tb <= t, ~(tb <= t) & ha & (ta <= t)

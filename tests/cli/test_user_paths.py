@@ -29,19 +29,27 @@ REPO = Path(__file__).resolve().parents[2]
 _PY: dict[str, str] = {}
 
 
+def clean_env(**extra: str) -> dict[str, str]:
+    """This process's environment without what points Python at another checkout (issue 34): no PYTHONPATH,
+    PYTHONHOME, PYTHONSTARTUP, PYTHONUSERBASE or VIRTUAL_ENV, so the subprocess imports the installed copy only."""
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("PYTHONPATH", "PYTHONHOME", "PYTHONSTARTUP", "PYTHONUSERBASE", "VIRTUAL_ENV")}
+    return {**env, **extra}
+
+
 def installed_python(root: Path) -> str:
     """A fresh venv under ``root`` with satp installed from a wheel of this checkout (built once)."""
     if "py" not in _PY:
         subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation",
-                        "-w", str(root / "wheel"), str(REPO)], check=True, capture_output=True)
+                        "-w", str(root / "wheel"), str(REPO)], check=True, capture_output=True, env=clean_env())
         venv = root / "venv"
-        subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
+        subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, env=clean_env())
         py = venv / "bin" / "python"
         site = subprocess.run([py, "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
-                              check=True, capture_output=True, text=True).stdout.strip()
+                              check=True, capture_output=True, text=True, env=clean_env()).stdout.strip()
         wheel = next((root / "wheel").glob("satp-*.whl"))
         subprocess.run([sys.executable, "-m", "pip", "--python", str(py), "install", "-q", "--no-deps",
-                        str(wheel)], check=True, capture_output=True)
+                        str(wheel)], check=True, capture_output=True, env=clean_env())
         deps = Path(sysconfig.get_paths()["purelib"])  # polars, torch, ... (not satp: that one is editable)
         (Path(site) / "zz_test_deps.pth").write_text(f"{deps}\n")
         _PY["py"] = str(py)
@@ -49,8 +57,7 @@ def installed_python(root: Path) -> str:
 
 
 def satp(*args: str, cwd: Path, check: bool = True) -> subprocess.CompletedProcess:
-    env = {**os.environ, "OMP_NUM_THREADS": "2"}
-    env.pop("PYTHONPATH", None)
+    env = clean_env(OMP_NUM_THREADS="2")
     py = _PY.get("py", sys.executable)
     p = subprocess.run([py, "-m", "satp", *args], cwd=cwd, env=env, capture_output=True, text=True)
     if check and p.returncode != 0:
@@ -64,8 +71,9 @@ def user_dir(tmp_path_factory):
     cwd = tmp_path_factory.mktemp("user")
     py = installed_python(tmp_path_factory.mktemp("install"))
     where = subprocess.run([py, "-c", "import satp, satp.contracts.schemas as s; print(satp.__file__, s.SCHEMA_DIR)"],
-                           cwd=cwd, capture_output=True, text=True, check=True).stdout
+                           cwd=cwd, capture_output=True, text=True, check=True, env=clean_env()).stdout
     assert str(REPO) not in where, where  # the installed copy, not this checkout
+    assert where.startswith(str(Path(py).parents[1])), where  # nor any other checkout on PYTHONPATH
     shutil.copy(PIPELINE_DIR / "smoke.toml", cwd / "my.toml")
     p = satp("run", "my.toml", "--out", "runs/smoke", "--quiet", cwd=cwd)
     return cwd, p

@@ -146,3 +146,39 @@ def test_heading_values_is_heading_expr():
     vy = np.array([0.0, 2.0, 1.0, 0.0, 0.0, -1e-9])
     want = pl.DataFrame({"heading": h, "vx": vx, "vy": vy}).select(heading_expr())["heading"].to_numpy()
     np.testing.assert_allclose(heading_values(h, vx, vy), want, rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("hz, want", [
+    (10.0, list(range(127, 136))),  # a grid time at every sample (to 1 ulp), the first included
+    (2.0, [26, 27]),  # 13.0 s and 13.5 s; 12.7 s lies before the first 2 Hz grid time of the span
+])
+def test_first_sample_on_a_grid_time_that_rounds_above(hz, want):
+    """A track whose first sample lies exactly on a grid time t_k = k * (1 / hz) where t0 * hz rounds just above
+    k (issue 34): t0 = 12.700000000000001 s = 127 * 0.1 (an INTERACTION timestamp 12700 ms / 1000, as ingest
+    computes it), t0 * 10 = 127.00000000000001, whose ceil would start the 10 Hz grid at 128 and lose the sample.
+    The exact frame list and values, offline and in the online step's numpy resampler."""
+    import numpy as np
+
+    from satp.data.resample import resample_step
+
+    ts = (pl.Series(np.arange(12700.0, 13600.0, 100.0)) / 1000.0).to_list()  # 12.7 .. 13.5 s, ingest's arithmetic
+    assert ts[0] == 127 * 0.1 and ts[0] * 10 > 127  # the corner itself
+    xs = [float(i) for i in range(len(ts))]
+    out = resample_frame(track(ts, xs), hz=hz)
+    assert out["frame"].to_list() == want
+    assert out["t"].to_list() == [k * (1.0 / hz) for k in want]
+    if hz == 10.0:
+        assert out["x"][0] == 0.0  # the first sample's values, exactly
+        assert out["x"].to_list() == pytest.approx(xs, abs=1e-12)  # 13100 ms / 1000 is 1 ulp off 131 * 0.1
+    else:
+        assert out["x"].to_list() == pytest.approx([3.0, 8.0], abs=1e-9)
+    # online: the first two samples, then each later pair, as the online step sees them
+    frames = []
+    for i in range(len(ts)):
+        t_a = np.array([ts[i - 1] if i else np.nan])
+        a = {c: np.array([xs[i - 1] if i else np.nan]) for c in ("x", "y", "vx", "vy", "heading")}
+        b = {c: np.array([xs[i]]) for c in ("x", "y", "vx", "vy", "heading")}
+        k_lo = frames[-1] + 1 if frames else -(2 ** 62)
+        _, f, _ = resample_step(t_a, a, np.array([ts[i]]), b, hz, 0.5, k_lo, int(np.floor(ts[i] * hz)))
+        frames += f.tolist()
+    assert frames == want

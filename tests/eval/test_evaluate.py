@@ -302,3 +302,23 @@ def test_undefined_sas_is_null_with_warning(run_dir, tmp_path):
         m = evaluate(bad, n_boot=10)
     u = m.filter(pl.col("agent_group") == "unknown")
     assert u.height == 2 and u["n"].to_list() == [1, 1] and u["sas"].null_count() == 2
+
+
+def test_only_test_prediction_rows_join(tmp_path):
+    """A non-test predictions row that shares its key (method, variant, sample_id, slot, step) with a test
+    diagnostics row must not join (issue 34): only the test row's errors come back, exactly."""
+    ag = pl.DataFrame({"sample_id": [0, 0], "slot": [0, 1], "dataset": ["sind", "sind"], "split": ["test", "test"],
+                       "agent_group": ["small_vehicle"] * 2, "agent_type": ["car"] * 2, "idx": [0, 1]})
+    err = np.arange(1.0, 1.0 + 2 * T_F).reshape(2, T_F)
+    test_pred = _pred(ag, err, "predictor")
+    # the same keys in the train split, other errors: a stale or mislabelled row of another split
+    other = _pred(ag.with_columns(split=pl.lit("train")), err + 100.0, "predictor")
+    run = tmp_path / "run"
+    _write(pl.concat([other, test_pred]), run / "predictions/predictor__default.parquet", "predictions")
+    _write(_diag(ag, err * 0.5, "sa", "concat-lstm-distance", "predictor"),
+           run / "diagnostics/sa__concat-lstm-distance.parquet", "diagnostics")
+    j = load_joined(run).sort(["sample_id", "slot", "step"])
+    assert j.height == 2 * T_F
+    assert j["err"].to_list() == err.reshape(-1).tolist()
+    assert j["est"].to_list() == (err * 0.5).reshape(-1).tolist()
+    assert j["fde"].to_list() == [err[0, -1]] * T_F + [err[1, -1]] * T_F
