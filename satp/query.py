@@ -60,6 +60,11 @@ def resolve(path: str | Path) -> tuple[Path | None, Path | None]:
     ``run.json`` names a data directory that does not exist.
     """
     p = Path(path)
+    if p.is_file():
+        raise FileNotFoundError(
+            f"{p}: is a file, not a folder; give the folder that holds it: a data directory (tracks/, tracks_2hz/, "
+            "windows/), a run directory (run.json, predictions/) or a pipeline out directory (data/, run/), "
+            f"e.g. {_suggest(p)}")
     if not p.is_dir():
         raise FileNotFoundError(f"{p}: no such directory")
     if (p / "run").is_dir() or (p / "data").is_dir():
@@ -76,6 +81,17 @@ def resolve(path: str | Path) -> tuple[Path | None, Path | None]:
         f"{p}: not a data directory (tracks/, tracks_2hz/, windows/), a run directory "
         "(run.json, predictions/, metrics.parquet) or a pipeline out directory (data/, run/)"
     )
+
+
+def _suggest(f: Path) -> Path:
+    """The nearest of the 4 folders above file ``f`` (a partition file lies 4 below its data folder) that
+    :func:`resolve` accepts, else ``f``'s folder."""
+    for q in list(f.resolve().parents)[:4]:
+        if q == Path(q.anchor):
+            break
+        if (q / "run").is_dir() or (q / "data").is_dir() or _is_run_dir(q) or _is_data_dir(q):
+            return q
+    return f.parent
 
 
 def _data_of_run(run: Path) -> Path | None:

@@ -182,3 +182,15 @@ def test_cli(fake):
     assert r.exit_code == 0 and r.output.startswith("tracks:")
     r = CliRunner().invoke(app, ["query", str(fake), "SELECT * FROM nope"])
     assert r.exit_code == 2
+
+
+def test_a_file_is_named_as_a_file_with_the_folder_expected(fake, tmp_path):
+    """`satp query FILE` (issue 34): it says the path is a file and which folder to give instead."""
+    f = next((fake / "data" / "tracks").rglob("*.parquet"))
+    with pytest.raises(FileNotFoundError, match="is a file, not a folder") as e:
+        resolve(f)
+    assert str((fake / "data").resolve()) in str(e.value) and "data directory" in str(e.value)
+    loose = tmp_path / "x.csv"
+    loose.write_text("a\n")
+    with pytest.raises(FileNotFoundError, match=f"is a file, not a folder.*e.g. {tmp_path}"):
+        resolve(loose)

@@ -115,6 +115,31 @@ def test_symlink_loops_in_an_interaction_folder(raw, tmp_path):
     assert not [p for p in data.iterdir() if p.name.startswith(".ingest-")]
 
 
+@pytest.mark.parametrize("kind", ["loop", "dangling"])
+def test_a_sind_file_that_is_a_broken_link_is_fatal_as_in_interaction(tmp_path, kind):
+    """One behaviour for both datasets (issue 34): a SinD input file that is a link loop (or names nothing)
+    stops the ingest with one line naming it, exit 2, nothing written; it is not listed as missing."""
+    from satp.data.synth import synth_sind
+
+    src = tmp_path / "raw"
+    synth_sind(src, records=1, minutes=0.1, seed=1)
+    rec = next(p.parent for p in src.rglob("Veh_smoothed_tracks.csv"))
+    looped = rec / "Ped_smoothed_tracks.csv"
+    looped.unlink()
+    if kind == "loop":
+        looped.symlink_to("x.csv")
+        (rec / "x.csv").symlink_to("Ped_smoothed_tracks.csv")
+    else:
+        looped.symlink_to("gone.csv")
+    data = tmp_path / "data"
+    res = _satp("ingest", "sind", src, "--out", data)
+    assert res.returncode == 2, res.stdout + res.stderr
+    line = _error_line(res)
+    cause = "Too many levels of symbolic links" if kind == "loop" else "No such file or directory"
+    assert str(looped) in line and cause in line, line
+    assert _tables(data) == []
+
+
 def test_disk_full_during_a_stage_of_satp_run_then_rerun_resumes(tmp_path, monkeypatch):
     """The windows stage has streamed its tensors when the disk fills up writing its index."""
     import pyarrow.parquet as pq

@@ -118,3 +118,36 @@ def test_ped_file_bad_timestamp(tmp_path):
     rep = json.loads((tmp_path / "data" / "ingest_report.json").read_text())["files"]["sind/C/r/Ped_smoothed_tracks.csv"]
     assert rep["reasons"] == {"invalid_timestamp": 1} and rep["rows_written"] == 1
     assert scan(tmp_path / "data" / "tracks").collect()["t"].to_list() == [pytest.approx(0.1001, abs=0)]
+
+
+def test_no_final_newline_is_a_listed_repair(tmp_path):
+    """A complete last line without a newline is read (issue 34) and listed beside CRLF and BOM."""
+    rep, df = run(tmp_path, lines(veh_row(1, 0), veh_row(1, 1)).rstrip("\n"))
+    assert rep["file_repairs"] == ["no_final_newline"] and rep["reasons"] == {}
+    assert (rep["rows_read"], rep["rows_written"], rep["rows_rejected"]) == (2, 2, 0)
+    assert df.sort("frame")["frame"].to_list() == [0, 1]
+    rep, _ = run(tmp_path / "b", lines(veh_row(1, 0), veh_row(1, 1)))
+    assert rep["file_repairs"] == []
+
+
+def test_agent_labels_folded_for_case_and_spaces_are_repairs(tmp_path):
+    """' Car ' and 'BUS' map to car / bus and count as the repair agent_type_folded; the raw label is kept."""
+    rows = [veh_row(1, 0, agent=" Car "), veh_row(2, 0, agent="BUS"), veh_row(3, 0), veh_row(4, 0, agent="hovercraft")]
+    rep, df = run(tmp_path, lines(*rows))
+    assert rep["reasons"] == {"agent_type_folded": 2, "unknown_agent_type": 1}
+    assert rep["examples"]["agent_type_folded"] == [2, 3] and rep["rows_repaired"] == 3
+    got = df.sort("track_id").select("agent_type", "raw_agent_type", "agent_group").rows()
+    assert got == [("car", " Car ", "small_vehicle"), ("bus", "BUS", "big_vehicle"), ("car", "car", "small_vehicle"),
+                   ("unknown", "hovercraft", "unknown")]
+
+
+def test_meta_class_folded_is_a_repair(tmp_path):
+    d = write_sind(tmp_path / "raw")
+    write(d / "Veh_tracks_meta.csv", "trackId,initialFrame,finalFrame,Frame_nums,width,length,class\n"
+                                     "1,0,2,3,1.8,4.5, Car\n2,0,1,2,2.5,12.0,bus\n")
+    ingest_sind(tmp_path / "raw", tmp_path / "data")
+    rep = json.loads((tmp_path / "data" / "ingest_report.json").read_text())["files"]["sind/Tianjin/r1/Veh_tracks_meta.csv"]
+    assert rep["reasons"] == {"agent_type_folded": 1}
+    assert rep["rows_repaired"] == 1
+    meta = scan(tmp_path / "data" / "vehicle_meta").collect().sort("track_id")
+    assert meta.select("agent_type", "raw_class").rows() == [("car", " Car"), ("bus", "bus")]

@@ -23,6 +23,8 @@ quoted field never closed
 other unreadable CSV               error    file + polars' message
 empty file (0 bytes / header)      repair   0 rows, ``file_repairs: ["empty_file"]``
 UTF-8 BOM / CRLF endings           repair   read transparently, ``file_repairs``
+no newline after the last line     repair   read transparently, ``file_repairs:
+                                            ["no_final_newline"]``
 quoted field spanning lines        kept     line numbers stay the physical lines
 *row structure (every file)*
 fewer fields than the header       reject   ``truncated_last_line`` (the last line, no
@@ -53,6 +55,8 @@ every heading cell empty           repair   ``empty_heading_to_null`` (null)
 heading_rad empty, yaw_rad given   repair   ``heading_from_yaw_rad`` (SinD)
 unknown / empty agent type         repair   ``unknown_agent_type`` -> 'unknown', raw
                                             label kept in ``raw_agent_type``
+agent type known once folded       repair   ``agent_type_folded`` (" Car " -> car: case,
+(case, surrounding spaces)                  spaces), raw label kept in ``raw_agent_type``
 no agent_type column (INTERACTION  repair   ``missing_agent_type_column`` per row ->
 only; SinD requires it)                     'unknown', raw label ''; the file lists it in
                                             ``missing_optional_columns``
@@ -64,6 +68,7 @@ whitespace around a string         repair   ``whitespace_stripped``
 non-numeric number                 repair   ``invalid_number_to_null``
 empty number                       repair   ``empty_number_to_null``
 unknown / empty class              repair   ``unknown_agent_type``
+class known once folded            repair   ``agent_type_folded`` (raw kept in ``raw_class``)
 unparseable Record duration        repair   ``invalid_duration_to_null``
 empty / non-integer RawFrameID     reject   ``invalid_raw_frame``
 empty / non-numeric light time     repair   ``empty_timestamp_to_null`` (t null)
@@ -181,13 +186,18 @@ def require(path: Path, header: list[str], required: list[str]) -> None:
 
 
 def _sniff(path: Path, rep: FileReport) -> None:
-    """Note a UTF-8 BOM / CRLF line endings in ``rep`` (both are read transparently)."""
+    """Note a UTF-8 BOM / CRLF line endings / no newline at the end of the file in ``rep`` (all read
+    transparently; a last line that is also short of fields is rejected as ``truncated_last_line``)."""
     with open(path, "rb") as fh:
         head = fh.read(4096)
+        fh.seek(-1, 2)
+        last = fh.read(1)
     if head.startswith(b"\xef\xbb\xbf"):
         rep.file_repairs.append("utf8_bom")
     if b"\r\n" in head:
         rep.file_repairs.append("crlf_line_endings")
+    if last not in (b"\n", b"\r"):
+        rep.file_repairs.append("no_final_newline")
 
 
 def read_csv_checked(
@@ -537,6 +547,16 @@ def ensure_columns(df: pl.DataFrame, dtypes: dict[str, pl.DataType]) -> pl.DataF
         if c not in df.columns:
             add += [pl.lit(None, t).alias(c), pl.lit(False).alias(f"__invalid_{c}")]
     return df.with_columns(add) if add else df
+
+
+def folded_label(df: pl.DataFrame, col: str) -> pl.Expr:
+    """Rows whose raw label in ``col`` is a known type only once stripped and lower-cased (" Car "): the
+    repair ``agent_type_folded`` (the raw label stays in ``raw_agent_type`` / ``raw_class``)."""
+    labels = df.get_column(col).fill_null("").unique().to_list()
+    folded = [lab for lab in labels if lab not in RAW_TO_TYPE and lab.strip().lower() in RAW_TO_TYPE]
+    if not folded:
+        return pl.lit(False)
+    return pl.col(col).is_in(folded).fill_null(False)
 
 
 def map_agent_type(df: pl.DataFrame, col: str) -> tuple[pl.Expr, pl.Expr, pl.Expr]:

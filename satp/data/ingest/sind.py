@@ -41,6 +41,7 @@ from satp.data.ingest.base import (
     count_empty,
     count_repairs,
     ensure_columns,
+    folded_label,
     map_agent_type,
     read_csv_checked,
     read_header,
@@ -79,7 +80,7 @@ FILE_KINDS: dict[str, tuple[re.Pattern, str]] = {
 def _classify(folder: Path) -> dict[str, list[Path]]:
     found: dict[str, list[Path]] = {}
     for p in sorted(folder.iterdir()):
-        if p.is_file():
+        if p.is_file() or p.is_symlink():  # a link that loops or dangles is read, and fails: fatal, as INTERACTION's
             for kind, (pat, _) in FILE_KINDS.items():
                 if pat.match(p.name):
                     found.setdefault(kind, []).append(p)
@@ -173,6 +174,7 @@ def read_meta(path: Path, rep: FileReport, location: str, table: str) -> pl.Data
         pl.lit(location).alias("location"), pl.col("trackId").alias("track_id"), raw_c.alias("raw_class"), typ, grp,
         pl.col("initialFrame").alias("initial_frame"), pl.col("finalFrame").alias("final_frame"),
         pl.col("Frame_nums").alias("frame_nums"), (typ == "unknown").alias("__rep_unknown_agent_type"),
+        folded_label(df, "class").alias("__rep_agent_type_folded"),
         pl.any_horizontal([pl.col(f"__invalid_{c}") for c in bad_num]).alias("__rep_invalid_number_to_null"),
         *([pl.col("CrossType").alias("cross_type"), pl.col("Signal_Violation_Behavior").alias("signal_violation_behavior"),
            crossing_expr("CrossType").alias("crossing"), violation_expr("Signal_Violation_Behavior").alias("violation")]

@@ -18,6 +18,7 @@ from satp.data.ingest.base import (
     count_repairs,
     ensure_columns,
     finite,
+    folded_label,
     map_agent_type,
     null_invalid,
     reject_duplicates,
@@ -97,7 +98,8 @@ def canonical_tracks(df: pl.DataFrame, rep: FileReport, location: str, heading_c
     order_flag = pl.lit(False) if in_order else (
         pl.col("frame_id") < pl.col("frame_id").shift(1).over("track_id")).fill_null(False)
     unknown = "unknown_agent_type" if "agent_type" in present else "missing_agent_type_column"
-    flags = [order_flag.alias("__rep_frames_out_of_order"), (typ == "unknown").alias(f"__rep_{unknown}")]
+    flags = [order_flag.alias("__rep_frames_out_of_order"), (typ == "unknown").alias(f"__rep_{unknown}"),
+             folded_label(df, "agent_type").alias("__rep_agent_type_folded")]
     had = [c for c in heading_cols if c in present]
     if had:  # heading null although the file has a heading column: every cell empty (invalid ones are counted)
         none_invalid = ~pl.any_horizontal([pl.col(f"__rep_invalid_{c}_to_null") for c in had])
