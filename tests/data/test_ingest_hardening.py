@@ -162,19 +162,104 @@ def test_timestamps_backwards_while_frames_forwards_rejected(tmp_path):
     assert out["t"].is_sorted() and out["x"].is_sorted()  # x rises with t, as vx > 0 says
 
 
-def test_timestamp_must_match_frame_times_step(tmp_path):
+def test_timestamp_must_lie_near_its_frames_time(tmp_path):
+    """Rejected: a timestamp nearer another frame's time than its own (more than half the file's step off
+    its frame's place on the file's own time line); kept: anything closer, as recorded (issue 34)."""
     rows = [vrow(0), vrow(1, timestamp_ms="200.2"), vrow(2, timestamp_ms=repr(2 * STEP_MS + 4.9)),
-            vrow(3, timestamp_ms=repr(3 * STEP_MS - 5.2)), vrow(4, timestamp_ms="400.4"),  # 100.1 ms rounding: kept
-            vrow(5)]
+            vrow(3, timestamp_ms=repr(3 * STEP_MS - 45.0)), vrow(4, timestamp_ms="400.4"),  # within half a step: kept
+            vrow(5), vrow(6, timestamp_ms=repr(6 * STEP_MS + 51.0))]  # names frame 7 more than frame 6
     rep, df = sind_veh(tmp_path, lines(*rows))
-    assert rep["reasons"] == {"timestamp_frame_mismatch": 2} and rep["examples"]["timestamp_frame_mismatch"] == [3, 5]
-    assert sorted(df["frame"].to_list()) == [0, 2, 4, 5]
+    assert rep["reasons"] == {"timestamp_frame_mismatch": 2} and rep["examples"]["timestamp_frame_mismatch"] == [3, 8]
+    assert sorted(df["frame"].to_list()) == [0, 2, 3, 4, 5]
+    assert df.sort("frame")["t"].to_list()[2] == (3 * STEP_MS - 45.0) / 1000  # the time as recorded
+    assert rep["step_source"] == "data" and rep["nominal_step_ms"] == pytest.approx(STEP_MS, abs=1e-12)
     s = tmp_path / "iraw" / "S"
     write(s / "vehicle_tracks_000.csv", lines("1,1,100,car,1,1,0,0,0,4,2", "1,2,900,car,1,1,0,0,0,4,2",
                                               "1,3,300,car,1,1,0,0,0,4,2", "1,4,0,car,1,1,0,0,0,4,2", header=IVEH))
     ingest_interaction(s, tmp_path / "idata")
     irep = report(tmp_path / "idata")["files"]["interaction/vehicle_tracks_000.csv"]
+    # four rows, two of them wild: no believable step in the data, so the nominal 100 ms places them
     assert irep["reasons"] == {"timestamp_frame_mismatch": 2} and irep["examples"] == {"timestamp_frame_mismatch": [3, 5]}
+    assert (irep["step_ms"], irep["step_source"]) == (100.0, "nominal")
+
+
+def _jittered(n_frames: int, step: float, jitter: float, missing: float, seed: int, tracks: int = 3) -> list[str]:
+    rng = np.random.default_rng(seed)
+    rows = []
+    for tid in range(1, tracks + 1):
+        for f in range(n_frames):
+            if rng.random() < missing:
+                continue
+            rows.append(vrow(f, tid=tid, timestamp_ms=repr(f * step + rng.uniform(-jitter, jitter)), x=f * 0.1))
+    return rows
+
+
+def test_jittered_recording_keeps_its_rows_and_resamples_on_its_times(tmp_path, capsys):
+    """+-40 ms jitter at a 100 ms step with 30 % of the frames missing (issue 34: 179 of 212 rows were lost)."""
+    rows = _jittered(100, 100.0, 40.0, 0.3, seed=0, tracks=3)
+    rep, df = sind_veh(tmp_path, lines(*rows))
+    assert rep["rows_rejected"] == 0 and rep["rows_written"] == len(rows) >= 0.99 * len(rows)
+    assert rep["step_ms"] == pytest.approx(100.0, abs=0.5) and rep["step_source"] == "data"
+    err = capsys.readouterr().err
+    assert "time step" not in err  # 100 ms against SinD's 100.1 ms: -0.1 %, within 0.5 %
+    resample(tmp_path / "data")
+    out = scan(tmp_path / "data" / "tracks_2hz").collect()
+    # 100 frames of 100 ms = 9.9 s a track: about 19 grid times each, interpolated on the recorded times
+    assert out.group_by("track_id").len()["len"].min() >= 17
+
+
+def test_sind_format_file_at_exactly_100_ms_keeps_every_row(tmp_path, capsys):
+    """SinD's nominal step is 100.1 ms; a re-export stepping exactly 100 ms lost every row after frame 50."""
+    rows = [vrow(f, tid=t, timestamp_ms=repr(f * 100.0)) for t in (1, 2) for f in range(300)]
+    rep, df = sind_veh(tmp_path, lines(*rows))
+    assert (rep["rows_read"], rep["rows_written"], rep["rows_rejected"]) == (600, 600, 0)
+    assert rep["step_ms"] == pytest.approx(100.0, abs=1e-9) and rep["nominal_step_ms"] == pytest.approx(STEP_MS)
+    assert "time step" not in capsys.readouterr().err  # -0.1 %: within 0.5 % of the nominal step
+    assert sorted(df["t"].unique().to_list())[-1] == pytest.approx(29.9)
+
+
+def test_a_step_more_than_half_a_percent_off_the_nominal_one_is_said(tmp_path, capsys):
+    rows = [vrow(f, tid=t, timestamp_ms=repr(f * 120.0)) for t in (1, 2) for f in range(100)]  # an 8.33 Hz export
+    rep, df = sind_veh(tmp_path, lines(*rows))
+    assert rep["rows_rejected"] == 0 and rep["step_ms"] == pytest.approx(120.0, abs=1e-9)
+    err = [ln for ln in capsys.readouterr().err.splitlines() if "time step" in ln]
+    assert err == [f"note: {VEH_FILE}: time step 120.0000 ms from its timestamps, nominal 100.1001 ms (+19.88 %); "
+                   "rows are checked against the file's own step"]
+
+
+def test_rejections_over_one_percent_are_said_per_file_and_the_worst_is_summarised(tmp_path, capsys):
+    good = [vrow(f, tid=2) for f in range(50)]
+    back = [vrow(f, tid=1, timestamp_ms=repr(f * STEP_MS if f < 5 else 5 * STEP_MS - 10.0 * (f - 4)))
+            for f in range(10)]  # time stops at frame 5 and runs back while the frames run on
+    rep, df = sind_veh(tmp_path, lines(*back, *good))
+    assert rep["reasons"] == {"timestamp_frame_mismatch": 4} and rep["examples"]["timestamp_frame_mismatch"] == [8, 9, 10, 11]
+    err = [ln for ln in capsys.readouterr().err.splitlines() if "rows rejected" in ln]
+    assert err == [f"warning: {VEH_FILE}: 4 of 60 rows rejected (6.7 %): timestamp_frame_mismatch 4 "
+                   "(see ingest_report.json)"]
+    summary = ingest_sind(tmp_path / "raw", tmp_path / "data")  # unchanged: skipped, the same summary
+    assert summary["skipped"] and summary["worst_rejected"] == {
+        "file": VEH_FILE, "rows_rejected": 4, "rows_read": 60, "fraction": round(4 / 60, 6),
+        "reasons": {"timestamp_frame_mismatch": 4}}
+
+
+def test_time_running_backwards_is_not_monotonic(monkeypatch):
+    """The monotonic rule, on its own (with half a step of tolerance, a row it rejects is nearly always nearer
+    another frame's time already): with a looser placement tolerance, a track whose time runs back is cut."""
+    import dataclasses
+
+    from satp.data.ingest import bounds as B
+    from satp.data.ingest.report import FileReport
+    from satp.data.ingest.tracks import reject_timestamps
+
+    monkeypatch.setitem(B.BOUNDS, "interaction", dataclasses.replace(B.BOUNDS["interaction"], step_tol=0.9))
+    n = 40
+    df = pl.DataFrame({"track_id": ["1"] * n + ["2"] * 3, "frame_id": list(range(n)) + [5, 6, 7],
+                       "timestamp_ms": [f * 100.0 for f in range(n)] + [570.0, 540.0, 700.0]})
+    df = df.with_columns(pl.int_range(pl.len()).alias("__line"), pl.lit(None, pl.String).alias("__structure"))
+    rep = FileReport("interaction", "r", "vehicle_tracks", "f.csv", rows_read=df.height)
+    out = reject_timestamps(df, rep, in_order=True)
+    assert rep.reasons == {"timestamp_not_monotonic": 1} and rep.examples == {"timestamp_not_monotonic": [41]}
+    assert rep.step_ms == pytest.approx(100.0, abs=1e-6) and out.height == n + 2
 
 
 def test_synthetic_records_pass_the_step_and_bound_checks(tmp_path):

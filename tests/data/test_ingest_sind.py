@@ -60,7 +60,8 @@ def test_tracks_canonical_values(tmp_path):
     assert set(ped["agent_group"]) == {"pedestrian"}
     rep = json.loads((tmp_path / "data" / "ingest_report.json").read_text())
     veh = rep["files"]["sind/Tianjin/r1/Veh_smoothed_tracks.csv"]
-    assert veh["reasons"] == {"heading_from_yaw_rad": 1} and veh["rows_repaired"] == 1
+    # "Tricycle" is a known type once lower-cased: counted as the repair agent_type_folded (issue 34)
+    assert veh["reasons"] == {"heading_from_yaw_rad": 1, "agent_type_folded": 1} and veh["rows_repaired"] == 2
     assert "Veh_tracks_meta.csv" in rep["records"]["sind/r1"]["missing"]
 
 

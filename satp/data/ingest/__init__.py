@@ -277,11 +277,57 @@ def _merge_records(adapter, records: list[RawRecord], results):
     if errors and len(errors) == len(records):  # nothing usable: a fatal error (exit code 2), nothing committed
         raise errors[0] if len(errors) == 1 else IngestError(
             f"no {adapter.dataset} record could be ingested ({len(errors)} records); first: {errors[0]}")
+    _tell_files(reports)
     for r, info in rec_info.items():
         if info.get("skipped"):
             say(f"warning: {adapter.dataset} record {r} skipped (nothing written; --strict stops instead): "
                 f"{info['error']}")
     return reports, rec_info
+
+
+#: a file's inferred time step this far (relative) from the nominal one is said on the terminal
+STEP_NOTE = 0.005
+#: a file with more than this fraction of its rows rejected is said on the terminal
+REJECT_NOTE = 0.01
+
+
+def _tell_files(reports: list[FileReport]) -> None:
+    """One line per file whose time step is > 0.5 % off the nominal one, one per file with > 1 % of its rows
+    rejected (reasons and counts; a skipped record's files are said by the skip warning)."""
+    for r in reports:
+        if r.step_ms is not None and r.nominal_step_ms and abs(r.step_ms / r.nominal_step_ms - 1) > STEP_NOTE:
+            say(f"note: {r.dataset}/{r.path}: time step {r.step_ms:.4f} ms from its timestamps, nominal "
+                f"{r.nominal_step_ms:.4f} ms ({100 * (r.step_ms / r.nominal_step_ms - 1):+.2f} %); rows are "
+                "checked against the file's own step")
+        if r.rows_read and r.rows_rejected > REJECT_NOTE * r.rows_read and r.error is None \
+                and "record_skipped" not in r.reasons:
+            why = ", ".join(f"{k} {v}" for k, v in sorted(r.reasons.items(), key=lambda kv: -kv[1])
+                            if k in _rejections(r))
+            say(f"warning: {r.dataset}/{r.path}: {r.rows_rejected} of {r.rows_read} rows rejected "
+                f"({100 * r.rows_rejected / r.rows_read:.1f} %): {why} (see {REPORT_NAME})")
+
+
+def _rejections(r: FileReport) -> set[str]:
+    """The reasons of ``r`` that are rejections (the others are repairs): the ones whose counts sum to
+    ``rows_rejected`` (rejections are named by the policy of :mod:`satp.data.ingest.base`)."""
+    return {k for k in r.reasons if k in REJECTS or k.startswith(("out_of_bounds_", "duplicate_"))}
+
+
+#: rejection reasons (every other reason of a file report is a repair)
+REJECTS = {"truncated_last_line", "too_few_fields", "blank_line", "missing_track_id", "invalid_frame",
+           "invalid_timestamp", "invalid_xy", "timestamp_frame_mismatch", "timestamp_not_monotonic",
+           "invalid_raw_frame", "record_skipped"}
+
+
+def _worst(files: dict[str, dict]) -> dict | None:
+    """The file with the largest rejected fraction of its rows (None when nothing was rejected)."""
+    bad = [(f["rows_rejected"] / f["rows_read"], k, f) for k, f in files.items() if f["rows_read"] and f["rows_rejected"]]
+    if not bad:
+        return None
+    frac, key, f = max(bad, key=lambda b: (b[0], b[2]["rows_rejected"], b[1]))
+    return {"file": key, "rows_rejected": f["rows_rejected"], "rows_read": f["rows_read"],
+            "fraction": round(frac, 6), "reasons": {k: v for k, v in f["reasons"].items() if k in REJECTS
+                                                     or k.startswith(("out_of_bounds_", "duplicate_"))}}
 
 
 def _tell(dataset: str, rec: RawRecord, tables: list[str]) -> None:
@@ -313,5 +359,6 @@ def _summary(dataset: str, data_dir: Path) -> dict:
     mine = {k.split("/", 1)[1]: v for k, v in rep["records"].items() if v["dataset"] == dataset}
     skipped = sorted(r for r, v in mine.items() if v.get("skipped"))
     tot = {k: v for k, v in tot.items() if k != "records_skipped"}
+    files = {k: v for k, v in rep["files"].items() if v["dataset"] == dataset}
     return {"dataset": dataset, "records": len(mine) - len(skipped), **tot, "records_skipped": skipped,
-            "report": str(data_dir / REPORT_NAME)}
+            "worst_rejected": _worst(files), "report": str(data_dir / REPORT_NAME)}

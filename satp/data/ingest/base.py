@@ -36,16 +36,21 @@ non-integer / empty frame          reject   ``invalid_frame``
 non-numeric/NaN/inf/empty t        reject   ``invalid_timestamp``
 non-numeric/NaN/inf/empty x, y     reject   ``invalid_xy``
 abs(frame_id) > frame_max          reject   ``out_of_bounds_frame``
-timestamp_ms != frame_id * step    reject   ``timestamp_frame_mismatch`` (off by more than
-(SinD 3000/29.97 ms, INTERACTION            0.05 step: also time running backwards while
-100 ms)                                     frames run forwards; which is wrong is unknown)
+timestamp off the file's own       reject   ``timestamp_frame_mismatch`` (more than 0.5 of
+time line offset + frame_id x step          the step inferred from the file's rows: nearer
+(:func:`~satp.data.ingest.tracks.           another frame's time; which is wrong is unknown;
+time_line`; checked after the               ``step_ms`` / ``nominal_step_ms`` in the report)
+bounds and the duplicates)
+timestamp not after every earlier  reject   ``timestamp_not_monotonic`` (time still or
+frame of its track                          running backwards while frames run forwards)
 abs(x), abs(y) > xy_max_m          reject   ``out_of_bounds_x`` / ``out_of_bounds_y``
 abs(vx), abs(vy), speed >          reject   ``out_of_bounds_vx`` / ``_vy`` / ``_speed``
 speed_max_mps
 abs(ax), abs(ay) > accel_max_mps2  reject   ``out_of_bounds_ax`` / ``_ay`` (SinD; the
                                             columns are checked, not kept)
 length, width <= 0 or > max        reject   ``out_of_bounds_length`` / ``_width``
-same (track, frame) twice          reject   ``duplicate_track_frame`` (first row kept)
+same (track, frame) twice          reject   ``duplicate_track_frame`` (first row kept;
+                                            before the two timestamp rules above)
 frames out of order                repair   ``frames_out_of_order`` (each track's rows
                                             put together, frames ascending)
 non-numeric/NaN/inf vx, vy,        repair   ``invalid_<col>_to_null`` (set to null)

@@ -40,17 +40,21 @@ Frames (``|frame_id|`` <= ``frame_max``). Recordings last minutes (SinD ~15-20
 min = 9,000-12,000 frames, INTERACTION < 1 h); 10 million frames (11.6 days at
 10 Hz) keeps times, ``t * hz`` grid indices and int64 arithmetic exact.
 
-Time step (``timestamp_ms`` must equal ``frame_id * step_ms`` within
-``step_tol`` steps). SinD's tracks are every third frame of its 29.97 fps video:
-step = 3000 / 29.97 ms = 100.1001... ms, timestamp_ms = frame_id * step (e.g.
+Time step. SinD's tracks are every third frame of its 29.97 fps video:
+nominal step = 3000 / 29.97 ms = 100.1001... ms, timestamp_ms = frame_id * step (e.g.
 frame 412 -> 41241.2412... ms in Chongqing 6_22_NR_1). INTERACTION is 10 Hz:
-timestamp_ms = frame_id * 100 (frames start at 1 -> 100 ms). The tolerance of
-0.05 step (5 ms) accepts timestamps rounded to whole or tenth milliseconds and
-the common 100.1 ms approximation of SinD's step over records of up to 50,000
-frames (0.0001 ms drift per frame), while any timestamp that names another frame
-(or runs backwards while frames run forwards) is rejected; 5 ms is 10 cm of
-travel at 20 m/s, the order of the tracks' own position noise. Which of the two
-is right cannot be told from the row, so it is rejected, not repaired.
+timestamp_ms = frame_id * 100 (frames start at 1 -> 100 ms). A file's timestamps are data, not a
+formula (issue 34): re-exports round or re-time them (a SinD-format file stepping exactly 100 ms),
+recordings jitter and drop frames. So each track file's own time line, timestamp ~ offset + frame_id x
+step, is inferred from its rows (:func:`satp.data.ingest.tracks.time_line`; the step is reported as
+``step_ms`` beside ``nominal_step_ms`` in the ingest report, and a step more than 0.5 % off the nominal
+one is said on the terminal), and a row is rejected only when it cannot be placed on it: its timestamp
+is more than ``step_tol`` = 0.5 of the file's step away from its frame's time, i.e. nearer another
+frame's time than its own (``timestamp_frame_mismatch``), or it does not come after every earlier frame of
+its track (``timestamp_not_monotonic``). Jitter up to +-0.5 step (50 ms at 10 Hz, 1 m at 20 m/s, far
+beyond the tracks' position noise) is kept as recorded; the resampler interpolates on these times. The
+nominal step is used only when the data give no believable step (outside [0.5, 2] x nominal: too few
+rows, time running backwards throughout).
 """
 
 from __future__ import annotations
@@ -69,7 +73,7 @@ class Bounds:
     width_max_m: float
     frame_max: int
     step_ms: float
-    step_tol: float  # allowed |timestamp_ms - frame_id * step_ms|, in steps
+    step_tol: float  # allowed |timestamp_ms - (offset + frame_id * step)|, in the file's own steps
 
 
 #: SinD track step: every third frame of the 29.97 fps video (ms).
@@ -79,9 +83,9 @@ INTERACTION_STEP_MS = 100.0
 
 BOUNDS: dict[str, Bounds] = {
     "sind": Bounds(xy_max_m=1e5, speed_max_mps=100.0, accel_max_mps2=100.0, length_max_m=30.0, width_max_m=10.0,
-                   frame_max=10_000_000, step_ms=SIND_STEP_MS, step_tol=0.05),
+                   frame_max=10_000_000, step_ms=SIND_STEP_MS, step_tol=0.5),
     "interaction": Bounds(xy_max_m=1e5, speed_max_mps=100.0, accel_max_mps2=100.0, length_max_m=30.0,
-                          width_max_m=10.0, frame_max=10_000_000, step_ms=INTERACTION_STEP_MS, step_tol=0.05),
+                          width_max_m=10.0, frame_max=10_000_000, step_ms=INTERACTION_STEP_MS, step_tol=0.5),
 }
 
 

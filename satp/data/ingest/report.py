@@ -50,6 +50,11 @@ class FileReport:
     file_repairs: list[str] = field(default_factory=list)
     output_rows: int = 0
     error: str | None = None  # set when this file made its record unusable (only then in the JSON)
+    #: track files only (only then in the JSON): the time step (ms) of the file's own timestamps, how it was
+    #: found ('data', or 'nominal' when the data gave no believable step) and the dataset's nominal step
+    step_ms: float | None = None
+    step_source: str | None = None
+    nominal_step_ms: float | None = None
 
     def add(self, reason: str, count: int, lines: list[int] | None = None) -> None:
         """Count ``count`` rows under ``reason`` (no-op for 0)."""
@@ -71,8 +76,9 @@ class FileReport:
         d = asdict(self)
         d["reasons"] = dict(sorted(self.reasons.items()))
         d["examples"] = dict(sorted(self.examples.items()))
-        if d["error"] is None:
-            del d["error"]
+        for k in ("error", "step_ms", "step_source", "nominal_step_ms"):
+            if d[k] is None:
+                del d[k]
         return d
 
 

@@ -40,8 +40,10 @@ NULLABLE = ["vx", "vy", "length", "width"]
 def bound_rules(dataset: str, present: set[str]) -> list[tuple[str, pl.Expr]]:
     """Reject rules of :mod:`satp.data.ingest.bounds` for ``dataset`` (after the invalid_* rules).
 
-    Order: frame range, timestamp vs frame, then each column. A null or
-    non-finite optional value is not checked here (it becomes null, counted).
+    Order: frame range, then each column. A null or non-finite optional
+    value is not checked here (it becomes null, counted). The timestamps are
+    checked against the file's own time line afterwards (:func:`time_line`,
+    :func:`reject_timestamps`).
     """
     b = bounds(dataset)
 
@@ -55,10 +57,8 @@ def bound_rules(dataset: str, present: set[str]) -> list[tuple[str, pl.Expr]]:
 
     vx = pl.when(pl.col("vx").is_finite()).then(pl.col("vx")).otherwise(0.0)
     vy = pl.when(pl.col("vy").is_finite()).then(pl.col("vy")).otherwise(0.0)
-    expected = pl.col("frame_id").cast(F64) * b.step_ms
     rules = [
         ("out_of_bounds_frame", pl.col("frame_id").abs() > b.frame_max),
-        ("timestamp_frame_mismatch", (pl.col("timestamp_ms") - expected).abs() > b.step_tol * b.step_ms),
         ("out_of_bounds_x", pl.col("x").abs() > b.xy_max_m),
         ("out_of_bounds_y", pl.col("y").abs() > b.xy_max_m),
         ("out_of_bounds_vx", over("vx", b.speed_max_mps)),
@@ -91,6 +91,7 @@ def canonical_tracks(df: pl.DataFrame, rep: FileReport, location: str, heading_c
     in_order = _in_track_order(df)  # then no (track, frame) can repeat
     if not in_order:
         df = reject_duplicates(df, rep, ["track_id", "frame_id"])
+    df = reject_timestamps(df, rep, in_order)
     df = count_empty(df, [c for c in NULLABLE if c in present])
     df = null_invalid(df, [*NULLABLE, *heading_cols])
     raw_t, typ, grp = map_agent_type(df, "agent_type")
@@ -121,6 +122,71 @@ def canonical_tracks(df: pl.DataFrame, rep: FileReport, location: str, heading_c
     rep.rows_written = out.height
     rep.output_rows = out.height
     return out
+
+
+def time_line(df: pl.DataFrame, nominal_ms: float) -> tuple[float, float, str]:
+    """(step_ms, offset_ms, source) of a track file's own clock: timestamp_ms ~ offset + frame_id * step.
+
+    ``df``: rows with finite timestamps, frames ascending within each track. The step comes from the data:
+    (1) the median of the slopes (timestamp difference / frame difference) of the row pairs half a track
+    apart (row i and row i + n/2 of a track of n rows): long baselines, so timestamp jitter hardly moves
+    them, and a median, so a wild row moves it by at most two pairs (a Theil-Sen estimate on those
+    pairs); (2) the offset is the median of timestamp - frame x step; (3) one least-squares fit of
+    timestamp on frame over the rows within a quarter step of that line refines both. A step outside
+    [0.5, 2] x the dataset's nominal one (too few rows, time running backwards) is not believed: then the
+    nominal step is used (``source`` 'nominal', else 'data').
+    """
+    f, ts = pl.col("frame_id").cast(F64), pl.col("timestamp_ms")
+    rows = df.select("track_id", f.alias("f"), ts.alias("ts"), pl.int_range(pl.len()).over("track_id").alias("i"),
+                     (pl.len().over("track_id") // 2).alias("lag"))
+    later = rows.select("track_id", "f", "ts", (pl.col("i") - pl.col("lag")).alias("i"))
+    pairs = rows.filter(pl.col("lag") > 0).join(later, on=["track_id", "i"], suffix="_b")
+    slopes = pairs.filter(pl.col("f_b") > pl.col("f")).select(
+        (pl.col("ts_b") - pl.col("ts")) / (pl.col("f_b") - pl.col("f"))).to_series()
+    step = float(slopes.median()) if slopes.len() else float("nan")
+    if not (0.5 * nominal_ms <= step <= 2.0 * nominal_ms):
+        return nominal_ms, float(df.select((ts - f * nominal_ms).median()).item()), "nominal"
+    offset = float(df.select((ts - f * step).median()).item())
+    near = df.filter((ts - (offset + f * step)).abs() <= 0.25 * step)
+    if near.height >= 2 and near["frame_id"].n_unique() >= 2:
+        fx = near["frame_id"].cast(F64).to_numpy()
+        ty = near["timestamp_ms"].to_numpy()
+        fm, tm = fx.mean(), ty.mean()
+        b = float(((fx - fm) * (ty - tm)).sum() / ((fx - fm) ** 2).sum())
+        if 0.5 * nominal_ms <= b <= 2.0 * nominal_ms:
+            step, offset = b, float(tm - b * fm)
+    return step, offset, "data"
+
+
+def reject_timestamps(df: pl.DataFrame, rep: FileReport, in_order: bool) -> pl.DataFrame:
+    """Keep the rows whose timestamp can be placed on the file's own time line; count the rest.
+
+    The file's step and offset come from its data (:func:`time_line`; the step is reported beside the
+    dataset's nominal one in ``rep``). A row is rejected when its timestamp is more than
+    ``bounds.step_tol`` (0.5) of that step away from offset + frame_id x step, i.e. nearer another
+    frame's time than its own (``timestamp_frame_mismatch``), or when it does not come after every earlier
+    frame of its track (``timestamp_not_monotonic``: time standing still or running backwards while frames
+    run forwards). Jitter below half a step, missing frames and a step other than the nominal one
+    (a 100 ms export of SinD, whose nominal step is 100.1 ms) are kept.
+    """
+    b = bounds(rep.dataset)
+    rep.nominal_step_ms = b.step_ms
+    if df.height == 0:
+        return df
+    if not in_order:
+        df = df.with_row_index("__order").sort(["track_id", "frame_id"], maintain_order=True)
+    step, offset, source = time_line(df, b.step_ms)
+    rep.step_ms, rep.step_source = step, source
+    ts = pl.col("timestamp_ms")
+    expected = offset + pl.col("frame_id").cast(F64) * step
+    off = (ts - expected).abs() > b.step_tol * step
+    df = apply_rejects(df, rep, [("timestamp_frame_mismatch", off)])
+    earlier = ts.cum_max().shift(1).over("track_id")  # a window: evaluated once, on all rows, as a column
+    df = df.with_columns((ts <= earlier).fill_null(False).alias("__back"))
+    df = apply_rejects(df, rep, [("timestamp_not_monotonic", pl.col("__back"))]).drop("__back")
+    if not in_order:
+        df = df.sort("__order").drop("__order")
+    return df
 
 
 def _in_track_order(df: pl.DataFrame) -> bool:
