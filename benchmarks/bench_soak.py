@@ -119,7 +119,8 @@ def main() -> int:
           f"({sum(len(r[2]) for r in recs):,} frames, {sum(len(r[1]) for r in recs):,} rows); "
           f"method {p.method.method} {p.method.variant}; {a.threads} thread(s); hz {hz:g}, T_h {H}, V {p.V}")
 
-    step_ms, predicting, t_of = [], [], []
+    # preallocated, so that the benchmark's own bookkeeping does not grow the resident set it measures
+    step_ms, predicting = np.zeros(a.frames), np.zeros(a.frames, dtype=bool)
     rss_trace: list[tuple[int, float]] = [(0, rss0)]
     rss_warm = None
     failures: list[str] = []
@@ -145,7 +146,7 @@ def main() -> int:
                 k_before = h.k
                 t0 = time.perf_counter()
                 res = p.step(fr)
-                step_ms.append((time.perf_counter() - t0) * 1e3)
+                step_ms[n] = (time.perf_counter() - t0) * 1e3
                 n += 1
                 ids = fr["track_id"]
                 for tid in ids.tolist():
@@ -153,8 +154,7 @@ def main() -> int:
                     first_full.setdefault(tid, t)
                 # ---- answered
                 closed = h.k is not None and h.k != k_before
-                predicting.append(bool(res.n))
-                t_of.append(t)
+                predicting[n - 1] = bool(res.n)
                 if res.t != t:
                     failures.append(f"frame {n}: result for t = {res.t}, fed t = {t}")
                 if res.n and not (np.isfinite(res.pred).all() and (res.est is None or np.isfinite(res.est).all())):
@@ -202,7 +202,7 @@ def main() -> int:
     rss_trace.append((n, rss1))
     load1 = os.getloadavg()
 
-    step_ms_a, pred_a = np.asarray(step_ms), np.asarray(predicting)
+    step_ms_a, pred_a = step_ms[:n], predicting[:n]
     body = np.arange(len(step_ms_a)) >= min(a.warmup, len(step_ms_a) // 2)
     idx = np.flatnonzero(body)
     tenth = max(1, len(idx) // 10)

@@ -10,6 +10,12 @@
 * the pipeline's out directory (``DIR`` with ``DIR/data`` and ``DIR/run``),
   which sees both.
 
+A reader never sees half an ingest commit: a commit a killed ingest left half
+done is finished first, under the folder's lock, and a query that an ingest
+commit overlapped is run again (:func:`satp.data.ingest.stage.settle`,
+:func:`~satp.data.ingest.stage.consistent_read`); where neither can be done
+(no write access) it is refused in one line saying what to run.
+
 Views (only those whose files exist): ``tracks``, ``tracks_2hz`` (hive
 partitions ``dataset`` / ``record`` as strings, exactly the names ingested:
 the folder values are percent-encoded where a path cannot hold a character,
@@ -37,6 +43,7 @@ import pyarrow.parquet as pq
 
 from satp.contracts.layout import DataLayout, RunLayout
 from satp.contracts.paths import run_data_dir
+from satp.data.ingest.stage import consistent_read, settle
 
 __all__ = ["resolve", "connect", "views", "query", "schema", "VIEWS"]
 
@@ -131,6 +138,8 @@ def connect(path: str | Path) -> duckdb.DuckDBPyConnection:
     See the module docstring for what ``path`` may be and which views exist.
     """
     data, run = resolve(path)
+    if data is not None:
+        settle(data)  # a commit a killed ingest left half done is finished first (or refused: one line)
     con = duckdb.connect(":memory:")
     for name, expr in _view_sources(data, run).items():
         con.execute(f"CREATE VIEW {name} AS SELECT * FROM {expr}")
@@ -180,16 +189,20 @@ def query(path: str | Path, sql: str, fmt: str = "table") -> str:
     """
     if fmt not in ("table", "csv", "json"):
         raise ValueError(f"unknown format '{fmt}': use table, csv or json")
-    con = connect(path)
-    try:
-        cur = con.execute(sql)
-        cols = [d[0] for d in cur.description] if cur.description else []
-        rows = cur.fetchall() if cols else []
-    except duckdb.Error as e:
-        have = ", ".join(views(con)) or "none"
-        raise ValueError(f"query failed on {path} (views: {have}): {e}") from e
-    finally:
-        con.close()
+    def read() -> tuple[list[str], list[tuple]]:
+        con = connect(path)
+        try:
+            cur = con.execute(sql)
+            cols = [d[0] for d in cur.description] if cur.description else []
+            return cols, (cur.fetchall() if cols else [])
+        except duckdb.Error as e:
+            have = ", ".join(views(con)) or "none"
+            raise ValueError(f"query failed on {path} (views: {have}): {e}") from e
+        finally:
+            con.close()
+
+    # all old or all new: re-read when an ingest committed into the data folder while the query ran
+    cols, rows = consistent_read(resolve(path)[0], read)
     return _format(cols, rows, fmt)
 
 

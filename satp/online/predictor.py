@@ -118,6 +118,9 @@ class SelfAwarePredictor:
         if (run / "run").is_dir() and not (run / "run.json").exists():
             run = run / "run"
         data = Path(data_dir) if data_dir is not None else run_data_dir(run)
+        from satp.data.ingest.stage import settle
+
+        settle(data)  # one state of the data folder (a commit a killed ingest left half done is finished first)
         mpath = data / "windows" / "meta.json"
         if not mpath.exists():
             raise FileNotFoundError(f"{mpath}: missing; run `satp build-windows {data}`")

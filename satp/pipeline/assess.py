@@ -758,6 +758,14 @@ def assess(
     if not raw.exists():
         raise FileNotFoundError(f"{raw}: no such raw folder")
     trained = open_run(run)
+    if trained.data is not None:  # read as one state: a commit a killed ingest left half done is finished first
+        from satp.data.ingest.stage import settle
+
+        settle(trained.data)
+    if (out / "data").is_dir():
+        from satp.data.ingest.stage import settle
+
+        settle(out / "data")
     if out.resolve() == trained.run.resolve() or trained.run.resolve() in out.resolve().parents:
         raise ValueError(f"--out {out}: inside the trained run {trained.run}; give a folder of its own")
     base, sources = trained_settings(trained)

@@ -25,6 +25,8 @@ from satp.contracts.layout import DataLayout, RunLayout
 from satp.contracts.methods import SA_DEFAULT
 from satp.eval.bench import with_paths
 from satp.eval.evaluate import read_metrics
+from satp.contracts.paths import run_data_dir
+from satp.data.ingest.stage import settle
 from satp.io import atomic_path, file_hash, git_commit, make_manifest, tree_hash, write_json
 from satp.report import figures, paper
 from satp.report.guarantees import guarantees_section
@@ -269,6 +271,9 @@ def build_report(run_dir: str | Path, out_dir: str | Path) -> Path:
         run_dir = run_dir / "run"
     if not run_dir.is_dir():
         raise FileNotFoundError(f"{run_dir}: no such run directory")
+    data = run_data_dir(run_dir, required=False)
+    if data is not None:
+        settle(data)  # one state of the data folder: a commit a killed ingest left half done is finished first
     date = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M:%S")
     facts = run_facts(run_dir)
     metrics = read_metrics(RunLayout(run_dir).metrics)

@@ -107,3 +107,99 @@ def test_next_ingest_finishes_a_half_done_commit_by_itself(states, tmp_path):
     assert res.returncode == 0, res.stderr
     assert json.loads(res.stdout)["skipped"] is True  # interaction unchanged
     assert snapshot(data) == states["new_snap"]
+
+
+# ---------------------------------------------------------------- issue 34: readers never see half a commit
+COUNT_SQL = ("SELECT count(*) AS n, count(DISTINCT record) AS records, round(sum(x), 6) AS sx FROM tracks "
+             "WHERE dataset = 'sind'")
+
+
+def _query(data: Path, env_extra: dict | None = None) -> subprocess.CompletedProcess:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", **(env_extra or {})}
+    return subprocess.run([sys.executable, "-m", "satp.cli", "query", str(data), COUNT_SQL, "--format", "json"],
+                          env=env, capture_output=True, text=True, timeout=180)
+
+
+@pytest.fixture(scope="module")
+def answers(states):
+    """What the reader answers on the old and on the new state."""
+    out = {}
+    for name in ("old", "new"):
+        res = _query(states[name])
+        assert res.returncode == 0, res.stderr
+        out[name] = json.loads(res.stdout)
+    assert out["old"] != out["new"]
+    return out
+
+
+@pytest.mark.parametrize("step", STEPS)
+def test_a_reader_after_a_kill_at_each_commit_step_sees_old_or_new(states, answers, step, tmp_path):
+    """`satp query` (a real subprocess, as every reader: report, assess, replay) right after a kill -9 at
+    each commit step, with no writer in between: it finishes the half-done commit under the lock first, so
+    it answers on the new state, and the folder is then byte for byte the new one (the old one when the
+    kill came before the journal)."""
+    data = tmp_path / "data"
+    shutil.copytree(states["old"], data)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "SATP_KILL_AT": f"ingest.commit:{step}"}
+    proc = subprocess.run([sys.executable, "-m", "satp.cli", "ingest", "sind", str(states["src"]), "--out", str(data)],
+                          env=env, capture_output=True, text=True, timeout=180)
+    assert proc.returncode == -9, proc.stderr
+    committed = step != "staged"
+    half_done = committed and step != "done"
+    assert journal_path(data, "sind").exists() == half_done
+    res = _query(data)
+    assert res.returncode == 0, res.stderr
+    assert json.loads(res.stdout) == answers["new" if committed else "old"]
+    assert ("finished the ingest commit of sind" in res.stderr) == half_done, res.stderr
+    assert not journal_path(data, "sind").exists()
+    assert snapshot(data) == states["new_snap" if committed else "old_snap"]
+
+
+def test_a_reader_waits_for_a_live_commit_then_refuses_in_one_line(states, answers, tmp_path):
+    """A writer paused in the middle of its commit (holding the lock): the reader waits (10 s), then exits 2
+    with one line; once the writer finishes, the reader sees the new state."""
+    data = tmp_path / "data"
+    shutil.copytree(states["old"], data)
+    flag = tmp_path / "pause"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "SATP_PAUSE_AT": "ingest.commit:table:vehicle_meta",
+           "SATP_PAUSE_FILE": str(flag)}
+    writer = subprocess.Popen([sys.executable, "-m", "satp.cli", "ingest", "sind", str(states["src"]), "--out",
+                               str(data)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = __import__("time").monotonic() + 170
+        while not flag.exists():
+            assert writer.poll() is None and __import__("time").monotonic() < deadline
+            __import__("time").sleep(0.1)
+        res = _query(data)
+        assert res.returncode == 2
+        lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+        assert lines[-1].startswith("error: ") and "is committing an ingest" in lines[-1], res.stderr
+        assert "Traceback" not in res.stderr
+    finally:
+        flag.unlink(missing_ok=True)
+        writer.communicate(timeout=180)
+    assert writer.returncode == 0
+    res = _query(data)
+    assert res.returncode == 0 and json.loads(res.stdout) == answers["new"]
+
+
+def test_without_write_access_the_reader_refuses_in_one_line(states, tmp_path, monkeypatch):
+    """A half-done commit in a folder this process may not write: refused, saying what to run."""
+    from satp import locks
+    from satp.data.ingest.stage import HalfCommitted, settle
+
+    data = tmp_path / "data"
+    shutil.copytree(states["old"], data)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "SATP_KILL_AT": "ingest.commit:table:tracks"}
+    subprocess.run([sys.executable, "-m", "satp.cli", "ingest", "sind", str(states["src"]), "--out", str(data)],
+                   env=env, capture_output=True, text=True, timeout=180)
+    assert journal_path(data, "sind").exists()
+
+    def no_access(folder, wait=False):
+        raise PermissionError(13, "Permission denied", str(folder))
+
+    monkeypatch.setattr(locks, "folder_lock", no_access)
+    with pytest.raises(HalfCommitted, match=r"the ingest of sind was killed in the middle of its commit.*"
+                                            r"run `satp resample .*data`"):
+        settle(data)
+    assert journal_path(data, "sind").exists()  # nothing was touched

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import time
 import uuid
 from pathlib import Path
 from typing import Any
@@ -75,6 +76,87 @@ def recover(data_dir: str | Path) -> list[str]:
     for p in data_dir.glob(".ingest-*.tmp-*"):
         shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
     return done
+
+
+class HalfCommitted(OSError):
+    """A data folder holds an ingest commit that is not finished and cannot be finished now (exit code 2)."""
+
+
+def journals(data_dir: str | Path) -> list[Path]:
+    """The commit journals in ``data_dir``: ingests whose commit began and has not ended."""
+    d = Path(data_dir)
+    return sorted(d.glob(".ingest-*.commit.json")) if d.is_dir() else []
+
+
+def generation(data_dir: str | Path) -> tuple:
+    """What changes at every ingest commit of ``data_dir``: its journals and the identity (inode, mtime) of
+    the report and manifests the commit replaces last. Equal before and after a read: no commit ran
+    in between, so the read saw one state."""
+    d = Path(data_dir)
+    files = [d / "ingest_report.json", *sorted(d.glob("ingest_*.manifest.json"))] if d.is_dir() else []
+    stats = []
+    for f in files:
+        try:
+            st = f.stat()
+            stats.append((f.name, st.st_ino, st.st_mtime_ns))
+        except FileNotFoundError:
+            stats.append((f.name, None, None))
+    return tuple(j.name for j in journals(d)), tuple(stats)
+
+
+def settle(data_dir: str | Path, wait_s: float = 10.0) -> list[str]:
+    """Make ``data_dir`` readable as one state before a reader (query, report, assess, replay) reads it.
+
+    Nothing to do without a journal. A journal that no live process holds (its ingest was killed
+    mid-commit: the tables are half old, half new) is finished here, under the folder's lock
+    (:func:`recover`; the terminal says so). A journal of a live writer is its commit in progress (a few
+    renames): waited for, at most ``wait_s`` seconds. Raises :class:`HalfCommitted` (one line: what
+    to run) when the commit can be finished neither way (no write access, or the writer takes longer).
+    Returns the datasets whose commit was finished here.
+    """
+    from satp.console import say
+    from satp.locks import FolderBusy, folder_lock, holder_if_locked
+
+    data_dir = Path(data_dir)
+    deadline = time.monotonic() + wait_s
+    while journals(data_dir):
+        holder = holder_if_locked(data_dir)
+        if holder is None:
+            try:
+                with folder_lock(data_dir, wait=False):
+                    done = recover(data_dir)
+            except FolderBusy:
+                continue  # a writer took it a moment ago: wait for its commit as below
+            except PermissionError as e:
+                names = ", ".join(read_json(j).get("dataset", "?") for j in journals(data_dir))
+                raise HalfCommitted(
+                    f"{data_dir}: the ingest of {names} was killed in the middle of its commit, so its tables are "
+                    "half old, half new, and this process may not finish it "
+                    f"({e.strerror}); with write access, run `satp resample {data_dir}` (or any writer of "
+                    "the folder), which finishes the commit first") from None
+            if done:
+                say(f"note: {data_dir}: finished the ingest commit of {', '.join(done)} that a killed process "
+                    "left half done (the tables were half old, half new)")
+            return done
+        if time.monotonic() > deadline:
+            raise HalfCommitted(f"{data_dir}: pid {holder.get('pid')} is committing an ingest (the tables are "
+                                "changing); run the command again when it has finished")
+        time.sleep(0.05)
+    return []
+
+
+def consistent_read(data_dir: str | Path | None, read, tries: int = 3):
+    """``read()`` of a data folder that no ingest commit changed in the middle (settled first; retried when a
+    commit ran meanwhile). ``data_dir`` None: just ``read()``."""
+    if data_dir is None:
+        return read()
+    for _ in range(tries):
+        settle(data_dir)
+        before = generation(data_dir)
+        out = read()
+        if generation(data_dir) == before:
+            return out
+    raise HalfCommitted(f"{data_dir}: ingests kept committing while it was read ({tries} tries); run it again")
 
 
 def _replay(data_dir: Path, jpath: Path) -> str:
