@@ -19,6 +19,18 @@ state or entirely the new one, tables and report together. ``recover`` runs
 first in every writer of a data folder (ingest, resample, build-windows),
 under the folder's lock (:mod:`satp.locks`). The crash tests kill the process
 at each step through :func:`satp.faults.point` (``ingest.commit:<step>``).
+
+Readers take no lock, so between a kill and the next writer a folder would be
+half old, half new. Every reader (``satp query`` / :func:`satp.query.connect`,
+``satp report``, ``satp assess``, the online predictor and ``satp replay``)
+therefore calls :func:`settle` first: a journal that no live process holds is
+replayed there, under the lock; a live writer's commit (a few renames) is
+waited for; where neither is possible (no write access, a writer slower than
+10 s) the reader refuses with one line (:class:`HalfCommitted`, exit code 2)
+saying what to run. ``satp query`` also re-runs a query that an ingest commit
+overlapped (:func:`consistent_read`, comparing :func:`generation` before and
+after). ``resample`` and ``build-windows`` read under the lock and recover first.
+Tested per fault point with real subprocesses in ``tests/data/test_ingest_commit.py``.
 """
 
 from __future__ import annotations
