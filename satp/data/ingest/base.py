@@ -23,6 +23,8 @@ quoted field never closed
 other unreadable CSV               error    file + polars' message
 empty file (0 bytes / header)      repair   0 rows, ``file_repairs: ["empty_file"]``
 UTF-8 BOM / CRLF endings           repair   read transparently, ``file_repairs``
+no newline after the last line     repair   read transparently, ``file_repairs:
+                                            ["no_final_newline"]``
 quoted field spanning lines        kept     line numbers stay the physical lines
 *row structure (every file)*
 fewer fields than the header       reject   ``truncated_last_line`` (the last line, no
@@ -34,16 +36,21 @@ non-integer / empty frame          reject   ``invalid_frame``
 non-numeric/NaN/inf/empty t        reject   ``invalid_timestamp``
 non-numeric/NaN/inf/empty x, y     reject   ``invalid_xy``
 abs(frame_id) > frame_max          reject   ``out_of_bounds_frame``
-timestamp_ms != frame_id * step    reject   ``timestamp_frame_mismatch`` (off by more than
-(SinD 3000/29.97 ms, INTERACTION            0.05 step: also time running backwards while
-100 ms)                                     frames run forwards; which is wrong is unknown)
+timestamp off the file's own       reject   ``timestamp_frame_mismatch`` (more than 0.5 of
+time line offset + frame_id x step          the step inferred from the file's rows: nearer
+(:func:`~satp.data.ingest.tracks.           another frame's time; which is wrong is unknown;
+time_line`; checked after the               ``step_ms`` / ``nominal_step_ms`` in the report)
+bounds and the duplicates)
+timestamp not after every earlier  reject   ``timestamp_not_monotonic`` (time still or
+frame of its track                          running backwards while frames run forwards)
 abs(x), abs(y) > xy_max_m          reject   ``out_of_bounds_x`` / ``out_of_bounds_y``
 abs(vx), abs(vy), speed >          reject   ``out_of_bounds_vx`` / ``_vy`` / ``_speed``
 speed_max_mps
 abs(ax), abs(ay) > accel_max_mps2  reject   ``out_of_bounds_ax`` / ``_ay`` (SinD; the
                                             columns are checked, not kept)
 length, width <= 0 or > max        reject   ``out_of_bounds_length`` / ``_width``
-same (track, frame) twice          reject   ``duplicate_track_frame`` (first row kept)
+same (track, frame) twice          reject   ``duplicate_track_frame`` (first row kept;
+                                            before the two timestamp rules above)
 frames out of order                repair   ``frames_out_of_order`` (each track's rows
                                             put together, frames ascending)
 non-numeric/NaN/inf vx, vy,        repair   ``invalid_<col>_to_null`` (set to null)
@@ -53,6 +60,8 @@ every heading cell empty           repair   ``empty_heading_to_null`` (null)
 heading_rad empty, yaw_rad given   repair   ``heading_from_yaw_rad`` (SinD)
 unknown / empty agent type         repair   ``unknown_agent_type`` -> 'unknown', raw
                                             label kept in ``raw_agent_type``
+agent type known once folded       repair   ``agent_type_folded`` (" Car " -> car: case,
+(case, surrounding spaces)                  spaces), raw label kept in ``raw_agent_type``
 no agent_type column (INTERACTION  repair   ``missing_agent_type_column`` per row ->
 only; SinD requires it)                     'unknown', raw label ''; the file lists it in
                                             ``missing_optional_columns``
@@ -64,6 +73,7 @@ whitespace around a string         repair   ``whitespace_stripped``
 non-numeric number                 repair   ``invalid_number_to_null``
 empty number                       repair   ``empty_number_to_null``
 unknown / empty class              repair   ``unknown_agent_type``
+class known once folded            repair   ``agent_type_folded`` (raw kept in ``raw_class``)
 unparseable Record duration        repair   ``invalid_duration_to_null``
 empty / non-integer RawFrameID     reject   ``invalid_raw_frame``
 empty / non-numeric light time     repair   ``empty_timestamp_to_null`` (t null)
@@ -181,13 +191,18 @@ def require(path: Path, header: list[str], required: list[str]) -> None:
 
 
 def _sniff(path: Path, rep: FileReport) -> None:
-    """Note a UTF-8 BOM / CRLF line endings in ``rep`` (both are read transparently)."""
+    """Note a UTF-8 BOM / CRLF line endings / no newline at the end of the file in ``rep`` (all read
+    transparently; a last line that is also short of fields is rejected as ``truncated_last_line``)."""
     with open(path, "rb") as fh:
         head = fh.read(4096)
+        fh.seek(-1, 2)
+        last = fh.read(1)
     if head.startswith(b"\xef\xbb\xbf"):
         rep.file_repairs.append("utf8_bom")
     if b"\r\n" in head:
         rep.file_repairs.append("crlf_line_endings")
+    if last not in (b"\n", b"\r"):
+        rep.file_repairs.append("no_final_newline")
 
 
 def read_csv_checked(
@@ -537,6 +552,16 @@ def ensure_columns(df: pl.DataFrame, dtypes: dict[str, pl.DataType]) -> pl.DataF
         if c not in df.columns:
             add += [pl.lit(None, t).alias(c), pl.lit(False).alias(f"__invalid_{c}")]
     return df.with_columns(add) if add else df
+
+
+def folded_label(df: pl.DataFrame, col: str) -> pl.Expr:
+    """Rows whose raw label in ``col`` is a known type only once stripped and lower-cased (" Car "): the
+    repair ``agent_type_folded`` (the raw label stays in ``raw_agent_type`` / ``raw_class``)."""
+    labels = df.get_column(col).fill_null("").unique().to_list()
+    folded = [lab for lab in labels if lab not in RAW_TO_TYPE and lab.strip().lower() in RAW_TO_TYPE]
+    if not folded:
+        return pl.lit(False)
+    return pl.col(col).is_in(folded).fill_null(False)
 
 
 def map_agent_type(df: pl.DataFrame, col: str) -> tuple[pl.Expr, pl.Expr, pl.Expr]:
