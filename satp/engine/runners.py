@@ -157,15 +157,35 @@ def predict_with_sa(adapter, module: SAModule, batch: dict, slots: str = "target
         out = adapter.predict(batch, slots)
         hist = packed_hist(batch, out.idx) if module.cfg.needs_hist else None
         return out, module(out.feature, out.pred_rel, hist)
-    x, A, _ = adapter.inputs(batch) if plan is None else adapter.inputs(batch, _graph(batch))
-    idx = flat_idx(slot_mask(batch, slots).to(x.device))
+    x, A, idx = sa_graph_input(adapter, batch, slots, plan)
     feat = plan.features(x, A, idx) if plan is not None else model.pack(model.encode(x, A), idx)
+    outs = sa_decoders(model, module, feat, x, idx, plan)
+    pred_rel, raw = sa_estimate(model, module, outs, batch, idx)
+    return PredictorOutput(pred_rel, feat, idx), raw
+
+
+# The pieces of the fused self-aware inference (predict_with_sa), one function each, so that
+# benchmarks/roofline.py times exactly the code that runs.
+def sa_graph_input(adapter, batch: dict, slots: str, plan: InferencePlan | None = None):
+    """-> x (B, 4, T_h, V) float32, A (B, K, V, V) fixed graph, idx (N,) flat slots to decode."""
+    x, A, _ = adapter.inputs(batch) if plan is None else adapter.inputs(batch, _graph(batch))
+    return x, A, flat_idx(slot_mask(batch, slots).to(x.device))
+
+
+def sa_decoders(model: GripPredictor, module: SAModule, feat: torch.Tensor, x: torch.Tensor, idx: torch.Tensor,
+                plan: InferencePlan | None = None) -> torch.Tensor:
+    """The predictor's D decoders and the module's graph-feature Seq2Seq on feat (N, T_h, 64) -> (D + 1, N, T_f, 2)."""
     last = model.pack(x[:, :2, -1:], idx)
     D = len(model.decoders)
     xs = torch.cat([feat.expand(D, *feat.shape), module.normalise(feat)[None]])
     lasts = torch.cat([last.expand(D, *last.shape), last.new_zeros((1, *last.shape))])
-    outs = (plan.decode(xs, lasts) if plan is not None
+    return (plan.decode(xs, lasts) if plan is not None
             else fused_seq2seq([*model.decoders, module.gf], xs, lasts, model.cfg.future))
+
+
+def sa_estimate(model: GripPredictor, module: SAModule, outs: torch.Tensor, batch: dict, idx: torch.Tensor):
+    """-> pred_rel (N, T_f, 2) m (mean of the D decoders, cumulated), the module's raw output (N, T_f, D_out)."""
+    D = len(model.decoders)
     pred_rel = outs[:D].mean(0).cumsum(1)
     hist = packed_hist(batch, idx) if module.cfg.needs_hist else None
-    return PredictorOutput(pred_rel, feat, idx), module.estimate(outs[D], pred_rel, hist)
+    return pred_rel, module.estimate(outs[D], pred_rel, hist)

@@ -39,7 +39,6 @@ import functools
 import warnings
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from satp.models.grip import GripPredictor, GraphConvBlock, fused_seq2seq, seq2seq_loop, stack_seq2seq
@@ -70,23 +69,31 @@ def _bn_affine(bn: nn.BatchNorm2d) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 class _Block:
-    """One :class:`GraphConvBlock` with its BatchNorms folded (eval mode)."""
+    """One :class:`GraphConvBlock` with its BatchNorms folded (eval mode), on slot-major activations.
+
+    Activations are (B, V, T * C): one row per slot, its T steps' channels side by side, so that every
+    product of the block is one plain GEMM and no layout changes between blocks: the aggregation
+    (hops stacked, K * V rows), the 1x1 graph convolution ((B * V * T, K * C_in) rows), and the
+    temporal convolution as one (T * C, T * C) block-Toeplitz matrix (its zero-padding included).
+    """
 
     def __init__(self, block: GraphConvBlock):
         k = block.gcn.k
         conv = block.gcn.conv
         c_out = conv.out_channels // k
+        c_in = conv.in_channels
         bn1, conv_t, bn2 = block.tcn[0], block.tcn[2], block.tcn[3]
         s1, t1 = _bn_affine(bn1)
-        w = conv.weight.view(k, c_out, -1) * s1[None, :, None]  # (K, C, C_in)
-        self.w = w.permute(1, 0, 2).reshape(c_out, -1).contiguous()  # (C, K * C_in), k-major
-        self.b = (conv.bias.view(k, c_out) * s1[None, :]).t().contiguous()  # (C, K)
-        self.t1 = t1[:, None, None].contiguous()
+        w = conv.weight.view(k, c_out, c_in) * s1[None, :, None]  # (K, C, C_in)
+        self.w = w.permute(0, 2, 1).reshape(k * c_in, c_out).contiguous()  # (K * C_in, C), rows (k, c_in)
+        self.b = (conv.bias.view(k, c_out) * s1[None, :]).contiguous()  # (K, C)
+        self.t1 = t1.contiguous()
         s2, t2 = _bn_affine(bn2)
-        self.wt = (conv_t.weight * s2[:, None, None, None]).contiguous()
+        self.wt = (conv_t.weight[..., 0] * s2[:, None, None]).contiguous()  # (C, C, K_t)
         self.bt = (conv_t.bias * s2 + t2).contiguous()
-        self.pad = conv_t.padding
-        self.k = k
+        self.pad = conv_t.padding[0]
+        self.k, self.c_in, self.c = k, c_in, c_out
+        self._toeplitz: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
         if block.residual is None:
             self.res = None
         elif isinstance(block.residual, nn.Identity):
@@ -94,22 +101,42 @@ class _Block:
         else:
             rconv, rbn = block.residual[0], block.residual[1]
             sr, tr = _bn_affine(rbn)
-            self.res = ((rconv.weight * sr[:, None, None, None]).contiguous(), (rconv.bias * sr + tr).contiguous())
+            self.res = ((rconv.weight[:, :, 0, 0] * sr[:, None]).t().contiguous(), (rconv.bias * sr + tr).contiguous())
 
-    def __call__(self, x: torch.Tensor, A: torch.Tensor, cols: torch.Tensor | None = None) -> torch.Tensor:
-        """x (B, C_in, T, V), A (B, K, V, V) -> (B, C, T, W): all V slots, or the slots ``cols`` (W = len)."""
-        B, c_in, T, V = x.shape
+    def toeplitz(self, T: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The temporal convolution over T steps as (T * C, T * C) weights [(s, c_in), (t, c_out)] and (T * C,) bias."""
+        if T not in self._toeplitz:
+            C, kt = self.c, self.wt.shape[2]
+            big = self.wt.new_zeros(T, C, T, C)
+            for t in range(T):
+                for s in range(T):
+                    j = s - t + self.pad
+                    if 0 <= j < kt:
+                        big[s, :, t, :] = self.wt[:, :, j].t()
+            self._toeplitz[T] = (big.reshape(T * C, T * C).contiguous(), self.bt.repeat(T).contiguous())
+        return self._toeplitz[T]
+
+    def __call__(self, x: torch.Tensor, aT: torch.Tensor, T: int, cols: torch.Tensor | None = None) -> torch.Tensor:
+        """x (B, V, T * C_in), aT (B, K, V, V) the transposed adjacency (aT[b, k, w, v] = A[b, k, v, w])
+        -> (B, W, T * C): all V slots, or the slots ``cols`` (W = len(cols))."""
+        B, V, _ = x.shape
+        K, c_in, C = self.k, self.c_in, self.c
         if cols is not None:
-            A = A.index_select(3, cols)
-        W = A.shape[-1]
-        z = torch.matmul(x.reshape(B, 1, c_in * T, V), A)  # (B, K, C_in * T, W): sum_v x_v A[v, w]
-        z = z.view(B, self.k * c_in, T * W)
-        y = torch.matmul(self.w, z).view(B, -1, T, W)  # (B, C, T, W)
-        y = y + (self.b @ A.sum(2))[:, :, None, :] + self.t1  # conv bias through A, then BN1's shift
-        y = F.conv2d(torch.relu_(y), self.wt, self.bt, padding=self.pad)
+            aT = aT.index_select(2, cols)
+        W = aT.shape[2]
+        z = torch.matmul(aT.reshape(B, K * W, V), x)  # (B, K * W, T * C_in): sum_v A[v, w] x_v, every hop
+        z = z.view(B, K, W, T, c_in).permute(0, 2, 3, 1, 4).reshape(B * W * T, K * c_in)
+        y = torch.mm(z, self.w).view(B, W, T, C)  # the 1x1 graph convolution
+        bias = torch.matmul(aT.sum(3).transpose(1, 2), self.b) + self.t1  # (B, W, C): conv bias through A, BN1
+        y = torch.relu_(y + bias[:, :, None, :]).view(B * W, T * C)
+        wt, bt = self.toeplitz(T)
+        y = torch.addmm(bt, y, wt).view(B, W, T * C)
         if self.res is not None:
-            xr = x if cols is None else x.index_select(3, cols)
-            y = y + (xr if self.res == "identity" else F.conv2d(xr, *self.res))
+            xr = x if cols is None else x.index_select(1, cols)
+            if self.res == "identity":
+                y = y + xr
+            else:
+                y = y + torch.addmm(self.res[1], xr.reshape(B * W * T, c_in), self.res[0]).view(B, W, T * C)
         return torch.relu_(y)
 
 
@@ -128,7 +155,8 @@ class InferencePlan:
             self.s0, self.t0 = s0[None, :, None, None].clone(), t0[None, :, None, None].clone()
             self.blocks = [_Block(b) for b in model.blocks]
             imp = model.edge_importance
-            self.importance = None if imp is None else [imp[i + 1].detach().clone() for i in range(len(self.blocks))]
+            self.importance = None if imp is None else [imp[i + 1].detach().transpose(1, 2).contiguous()
+                                                        for i in range(len(self.blocks))]
             self.decoders = [*model.decoders, *extra]
             self.weights = stack_seq2seq(self.decoders)
         self.n_decoders = len(model.decoders)
@@ -140,16 +168,16 @@ class InferencePlan:
 
         Equal to ``GripPredictor.pack(model.encode(x, A), idx)`` in eval mode.
         """
-        B, _, T, V = x.shape
-        x = x * self.s0 + self.t0
+        B, C, T, V = x.shape
+        h = (x * self.s0 + self.t0).permute(0, 3, 2, 1).reshape(B, V, T * C)  # slot-major (B, V, T * C)
+        aT = A.transpose(2, 3)
         last = len(self.blocks) - 1
         for i, block in enumerate(self.blocks):
-            a = A if self.importance is None else A + self.importance[i]
+            a = aT if self.importance is None else (self.importance[i] + aT)  # contiguous (B, K, V, V)
             if i == last and B == 1:  # only the wanted slots' output is read
-                g = block(x, a, idx)
-                return g[0].permute(2, 1, 0)  # (N, T, C)
-            x = block(x, a)
-        return GripPredictor.pack(x, idx)
+                return block(h, a, T, idx).view(len(idx), T, -1)
+            h = block(h, a, T)
+        return h.reshape(B * V, T, -1).index_select(0, idx)
 
     @torch.no_grad()
     def decode(self, feat: torch.Tensor, last: torch.Tensor) -> torch.Tensor:

@@ -64,6 +64,19 @@ def canonical_method(method: str) -> str:
     return m
 
 
+def sa_method(adapter, module, variant: str, pred_method: str = "predictor") -> Method:
+    """The ``sa`` method of a frozen predictor ``adapter`` and SA ``module`` (through their inference plan)."""
+    label = module.cfg.label
+    plan = inference_plan(adapter, module)
+
+    def fn(batch: dict) -> dict:
+        with torch.inference_mode():
+            out, raw = predict_with_sa(adapter, module, batch, "target", plan)
+            return {"pred_rel": out.pred_rel, "idx": out.idx, "est": step_estimates(raw, label)}
+
+    return Method("sa", variant, pred_method, fn, True)
+
+
 def load_method(run_dir: str | Path, method: str = "sa", variant: str | None = None, device: str = "auto") -> Method:
     """Load ``method`` (and SA ``variant``, default the paper's) from RUN_DIR once, frozen, in eval mode."""
     m = canonical_method(method)
@@ -71,16 +84,7 @@ def load_method(run_dir: str | Path, method: str = "sa", variant: str | None = N
         variant = variant or SA_DEFAULT
         joint = parse_variant(variant)["joint"]
         adapter, _ = load_joint_adapter(run_dir, device) if joint else load_predictor(run_dir, device)
-        module = load_sa(run_dir, variant, device)
-        label = module.cfg.label
-        plan = inference_plan(adapter, module)
-
-        def fn(batch: dict) -> dict:
-            with torch.inference_mode():
-                out, raw = predict_with_sa(adapter, module, batch, "target", plan)
-                return {"pred_rel": out.pred_rel, "idx": out.idx, "est": step_estimates(raw, label)}
-
-        return Method("sa", variant, "joint" if joint else "predictor", fn, True)
+        return sa_method(adapter, load_sa(run_dir, variant, device), variant, "joint" if joint else "predictor")
     if variant not in (None, "default"):
         raise ValueError(f"method {m} has no variants (got variant {variant!r}); variants are for method sa")
     if m == "predictor":
