@@ -54,7 +54,7 @@ from typing import Any, Callable, Iterable
 import numpy as np
 import torch
 from torch import nn
-from torch.utils.data import DataLoader, Dataset, RandomSampler
+from torch.utils.data import BatchSampler, DataLoader, Dataset, RandomSampler, SequentialSampler
 from torch.utils.data.distributed import DistributedSampler
 
 from satp import faults
@@ -125,7 +125,10 @@ class IndexDataset(Dataset):
     def __len__(self) -> int:
         return len(self.ids)
 
-    def __getitem__(self, i: int) -> int:
+    def __getitem__(self, i):
+        """One id (int), or for a list of positions the (B,) int64 tensor of their ids (a whole batch)."""
+        if isinstance(i, (list, tuple, np.ndarray)):
+            return torch.from_numpy(self.ids[np.asarray(i, dtype=np.int64)])
         return int(self.ids[i])
 
 
@@ -212,8 +215,21 @@ def make_loader(dataset: Dataset, cfg: TrainConfig, epoch: int, shuffle: bool = 
     g = torch.Generator()
     g.manual_seed(cfg.seed * 100_003 + epoch)
     sampler = RandomSampler(dataset, generator=g) if shuffle else None
+    if isinstance(dataset, IndexDataset):  # the same batches, each fetched as one tensor: no per-sample Python
+        batches = BatchSampler(sampler if sampler is not None else SequentialSampler(dataset), cfg.batch_size, False)
+        return DataLoader(dataset, sampler=batches, batch_size=None, num_workers=cfg.num_workers,
+                          persistent_workers=False)
     return DataLoader(dataset, batch_size=cfg.batch_size, sampler=sampler, shuffle=False,
                       num_workers=cfg.num_workers, persistent_workers=False)
+
+
+def make_optimizer(params, cfg: TrainConfig) -> torch.optim.Adam:
+    """Adam for ``params``, with the fused kernel where PyTorch has one (CPU, CUDA; one kernel for every
+    parameter instead of ~10 operators each: 20.6 -> 1.9 ms a step for the predictor's 496,302 parameters
+    on this machine's CPU, 1 thread, issue 33)."""
+    params = list(params)
+    fused = all(p.device.type in ("cpu", "cuda") and p.is_floating_point() for p in params)
+    return torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=fused or None)
 
 
 def fit(
@@ -323,7 +339,7 @@ def _start(model: nn.Module, params, cfg: TrainConfig, last_path: Path, map_loca
 
     Returns (opt, sched, history, best, start epoch, stopped early); ``resume_msg`` is said on resuming.
     """
-    opt = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    opt = make_optimizer(params, cfg)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=max(1, cfg.step_size), gamma=cfg.gamma)
     history: list[dict] = []
     best: dict | None = None
