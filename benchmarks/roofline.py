@@ -142,12 +142,13 @@ def count_flops(fn) -> int:
     return int(fc.get_total_flops())
 
 
-def gemm_rate(n: int = 1024, reps: int = 10) -> float:
-    """Sustained float32 GEMM rate (FLOP/s) of one n x n x n product, best of 3 rounds of ``reps``."""
+def gemm_rate(n: int = 1024, reps: int = 1, rounds: int = 10) -> float:
+    """Sustained float32 GEMM rate (FLOP/s) of one n x n x n product, best of ``rounds`` rounds of ``reps``
+    (short rounds: on a loaded machine the best one is the one the scheduler left alone)."""
     a, b = torch.randn(n, n), torch.randn(n, n)
     a @ b
     best = 0.0
-    for _ in range(3):
+    for _ in range(rounds):
         t0 = time.perf_counter()
         for _ in range(reps):
             a @ b
@@ -260,24 +261,27 @@ def latency(args) -> dict:
     for _ in range(args.repeats):  # interleaved: the machine's load hits every measurement alike
         g1024.append(gemm_rate(args.gemm_n))
         replay()
-        gmodel.append(model_flops / (min(timed(replay) for _ in range(20)) / 1e3))
+        gmodel.append(model_flops / (min(timed(replay) for _ in range(args.replays)) / 1e3))
         _stream_pass(p, frames, pieces_of, model_ms, piece_ms, step_ms, agents)
     rate, rate_model = statistics.median(g1024), statistics.median(gmodel)
     floor = flops / rate * 1e3
-    p50, p99 = float(np.percentile(step_ms, 50)), float(np.percentile(step_ms, 99))
+    p10, p50, p99 = (float(v) for v in np.percentile(step_ms, [10, 50, 99]))
     m50 = float(np.median(model_ms))
     pieces = {}
     for k in PIECES:
         ms = float(np.median(piece_ms[k]))
         fl = piece_flops[k]
-        pieces[k] = {"p50_ms": ms, "flops": fl, "floor_ms": fl / rate * 1e3,
-                     "ratio": ms / (fl / rate * 1e3) if fl else None}
-    pieces["online"] = {"p50_ms": p50 - m50, "flops": 0, "floor_ms": 0.0, "ratio": None}
+        pieces[k] = {"p50_ms": ms, "p10_ms": float(np.percentile(piece_ms[k], 10)), "flops": fl,
+                     "floor_ms": fl / rate * 1e3, "ratio": ms / (fl / rate * 1e3) if fl else None}
+    pieces["online"] = {"p50_ms": p50 - m50, "p10_ms": p10 - float(np.percentile(model_ms, 10)), "flops": 0,
+                        "floor_ms": 0.0, "ratio": None}
     return {"source": source, "agents": float(np.mean(agents)), "frames": len(frames), "predicting": len(step_ms),
             "flops": flops, "gemm_gflops": rate / 1e9, "gemm_gflops_model": rate_model / 1e9,
             "floor_ms": floor, "floor_model_ms": flops / rate_model * 1e3,
             "p50_ms": p50, "p99_ms": p99, "p50_ratio": p50 / floor, "p99_over_p50": p99 / p50,
-            "model_p50_ms": m50, "model_ratio": m50 / floor, "pieces": pieces}
+            "p10_ms": p10, "p10_ratio": p10 / floor,
+            "model_p50_ms": m50, "model_p10_ms": float(np.percentile(model_ms, 10)), "model_ratio": m50 / floor,
+            "pieces": pieces}
 
 
 # -- training -------------------------------------------------------------------------------
@@ -323,6 +327,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--gemm-n", type=int, default=1024)
+    ap.add_argument("--replays", type=int, default=20, help="timings of the model's products replayed (best)")
     ap.add_argument("--run", type=Path, default=None, help="a trained RUN_DIR instead of the random model")
     ap.add_argument("--variant", default=None)
     ap.add_argument("--train", action="store_true", help="also the training throughput ratio")
@@ -332,7 +337,7 @@ def main() -> None:
     ap.add_argument("--tiny", action="store_true", help="tiny sizes (for the test; the numbers mean nothing)")
     a = ap.parse_args()
     if a.tiny:
-        a.agents, a.seconds, a.repeats, a.gemm_n, a.train_batch, a.train_steps = 3, 5.0, 1, 64, 4, 1
+        a.agents, a.seconds, a.repeats, a.gemm_n, a.replays, a.train_batch, a.train_steps = 3, 4.0, 1, 64, 2, 2, 1
     torch.set_num_threads(a.threads)
     load0 = os.getloadavg()
     res = {"threads": a.threads, "torch": torch.__version__, "cores": os.cpu_count(), **latency(a)}
@@ -356,10 +361,13 @@ def main() -> None:
           f"floor {res['floor_ms']:.2f} ms ({res['floor_model_ms']:.2f} ms at the model's shapes)")
     print(f"step, predicting frames: p50 {res['p50_ms']:.2f} ms, p99 {res['p99_ms']:.2f} ms; "
           f"p50 / floor = {res['p50_ratio']:.2f}x (target <= 2), p99 / p50 = {res['p99_over_p50']:.2f} (target <= 1.5)")
-    print(f"model call p50 {res['model_p50_ms']:.2f} ms = {res['model_ratio']:.2f}x floor")
+    print(f"  p10 {res['p10_ms']:.2f} ms = {res['p10_ratio']:.2f}x floor (the frames the scheduler left alone)")
+    print(f"model call p50 {res['model_p50_ms']:.2f} ms = {res['model_ratio']:.2f}x floor, "
+          f"p10 {res['model_p10_ms']:.2f} ms")
     for k, v in res["pieces"].items():
         r = f"{v['ratio']:6.2f}x" if v["ratio"] else "     -"
-        print(f"  {k:13s} p50 {v['p50_ms']:6.2f} ms  {v['flops'] / 1e6:6.1f} MFLOP  floor {v['floor_ms']:5.2f} ms  {r}")
+        print(f"  {k:13s} p50 {v['p50_ms']:6.2f} ms (p10 {v['p10_ms']:6.2f})  {v['flops'] / 1e6:6.1f} MFLOP  "
+              f"floor {v['floor_ms']:5.2f} ms  {r}")
     if a.train:
         print(f"training: satp {res['train_sps']:.1f} samples/s, GRIP++'s computation {res['train_sps_gripp']:.1f} "
               f"samples/s: {res['train_ratio']:.2f}x (target >= 4)")
