@@ -21,6 +21,8 @@ computes the encoder and decoders exactly as :meth:`GripPredictor.encode` and
   aggregation needs only those columns of the adjacency, and its temporal
   convolution, BatchNorm and residual act per slot. For one sample that skips
   about 5/6 of the last block.
+- Every product of a graph block a plain GEMM on slot-major activations (B, V, T * C), the
+  temporal convolution a (T * C, T * C) block-Toeplitz matrix built once (:class:`_Block`).
 - The decoders' GRU weights stacked once, not per call, a GRU step of 6
   operators instead of 13 (:func:`~satp.models.grip.gru_step_lean`), and the
   step loop compiled by TorchScript.
