@@ -99,7 +99,8 @@ def inference_plan(adapter, module: SAModule | None = None) -> InferencePlan | N
     model = getattr(adapter, "model", None)
     if not isinstance(model, GripPredictor) or (module is not None and not _fusable(model, module)):
         return None
-    return InferencePlan(model, () if module is None else (module.gf,))
+    return InferencePlan(model, () if module is None else (module.gf,),
+                         () if module is None else ((module.feat_mean, module.feat_std),))
 
 
 def _graph(batch: dict):
@@ -177,8 +178,10 @@ def sa_decoders(model: GripPredictor, module: SAModule, feat: torch.Tensor, x: t
     """The predictor's D decoders and the module's graph-feature Seq2Seq on feat (N, T_h, 64) -> (D + 1, N, T_f, 2)."""
     last = model.pack(x[:, :2, -1:], idx)
     D = len(model.decoders)
-    xs = torch.cat([feat.expand(D, *feat.shape), module.normalise(feat)[None]])
     lasts = torch.cat([last.expand(D, *last.shape), last.new_zeros((1, *last.shape))])
+    if plan is not None and plan.shared_norms:  # the module's normalisation folded into the plan's weights
+        return plan.decode_shared(feat, lasts)
+    xs = torch.cat([feat.expand(D, *feat.shape), module.normalise(feat)[None]])
     return (plan.decode(xs, lasts) if plan is not None
             else fused_seq2seq([*model.decoders, module.gf], xs, lasts, model.cfg.future))
 

@@ -43,7 +43,8 @@ import warnings
 import torch
 from torch import nn
 
-from satp.models.grip import GripPredictor, GraphConvBlock, fused_seq2seq, seq2seq_loop, stack_seq2seq
+from satp.models.grip import (GripPredictor, GraphConvBlock, fused_seq2seq, seq2seq_gates_loop, seq2seq_loop,
+                              stack_seq2seq)
 
 
 @functools.lru_cache(maxsize=1)
@@ -59,9 +60,9 @@ def _scripted_loop():
     try:  # TorchScript is deprecated (torch 2.13 warns); where it is gone or fails, the loop runs eagerly
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)
-            return torch.jit.script(seq2seq_loop)
+            return torch.jit.script(seq2seq_loop), torch.jit.script(seq2seq_gates_loop)
     except Exception:  # noqa: BLE001 - any failure of the optional compiler leaves the same function, uncompiled
-        return seq2seq_loop
+        return seq2seq_loop, seq2seq_gates_loop
 
 
 def _bn_affine(bn: nn.BatchNorm2d) -> tuple[torch.Tensor, torch.Tensor]:
@@ -151,7 +152,8 @@ class InferencePlan:
             decoders in one fused pass (the SA module's graph-feature Seq2Seq).
     """
 
-    def __init__(self, model: GripPredictor, extra: tuple[nn.Module, ...] = ()):
+    def __init__(self, model: GripPredictor, extra: tuple[nn.Module, ...] = (),
+                 norms: tuple[tuple[torch.Tensor, torch.Tensor] | None, ...] = ()):
         with torch.no_grad():
             s0, t0 = _bn_affine(model.input_bn)
             self.s0, self.t0 = s0[None, :, None, None].clone(), t0[None, :, None, None].clone()
@@ -161,6 +163,21 @@ class InferencePlan:
                                                         for i in range(len(self.blocks))]
             self.decoders = [*model.decoders, *extra]
             self.weights = stack_seq2seq(self.decoders)
+            # every decoder's first input gates from the one shared feature in one (F, D * 3H) product; an extra
+            # decoder's input normalisation (x - mean) / std folded into its weights
+            w_ih, b_ih = self.weights[0][0][0], self.weights[0][0][2]  # (D, F, 3H), (D, 1, 3H)
+            ws, bs = [], []
+            for d in range(len(self.decoders)):
+                nm = norms[d - len(model.decoders)] if d >= len(model.decoders) and norms else None
+                w, b = w_ih[d], b_ih[d, 0]
+                if nm is not None:
+                    mean, std = nm
+                    w = w / std[:, None]
+                    b = b - mean @ w
+                ws.append(w)
+                bs.append(b)
+            self.w_shared, self.b_shared = torch.cat(ws, 1).contiguous(), torch.cat(bs).contiguous()
+            self.shared_norms = len(norms) == len(extra)
         self.n_decoders = len(model.decoders)
         self.future = model.cfg.future
 
@@ -187,4 +204,14 @@ class InferencePlan:
 
         feat (N, T_h, F) or (D, N, T_h, F), last (N, 1, 2) or (D, N, 1, 2) -> (D, N, T_f, 2).
         """
-        return fused_seq2seq(self.decoders, feat, last, self.future, self.weights, lean=True, loop=_scripted_loop())
+        return fused_seq2seq(self.decoders, feat, last, self.future, self.weights, lean=True, loop=_scripted_loop()[0])
+
+    @torch.no_grad()
+    def decode_shared(self, feat: torch.Tensor, lasts: torch.Tensor) -> torch.Tensor:
+        """:meth:`decode` of the one feature feat (N, T_h, F) by every decoder (the extra ones' through the
+        ``norms`` given at construction), first inputs lasts (D, N, 1, 2) -> (D, N, T_f, 2)."""
+        N, T, F = feat.shape
+        D = len(self.decoders)
+        gi0 = torch.addmm(self.b_shared, feat.reshape(N * T, F), self.w_shared).view(N, T, D, -1).permute(2, 0, 1, 3)
+        enc, dec, w_out, b_out = self.weights
+        return _scripted_loop()[1](gi0, lasts, enc, dec, w_out, b_out, self.future, True)

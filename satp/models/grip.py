@@ -298,12 +298,22 @@ def seq2seq_loop(x: torch.Tensor, last: torch.Tensor, enc: List[List[torch.Tenso
     interpreter overhead per step).
     """
     D, N, T, F = x.shape
+    gi0 = torch.baddbmm(enc[0][2], x.reshape(D, N * T, F), enc[0][0]).view(D, N, T, -1)
+    return seq2seq_gates_loop(gi0, last, enc, dec, w_out, b_out, steps, lean)
+
+
+def seq2seq_gates_loop(gi0: torch.Tensor, last: torch.Tensor, enc: List[List[torch.Tensor]],
+                       dec: List[List[torch.Tensor]], w_out: torch.Tensor, b_out: torch.Tensor, steps: int,
+                       lean: bool) -> torch.Tensor:
+    """:func:`seq2seq_loop` from the first encoder layer's input gates gi0 (D, N, T_h, 3H) (bias included; any
+    strides) on: the inference plan computes them for every decoder in one product."""
+    D, N, T, _ = gi0.shape
     H = enc[0][1].shape[1]
-    xs = x.reshape(D, N * T, F)
     h: List[torch.Tensor] = []
-    for ws in enc:
-        gi = torch.baddbmm(ws[2], xs, ws[0]).view(D, N, T, -1)
-        hk = x.new_zeros(D, N, H)
+    xs = gi0
+    for k, ws in enumerate(enc):
+        gi = gi0 if k == 0 else torch.baddbmm(ws[2], xs, ws[0]).view(D, N, T, -1)
+        hk = gi0.new_zeros(D, N, H)
         outs: List[torch.Tensor] = []
         for t in range(T):
             hk = gru_step_lean(gi[:, :, t], hk, ws[1], ws[3]) if lean else _gru_step(gi[:, :, t], hk, ws[1], ws[3])

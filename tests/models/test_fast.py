@@ -97,3 +97,34 @@ def test_lean_gru_step_is_the_gru_step():
     h = torch.randn(3, 7, 5)
     with torch.no_grad():
         torch.testing.assert_close(gru_step_lean(gi, h, w_hh, b_hh), _gru_step(gi, h, w_hh, b_hh), rtol=1e-6, atol=1e-6)
+
+
+def test_shared_decoding_folds_the_sa_normalisation():
+    """decode_shared (one product for every decoder's first input gates, the SA module's (x - mean) / std folded
+    into its weights) against the same decoders in float64 on the explicitly normalised feature, < 1e-5 m."""
+    m = _model()
+    sa = SAModule(SAConfig(feature_dim=64, history=T, future=6)).eval()
+    g = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        sa.feat_mean.copy_(torch.randn(64, generator=g) * 3)
+        sa.feat_std.copy_(torch.rand(64, generator=g) * 4 + 0.5)
+    x, A, present = _frame(1, 30)
+    idx = present.reshape(-1).nonzero().squeeze(1)
+    plan = InferencePlan(m, (sa.gf,), ((sa.feat_mean, sa.feat_std),))
+    assert plan.shared_norms
+    decoders64 = [copy.deepcopy(d).double() for d in [*m.decoders, sa.gf]]
+    with torch.no_grad():
+        feat = plan.features(x, A, idx)
+        feat = feat * (20.0 / feat.abs().max())
+        last = m.pack(x[:, :2, -1:], idx)
+        lasts = torch.cat([last.expand(3, *last.shape), torch.zeros(1, *last.shape)])
+        outs = plan.decode_shared(feat, lasts)
+        f64 = feat.double()
+        xs = torch.stack([f64] * 3 + [(f64 - sa.feat_mean.double()) / sa.feat_std.double()])
+        exact = fused_seq2seq(decoders64, xs, lasts.double(), 6)
+    assert outs.shape == (4, 30, 6, 2)
+    err_traj = (outs[:3].mean(0).cumsum(1).double() - exact[:3].mean(0).cumsum(1)).abs().max()
+    err_sa = (outs[3].double() - exact[3]).abs().max()
+    print(f"error vs float64: trajectory {err_traj:.2e} m, SA decoder {err_sa:.2e}")
+    assert err_traj < 1e-5
+    assert err_sa < 1e-5
