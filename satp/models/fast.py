@@ -21,6 +21,8 @@ computes the encoder and decoders exactly as :meth:`GripPredictor.encode` and
   aggregation needs only those columns of the adjacency, and its temporal
   convolution, BatchNorm and residual act per slot. For one sample that skips
   about 5/6 of the last block.
+- Every product of a graph block a plain GEMM on slot-major activations (B, V, T * C), the
+  temporal convolution a (T * C, T * C) block-Toeplitz matrix built once (:class:`_Block`).
 - The decoders' GRU weights stacked once, not per call, a GRU step of 6
   operators instead of 13 (:func:`~satp.models.grip.gru_step_lean`), and the
   step loop compiled by TorchScript.
@@ -39,10 +41,10 @@ import functools
 import warnings
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
-from satp.models.grip import GripPredictor, GraphConvBlock, fused_seq2seq, seq2seq_loop, stack_seq2seq
+from satp.models.grip import (GripPredictor, GraphConvBlock, fused_seq2seq, seq2seq_gates_loop, seq2seq_loop,
+                              stack_seq2seq)
 
 
 @functools.lru_cache(maxsize=1)
@@ -58,9 +60,9 @@ def _scripted_loop():
     try:  # TorchScript is deprecated (torch 2.13 warns); where it is gone or fails, the loop runs eagerly
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)
-            return torch.jit.script(seq2seq_loop)
+            return torch.jit.script(seq2seq_loop), torch.jit.script(seq2seq_gates_loop)
     except Exception:  # noqa: BLE001 - any failure of the optional compiler leaves the same function, uncompiled
-        return seq2seq_loop
+        return seq2seq_loop, seq2seq_gates_loop
 
 
 def _bn_affine(bn: nn.BatchNorm2d) -> tuple[torch.Tensor, torch.Tensor]:
@@ -70,23 +72,31 @@ def _bn_affine(bn: nn.BatchNorm2d) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 class _Block:
-    """One :class:`GraphConvBlock` with its BatchNorms folded (eval mode)."""
+    """One :class:`GraphConvBlock` with its BatchNorms folded (eval mode), on slot-major activations.
+
+    Activations are (B, V, T * C): one row per slot, its T steps' channels side by side, so that every
+    product of the block is one plain GEMM and no layout changes between blocks: the aggregation
+    (hops stacked, K * V rows), the 1x1 graph convolution ((B * V * T, K * C_in) rows), and the
+    temporal convolution as one (T * C, T * C) block-Toeplitz matrix (its zero-padding included).
+    """
 
     def __init__(self, block: GraphConvBlock):
         k = block.gcn.k
         conv = block.gcn.conv
         c_out = conv.out_channels // k
+        c_in = conv.in_channels
         bn1, conv_t, bn2 = block.tcn[0], block.tcn[2], block.tcn[3]
         s1, t1 = _bn_affine(bn1)
-        w = conv.weight.view(k, c_out, -1) * s1[None, :, None]  # (K, C, C_in)
-        self.w = w.permute(1, 0, 2).reshape(c_out, -1).contiguous()  # (C, K * C_in), k-major
-        self.b = (conv.bias.view(k, c_out) * s1[None, :]).t().contiguous()  # (C, K)
-        self.t1 = t1[:, None, None].contiguous()
+        w = conv.weight.view(k, c_out, c_in) * s1[None, :, None]  # (K, C, C_in)
+        self.w = w.permute(0, 2, 1).reshape(k * c_in, c_out).contiguous()  # (K * C_in, C), rows (k, c_in)
+        self.b = (conv.bias.view(k, c_out) * s1[None, :]).contiguous()  # (K, C)
+        self.t1 = t1.contiguous()
         s2, t2 = _bn_affine(bn2)
-        self.wt = (conv_t.weight * s2[:, None, None, None]).contiguous()
+        self.wt = (conv_t.weight[..., 0] * s2[:, None, None]).contiguous()  # (C, C, K_t)
         self.bt = (conv_t.bias * s2 + t2).contiguous()
-        self.pad = conv_t.padding
-        self.k = k
+        self.pad = conv_t.padding[0]
+        self.k, self.c_in, self.c = k, c_in, c_out
+        self._toeplitz: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
         if block.residual is None:
             self.res = None
         elif isinstance(block.residual, nn.Identity):
@@ -94,22 +104,42 @@ class _Block:
         else:
             rconv, rbn = block.residual[0], block.residual[1]
             sr, tr = _bn_affine(rbn)
-            self.res = ((rconv.weight * sr[:, None, None, None]).contiguous(), (rconv.bias * sr + tr).contiguous())
+            self.res = ((rconv.weight[:, :, 0, 0] * sr[:, None]).t().contiguous(), (rconv.bias * sr + tr).contiguous())
 
-    def __call__(self, x: torch.Tensor, A: torch.Tensor, cols: torch.Tensor | None = None) -> torch.Tensor:
-        """x (B, C_in, T, V), A (B, K, V, V) -> (B, C, T, W): all V slots, or the slots ``cols`` (W = len)."""
-        B, c_in, T, V = x.shape
+    def toeplitz(self, T: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The temporal convolution over T steps as (T * C, T * C) weights [(s, c_in), (t, c_out)] and (T * C,) bias."""
+        if T not in self._toeplitz:
+            C, kt = self.c, self.wt.shape[2]
+            big = self.wt.new_zeros(T, C, T, C)
+            for t in range(T):
+                for s in range(T):
+                    j = s - t + self.pad
+                    if 0 <= j < kt:
+                        big[s, :, t, :] = self.wt[:, :, j].t()
+            self._toeplitz[T] = (big.reshape(T * C, T * C).contiguous(), self.bt.repeat(T).contiguous())
+        return self._toeplitz[T]
+
+    def __call__(self, x: torch.Tensor, aT: torch.Tensor, T: int, cols: torch.Tensor | None = None) -> torch.Tensor:
+        """x (B, V, T * C_in), aT (B, K, V, V) the transposed adjacency (aT[b, k, w, v] = A[b, k, v, w])
+        -> (B, W, T * C): all V slots, or the slots ``cols`` (W = len(cols))."""
+        B, V, _ = x.shape
+        K, c_in, C = self.k, self.c_in, self.c
         if cols is not None:
-            A = A.index_select(3, cols)
-        W = A.shape[-1]
-        z = torch.matmul(x.reshape(B, 1, c_in * T, V), A)  # (B, K, C_in * T, W): sum_v x_v A[v, w]
-        z = z.view(B, self.k * c_in, T * W)
-        y = torch.matmul(self.w, z).view(B, -1, T, W)  # (B, C, T, W)
-        y = y + (self.b @ A.sum(2))[:, :, None, :] + self.t1  # conv bias through A, then BN1's shift
-        y = F.conv2d(torch.relu_(y), self.wt, self.bt, padding=self.pad)
+            aT = aT.index_select(2, cols)
+        W = aT.shape[2]
+        z = torch.matmul(aT.reshape(B, K * W, V), x)  # (B, K * W, T * C_in): sum_v A[v, w] x_v, every hop
+        z = z.view(B, K, W, T, c_in).permute(0, 2, 3, 1, 4).reshape(B * W * T, K * c_in)
+        y = torch.mm(z, self.w).view(B, W, T, C)  # the 1x1 graph convolution
+        bias = torch.matmul(aT.sum(3).transpose(1, 2), self.b) + self.t1  # (B, W, C): conv bias through A, BN1
+        y = torch.relu_(y + bias[:, :, None, :]).view(B * W, T * C)
+        wt, bt = self.toeplitz(T)
+        y = torch.addmm(bt, y, wt).view(B, W, T * C)
         if self.res is not None:
-            xr = x if cols is None else x.index_select(3, cols)
-            y = y + (xr if self.res == "identity" else F.conv2d(xr, *self.res))
+            xr = x if cols is None else x.index_select(1, cols)
+            if self.res == "identity":
+                y = y + xr
+            else:
+                y = y + torch.addmm(self.res[1], xr.reshape(B * W * T, c_in), self.res[0]).view(B, W, T * C)
         return torch.relu_(y)
 
 
@@ -122,15 +152,32 @@ class InferencePlan:
             decoders in one fused pass (the SA module's graph-feature Seq2Seq).
     """
 
-    def __init__(self, model: GripPredictor, extra: tuple[nn.Module, ...] = ()):
+    def __init__(self, model: GripPredictor, extra: tuple[nn.Module, ...] = (),
+                 norms: tuple[tuple[torch.Tensor, torch.Tensor] | None, ...] = ()):
         with torch.no_grad():
             s0, t0 = _bn_affine(model.input_bn)
             self.s0, self.t0 = s0[None, :, None, None].clone(), t0[None, :, None, None].clone()
             self.blocks = [_Block(b) for b in model.blocks]
             imp = model.edge_importance
-            self.importance = None if imp is None else [imp[i + 1].detach().clone() for i in range(len(self.blocks))]
+            self.importance = None if imp is None else [imp[i + 1].detach().transpose(1, 2).contiguous()
+                                                        for i in range(len(self.blocks))]
             self.decoders = [*model.decoders, *extra]
             self.weights = stack_seq2seq(self.decoders)
+            # every decoder's first input gates from the one shared feature in one (F, D * 3H) product; an extra
+            # decoder's input normalisation (x - mean) / std folded into its weights
+            w_ih, b_ih = self.weights[0][0][0], self.weights[0][0][2]  # (D, F, 3H), (D, 1, 3H)
+            ws, bs = [], []
+            for d in range(len(self.decoders)):
+                nm = norms[d - len(model.decoders)] if d >= len(model.decoders) and norms else None
+                w, b = w_ih[d], b_ih[d, 0]
+                if nm is not None:
+                    mean, std = nm
+                    w = w / std[:, None]
+                    b = b - mean @ w
+                ws.append(w)
+                bs.append(b)
+            self.w_shared, self.b_shared = torch.cat(ws, 1).contiguous(), torch.cat(bs).contiguous()
+            self.shared_norms = len(norms) == len(extra)
         self.n_decoders = len(model.decoders)
         self.future = model.cfg.future
 
@@ -140,16 +187,16 @@ class InferencePlan:
 
         Equal to ``GripPredictor.pack(model.encode(x, A), idx)`` in eval mode.
         """
-        B, _, T, V = x.shape
-        x = x * self.s0 + self.t0
+        B, C, T, V = x.shape
+        h = (x * self.s0 + self.t0).permute(0, 3, 2, 1).reshape(B, V, T * C)  # slot-major (B, V, T * C)
+        aT = A.transpose(2, 3)
         last = len(self.blocks) - 1
         for i, block in enumerate(self.blocks):
-            a = A if self.importance is None else A + self.importance[i]
+            a = aT if self.importance is None else (self.importance[i] + aT)  # contiguous (B, K, V, V)
             if i == last and B == 1:  # only the wanted slots' output is read
-                g = block(x, a, idx)
-                return g[0].permute(2, 1, 0)  # (N, T, C)
-            x = block(x, a)
-        return GripPredictor.pack(x, idx)
+                return block(h, a, T, idx).view(len(idx), T, -1)
+            h = block(h, a, T)
+        return h.reshape(B * V, T, -1).index_select(0, idx)
 
     @torch.no_grad()
     def decode(self, feat: torch.Tensor, last: torch.Tensor) -> torch.Tensor:
@@ -157,4 +204,14 @@ class InferencePlan:
 
         feat (N, T_h, F) or (D, N, T_h, F), last (N, 1, 2) or (D, N, 1, 2) -> (D, N, T_f, 2).
         """
-        return fused_seq2seq(self.decoders, feat, last, self.future, self.weights, lean=True, loop=_scripted_loop())
+        return fused_seq2seq(self.decoders, feat, last, self.future, self.weights, lean=True, loop=_scripted_loop()[0])
+
+    @torch.no_grad()
+    def decode_shared(self, feat: torch.Tensor, lasts: torch.Tensor) -> torch.Tensor:
+        """:meth:`decode` of the one feature feat (N, T_h, F) by every decoder (the extra ones' through the
+        ``norms`` given at construction), first inputs lasts (D, N, 1, 2) -> (D, N, T_f, 2)."""
+        N, T, F = feat.shape
+        D = len(self.decoders)
+        gi0 = torch.addmm(self.b_shared, feat.reshape(N * T, F), self.w_shared).view(N, T, D, -1).permute(2, 0, 1, 3)
+        enc, dec, w_out, b_out = self.weights
+        return _scripted_loop()[1](gi0, lasts, enc, dec, w_out, b_out, self.future, True)
