@@ -11,7 +11,14 @@ pred.npy              float32  (M, T_f, 2)    predicted positions relative to th
                                               last observed position (m)
 gt.npy                float32  (M, T_f, 2)    true future positions, same frame (m)
 hist.npy              float32  (M, T_h, 2)    history positions, same frame (m)
-err.npy               float32  (M, T_f)       Euclidean error per step (m, Eq. 1)
+err.npy               float32  (M, T_f)       Euclidean error per step (m, Eq. 1); NaN
+                                              where the future step is unobserved
+fut_mask.npy          bool     (M, T_f)       future step observed (the windows'
+                                              fut_mask); gt and err are NaN where False.
+                                              Only ``target_policy = "t0"`` windows have
+                                              False steps; a cache without this file
+                                              (older, or a writer with whole futures)
+                                              reads as all True
 index.parquet         -        M rows         row, sample_id, slot, track_id, dataset,
                                               record, agent_type, agent_group, split
 meta.json             -        -              predictor checkpoint hash, shapes, dtypes
@@ -33,18 +40,31 @@ from satp.io import atomic_path, write_json
 from satp.contracts.window_store import MemmapFolder
 
 CACHE_ARRAYS = ("graph_features", "pred", "gt", "hist", "err")
+FUT_MASK = "fut_mask"
 
 
 def write_cache(out_dir: str | Path, arrays: dict[str, np.ndarray], index: pl.DataFrame, meta: dict) -> Path:
-    """Write a complete cache folder atomically. ``index`` rows align with the arrays' first axis."""
+    """Write a complete cache folder atomically. ``index`` rows align with the arrays' first axis.
+
+    ``arrays``: the float :data:`CACHE_ARRAYS` and optionally :data:`FUT_MASK` (bool (M, T_f));
+    without it every future step is observed, and ``err`` must then be finite.
+    """
     out_dir = Path(out_dir)
     sizes = {k: len(v) for k, v in arrays.items()}
-    if set(arrays) != set(CACHE_ARRAYS) or len(set(sizes.values()) | {index.height}) != 1:
-        raise ValueError(f"cache arrays must be {CACHE_ARRAYS} with {index.height} rows, got {sizes}")
+    if set(arrays) - {FUT_MASK} != set(CACHE_ARRAYS) or len(set(sizes.values()) | {index.height}) != 1:
+        raise ValueError(f"cache arrays must be {CACHE_ARRAYS} (and optionally {FUT_MASK}) with {index.height} "
+                         f"rows, got {sizes}")
+    err = np.asarray(arrays["err"])
+    seen = np.asarray(arrays.get(FUT_MASK, np.ones(err.shape, bool)), dtype=bool)
+    if seen.shape != err.shape or not np.array_equal(np.isfinite(err), seen):
+        raise ValueError(f"cache: err must be finite exactly where {FUT_MASK} is True (err {err.shape}, "
+                         f"{FUT_MASK} {seen.shape})")
     with atomic_path(out_dir) as tmp:
         tmp.mkdir(parents=True)
         for name in CACHE_ARRAYS:
             np.save(tmp / f"{name}.npy", np.ascontiguousarray(arrays[name], dtype=np.float32))
+        if FUT_MASK in arrays:
+            np.save(tmp / f"{FUT_MASK}.npy", np.ascontiguousarray(seen))
         index.write_parquet(tmp / "index.parquet", compression="zstd")
         write_json(tmp / "meta.json", meta)
     return out_dir
@@ -63,6 +83,15 @@ class CacheStore(MemmapFolder):
 
     def __len__(self) -> int:
         return int(self.array("err").shape[0])
+
+    def fut_mask(self, rows: np.ndarray | None = None) -> np.ndarray:
+        """(M, T_f) bool: future step observed, of ``rows`` (all when None); all True for a cache
+        without ``fut_mask.npy``."""
+        if (self.path / f"{FUT_MASK}.npy").exists():
+            m = self.array(FUT_MASK)
+            return np.asarray(m if rows is None else m[np.asarray(rows)], dtype=bool)
+        n = len(self) if rows is None else len(np.asarray(rows))
+        return np.ones((n, int(self.array("err").shape[1])), bool)
 
 
 class CacheDataset(Dataset):

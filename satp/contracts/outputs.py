@@ -34,6 +34,22 @@ def _long(index: pl.DataFrame, T: int) -> pl.DataFrame:
     return rep.with_columns(pl.Series("step", np.tile(np.arange(1, T + 1, dtype=np.int8), M))).drop("__r")
 
 
+def agent_errors(err: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """ADE and FDE (M,) of per-step errors ``err`` (M, T_f) metres, NaN at unobserved steps.
+
+    ADE = the mean over the agent's observed steps; FDE = the error at the last step, NaN when
+    that step is unobserved (the agent then has no FDE; the predictor's ``evaluate`` does the same).
+    An unobserved step never counts as an error. Raises ValueError when an agent has no observed step.
+    """
+    err = np.asarray(err, dtype=np.float64)
+    obs = ~np.isnan(err)
+    none = np.flatnonzero(~obs.any(1))
+    if len(none):
+        raise ValueError(f"{len(none)} agent(s) without an observed future step (first row {none[0]}): "
+                         "a target must be observed at one future step at least")
+    return np.where(obs, err, 0.0).sum(1) / obs.sum(1), err[:, -1]
+
+
 def write_predictions(
     run_dir: str | Path,
     method: str,
@@ -47,24 +63,31 @@ def write_predictions(
 
     Args:
         index: M agent rows with :data:`AGENT_COLUMNS`.
-        pred_world, gt_world: (M, T_f, 2) world positions, metres.
+        pred_world, gt_world: (M, T_f, 2) world positions, metres; ``gt_world`` NaN where the
+            future step is unobserved (``target_policy = "t0"``): gt, err (and fde at the last
+            step) are null there and ade is the mean over the observed steps (:func:`agent_errors`).
     """
     pred = np.asarray(pred_world, dtype=np.float64)
     gt = np.asarray(gt_world, dtype=np.float64)
     M, T, _ = pred.shape
     if gt.shape != pred.shape or index.height != M:
         raise ValueError(f"predictions: index {index.height} rows, pred {pred.shape}, gt {gt.shape}")
-    err = np.linalg.norm(pred - gt, axis=-1)  # (M, T), Eq. 1
+    err = np.linalg.norm(pred - gt, axis=-1)  # (M, T), Eq. 1; NaN where unobserved
+    ade, fde = agent_errors(err)
+
+    def col(name: str, v: np.ndarray) -> pl.Series:
+        return pl.Series(name, v.ravel()).fill_nan(None)
+
     df = _long(index, T).with_columns(
         pl.lit(method).alias("method"),
         pl.lit(variant).alias("variant"),
         pl.Series("pred_x", pred[..., 0].ravel()),
         pl.Series("pred_y", pred[..., 1].ravel()),
-        pl.Series("gt_x", gt[..., 0].ravel()),
-        pl.Series("gt_y", gt[..., 1].ravel()),
-        pl.Series("err", err.ravel()),
-        pl.Series("ade", np.repeat(err.mean(1), T)),
-        pl.Series("fde", np.repeat(err[:, -1], T)),
+        col("gt_x", gt[..., 0]),
+        col("gt_y", gt[..., 1]),
+        col("err", err),
+        pl.Series("ade", np.repeat(ade, T)),
+        col("fde", np.repeat(fde, T)),
     )
     sch = schemas.load("predictions")
     df = sch.conform(df)

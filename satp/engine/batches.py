@@ -115,7 +115,9 @@ def batch_loss(adapter: GripAdapter, batch: dict) -> torch.Tensor:
 def to_world(batch: dict, out: PredictorOutput) -> tuple[np.ndarray, np.ndarray]:
     """-> pred_world, gt_world (N, T_f, 2) float64 world metres.
 
-    pred = origin + last observed relative position + pred_rel; gt = origin + fut_xy.
+    pred = origin + last observed relative position + pred_rel; gt = origin + fut_xy, NaN where
+    the future step is unobserved (``fut_mask``; only under ``target_policy = "t0"``), so that no
+    writer can count a step without ground truth as an error.
     """
     idx = out.idx.cpu()
     V = batch["present"].shape[1]
@@ -124,7 +126,8 @@ def to_world(batch: dict, out: PredictorOutput) -> tuple[np.ndarray, np.ndarray]
     last = agent_rows(last_observed(batch).double()[:, :, None, :], idx).numpy()
     fut = agent_rows(batch["fut_xy"].double(), idx).numpy()
     pred = origin + last + out.pred_rel.detach().cpu().double().numpy()
-    return pred, origin + fut
+    seen = agent_rows(batch["fut_mask"].cpu(), idx).bool().numpy()
+    return pred, np.where(seen[..., None], origin + fut, np.nan)
 
 
 @torch.no_grad()

@@ -206,7 +206,7 @@ def load_rows(run_dir: str | Path, splits: tuple[str, ...]) -> pl.DataFrame:
     diag = (scan_tables(run, "diagnostics", "diagnostics").filter(keep)
             .select("method", "variant", "pred_method", "pred_variant", *_JOIN, "est", "score_fde")).collect()
     joined = diag.join(pred, on=pkeys, how="left")
-    missing = joined.filter(pl.col("err").is_null())
+    missing = joined.filter(pl.col("record").is_null())  # err is null at an unobserved step
     if missing.height:
         f = missing.sort(["method", "variant", *_JOIN]).row(0, named=True)
         raise ValueError(f"{run / 'diagnostics'}: {missing.height} row(s) have no trajectory in predictions; first: "

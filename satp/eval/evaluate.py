@@ -22,7 +22,11 @@ Rows (``agent_group = 'all'`` except Table VI):
 * VI: sa default, ade and fde per ``agent_group`` (every group present).
 
 Errors are in metres; ``mean_error`` is the mean error of the method's own
-trajectories on those agents (equal to ``aucoc_random`` by definition).
+trajectories on those agents (equal to ``aucoc_random`` by definition). An
+unobserved future step (``target_policy = "t0"`` windows: ``err`` null in the
+predictions) never counts: ADE is over each agent's observed steps, an agent
+unobserved at its last step has no FDE row, a step-k row only the agents
+observed at step k (``n`` counts what was used).
 """
 
 from __future__ import annotations
@@ -112,7 +116,7 @@ def load_joined(run_dir: str | Path) -> pl.DataFrame:
         raise ValueError(f"{run_dir / 'predictions'}: {dup.height} duplicated (method, variant, sample_id, slot, "
                          f"step) key(s), first: {dup.sort(pkeys).row(0)[:-1]}")
     joined = diag.collect().join(pred, on=pkeys, how="left")
-    missing = joined.filter(pl.col("err").is_null())
+    missing = joined.filter(pl.col("ade").is_null())  # err is null at an unobserved step; ade never
     if missing.height:
         first = missing.sort(["method", "variant", *_JOIN]).row(0, named=True)
         raise ValueError(
@@ -144,7 +148,9 @@ def _long_rows(joined: pl.DataFrame) -> pl.DataFrame:
     )
     parts.append(steps)
     cols = [*_GROUP_KEYS, "sample_id", "slot", "error", "score"]
-    return pl.concat([p.select(cols) for p in parts]).sort([*_GROUP_KEYS, "sample_id", "slot"])
+    # an unobserved step (err null) or an agent unobserved at its last step (fde null) has no error
+    return (pl.concat([p.select(cols) for p in parts]).filter(pl.col("error").is_not_null())
+            .sort([*_GROUP_KEYS, "sample_id", "slot"]))
 
 
 def _row_seed(seed: int, key: tuple) -> int:

@@ -7,11 +7,12 @@ then slot) it writes
 * ``OUT_CACHE_DIR`` (format of :mod:`satp.contracts.cache_store`): graph_features
   (M, T_h, F) float32 time-major, pred / gt (M, T_f, 2) and hist (M, T_h, 2)
   relative to the agent's last observed position (m; unobserved history steps
-  are 0), err (M, T_f) (m, Eq. 1, from those float32 relative positions), and
-  index.parquet;
+  are 0), err (M, T_f) (m, Eq. 1, from those float32 relative positions),
+  fut_mask (M, T_f) (the windows' future mask: gt and err are NaN where it is
+  False, which only ``target_policy = "t0"`` windows have), and index.parquet;
 * ``RUN_DIR/predictions/<method>__<variant>.parquet`` in world metres
   (pred = origin + last observed position + pred_rel, gt = origin + fut_xy,
-  err computed in float64).
+  err computed in float64; gt and err null at unobserved future steps).
 
 :func:`build_cache` does this for the trained GRIP++ predictor of a run
 (``method=predictor``) and writes the constant-velocity baseline's predictions
@@ -30,11 +31,11 @@ import torch
 
 from satp.contracts.layout import DataLayout, RunLayout
 from satp.console import progress
-from satp.contracts.cache_store import CACHE_ARRAYS, write_cache
+from satp.contracts.cache_store import CACHE_ARRAYS, FUT_MASK, write_cache
 from satp.io import make_manifest, manifest_matches, read_json, write_json
 from satp.models.base import Predictor
 from satp.models.cv import ConstantVelocity
-from satp.contracts.outputs import table_path, write_predictions
+from satp.contracts.outputs import agent_errors, table_path, write_predictions
 from satp.contracts.paths import run_data_dir
 from satp.engine.frozen import load_predictor
 from satp.engine.runners import frozen_predictor
@@ -49,7 +50,8 @@ def _batch_arrays(predictor: Predictor, batch: dict) -> dict[str, np.ndarray]:
     idx = out.idx.cpu()
     V = batch["present"].shape[1]
     last = agent_rows(batch["hist_xy"].double()[:, :, -1:, :], idx)  # (N, 1, 2)
-    gt = agent_rows(batch["fut_xy"].double(), idx) - last
+    seen = agent_rows(batch["fut_mask"], idx).bool()  # (N, T_f): the window's future mask
+    gt = torch.where(seen[..., None], agent_rows(batch["fut_xy"].double(), idx) - last, torch.nan)
     pred = out.pred_rel.detach().cpu().float()
     pred_w, gt_w = to_world(batch, out)
     return {
@@ -57,7 +59,8 @@ def _batch_arrays(predictor: Predictor, batch: dict) -> dict[str, np.ndarray]:
         "pred": pred.numpy(),
         "gt": gt.float().numpy(),
         "hist": packed_hist(batch, idx).numpy(),
-        "err": torch.linalg.vector_norm(pred - gt.float(), dim=-1).numpy(),
+        "err": torch.linalg.vector_norm(pred - gt.float(), dim=-1).numpy(),  # NaN where unobserved
+        "fut_mask": seen.numpy(),
         "sample_id": batch["sample_id"].numpy()[(idx // V).numpy()],
         "slot": (idx % V).numpy().astype(np.int16),
         "pred_world": pred_w,
@@ -78,14 +81,22 @@ def _agent_index(store: WindowStore, sample_id: np.ndarray, slot: np.ndarray) ->
 
 
 def split_metrics(index: pl.DataFrame, pred_world: np.ndarray, gt_world: np.ndarray) -> dict:
-    """{split: {ade, fde (m), step_err [T_f] (m), n_agents}} from world positions."""
+    """{split: {ade, fde (m), step_err [T_f] (m), n_agents}} from world positions.
+
+    ``gt_world`` NaN at unobserved future steps: those never count (ADE over each agent's observed
+    steps, FDE over the agents observed at the last step, step_err over the agents observed at that
+    step; as :func:`satp.engine.batches.evaluate`).
+    """
     err = np.linalg.norm(pred_world - gt_world, axis=-1)
+    ade, fde = agent_errors(err)
     split = index["split"].to_numpy()
     res = {}
     for s in sorted(set(split.tolist())):
-        e = err[split == s]
-        res[s] = {"ade": float(e.mean()), "fde": float(e[:, -1].mean()), "step_err": e.mean(0).tolist(),
-                  "n_agents": int(len(e))}
+        m = split == s
+        e, seen = err[m], ~np.isnan(err[m])
+        steps = np.where(seen, e, 0.0).sum(0) / np.maximum(seen.sum(0), 1)
+        res[s] = {"ade": float(ade[m].mean()), "fde": float(np.nanmean(fde[m])) if seen[:, -1].any() else float("nan"),
+                  "step_err": steps.tolist(), "n_agents": int(m.sum())}
     return res
 
 
@@ -126,7 +137,7 @@ def cache_predictor(
                  "shapes": {k: list(cat[k].shape) for k in CACHE_ARRAYS}, "dtypes": dict.fromkeys(CACHE_ARRAYS, "float32"),
                  "history": int(store.meta["history"]), "future": int(store.meta["future"]),
                  "hz": store.meta.get("hz")}
-        cache_path = write_cache(out_cache_dir, {k: cat[k] for k in CACHE_ARRAYS}, index, cmeta)
+        cache_path = write_cache(out_cache_dir, {k: cat[k] for k in (*CACHE_ARRAYS, FUT_MASK)}, index, cmeta)
     pred_path = None
     if run_dir is not None:
         pred_path = write_predictions(run_dir, method, variant, index, cat["pred_world"], cat["gt_world"],

@@ -56,7 +56,7 @@ from satp.engine import distributed
 from satp.io import file_hash, git_commit, make_manifest, params_hash, write_json
 from satp.models.sa import (SAConfig, SAModule, count_parameters, make_label, sa_loss, scores,
                             step_estimates)
-from satp.contracts.outputs import write_diagnostics
+from satp.contracts.outputs import agent_errors, write_diagnostics
 from satp.engine.skip import train_or_skip
 from satp.engine.frozen import load_sa
 from satp.engine.training import (IndexDataset, TrainConfig, fit, load_checkpoint, seed_everything)
@@ -80,11 +80,25 @@ def cache_hash(cache_dir: str | Path) -> str:
 # -- data ---------------------------------------------------------------------------------
 def gather_rows(store: CacheStore, rows, label: str, device: torch.device | str = "cpu") -> dict:
     """-> feature (N,T_h,F), pred, gt (N,T_f,2), hist (N,T_h,2), err (N,T_f), label (N,T_f,D) float32
-    tensors on ``device``."""
+    tensors on ``device``, and mask (N,T_f) bool of the steps whose label is known, or None when all are.
+
+    A future step the windows did not observe (cache ``fut_mask``, ``target_policy = "t0"``) has no
+    error: its gt is replaced by the prediction (err and label 0) and the mask leaves it out of the
+    loss (a velocity label also needs the step before).
+    """
     r = np.asarray(rows.cpu() if isinstance(rows, torch.Tensor) else rows, dtype=np.int64)
     t = {k: torch.from_numpy(np.ascontiguousarray(store.array(a)[r], dtype=np.float32)).to(device)
          for k, a in (("feature", "graph_features"), ("pred", "pred"), ("gt", "gt"), ("hist", "hist"),
                       ("err", "err"))}
+    seen = store.fut_mask(r)
+    t["mask"] = None
+    if not seen.all():
+        m = torch.from_numpy(seen).to(device)
+        t["gt"] = torch.where(m[..., None], t["gt"], t["pred"])
+        t["err"] = torch.where(m, t["err"], 0.0)
+        if label == "velocity":
+            m = m & torch.cat([torch.ones_like(m[:, :1]), m[:, :-1]], 1)
+        t["mask"] = m
     t["label"] = t["err"][..., None] if label == "distance" else make_label(t["pred"], t["gt"], label)
     return t
 
@@ -171,7 +185,7 @@ def mean_loss(module: SAModule, store: CacheStore, rows: np.ndarray, batch_size:
     tot = 0.0
     for s in range(0, len(rows), batch_size):
         b = gather_rows(store, rows[s:s + batch_size], module.cfg.label, dev)
-        tot += float(sa_loss(module(b["feature"], b["pred"], b["hist"]), b["label"])) * len(b["err"])
+        tot += float(sa_loss(module(b["feature"], b["pred"], b["hist"]), b["label"], b["mask"])) * len(b["err"])
     return tot / max(len(rows), 1)
 
 
@@ -180,8 +194,9 @@ def _val_sas(module: SAModule, store: CacheStore, rows: np.ndarray) -> float:
     from satp.eval.metrics import sas
 
     est = estimate(module, store, rows)
-    err = np.asarray(store.array("err")[rows], dtype=np.float64)
-    v = 0.5 * (sas(err.mean(1), est.mean(1)) + sas(err[:, -1], est[:, -1]))
+    ade, fde = agent_errors(np.asarray(store.array("err")[rows], dtype=np.float64))  # NaN: unobserved
+    last = ~np.isnan(fde)
+    v = 0.5 * (sas(ade, est.mean(1)) + sas(fde[last], est[last, -1]))
     return float(v) if np.isfinite(v) else 0.0
 
 
@@ -192,15 +207,18 @@ def summarise(est: np.ndarray, err: np.ndarray, split: np.ndarray) -> dict:
     except ImportError:  # metrics area not present
         sas = None
     out = {}
+    ade, fde = agent_errors(err)  # err NaN at unobserved steps: they never count
     for s in sorted(set(split.tolist())):
         m = split == s
         e, z = err[m], est[m]
+        seen = ~np.isnan(e)
         sa, sf = scores(torch.from_numpy(z))
+        last = seen[:, -1]
         rec = {"n_agents": int(m.sum()), "est_step_mean": z.mean(0).round(4).tolist(),
-               "err_step_mean": e.mean(0).round(4).tolist()}
+               "err_step_mean": (np.where(seen, e, 0.0).sum(0) / np.maximum(seen.sum(0), 1)).round(4).tolist()}
         if sas is not None and m.sum() > 1:
-            rec["sas_ade"] = float(sas(e.mean(1), sa.numpy()))
-            rec["sas_fde"] = float(sas(e[:, -1], sf.numpy()))
+            rec["sas_ade"] = float(sas(ade[m], sa.numpy()))
+            rec["sas_fde"] = float(sas(fde[m][last], sf.numpy()[last])) if last.sum() > 1 else float("nan")
         out[s] = rec
     return out
 
@@ -298,7 +316,7 @@ def train_sa(
 
         def loss_fn(m: SAModule, rows) -> torch.Tensor:
             b = gather_rows(store, rows, label, dev)
-            return sa_loss(m(b["feature"], b["pred"], b["hist"]), b["label"])
+            return sa_loss(m(b["feature"], b["pred"], b["hist"]), b["label"], b["mask"])
 
         def val_fn(m: SAModule) -> dict:
             rec = {"val_loss": mean_loss(m, store, val_rows)}
