@@ -28,7 +28,7 @@ TABLE_III = frozenset(f"concat-lstm-{lab}" for lab in LABELS)
 
 #: Diagnostics methods in the order tables and the headline list them.
 METHOD_ORDER = ("sa", "mu_nmap", "mu_entropy", "mc_dropout", "ensemble", "ae",
-                "floor_speed", "floor_accel", "floor_path", "floor_fitted")
+                "floor_speed", "floor_accel", "floor_path", "floor_fitted", "floor_gbt")
 
 
 #: Suffix of a variant trained with one seed of a multi-seed run (``[sa] seeds = [0, 1, 2]``): the SA

@@ -474,9 +474,10 @@ def _joint(c: _Ctx) -> dict:
 def _floors(c: _Ctx) -> dict:
     """The run's no-learning floors on the new cache (module docstring of :mod:`satp.stages.floors`).
 
-    floor_speed / floor_accel / floor_path need no training. floor_fitted keeps no model in the
-    run: its gradient-boosted regressions are fitted again, deterministically, on exactly the
-    trained run's own training cache rows (the same model as the run's), never on the new data.
+    floor_speed / floor_accel / floor_path need no training. The fitted floors (floor_fitted,
+    floor_gbt) keep no model in the run: their gradient-boosted regressions are fitted again,
+    deterministically, on exactly the trained run's own training cache rows (the same models as the
+    run's), never on the new data.
     """
     from satp.stages import floors as F
     from satp.contracts.cache_store import CacheStore
@@ -484,36 +485,34 @@ def _floors(c: _Ctx) -> dict:
     from satp.contracts.window_store import WindowStore
 
     store = CacheStore(RunLayout(c.run).cache)
-    feats = F.cache_features(store, WindowStore(DataLayout(c.data).windows))
-    scores, index = F.simple_scores(feats), store.index.sort("row")
-    T = int(store.array("err").shape[1])
+    methods = c.trained.floors["methods"]
+    est, _ = F.floor_estimates(methods, store, WindowStore(DataLayout(c.data).windows), _fitted_floors(c, methods))
+    index = store.index.sort("row")
     meta = {"stage": "floors", "trained_floors_key": c.trained.floors["key"], "features": list(F.FEATURES)}
     out = {}
-    for m in c.trained.floors["methods"]:
-        if m == "floor_fitted":
-            est = F.predict_floor(_fitted_floor(c), np.stack([feats[k] for k in F.FEATURES], axis=1))
-        else:
-            est = np.repeat(scores[m][:, None], T, 1)
-        path = write_diagnostics(c.run, m, "default", "predictor", "default", index, est, est.mean(1), est[:, -1], meta)
+    for m in methods:
+        e = est[m]
+        path = write_diagnostics(c.run, m, "default", "predictor", "default", index, e, e.mean(1), e[:, -1], meta)
         out[m] = c.rel(path)
     return out
 
 
-def _fitted_floor(c: _Ctx) -> list:
-    """floor_fitted's per-step regressors, fitted on the trained run's training cache rows (its seed)."""
+def _fitted_floors(c: _Ctx, methods) -> dict:
+    """{fitted floor: its per-step regressors}, fitted on the trained run's training cache rows (its seed)."""
     from satp.stages import floors as F
     from satp.contracts.cache_store import CacheStore
-    from satp.stages.sa import source_rows
     from satp.contracts.window_store import WindowStore
 
+    fitted = [m for m in methods if m in F.FITTED]
+    if not fitted:
+        return {}
     if c.trained.data is None:
-        raise FileNotFoundError(f"{c.trained.run / RUN_JSON}: the run's data folder is missing; floor_fitted needs "
+        raise FileNotFoundError(f"{c.trained.run / RUN_JSON}: the run's data folder is missing; {fitted[0]} needs "
                                 "its training windows")
     old = CacheStore(RunLayout(c.trained.run).cache)
-    feats = F.cache_features(old, WindowStore(DataLayout(c.trained.data).windows))
-    rows, _ = source_rows(old, "train", c.trained.floors["seed"])
-    X = np.stack([feats[k] for k in F.FEATURES], axis=1)
-    return F.fit_floor(X[rows], np.asarray(old.array("err"), dtype=np.float64)[rows], c.trained.floors["seed"])
+    win = WindowStore(DataLayout(c.trained.data).windows)
+    seed = c.trained.floors["seed"]
+    return {m: F.fitted_models(m, old, F.floor_matrix(m, old, win), seed)[0] for m in fitted}
 
 
 def _baseline(name: str) -> Callable[[_Ctx], dict]:

@@ -259,7 +259,7 @@ STAGES: list[Stage] = [
     Stage("floors", ("cache",), _floors, _has("floors"),
           lambda c: [RunLayout(c.run).floors_manifest, *[RunLayout(c.run).diagnostics / f"{m}__default.parquet"
                                                          for m in ("floor_speed", "floor_accel", "floor_path",
-                                                                   "floor_fitted")]],
+                                                                   "floor_fitted", "floor_gbt")]],
           help="no-learning floors: kinematic scores and a fitted regression"),
     Stage("joint", ("windows",), _joint, _has("joint"), lambda c: [RunLayout(c.run).joint],
           help="single-stage predictor + module (Table IV)"),

@@ -15,6 +15,9 @@ method             score (per agent; ``est`` repeats it at every future step)
 ``floor_fitted``   a gradient-boosted regression of the per-step error (m) on the hand-made
                    kinematic features below, one model per future step, trained on exactly
                    the cache rows stage 2 trains on (``satp.stages.sa.source_rows(store, "train")``)
+``floor_gbt``      the strongest floor: gradient-boosted trees with an L1 loss on the full-history
+                   per-step kinematics, neighbours and predicted-path shape of
+                   :mod:`satp.stages.floor_features`, trained on the same rows (below)
 ================== ===========================================================================
 
 Kinematic features of a cached agent (from ``DATA_DIR/windows/features.npy``,
@@ -31,6 +34,21 @@ stopping, ``random_state`` = seed) on one thread: deterministic for the same
 rows on any machine, and OpenMP's spinning threads cannot stall a loaded
 2-core machine (measured: 3.6 s for six models on one thread, 98 s with the
 default thread count while other work ran).
+
+``floor_gbt`` is what an engineer would fit without deep learning: the
+features of :mod:`satp.stages.floor_features` (speed, signed acceleration and
+heading change at every history step, history path length, neighbours within
+the graph radius, the nearest one's distance and closing speed, the predicted
+speed profile and its change from the speed at t0, predicted path length,
+turning, curvature and end point in the agent's frame, agent group; NaN =
+undefined, routed by the trees), scikit-learn's
+``HistGradientBoostingRegressor`` with ``loss="absolute_error"`` (the
+conditional median of the error: an L1 fit, robust to the heavy tail of the
+errors) and :data:`GBT_STRONG_PARAMS`, one model per future step, trained on
+exactly the stage-2 training rows, on one thread, ``random_state`` = seed.
+The choices (L1 against squared loss, one model per step against one model
+with the step as a feature, the tree sizes) were made on the stage-2
+validation rows of the demo (docs/floors.md).
 """
 
 from __future__ import annotations
@@ -47,11 +65,17 @@ from satp.console import say
 from satp.io import file_hash, make_manifest, manifest_matches, write_json
 from satp.contracts.outputs import write_diagnostics
 from satp.contracts.window_store import WindowStore
+from satp.stages import floor_features as FF
 
 #: Method names of the floors, in report order.
-FLOORS = ("floor_speed", "floor_accel", "floor_path", "floor_fitted")
+FLOORS = ("floor_speed", "floor_accel", "floor_path", "floor_fitted", "floor_gbt")
+#: The fitted floors (trained on the stage-2 training rows); the others need no training.
+FITTED = ("floor_fitted", "floor_gbt")
 FEATURES = ("speed", "accel", "heading_change", "curvature", "group", "neighbours", "path_length")
 GBT_PARAMS = {"max_iter": 200, "max_leaf_nodes": 31, "learning_rate": 0.1, "early_stopping": False}
+#: floor_gbt's regressor (one per future step; chosen on the demo's stage-2 validation rows, docs/floors.md).
+GBT_STRONG_PARAMS = {"loss": "absolute_error", "max_iter": 300, "max_leaf_nodes": 31, "learning_rate": 0.05,
+                     "min_samples_leaf": 40, "l2_regularization": 1.0, "early_stopping": False}
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:
@@ -113,15 +137,22 @@ def simple_scores(feats: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return {"floor_speed": feats["speed"], "floor_accel": feats["accel"], "floor_path": feats["path_length"]}
 
 
-def fit_floor(X: np.ndarray, err: np.ndarray, seed: int = 0) -> list:
-    """One gradient-boosted regressor per future step: X (N, F) features, err (N, T_f) metres."""
+def fit_floor(X: np.ndarray, err: np.ndarray, seed: int = 0, params: dict | None = None,
+              categorical: list[int] | None = None) -> list:
+    """One gradient-boosted regressor per future step: X (N, F) features, err (N, T_f) metres (NaN at
+    an unobserved step: that row is left out of that step's model).
+
+    ``params`` default :data:`GBT_PARAMS` (floor_fitted) with the ``group`` column of
+    :data:`FEATURES` categorical; floor_gbt passes :data:`GBT_STRONG_PARAMS` and its own column.
+    """
     from sklearn.ensemble import HistGradientBoostingRegressor
     from threadpoolctl import threadpool_limits
 
-    cat = [FEATURES.index("group")]
+    cat = [FEATURES.index("group")] if categorical is None else categorical
+    seen = ~np.isnan(err)  # an unobserved future step (NaN, target_policy t0) is no training target
     with threadpool_limits(limits=1):
-        return [HistGradientBoostingRegressor(**GBT_PARAMS, categorical_features=cat, random_state=seed)
-                .fit(X, err[:, t]) for t in range(err.shape[1])]
+        return [HistGradientBoostingRegressor(**(params or GBT_PARAMS), categorical_features=cat, random_state=seed)
+                .fit(X[seen[:, t]], err[seen[:, t], t]) for t in range(err.shape[1])]
 
 
 def predict_floor(models: list, X: np.ndarray) -> np.ndarray:
@@ -130,6 +161,80 @@ def predict_floor(models: list, X: np.ndarray) -> np.ndarray:
 
     with threadpool_limits(limits=1):
         return np.maximum(np.stack([m.predict(X) for m in models], axis=1), 0.0)
+
+
+def gbt_features(store: CacheStore, windows: WindowStore, chunk: int = 8192) -> np.ndarray:
+    """floor_gbt's (M, F) feature matrix (:func:`satp.stages.floor_features.gbt_matrix`) of every cache
+    row, in row order, reading the windows in chunks of ``chunk`` rows."""
+    idx = store.index.sort("row")
+    sid, slot = idx["sample_id"].to_numpy(), idx["slot"].to_numpy().astype(np.int64)
+    group = idx["agent_group"].replace_strict({g: i for i, g in enumerate(AGENT_GROUPS)}, default=-1).to_numpy()
+    pred = np.asarray(store.array("pred"), dtype=np.float64)
+    hz, radius = float(windows.meta["hz"]), float(windows.meta["neighbor_radius"])
+    f, xy, pres = windows.array("features"), windows.array("hist_xy"), windows.array("present")
+    parts = []
+    for s in range(0, len(sid), chunk):
+        j = slice(s, s + chunk)
+        own = np.asarray(f[sid[j], :, :, slot[j]], dtype=np.float64)  # (m, 4, T_h)
+        last = np.asarray(f[sid[j], :, -2:, :], dtype=np.float64)  # (m, 4, 2, V): every slot's last two steps
+        ok = (last[:, 3, 0] > 0.5) & (last[:, 3, 1] > 0.5)
+        pos = np.asarray(xy[sid[j], :, -1, :], dtype=np.float64)
+        parts.append(FF.gbt_matrix(own, pos, last[:, :2, 1], ok, np.asarray(pres[sid[j]]), slot[j], pred[j],
+                                   group[j], hz, radius))
+    T_h, T_f = int(windows.meta["history"]), pred.shape[1]
+    return np.concatenate(parts) if parts else np.zeros((0, len(FF.feature_names(T_h, T_f))))
+
+
+def fit_gbt(X: np.ndarray, err: np.ndarray, seed: int = 0) -> list:
+    """floor_gbt: one L1 gradient-boosted regressor per future step on :func:`gbt_features` rows."""
+    return fit_floor(X, err, seed, GBT_STRONG_PARAMS, [X.shape[1] - 1])
+
+
+def floor_matrix(method: str, store: CacheStore, windows: WindowStore,
+                 feats: dict[str, np.ndarray] | None = None) -> np.ndarray:
+    """The (M, F) feature matrix of a fitted floor (:data:`FITTED`) for every cache row (row order);
+    ``feats``: :func:`cache_features`' output when already computed (floor_fitted)."""
+    if method == "floor_fitted":
+        feats = cache_features(store, windows) if feats is None else feats
+        return np.stack([feats[k] for k in FEATURES], axis=1)
+    if method == "floor_gbt":
+        return gbt_features(store, windows)
+    raise ValueError(f"{method!r} is not a fitted floor; expected one of {list(FITTED)}")
+
+
+def fitted_models(method: str, store: CacheStore, X: np.ndarray, seed: int = 0) -> tuple[list, int]:
+    """The regressors of a fitted floor trained on exactly the stage-2 training rows of ``store``
+    (``satp.stages.sa.source_rows(store, "train")``); X: :func:`floor_matrix`. -> (models, rows)."""
+    from satp.stages.sa import source_rows
+
+    fit_rows, _ = source_rows(store, "train", seed)
+    err = np.asarray(store.array("err"), dtype=np.float64)[fit_rows]
+    fit = fit_gbt if method == "floor_gbt" else fit_floor
+    return fit(X[fit_rows], err, seed), len(fit_rows)
+
+
+def floor_estimates(methods, store: CacheStore, windows: WindowStore, models: dict | None = None,
+                    seed: int = 0) -> tuple[dict[str, np.ndarray], dict[str, int]]:
+    """({method: est (M, T_f) metres or score}, {fitted floor: training rows}) for every cache row of
+    ``store`` (row order) and the floors ``methods``.
+
+    A fitted floor uses ``models[method]`` when given (``satp assess``: the trained run's regressors
+    on new data; training rows then 0), else it is fitted on ``store``'s own stage-2 training rows.
+    """
+    T = int(store.array("err").shape[1])
+    feats = cache_features(store, windows) if set(methods) - {"floor_gbt"} else None
+    out, n_fit = {}, {}
+    for m in methods:
+        if m in FITTED:
+            X = floor_matrix(m, store, windows, feats)
+            if models and m in models:
+                mod, n_fit[m] = models[m], 0
+            else:
+                mod, n_fit[m] = fitted_models(m, store, X, seed)
+            out[m] = predict_floor(mod, X)
+        else:
+            out[m] = np.repeat(simple_scores(feats)[m][:, None], T, 1)
+    return out, n_fit
 
 
 def _inputs(run_dir: Path, store: CacheStore, windows: WindowStore) -> dict[str, str]:
@@ -148,7 +253,6 @@ def run_floors(run_dir: str | Path, methods: list[str] | tuple[str, ...] = FLOOR
     cache, the windows, the methods and the seed.
     """
     from satp.contracts.paths import run_data_dir
-    from satp.stages.sa import source_rows
 
     run_dir = Path(run_dir)
     bad = sorted(set(methods) - set(FLOORS))
@@ -158,29 +262,25 @@ def run_floors(run_dir: str | Path, methods: list[str] | tuple[str, ...] = FLOOR
     windows = WindowStore(run_data_dir(run_dir) / "windows")
     mpath = RunLayout(run_dir).floors_manifest
     manifest = make_manifest("floors", _inputs(run_dir, store, windows),
-                             {"methods": list(methods), "seed": seed, "gbt": GBT_PARAMS})
+                             {"methods": list(methods), "seed": seed, "gbt": GBT_PARAMS,
+                              **({"gbt_strong": GBT_STRONG_PARAMS} if "floor_gbt" in methods else {})})
     paths = {m: RunLayout(run_dir).diagnostics / f"{m}__default.parquet" for m in methods}
     if not force and manifest_matches(mpath, manifest) and all(p.exists() for p in paths.values()):
         return {m: str(p) for m, p in paths.items()}
-    feats = cache_features(store, windows)
-    err = np.asarray(store.array("err"), dtype=np.float64)
-    T = err.shape[1]
     index = store.index.sort("row")
-    scores = simple_scores(feats)
-    meta = {"stage": "floors", "manifest_key": manifest["key"], "features": list(FEATURES)}
+    meta = {"stage": "floors", "manifest_key": manifest["key"]}
+    est, n_fit = floor_estimates(methods, store, windows, None, seed)
     for m in methods:
-        if m == "floor_fitted":
-            fit_rows, _ = source_rows(store, "train", seed)
-            X = np.stack([feats[k] for k in FEATURES], axis=1)
-            models = fit_floor(X[fit_rows], err[fit_rows], seed)
-            est = predict_floor(models, X)
-            say(f"[floors] fitted floor: {len(fit_rows)} training rows, {T} models")
-            write_diagnostics(run_dir, m, "default", "predictor", "default", index, est, est.mean(1), est[:, -1],
-                              {**meta, "fit_rows": int(len(fit_rows)), "gbt": GBT_PARAMS, "seed": seed})
+        e = est[m]
+        if m in FITTED:
+            feats = FF.feature_names(int(windows.meta["history"]), e.shape[1]) if m == "floor_gbt" else list(FEATURES)
+            params = GBT_STRONG_PARAMS if m == "floor_gbt" else GBT_PARAMS
+            say(f"[floors] {m}: {n_fit[m]} training rows, {e.shape[1]} models, {len(feats)} features")
+            write_diagnostics(run_dir, m, "default", "predictor", "default", index, e, e.mean(1), e[:, -1],
+                              {**meta, "features": feats, "fit_rows": int(n_fit[m]), "gbt": params, "seed": seed})
         else:
-            s = scores[m]
-            write_diagnostics(run_dir, m, "default", "predictor", "default", index, np.repeat(s[:, None], T, 1),
-                              s, s, meta)
+            write_diagnostics(run_dir, m, "default", "predictor", "default", index, e, e[:, 0], e[:, 0],
+                              {**meta, "features": list(FEATURES)})
     write_json(mpath, manifest)
     return {m: str(p) for m, p in paths.items()}
 
