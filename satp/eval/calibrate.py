@@ -236,6 +236,12 @@ def _cells(rows: pl.DataFrame) -> list[dict[str, Any]]:
             raise ValueError(f"{m}/{v}: {bad.height} agent(s) without all {T} future steps; first sample_id "
                              f"{r['sample_id']} slot {r['slot']}")
         err = agg["err"].list.to_array(T).to_numpy().astype(np.float64)
+        if np.isnan(err).any():  # null err: a future step the windows did not observe (target_policy t0)
+            r = agg.filter(pl.Series(np.isnan(err).any(1))).row(0, named=True)
+            raise ValueError(f"{m}/{v}: {int(np.isnan(err).any(1).sum())} agent(s) with unobserved future steps "
+                             f"(windows built with target_policy t0; first sample_id {r['sample_id']} slot "
+                             f"{r['slot']}): conformal bounds and alarms need whole futures; calibrate a "
+                             "target_policy full run")
         est = agg["est"].list.to_array(T).to_numpy().astype(np.float64)
         out.append({"method": m, "variant": v, "pred_method": agg["pred_method"][0],
                     "pred_variant": agg["pred_variant"][0], "agents": agg.drop("err", "est", "step"),

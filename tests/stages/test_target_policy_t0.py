@@ -155,3 +155,12 @@ def test_fitted_floor_skips_unobserved_steps(t0):
     models = F.fit_floor(X, err)
     assert [m.n_features_in_ for m in models] == [len(F.FEATURES)] * T_F
     assert np.isfinite(F.predict_floor(models, X)).all()
+
+
+def test_calibrate_refuses_cut_futures_instead_of_counting_them(t0):
+    from satp.eval.calibrate import _cells, load_rows
+
+    rows = load_rows(t0["run"], ("train", "val", "test"))
+    assert rows.filter(pl.col("err").is_null()).height > 0  # the unobserved steps, not "missing trajectories"
+    with pytest.raises(ValueError, match="unobserved future steps .*target_policy t0"):
+        _cells(rows)
