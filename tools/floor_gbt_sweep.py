@@ -26,18 +26,21 @@ from satp.eval.metrics import sas
 from satp.stages import floors as F
 from satp.stages.sa import source_rows
 
-BASE = dict(F.GBT_STRONG_PARAMS)
+#: The sweep's starting point; floor_gbt's settings are the best candidate on validation (63 leaves).
+BASE = {"loss": "absolute_error", "max_iter": 300, "max_leaf_nodes": 31, "learning_rate": 0.05,
+        "min_samples_leaf": 40, "l2_regularization": 1.0, "early_stopping": False}
 CANDIDATES = {
-    "per-step L1 (chosen)": ("per_step", BASE),
+    "per-step L1, 31 leaves": ("per_step", BASE),
     "per-step squared": ("per_step", {**BASE, "loss": "squared_error"}),
     "shared, step feature, L1": ("shared", BASE),
     "per-step L1, lr 0.1, 200 it": ("per_step", {**BASE, "learning_rate": 0.1, "max_iter": 200}),
     "per-step L1, 15 leaves": ("per_step", {**BASE, "max_leaf_nodes": 15}),
-    "per-step L1, 63 leaves": ("per_step", {**BASE, "max_leaf_nodes": 63}),
+    "per-step L1, 63 leaves (chosen)": ("per_step", {**BASE, "max_leaf_nodes": 63}),
     "per-step L1, min leaf 20": ("per_step", {**BASE, "min_samples_leaf": 20}),
     "per-step L1, min leaf 100": ("per_step", {**BASE, "min_samples_leaf": 100}),
     "per-step L1, 600 it": ("per_step", {**BASE, "max_iter": 600}),
 }
+assert CANDIDATES["per-step L1, 63 leaves (chosen)"][1] == F.GBT_STRONG_PARAMS
 
 
 def fit_predict(kind: str, params: dict, X: np.ndarray, err: np.ndarray, fit: np.ndarray) -> np.ndarray:

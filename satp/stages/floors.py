@@ -63,7 +63,7 @@ from satp.contracts.agents import AGENT_GROUPS
 from satp.contracts.cache_store import CacheStore
 from satp.console import say
 from satp.io import file_hash, make_manifest, manifest_matches, write_json
-from satp.contracts.outputs import write_diagnostics
+from satp.contracts.outputs import agent_errors, write_diagnostics
 from satp.contracts.window_store import WindowStore
 from satp.stages import floor_features as FF
 
@@ -74,7 +74,7 @@ FITTED = ("floor_fitted", "floor_gbt")
 FEATURES = ("speed", "accel", "heading_change", "curvature", "group", "neighbours", "path_length")
 GBT_PARAMS = {"max_iter": 200, "max_leaf_nodes": 31, "learning_rate": 0.1, "early_stopping": False}
 #: floor_gbt's regressor (one per future step; chosen on the demo's stage-2 validation rows, docs/floors.md).
-GBT_STRONG_PARAMS = {"loss": "absolute_error", "max_iter": 300, "max_leaf_nodes": 31, "learning_rate": 0.05,
+GBT_STRONG_PARAMS = {"loss": "absolute_error", "max_iter": 300, "max_leaf_nodes": 63, "learning_rate": 0.05,
                      "min_samples_leaf": 40, "l2_regularization": 1.0, "early_stopping": False}
 
 
@@ -292,7 +292,7 @@ def feature_table(run_dir: str | Path) -> pl.DataFrame:
     run_dir = Path(run_dir)
     store = CacheStore(RunLayout(run_dir).cache)
     feats = cache_features(store, WindowStore(run_data_dir(run_dir) / "windows"))
-    err = np.asarray(store.array("err"), dtype=np.float64)
+    ade, fde = agent_errors(np.asarray(store.array("err"), dtype=np.float64))  # NaN: unobserved (t0)
     idx = store.index.sort("row")
     return idx.with_columns(*[pl.Series(k, v) for k, v in feats.items()],
-                            pl.Series("ade", err.mean(1)), pl.Series("fde", err[:, -1]))
+                            pl.Series("ade", ade), pl.Series("fde", fde).fill_nan(None))

@@ -294,3 +294,16 @@ def test_floor_gbt_learns_a_full_history_signal():
     err = np.abs(X[:, 2:3]) * np.arange(1, T_f + 1) / T_f + rng.uniform(0, 0.05, (n, T_f))  # speed_3
     est = F.predict_floor(F.fit_gbt(X[:2000], err[:2000]), X[2000:])
     assert sas(err[2000:].mean(1), est.mean(1)) > 0.9 and sas(err[2000:, -1], est[:, -1]) > 0.9
+
+
+def test_trained_models_on_new_rows_are_the_runs_own(cached_run):
+    """satp assess's path: the fitted floors' models handed to floor_estimates give the run's diagnostics."""
+    data, run = cached_run
+    store, win = CacheStore(run / "cache"), WindowStore(data / "windows")
+    models = {m: F.fitted_models(m, store, F.floor_matrix(m, store, win), 0)[0] for m in F.FITTED}
+    est, n_fit = F.floor_estimates(F.FLOORS, store, win, models)
+    assert n_fit == {"floor_fitted": 0, "floor_gbt": 0}  # nothing fitted again
+    order = store.index.sort("sample_id", "slot")["row"].to_numpy()
+    for m in F.FLOORS:
+        d = pl.read_parquet(run / "diagnostics" / f"{m}__default.parquet").sort("sample_id", "slot", "step")
+        np.testing.assert_array_equal(d["est"].to_numpy().reshape(len(order), -1), est[m][order])
