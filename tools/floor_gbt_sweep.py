@@ -7,7 +7,8 @@ Every candidate is fitted on exactly the stage-2 training rows of RUN_DIR's cach
 stage-2 validation rows (the val split); ``--test`` also prints the test splits per
 dataset (for the record only: the choice is made on validation). Candidates: the loss
 (L1 against squared), one model per future step against one model with the step as a
-feature, and the tree settings. Single thread, seed 0.
+feature, and the tree settings. ``--ablate``: the chosen model on feature subsets
+(history kinematics alone, plus neighbours, plus the predicted path). Single thread, seed 0.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from satp.contracts.paths import run_data_dir
 from satp.contracts.outputs import agent_errors
 from satp.contracts.window_store import WindowStore
 from satp.eval.metrics import sas
+from satp.stages import floor_features as FF
 from satp.stages import floors as F
 from satp.stages.sa import source_rows
 
@@ -41,6 +43,15 @@ CANDIDATES = {
     "per-step L1, 600 it": ("per_step", {**BASE, "max_iter": 600}),
 }
 assert CANDIDATES["per-step L1, 63 leaves (chosen)"][1] == F.GBT_STRONG_PARAMS
+
+#: --ablate: the chosen model on feature subsets (prefixes of satp.stages.floor_features.feature_names).
+HISTORY = ("speed_", "accel_", "dhead_", "hist_path", "group")  # the issue's independent floor's kind of inputs
+ABLATIONS = {
+    "all 38 features (floor_gbt)": None,
+    "history kinematics + group only": HISTORY,
+    "history + neighbours": (*HISTORY, "neighbours", "nearest", "closing", "hist_observed"),
+    "history + predicted path": (*HISTORY, "hist_observed", "pspeed", "pred_"),
+}
 
 
 def fit_predict(kind: str, params: dict, X: np.ndarray, err: np.ndarray, fit: np.ndarray) -> np.ndarray:
@@ -70,6 +81,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run_dir")
     ap.add_argument("--test", action="store_true", help="also print the test splits (not used to choose)")
+    ap.add_argument("--ablate", action="store_true", help="the chosen model on feature subsets instead of the sweep")
     a = ap.parse_args(argv)
     store = CacheStore(RunLayout(a.run_dir).cache)
     windows = WindowStore(run_data_dir(a.run_dir) / "windows")
@@ -85,9 +97,13 @@ def main(argv=None) -> int:
     head = "| candidate | val SAS ADE / FDE | mean | s |" + ("".join(f" test {d} |" for d in tests) if a.test else "")
     print(head)
     print("|---" * (head.count("|") - 1) + "|")
-    for name, (kind, params) in CANDIDATES.items():
+    names = FF.feature_names(int(windows.meta["history"]), err.shape[1])
+    runs = ({k: ("per_step", F.GBT_STRONG_PARAMS, v) for k, v in ABLATIONS.items()} if a.ablate
+            else {k: (*v, None) for k, v in CANDIDATES.items()})
+    for name, (kind, params, keep) in runs.items():
         t = time.perf_counter()
-        est = fit_predict(kind, params, X, err, fit)
+        cols = [i for i, n in enumerate(names) if keep is None or n.startswith(keep)]  # group stays last
+        est = fit_predict(kind, params, X[:, cols], err, fit)
         s = time.perf_counter() - t
         va, vf = score(est, err, val)
         line = f"| {name} | {va:.3f} / {vf:.3f} | {(va + vf) / 2:.3f} | {s:.0f} |"
