@@ -206,7 +206,7 @@ def load_rows(run_dir: str | Path, splits: tuple[str, ...]) -> pl.DataFrame:
     diag = (scan_tables(run, "diagnostics", "diagnostics").filter(keep)
             .select("method", "variant", "pred_method", "pred_variant", *_JOIN, "est", "score_fde")).collect()
     joined = diag.join(pred, on=pkeys, how="left")
-    missing = joined.filter(pl.col("err").is_null())
+    missing = joined.filter(pl.col("record").is_null())  # err is null at an unobserved step
     if missing.height:
         f = missing.sort(["method", "variant", *_JOIN]).row(0, named=True)
         raise ValueError(f"{run / 'diagnostics'}: {missing.height} row(s) have no trajectory in predictions; first: "
@@ -236,6 +236,12 @@ def _cells(rows: pl.DataFrame) -> list[dict[str, Any]]:
             raise ValueError(f"{m}/{v}: {bad.height} agent(s) without all {T} future steps; first sample_id "
                              f"{r['sample_id']} slot {r['slot']}")
         err = agg["err"].list.to_array(T).to_numpy().astype(np.float64)
+        if np.isnan(err).any():  # null err: a future step the windows did not observe (target_policy t0)
+            r = agg.filter(pl.Series(np.isnan(err).any(1))).row(0, named=True)
+            raise ValueError(f"{m}/{v}: {int(np.isnan(err).any(1).sum())} agent(s) with unobserved future steps "
+                             f"(windows built with target_policy t0; first sample_id {r['sample_id']} slot "
+                             f"{r['slot']}): conformal bounds and alarms need whole futures; calibrate a "
+                             "target_policy full run")
         est = agg["est"].list.to_array(T).to_numpy().astype(np.float64)
         out.append({"method": m, "variant": v, "pred_method": agg["pred_method"][0],
                     "pred_variant": agg["pred_variant"][0], "agents": agg.drop("err", "est", "step"),
