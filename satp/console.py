@@ -2,8 +2,12 @@
 
 Library code never prints directly: it calls :func:`progress` for a bar and
 :func:`say` for a status line (both on stderr, so stdout stays for results).
-``with quiet():`` (what ``--quiet`` does) silences both for everything inside;
-the pipeline's ``run.log`` still records each stage. Under ``torchrun`` only rank 0 talks.
+``with quiet():`` (what ``--quiet`` does) silences both for everything inside.
+``with copy_to(sink):`` sends every status line to ``sink`` too, quiet or not:
+``satp run`` copies them (epoch lines, skips, summaries) into ``DIR/run.log``,
+so the log holds what the terminal showed and what ``--quiet`` kept off it
+(progress bars are never logged: a bar is redrawn, not a line). Under
+``torchrun`` only rank 0 talks.
 """
 
 from __future__ import annotations
@@ -11,12 +15,13 @@ from __future__ import annotations
 import contextlib
 import os
 import sys
-from typing import Iterable, Iterator, TypeVar
+from typing import Callable, Iterable, Iterator, TypeVar
 
 from tqdm import tqdm
 
 T = TypeVar("T")
 _state = {"quiet": False}
+_sinks: list[Callable[[str], None]] = []
 
 
 @contextlib.contextmanager
@@ -28,6 +33,16 @@ def quiet(on: bool = True) -> Iterator[None]:
         yield
     finally:
         _state["quiet"] = old
+
+
+@contextlib.contextmanager
+def copy_to(sink: Callable[[str], None]) -> Iterator[None]:
+    """Inside the block, every :func:`say` line is also passed to ``sink`` (even when quiet)."""
+    _sinks.append(sink)
+    try:
+        yield
+    finally:
+        _sinks.remove(sink)
 
 
 def is_quiet() -> bool:
@@ -46,6 +61,10 @@ def progress(iterable: Iterable[T] | None = None, desc: str = "", disable: bool 
 
 
 def say(msg: str) -> None:
-    """One status line on stderr, unless quiet."""
-    if not (_state["quiet"] or _other_rank()):
+    """One status line on stderr, unless quiet; to every :func:`copy_to` sink either way."""
+    if _other_rank():
+        return
+    for sink in list(_sinks):
+        sink(msg)
+    if not _state["quiet"]:
         print(msg, file=sys.stderr, flush=True)

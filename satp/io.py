@@ -20,10 +20,12 @@ import uuid
 from pathlib import Path
 from typing import Any, Iterator
 
-import pyarrow as pa
-import pyarrow.parquet as pq
+from typing import TYPE_CHECKING
 
 from satp import __version__
+
+if TYPE_CHECKING:  # pyarrow is imported where a Parquet file is written or read: `satp --help` needs none
+    import pyarrow as pa
 
 
 def _tmp_sibling(path: Path) -> Path:
@@ -130,6 +132,8 @@ def write_parquet(
     ``pyarrow.parquet.write_table`` (a list of column names limits dictionary
     encoding to them, much faster for tables of noisy floats).
     """
+    import pyarrow.parquet as pq
+
     meta = dict(table.schema.metadata or {})
     if metadata:
         meta.update({k.encode(): json.dumps(v, sort_keys=True, default=str).encode() for k, v in metadata.items()})
@@ -140,6 +144,8 @@ def write_parquet(
 
 def read_parquet_metadata(path: str | os.PathLike) -> dict[str, Any]:
     """Return the JSON-decoded key-value metadata written by :func:`write_parquet`."""
+    import pyarrow.parquet as pq
+
     raw = pq.read_schema(path).metadata or {}
     out = {}
     for k, v in raw.items():

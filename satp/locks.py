@@ -20,6 +20,10 @@ command line).
   broken and taken over, under a short guard lock so two newcomers cannot
   both take it.
 - Readers (``satp query``, ``satp status``) take no lock.
+
+This module is generic (any folder) and imports nothing of satp but the
+console: a DATA_DIR's lock with its ingest recovery is
+:func:`satp.data.lock.data_folder`.
 """
 
 from __future__ import annotations
@@ -208,17 +212,6 @@ def folder_lock(folder: str | os.PathLike, wait: bool | float = False) -> Iterat
             lock.release()
 
 
-@contextlib.contextmanager
-def data_folder(data_dir: str | os.PathLike, wait: bool | float = False) -> Iterator[Path]:
-    """Write access to a DATA_DIR: its lock (:func:`folder_lock`), then any ingest commit a killed
-    process left half done is finished (:func:`satp.data.ingest.stage.recover`), so the tables are consistent."""
-    with folder_lock(data_dir, wait=wait) as folder:
-        from satp.data.ingest.stage import recover
-
-        recover(folder)
-        yield folder
-
-
 def holder_if_locked(folder: str | os.PathLike) -> dict | None:
     """Who holds ``folder``'s lock now, or None when nobody does. Side-effect free (it takes nothing, so a
     writer starting at the same moment is never refused because of it): a holder records itself beside
@@ -233,5 +226,5 @@ def holder_if_locked(folder: str | os.PathLike) -> dict | None:
     return holder
 
 
-__all__ = ["FolderBusy", "folder_lock", "data_folder", "holder_if_locked", "read_holder", "describe", "pid_alive",
+__all__ = ["FolderBusy", "folder_lock", "holder_if_locked", "read_holder", "describe", "pid_alive",
            "LOCK_NAME", "INFO_NAME"]

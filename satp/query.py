@@ -31,18 +31,35 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-
-import duckdb
-import pyarrow.parquet as pq
+from typing import TYPE_CHECKING
 
 from satp.contracts.layout import DataLayout, RunLayout
 from satp.contracts.paths import run_data_dir
 
+if TYPE_CHECKING:  # duckdb and pyarrow are imported when a query runs: `satp query --help` needs neither
+    import duckdb
+
 __all__ = ["resolve", "connect", "views", "query", "schema", "VIEWS"]
 
-#: Every view name, in the order ``--schema`` lists them.
+#: Every view name, in the order ``--schema`` lists them (``satp query --help`` lists them with :data:`VIEW_HELP`).
 VIEWS = ("tracks", "tracks_2hz", "windows", "samples", "predictions", "diagnostics", "metrics", "efficiency",
          "bounds", "coverage", "alarms", "slices")
+
+#: What each view holds (``satp query --help``).
+VIEW_HELP = {
+    "tracks": "ingested tracks (DATA_DIR/tracks, hive columns dataset, record)",
+    "tracks_2hz": "tracks on the 2 Hz grid",
+    "windows": "one row per (sample, agent slot) of the windows (windows/index.parquet)",
+    "samples": "one row per window sample, with its split",
+    "predictions": "every method's predicted and true positions per agent and step (m)",
+    "diagnostics": "every method's error estimates per agent and step",
+    "metrics": "AUCOC / SAS of Tables I-VI (column paper_table)",
+    "efficiency": "parameters and time per frame (satp bench-inference)",
+    "bounds": "conformal bound radius (m) per agent, step, alpha and mode (satp calibrate)",
+    "coverage": "achieved coverage and radius per method, alpha, mode and agent group (satp calibrate)",
+    "alarms": "failure alarms per method: AUROC, threshold, recall at a budget (satp calibrate)",
+    "slices": "ADE / FDE, SAS and coverage per scenario slice (satp calibrate)",
+}
 
 
 def _is_run_dir(p: Path) -> bool:
@@ -104,6 +121,8 @@ def _view_sources(data: Path | None, run: Path | None) -> dict[str, str]:
         for name in ("metrics", "efficiency", "bounds", "coverage", "alarms", "slices"):  # satp calibrate: the last 4
             if (run / f"{name}.parquet").exists():
                 src[name] = f"read_parquet({_sql_str(run / f'{name}.parquet')})"
+        import pyarrow.parquet as pq
+
         if "metrics" in src and "table" in pq.read_schema(RunLayout(run).metrics).names:  # before paper_table
             src["metrics"] = f'(SELECT * EXCLUDE ("table"), "table" AS paper_table FROM {src["metrics"]})'
     return src
@@ -114,6 +133,8 @@ def connect(path: str | Path) -> duckdb.DuckDBPyConnection:
 
     See the module docstring for what ``path`` may be and which views exist.
     """
+    import duckdb
+
     data, run = resolve(path)
     con = duckdb.connect(":memory:")
     for name, expr in _view_sources(data, run).items():
@@ -162,6 +183,8 @@ def query(path: str | Path, sql: str, fmt: str = "table") -> str:
     ``fmt``: ``table`` (aligned columns, floats to 6 significant digits),
     ``csv`` (full precision) or ``json`` (a list of row objects).
     """
+    import duckdb
+
     if fmt not in ("table", "csv", "json"):
         raise ValueError(f"unknown format '{fmt}': use table, csv or json")
     con = connect(path)

@@ -10,7 +10,13 @@ stage, an unknown method, unusable input) are raised by the library as
 (``FileNotFoundError``, a full disk, a permission); every command turns them
 into one line ``error: ...`` on stderr and exit code 2. ``--verbose`` (before
 or after the command name) shows the traceback instead. Anything else is a bug
-and keeps its traceback.
+and keeps its traceback. Usage errors (an unknown option, a missing argument, a
+bad option value) are one line too, ``error: satp CMD: <what> (see `satp CMD
+--help`)``, exit code 2, never click's boxed panel.
+
+Start-up imports only typer and the contracts' names: each command imports its
+library (torch, polars, matplotlib, ...) when it runs, so ``satp --help``,
+``satp query`` and ``satp status`` never load torch (tests/cli/test_startup.py).
 """
 
 from __future__ import annotations
@@ -23,6 +29,11 @@ from typing import Callable, Optional
 import typer
 from typer.core import TyperGroup
 
+try:  # typer >= 0.22 vendors its own click
+    from typer._click import exceptions as cx
+except ImportError:  # pragma: no cover - older typer on the real click
+    from click import exceptions as cx
+
 from satp import __version__
 
 USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, OSError)
@@ -33,11 +44,37 @@ COMMAND_ORDER = ("synth", "ingest", "resample", "build-windows", "train", "cache
                  "calibrate", "bench-inference", "replay", "report", "assess", "query", "status", "run", "demo")
 
 
+def usage_line(e: cx.UsageError) -> str:
+    """A usage error as one line: ``satp CMD: <what> (see `satp CMD --help`)``."""
+    path = e.ctx.command_path if e.ctx is not None else "satp"
+    return f"{path}: {' '.join(e.format_message().split())} (see `{path} --help`)"
+
+
 class _PipelineOrder(TyperGroup):
     def list_commands(self, ctx) -> list[str]:
         names = super().list_commands(ctx)
         rank = {n: i for i, n in enumerate(COMMAND_ORDER)}
         return sorted(names, key=lambda n: (rank.get(n, len(rank)), n))
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode: bool = True, **extra):
+        """click's main, with every usage error printed as one line ``error: ...`` (exit code 2)."""
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        try:
+            rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except cx.NoArgsIsHelpError as e:  # `satp` / `satp train` alone: the help, as click does
+            e.show()
+            sys.exit(e.exit_code)
+        except cx.UsageError as e:
+            typer.echo(f"error: {usage_line(e)}", err=True)
+            sys.exit(2)
+        except cx.ClickException as e:
+            typer.echo(f"error: {' '.join(e.format_message().split())}", err=True)
+            sys.exit(e.exit_code)
+        except cx.Abort:
+            typer.echo("aborted", err=True)
+            sys.exit(1)
+        sys.exit(rv if isinstance(rv, int) else 0)
 
 
 app = typer.Typer(
@@ -48,7 +85,7 @@ app = typer.Typer(
     "Commands are listed in pipeline order; `satp run` does all of them from one config.\n\n"
     "Example: satp demo --out runs/demo",
     no_args_is_help=True,
-    add_completion=False,
+    add_completion=True,
     pretty_exceptions_enable=False,
 )
 

@@ -38,7 +38,7 @@ def calibrate_cmd(
     guarantee does not hold). Writes RUN_DIR/bounds.parquet, coverage.parquet,
     alarms.parquet and slices.parquet and prints coverage at alpha = 0.1.
 
-    Example: satp calibrate runs/demo/run --alphas 0.05,0.1,0.2 --failure-threshold 2.0
+    Example: satp calibrate runs/run --alphas 0.05,0.1,0.2 --failure-threshold 2.0  (then: satp report runs/run --out runs/report)
     """
     from satp.eval.calibrate import calibrate, summary
 
@@ -50,10 +50,19 @@ def calibrate_cmd(
                     seed=seed, calib_split=calib_split, data_dir=data_dir, force=force)
     a = 0.1 if (res["coverage"]["alpha"] - 0.1).abs().min() < 1e-9 else float(res["coverage"]["alpha"].min())
     typer.echo(summary(res["coverage"], res["alarms"], a))
-    for name, p in res["paths"].items():
-        typer.echo(f"wrote {p} ({res[name].height} rows)")
-    for s in res["skipped_methods"]:
-        typer.echo(f"skipped {s}")
+    typer.echo(outcome_lines(res))
+
+
+def outcome_lines(res: dict) -> str:
+    """What calibrate did: wrote the tables, or skipped (up to date, and why), and the methods it left out."""
+    if res["skipped"]:
+        lines = ["up to date, skipped: the tables were made from the same predictions, diagnostics and settings "
+                 "(calibrate.manifest.json matches); --force recomputes them"]
+        lines += [f"kept {p} ({res[name].height} rows)" for name, p in res["paths"].items()]
+    else:
+        lines = [f"wrote {p} ({res[name].height} rows)" for name, p in res["paths"].items()]
+    lines += [f"not calibrated: {s}" for s in res["skipped_methods"]]
+    return "\n".join(lines)
 
 
 def register(app: typer.Typer) -> None:

@@ -21,7 +21,7 @@ def evaluate_cmd(
     Joins RUN_DIR/diagnostics with the predictions they diagnose, evaluates the
     test split of every dataset present and prints the SAS headline.
 
-    Example: satp evaluate runs/demo/run --n-boot 200 --seed 0
+    Example: satp evaluate runs/run --n-boot 200 --seed 0  (then: satp calibrate runs/run)
     """
     from satp.eval.evaluate import evaluate, headline
 

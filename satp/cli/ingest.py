@@ -15,7 +15,10 @@ ingest_app = typer.Typer(help="Ingest raw SinD / INTERACTION CSVs into the canon
                          "Example: satp ingest sind runs/raw/sind --out runs/data", no_args_is_help=True)
 
 
-def _run(fn, *args, **kw) -> None:
+JSON_HELP = "print the summary as one JSON object (the machine form) instead of sentences"
+
+
+def _run(fn, *args, as_json: bool = False, **kw) -> None:
     from satp.data.ingest import IngestError
 
     try:
@@ -23,7 +26,27 @@ def _run(fn, *args, **kw) -> None:
     except (IngestError, FileNotFoundError, ValueError) as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2)
-    typer.echo(json.dumps(out, sort_keys=True))
+    typer.echo(json.dumps(out, sort_keys=True) if as_json else summary_text(out, args[-1] if "out" not in kw else kw["out"]))
+
+
+def summary_text(res: dict, where) -> str:
+    """The sentences ``satp ingest`` / ``satp resample`` print (``--json``: the dict itself)."""
+    if "dataset" in res:  # ingest
+        head = (f"{res['dataset']}: up to date, skipped (the raw files and settings match the last ingest into "
+                f"{where}; --force re-ingests)" if res.get("skipped") else
+                f"{res['dataset']}: {res['records']} record(s), {res['files']} file(s): {res['rows_read']} rows read, "
+                f"{res['rows_written']} written, {res['rows_rejected']} rejected, {res.get('rows_repaired', 0)} "
+                f"repaired -> {where}")
+        lines = [head]
+        if res.get("records_skipped"):
+            lines.append(f"records not ingested: {', '.join(map(str, res['records_skipped']))} (why: {res['report']})")
+        lines.append(f"report: {res['report']}")
+        return "\n".join(lines)
+    if res.get("skipped"):  # resample
+        return (f"resample: up to date, skipped (the tracks and settings match the last resample of {where}; "
+                "--force recomputes)")
+    return (f"resample: {res['records']} record(s), {res['rows_in']} rows -> {res['rows_out']} rows on the "
+            f"{res['hz']:g} Hz grid (no interpolation across gaps > {res['max_gap']:g} s) in {where}/tracks_2hz")
 
 
 @ingest_app.command("sind")
@@ -37,18 +60,20 @@ def sind(
                               "(default: exit 2 at once, naming its pid)"),
     backend: str = typer.Option("local", "--backend", help=BACKEND_HELP),
     workers: int = typer.Option(1, "--workers", help=WORKERS_HELP),
+    as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
 ) -> None:
     """Ingest SinD tracks, metadata and traffic lights into DATA_DIR.
 
     RAW_DIR may be your SinD download; `satp synth sind runs/raw/sind` writes one. A record
     that cannot be read (missing column, unparseable file) is skipped, said here and in
     DATA_DIR/ingest_report.json, unless --strict; exit code 2 when nothing could be ingested.
+    Prints what was read, written, rejected and repaired (--json: the same as one JSON object).
 
     Example: satp ingest sind runs/raw/sind --out runs/data
     """
     from satp.data.ingest import ingest_sind
 
-    _run(ingest_sind, raw_dir, out, force=force, strict=strict, wait=wait, backend=backend, workers=workers)
+    _run(ingest_sind, raw_dir, out, as_json=as_json, force=force, strict=strict, wait=wait, backend=backend, workers=workers)
 
 
 @ingest_app.command("interaction")
@@ -62,6 +87,7 @@ def interaction(
                               "(default: exit 2 at once, naming its pid)"),
     backend: str = typer.Option("local", "--backend", help=BACKEND_HELP),
     workers: int = typer.Option(1, "--workers", help=WORKERS_HELP),
+    as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
 ) -> None:
     """Ingest INTERACTION vehicle/pedestrian track files into DATA_DIR.
 
@@ -73,7 +99,7 @@ def interaction(
     """
     from satp.data.ingest import ingest_interaction
 
-    _run(ingest_interaction, raw_dir, out, force=force, strict=strict, wait=wait, backend=backend,
+    _run(ingest_interaction, raw_dir, out, as_json=as_json, force=force, strict=strict, wait=wait, backend=backend,
          workers=workers)
 
 
@@ -86,14 +112,15 @@ def resample_cmd(
                               "(default: exit 2 at once, naming its pid)"),
     backend: str = typer.Option("local", "--backend", help=BACKEND_HELP),
     workers: int = typer.Option(1, "--workers", help=WORKERS_HELP),
+    as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
 ) -> None:
     """Resample DATA_DIR/tracks onto a t = k / hz grid into DATA_DIR/tracks_2hz.
 
-    Example: satp resample runs/data --hz 2 --max-gap 0.5
+    Example: satp resample runs/data  (then: satp build-windows runs/data)
     """
     from satp.data.resample import resample
 
-    _run(resample, data_dir, hz=hz, max_gap=max_gap, force=force, wait=wait, backend=backend, workers=workers)
+    _run(resample, data_dir, as_json=as_json, hz=hz, max_gap=max_gap, force=force, wait=wait, backend=backend, workers=workers)
 
 
 def register(app: typer.Typer) -> None:

@@ -28,7 +28,7 @@ def replay_cmd(
     and DIR/replay.html (a self-contained animation: predictions, error circles or
     conformal radii, alarms, ground truth).
 
-    Example: satp replay runs/demo/run runs/demo/raw/sind/Synthetic/syn_4 --method sa --out runs/demo/replay
+    Example: satp replay runs/run runs/raw/sind/Synthetic/syn_10 --method sa --out runs/replay
     """
     from satp.online.replay import replay
 
@@ -36,6 +36,7 @@ def replay_cmd(
         raise FileNotFoundError(f"{run_dir}: no such run folder")
     if (run_dir / "run").is_dir() and not (run_dir / "run.json").exists():
         run_dir = run_dir / "run"
+    check_variant(run_dir, method, variant)
     res = replay(run_dir, raw_record, method=method, variant=variant, out_dir=out, device=device, threads=threads,
                  alpha=alpha, max_frames=max_frames, animate=not no_html, mondrian=mondrian)
     r = res["latency"].row(0, named=True)
@@ -48,6 +49,29 @@ def replay_cmd(
                f"max {p['max_ms']:.2f} ms ({p['frames']} steps, {p['agents_mean']:.1f} agents)")
     for name, path in res["paths"].items():
         typer.echo(f"wrote {path}")
+
+
+def trained_sa_variants(run_dir: Path) -> list[str]:
+    """The SA variants RUN_DIR has a trained checkpoint of (two-stage ones, then the joint one)."""
+    from satp.contracts.layout import RunLayout
+    from satp.contracts.methods import SA_JOINT
+
+    lay = RunLayout(run_dir)
+    names = sorted(p.parent.name for p in lay.sa_root.glob("*/best.pt") if not p.parent.name.startswith("."))
+    return names + ([SA_JOINT] if (lay.joint / "best.pt").exists() else [])
+
+
+def check_variant(run_dir: Path, method: str, variant: str | None) -> None:
+    """A ``--variant`` the run has not trained: ValueError listing the ones it has."""
+    from satp.contracts.methods import SA, canonical
+
+    if variant is None or canonical(method) != SA:
+        return
+    have = trained_sa_variants(run_dir)
+    joint = variant.endswith("-joint") and any(v.endswith("-joint") for v in have)
+    if variant not in have and not joint:
+        raise ValueError(f"--variant {variant}: {run_dir} has no trained SA variant of that name; "
+                         f"trained: {', '.join(have) or 'none (run `satp train sa` first)'}")
 
 
 def register(app: typer.Typer) -> None:

@@ -7,6 +7,8 @@ from typing import Optional
 
 import typer
 
+from satp.query import VIEW_HELP, VIEWS
+
 
 def report(
     run_dir: Path = typer.Argument(..., help="RUN_DIR (or the pipeline's out DIR with run/ inside)"),
@@ -14,7 +16,7 @@ def report(
 ) -> None:
     """Write a self-contained HTML report (Tables I-VI beside the paper's, figures, efficiency).
 
-    Example: satp report runs/demo/run --out reports/demo
+    Example: satp report runs/run --out runs/report
     """
     from satp.report import build_report
 
@@ -24,12 +26,15 @@ def report(
 
 def query(
     path: Path = typer.Argument(..., help="a data dir, a run dir or the pipeline's out dir"),
-    sql: Optional[str] = typer.Argument(None, help="SQL over the views tracks, tracks_2hz, windows, samples, "
-                                        "predictions, diagnostics, metrics, efficiency"),
+    sql: Optional[str] = typer.Argument(None, help=f"SQL over the views {', '.join(VIEWS)}"),
     fmt: str = typer.Option("table", "--format", help="table, csv or json"),
     show_schema: bool = typer.Option(False, "--schema", help="list the views and their columns"),
 ) -> None:
     """Run DuckDB SQL over the Parquet tables a run has written.
+
+    Views (those whose files exist; `--schema` lists their columns):
+
+    VIEWS_HELP
 
     Example: satp query runs/demo "SELECT method, error_kind, round(sas, 3) AS sas FROM metrics WHERE paper_table = 'I'"
     """
@@ -46,6 +51,9 @@ def query(
     except (ValueError, FileNotFoundError) as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from e
+
+
+query.__doc__ = query.__doc__.replace("VIEWS_HELP", "\n\n    ".join(f"{v}: {VIEW_HELP[v]}" for v in VIEWS))
 
 
 def register(app: typer.Typer) -> None:

@@ -7,20 +7,39 @@ from typing import Optional
 
 import typer
 
-from satp.pipeline.runner import PIPELINE_DIR, STAGE_NAMES
+from satp.pipeline.config import PIPELINE_DIR
+from satp.pipeline.stages import STAGE_NAMES
 
 _STAGES = ", ".join(STAGE_NAMES)
 
 
-def _finish(res: dict, out: Path) -> None:
-    """Print the headline SAS table (when evaluated) and the report's path (when written)."""
+def _finish(res: dict, out: Path, until: str | None = None) -> None:
+    """Print the headline SAS table (when evaluated) and where the report stands."""
     from satp.eval.evaluate import headline, read_metrics
 
     metrics = read_metrics(out / "run" / "metrics.parquet")
     if metrics is not None and res["status"].get("evaluate") in ("ran", "skipped"):
         typer.echo(headline(metrics))
-    report = Path(res["report"])
-    typer.echo(f"report: {report}" if report.exists() else f"done: {out} (no report stage in this config)")
+    typer.echo(report_line(res, out, until))
+
+
+def report_line(res: dict, out: Path, until: str | None = None) -> str:
+    """``report: PATH``, or why this run has none: the config has no [report], --until stopped before it."""
+    report, state = Path(res["report"]), res["status"].get("report")
+    if state in ("ran", "skipped") and report.exists():
+        return f"report: {report}"
+    if state == "disabled":
+        return f"done: {out} (no report: this config has no [report] table)"
+    if state == "out of range":
+        why = f"--until {until}" if until else "--from / --until"
+        old = f"; {report} is from an earlier run and was not updated" if report.exists() else ""
+        return f"done: {out} (stopped after stage {_last_ran(res) or '-'}, as {why} asked; report not built{old})"
+    return f"done: {out}"
+
+
+def _last_ran(res: dict) -> str | None:
+    done = [k for k, v in res["status"].items() if v in ("ran", "skipped")]
+    return done[-1] if done else None
 
 
 def register(app: typer.Typer) -> None:
@@ -51,7 +70,7 @@ def register(app: typer.Typer) -> None:
 
         out = out or Path("runs") / config.stem
         res = run_pipeline(config, out, from_stage, until, force, quiet, verbose, report_dir, overrides=set_, wait=wait)
-        _finish(res, out)
+        _finish(res, out, until)
 
     @app.command("demo")
     def demo_cmd(

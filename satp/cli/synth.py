@@ -8,13 +8,14 @@ from typing import Optional
 import typer
 
 synth_app = typer.Typer(help="Generate synthetic intersection traffic in raw SinD / INTERACTION layouts.\n\n"
-                        "Example: satp synth sind runs/raw/sind --records 4 --minutes 1", no_args_is_help=True)
+                        "Example: satp synth sind runs/raw/sind  (10 one-minute records: enough for train / val / calib / test)", no_args_is_help=True)
 
 
 @synth_app.command("sind")
 def sind(
     out_dir: Path = typer.Argument(..., help="raw tree root; records go to OUT_DIR/<city>/syn_<r>/"),
-    records: int = typer.Option(1, help="number of record folders"),
+    records: int = typer.Option(10, help="number of record folders (10: every split of the default fractions "
+                                 "0.6 / 0.1 / 0.1 / 0.2 gets a record, 6 / 1 / 1 / 2)"),
     minutes: float = typer.Option(1.0, help="duration of each record (min)"),
     seed: int = typer.Option(0, help="random seed (same seed -> byte-identical files)"),
     city: str = typer.Option("Synthetic", help="city folder name"),
@@ -23,7 +24,9 @@ def sind(
 ) -> None:
     """Write synthetic SinD-layout records (tracks, metas, traffic lights at 9.99 Hz).
 
-    Example: satp synth sind runs/raw/sind --records 8 --minutes 3 --seed 0 --plot runs/raw/sind.png
+    Example: satp synth sind runs/raw/sind --plot runs/raw/sind.png
+
+    (then: satp ingest sind runs/raw/sind --out runs/data)
     """
     from satp.data.synth import SIND_SCENE, synth_sind
     from satp.data.synth.plot import plot_sind_record

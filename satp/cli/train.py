@@ -10,7 +10,7 @@ import importlib
 import typer
 
 train_app = typer.Typer(help="Train the predictor, the self-awareness module or a baseline.\n\n"
-                        "Example: satp train predictor runs/demo/data --run runs/demo/run --epochs 10",
+                        "Example: satp train predictor runs/data --run runs/run --epochs 10",
                         no_args_is_help=True)
 
 

@@ -9,10 +9,9 @@ from typing import List, Optional
 import typer
 
 from satp.cli.ddp import NPROC_HELP, maybe_launch
-from satp.contracts.methods import canonical
-from satp.stages.baselines import REGISTRY
+from satp.contracts.methods import BASELINE_DIAGNOSTICS, canonical
 
-BASELINES = tuple(REGISTRY)
+BASELINES = tuple(BASELINE_DIAGNOSTICS)  # satp.stages.baselines.REGISTRY's names, without importing torch
 
 
 def _baseline_name(value: str) -> str:
@@ -44,7 +43,7 @@ def train_baseline_cmd(
 
     mu classifies K = 4 fixed maneuvers (straight, left, right, U-turn or stationary) labelled from the true future.
 
-    Example: satp train baseline ensemble runs/demo/data --run runs/demo/run --epochs 10
+    Example: satp train baseline ensemble runs/data --run runs/run --epochs 10  (then: satp diagnose runs/run --method ensemble)
 
     Data-parallel (ensemble only; each member in turn):
     satp train baseline ensemble runs/demo/data --run runs/demo/run --nproc 2
@@ -73,7 +72,7 @@ def diagnose_cmd(
 ) -> None:
     """Write a baseline's predictions/ and diagnostics/ tables for the target agents.
 
-    Example: satp diagnose runs/demo/run --method mc_dropout
+    Example: satp diagnose runs/run --method mc_dropout
     """
     from satp.stages.baselines import diagnose
 
@@ -91,7 +90,7 @@ def bench_inference_cmd(
 ) -> None:
     """Measure parameters and ms per frame of every method; write RUN_DIR/efficiency.parquet.
 
-    Example: satp bench-inference runs/demo/run --frames 200 --threads 2 --device auto
+    Example: satp bench-inference runs/run --frames 200 --threads 2 --device auto
     """
     from satp.eval.bench import bench_inference, format_ratios
 

@@ -30,7 +30,7 @@ def train_predictor_cmd(
 ) -> None:
     """Train the GRIP++-style predictor on DATA_DIR/windows (resumes after an interruption).
 
-    Example: satp train predictor runs/demo/data --run runs/demo/run --epochs 10 --batch-size 32
+    Example: satp train predictor runs/data --run runs/run --epochs 10  (then: satp cache runs/run)
 
     Data-parallel (DDP; gloo on the CPU, nccl on CUDA), the same global batch:
     satp train predictor runs/demo/data --run runs/demo/run --nproc 2
@@ -55,7 +55,7 @@ def cache_cmd(
 ) -> None:
     """Run the frozen predictor over every split; write RUN_DIR/cache and predictor/cv predictions.
 
-    Example: satp cache runs/demo/run --device auto
+    Example: satp cache runs/run  (then: satp train sa runs/run)
     """
     from satp.stages.cache import build_cache
 

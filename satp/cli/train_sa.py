@@ -37,7 +37,7 @@ def train_sa_cmd(
 ) -> None:
     """Train the self-awareness module on the frozen predictor's cache; write its diagnostics.
 
-    Example: satp train sa runs/demo/run --fusion concat --estimator lstm --label distance --epochs 30
+    Example: satp train sa runs/run --fusion concat --estimator lstm --label distance --epochs 30  (then: satp evaluate runs/run)
 
     Data-parallel: satp train sa runs/demo/run --nproc 2 (or torchrun --standalone --nproc_per_node=2 -m satp train sa runs/demo/run)
     """
@@ -66,7 +66,7 @@ def train_joint_cmd(
 ) -> None:
     """Single-stage variant: train the predictor and the SA module together (Table IV).
 
-    Example: satp train joint runs/demo/data --run runs/demo/run --lambda 0.1 --epochs 10
+    Example: satp train joint runs/data --run runs/run --lambda 0.1 --epochs 10
     """
     from satp.stages.joint import train_joint
 

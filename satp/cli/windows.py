@@ -9,7 +9,10 @@ from typing import Optional
 import typer
 
 from satp.cli.ingest import BACKEND_HELP, WORKERS_HELP
-from satp.data.windows import DEFAULT_NEIGHBOR_RADIUS
+
+#: satp.data.windows.DEFAULT_NEIGHBOR_RADIUS (m), spelled here so that start-up imports no torch;
+#: tests/cli/test_startup.py holds every default of this command equal to build_windows's.
+DEFAULT_NEIGHBOR_RADIUS = 20.0
 
 
 def register(app: typer.Typer) -> None:
@@ -40,11 +43,11 @@ def register(app: typer.Typer) -> None:
         an empty train or val split is refused unless --allow-empty. One process at a time writes
         DATA_DIR: another one's build or ingest makes this exit 2 (or wait, with --wait).
 
-        Example: satp build-windows runs/demo/data --neighbor-radius 20 --splits splits.toml
+        Example: satp build-windows runs/data  (then: satp train predictor runs/data --run runs/run)
         """
         import contextlib
 
-        from satp.locks import data_folder
+        from satp.data.lock import data_folder
         from satp.data.windows import build_windows
 
         # one writer of DATA_DIR at a time (a missing folder: build_windows says so itself)

@@ -119,6 +119,10 @@ class RunLayout:
         return self.root / "metrics.parquet"
 
     @property
+    def metrics_manifest(self) -> Path:
+        return self.root / "metrics.manifest.json"
+
+    @property
     def efficiency(self) -> Path:
         return self.root / "efficiency.parquet"
 
@@ -167,6 +171,15 @@ class OutLayout:
     @property
     def log(self) -> Path:
         return self.root / "run.log"
+
+    @property
+    def assess_json(self) -> Path:
+        """``satp assess``'s record of its last call (its presence marks an assess folder)."""
+        return self.root / "assess.json"
+
+    @property
+    def assess_log(self) -> Path:
+        return self.root / "assess.log"
 
 
 class OutFolders:

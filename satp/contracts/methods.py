@@ -30,6 +30,13 @@ TABLE_III = frozenset(f"concat-lstm-{lab}" for lab in LABELS)
 METHOD_ORDER = ("sa", "mu_nmap", "mu_entropy", "mc_dropout", "ensemble", "ae",
                 "floor_speed", "floor_accel", "floor_path", "floor_fitted")
 
+#: Baseline name -> the diagnostics tables it writes, in the paper's order. The names and
+#: tables of ``satp.stages.baselines.REGISTRY`` (tests/contracts/test_methods.py holds them
+#: equal), spelled here so that code which only needs names (the pipeline's stage table,
+#: ``satp status``, the CLI's help) reads them without importing torch.
+BASELINE_DIAGNOSTICS: dict[str, tuple[str, ...]] = {
+    "mu": ("mu_nmap", "mu_entropy"), "mc_dropout": ("mc_dropout",), "ensemble": ("ensemble",), "ae": ("ae",)}
+
 
 #: Suffix of a variant trained with one seed of a multi-seed run (``[sa] seeds = [0, 1, 2]``): the SA
 #: variant ``concat-lstm-distance`` trained with seed 1 is ``concat-lstm-distance-seed1``, a baseline's

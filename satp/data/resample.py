@@ -31,7 +31,7 @@ from satp.contracts import schemas
 from satp.console import progress
 from satp.io import atomic_path, code_version, make_manifest, manifest_matches, tree_hash, write_json, write_parquet
 from satp.data.ingest.stage import to_arrow
-from satp.locks import data_folder
+from satp.data.lock import data_folder
 from satp.contracts.tables import partition_path, partition_values
 from satp.parallel import check_backend, is_serial, map_records
 

@@ -17,8 +17,13 @@ Record-level mode (``mode = "record"``, the default)
        distribution-shift set VA) go wholly to ``test``;
     3. every other dataset's records are sorted by id and cut in order into
        train, val, calib, test with the rounded ``fractions`` (per dataset or
-       global; ``calib`` defaults to 0). The default 0.6 / 0.1 / 0.3 gives the
-       paper's SinD split for 23 records: 16 train+val (14 + 2) and 7 test.
+       global; a split left out of a ``fractions`` table gets 0), every split
+       with a positive fraction at least one record when there are enough.
+       The default 0.6 / 0.1 / 0.1 / 0.2 keeps the paper's SinD split for 23
+       records, 16 train+val (14 + 2) and 7 held out, of which 2 are calib and
+       5 test; 10 records (``satp synth sind``'s default) give 6 / 1 / 1 / 2,
+       so the defaults chain into a runnable pipeline (train, val, calib, test
+       all non-empty).
 
     Because whole records are assigned, no sample of a record can leak into
     another split.
@@ -81,7 +86,7 @@ import numpy as np
 SPLITS = ("train", "val", "calib", "test")
 #: Splits the trainers of this package fit on (train) or select checkpoints on (val).
 TRAINING_SPLITS = ("train", "val")
-DEFAULT_FRACTIONS = {"train": 0.6, "val": 0.1, "test": 0.3}
+DEFAULT_FRACTIONS = {"train": 0.6, "val": 0.1, "calib": 0.1, "test": 0.2}
 MODES = ("record", "time_block")
 ORDERS = ("interleave", "sequential")
 DEFAULT_BLOCK_S = 60.0
@@ -99,11 +104,24 @@ def _check_fractions(fr: dict[str, float], where: str) -> dict[str, float]:
 
 
 def _cut_counts(fr: dict[str, float], n: int) -> dict[str, int]:
-    """Items per split when ``n`` ordered items are cut train, val, calib, test (test, calib, val rounded)."""
+    """Items per split when ``n`` ordered items are cut train, val, calib, test (test, calib, val rounded).
+
+    Every split with a positive fraction gets at least one item when there are enough items for all
+    of them (each one missing takes an item from the largest split): 5 records at the default 0.6 /
+    0.1 / 0.1 / 0.2 give 2 / 1 / 1 / 1, not an empty val and calib split.
+    """
     n_test = int(round(fr["test"] * n))
     n_calib = min(int(round(fr["calib"] * n)), n - n_test)
     n_val = min(int(round(fr["val"] * n)), n - n_test - n_calib)
-    return {"train": n - n_test - n_calib - n_val, "val": n_val, "calib": n_calib, "test": n_test}
+    c = {"train": n - n_test - n_calib - n_val, "val": n_val, "calib": n_calib, "test": n_test}
+    wanted = [s for s in SPLITS if fr[s] > 0]
+    if n >= len(wanted):
+        for s in wanted:
+            if c[s] == 0:
+                donor = max(wanted, key=lambda d: (c[d], d == "train"))
+                c[donor] -= 1
+                c[s] += 1
+    return c
 
 
 def _sequential(fr: dict[str, float], n: int) -> list[str]:

@@ -368,12 +368,12 @@ def _count_samples(scan: tuple[int, int, np.ndarray, float], key: tuple[str, str
 
 
 def _holding_the_data_lock(fn):
-    """Run ``fn(data_dir, ...)`` holding DATA_DIR's writer lock (:func:`satp.locks.data_folder`; re-entrant,
+    """Run ``fn(data_dir, ...)`` holding DATA_DIR's writer lock (:func:`satp.data.lock.data_folder`; re-entrant,
     so the CLI and ``satp run``, which already hold it, do not deadlock)."""
 
     @functools.wraps(fn)
     def wrapper(data_dir, *args, **kwargs):
-        from satp.locks import data_folder
+        from satp.data.lock import data_folder
 
         if not Path(data_dir).is_dir():
             return fn(data_dir, *args, **kwargs)  # fn names the missing folder

@@ -49,7 +49,6 @@ from __future__ import annotations
 
 import inspect
 import re
-import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -59,9 +58,10 @@ import numpy as np
 import polars as pl
 
 from satp.contracts.layout import DataLayout, OutFolders, OutLayout, RunLayout
+from satp.pipeline.stages import clear_outputs
 from satp.stages.baselines import REGISTRY
 from satp import console
-from satp.contracts.paths import RUN_JSON, RUN_JSON_VERSION, record_path, write_run_json
+from satp.contracts.paths import RUN_JSON_VERSION, record_path, write_run_json
 from satp.io import code_version, file_hash, make_manifest, manifest_matches, read_json, tree_hash, write_json
 
 DATASETS = ("sind", "interaction")
@@ -112,8 +112,8 @@ def open_run(run: str | Path) -> TrainedRun:
     from satp.engine.training import load_checkpoint
 
     run = Path(run)
-    if (run / "run" / "predictor").is_dir() and not (RunLayout(run).predictor).is_dir():
-        run = run / "run"
+    if OutLayout(run).run.joinpath("predictor").is_dir() and not RunLayout(run).predictor.is_dir():
+        run = OutLayout(run).run
     best = RunLayout(run).predictor_checkpoint()
     if not best.exists():
         raise FileNotFoundError(f"{best}: not a trained run (no predictor checkpoint); give a `satp run` out "
@@ -157,7 +157,7 @@ def trained_settings(tr: TrainedRun) -> tuple[dict, dict]:
     run's ``tracks_2hz/manifest.json``; n_boot and seed from its ``metrics.manifest.json``.
     """
     wm, src = tr.meta["windows_meta"], {}
-    ckpt = f"windows_meta of {tr.run / 'predictor' / 'best.pt'}"
+    ckpt = f"windows_meta of {RunLayout(tr.run).predictor_checkpoint()}"
     windows = {k: wm[k] for k in WINDOW_KEYS}
     windows.update(neighbor_radius=float(tr.meta["radius"]), max_hop=int(tr.meta["max_hop"]))
     src.update({f"windows.{k}": ckpt for k in WINDOW_KEYS} | {"resample.hz": ckpt})
@@ -169,7 +169,7 @@ def trained_settings(tr: TrainedRun) -> tuple[dict, dict]:
     else:
         src["resample.max_gap"] = f"default {DEFAULT_MAX_GAP} s (the run records none)"
     evaluate = {"n_boot": 200, "seed": 0}
-    eman = tr.run / "metrics.manifest.json"
+    eman = RunLayout(tr.run).metrics_manifest
     if eman.exists():
         p = read_json(eman).get("params", {})
         evaluate = {"n_boot": int(p.get("n_boot", 200)), "seed": int(p.get("seed", 0))}
@@ -217,7 +217,7 @@ def check_frame_rate(data_dir: Path, hz: float, max_gap: float, raw: Path) -> di
     from satp.contracts.tables import scan
 
     try:
-        lf = scan(data_dir / "tracks")
+        lf = scan(DataLayout(data_dir).tracks)
     except FileNotFoundError:
         lf = None
     if lf is None or not lf.select(pl.len()).collect().item():
@@ -243,7 +243,7 @@ def check_frame_rate(data_dir: Path, hz: float, max_gap: float, raw: Path) -> di
 
 def _rejections(data_dir: Path) -> str:
     """'N rows read, M rejected (reason: count, ...)' from DATA_DIR/ingest_report.json."""
-    path = data_dir / "ingest_report.json"
+    path = DataLayout(data_dir).ingest_report
     if not path.exists():
         return "no ingest report"
     files = read_json(path).get("files", {}).values()
@@ -355,7 +355,7 @@ def check_scale(new: float, ref: float | None, hz: float, raw: Path) -> dict:
 
 def ingest_notes(data_dir: Path) -> list[str]:
     """What the ingest report says the new data lacks: missing optional columns and agent types set to unknown."""
-    rep = read_json(data_dir / "ingest_report.json")
+    rep = read_json(DataLayout(data_dir).ingest_report)
     notes = []
     for key, f in sorted(rep.get("files", {}).items()):
         if f.get("missing_optional_columns"):
@@ -409,9 +409,9 @@ def _ingest(c: _Ctx) -> dict:
 
     _remove([c.data])
     summary = getattr(ingest, f"ingest_{c.dataset}")(c.raw, c.data)
-    files = sorted((c.data / "tracks").glob("*/*/*.parquet"))
+    files = sorted(DataLayout(c.data).tracks.glob("*/*/*.parquet"))
     unknown = sum(int((pl.read_parquet(p, columns=["agent_type"])["agent_type"] == "unknown").sum()) for p in files)
-    rep = read_json(c.data / "ingest_report.json")
+    rep = read_json(DataLayout(c.data).ingest_report)
     recs = {k: v for k, v in rep["records"].items() if v["dataset"] == c.dataset}
     return {"records": sorted(k.split("/", 1)[1] for k in recs),
             "locations": sorted({v["location"] for v in recs.values() if "tracks" in v.get("tables", ["tracks"])}),
@@ -507,7 +507,7 @@ def _fitted_floor(c: _Ctx) -> list:
     from satp.contracts.window_store import WindowStore
 
     if c.trained.data is None:
-        raise FileNotFoundError(f"{c.trained.run / RUN_JSON}: the run's data folder is missing; floor_fitted needs "
+        raise FileNotFoundError(f"{RunLayout(c.trained.run).run_json}: the run's data folder is missing; floor_fitted needs "
                                 "its training windows")
     old = CacheStore(RunLayout(c.trained.run).cache)
     feats = F.cache_features(old, WindowStore(DataLayout(c.trained.data).windows))
@@ -541,11 +541,18 @@ def _evaluate(c: _Ctx) -> dict:
 
 
 def data_name(c: _Ctx) -> str:
-    """The data's name: ``name`` when given, else its locations (INTERACTION scenario, SinD city) or folder name."""
+    """The data's name: ``name`` when given, else its locations (INTERACTION scenario, SinD city), else its
+    records (a SinD record folder given alone has no city: its location is 'unknown'), else its folder name."""
     if c.name:
         return c.name
-    locs = c.results.get("ingest", {}).get("locations") or []
-    return ", ".join(locs) if 0 < len(locs) <= 3 else c.raw.resolve().name
+    ing = c.results.get("ingest", {})
+    locs = [loc for loc in ing.get("locations") or [] if loc != "unknown"]
+    if 0 < len(locs) <= 3:
+        return ", ".join(locs)
+    recs = ing.get("records") or []
+    if not locs and 0 < len(recs) <= 3:
+        return ("record " if len(recs) == 1 else "records ") + ", ".join(recs)
+    return c.raw.resolve().name
 
 
 def report_title(c: _Ctx) -> str:
@@ -599,7 +606,7 @@ _BASELINE_TABLES = {b.name: _both(_tables("predictions", *([b.name] if b.predict
 _METHOD_STEPS = ("predictor", "sa", "floors", "joint", *BASELINES)
 
 STEPS: list[_Step] = [
-    _Step("ingest", (), _ingest, lambda c: [c.data / "tracks", c.data / "ingest_report.json"],
+    _Step("ingest", (), _ingest, lambda c: [DataLayout(c.data).tracks, DataLayout(c.data).ingest_report],
           inputs=lambda c: {"raw": tree_hash(c.raw)}, params=lambda c: {"dataset": c.dataset},
           clear=lambda c: [c.data]),
     _Step("resample", ("ingest",), _resample, lambda c: [DataLayout(c.data).tracks_2hz],
@@ -631,7 +638,7 @@ STEPS: list[_Step] = [
             params=lambda c: {"device": _device_type(c.device), "seed": c.settings["evaluate"]["seed"]},
             enabled=lambda c, b=b: b in c.trained.baselines)
       for b in BASELINES],
-    _Step("evaluate", _METHOD_STEPS, _evaluate, lambda c: [RunLayout(c.run).metrics, c.run / "metrics.manifest.json"],
+    _Step("evaluate", _METHOD_STEPS, _evaluate, lambda c: [RunLayout(c.run).metrics, RunLayout(c.run).metrics_manifest],
           params=lambda c: c.settings["evaluate"],
           enabled=lambda c: bool(c.trained.sa_variants or c.trained.joint_variant or c.trained.baselines
                                  or c.trained.floors)),
@@ -653,12 +660,7 @@ def _device_type(device: str) -> str:
     return resolve(device).type
 
 
-def _remove(paths: list[Path]) -> None:
-    for p in paths:
-        if p.is_dir():
-            shutil.rmtree(p)
-        elif p.exists():
-            p.unlink()
+_remove = clear_outputs
 
 
 # --------------------------------------------------------------------------------------
@@ -667,7 +669,7 @@ def _remove(paths: list[Path]) -> None:
 def _log(out: Path, msg: str) -> None:
     """One line to OUT/assess.log (timestamped) and to the terminal unless quiet."""
     out.mkdir(parents=True, exist_ok=True)
-    with open(out / "assess.log", "a", encoding="utf-8") as f:
+    with open(OutLayout(out).assess_log, "a", encoding="utf-8") as f:
         f.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {msg}\n")
     console.say(msg)
 
@@ -706,7 +708,7 @@ def _clear_after(c: _Ctx, i: int) -> None:
     for step in STEPS[i + 1:]:
         _remove([*(step.clear or step.outputs)(c), OutLayout(c.out).manifests / f"{step.name}.json"])
     if i <= STEP_NAMES.index("predictor"):
-        _remove([c.run / RUN_JSON])
+        _remove([RunLayout(c.run).run_json])
 
 
 def _record(c: _Ctx) -> dict:
@@ -718,7 +720,7 @@ def _record(c: _Ctx) -> dict:
 
 def write_assessment_json(c: _Ctx) -> None:
     """Write OUT/run/run.json (data_dir -> OUT/data, plus :func:`_record`) unless it already says exactly that."""
-    path = c.run / RUN_JSON
+    path = RunLayout(c.run).run_json
     want = {"version": RUN_JSON_VERSION, "data_dir": record_path(c.data, c.run), "assessment": _record(c)}
     if path.exists() and read_json(path) == want:
         return
@@ -788,7 +790,7 @@ def assess(
 
 def _write_summary(c: _Ctx, status: dict, seconds: dict, sources: dict) -> None:
     """OUT/assess.json: the last call (trained run, settings and their sources, status, seconds, results)."""
-    write_json(c.out / "assess.json", {
+    write_json(OutLayout(c.out).assess_json, {
         "trained_run": c.rel(c.trained.run), "raw": c.rel(c.raw), "dataset": c.dataset, "name": data_name(c),
         "checkpoints": c.trained.checkpoints, "settings": c.settings, "settings_source": sources,
         "status": status, "seconds": {k: round(v, 3) for k, v in seconds.items()}, "results": c.results,

@@ -3,7 +3,7 @@
 :func:`status` reads ``DIR/manifests/<stage>.json`` (done, with its key),
 ``<stage>.started`` (begun, not finished) and ``<stage>.failed`` (the error),
 and recomputes each stage's key from the config the way ``satp run`` would
-(:func:`satp.pipeline.runner._stage_key`: parameters, the keys of the stages it
+(:func:`satp.pipeline.stages.stage_key`: parameters, the keys of the stages it
 depends on, raw input hashes, the code version). A stage is
 
 - ``done``: its manifest's key is what the current config and code give;
@@ -21,16 +21,25 @@ run recorded in its manifests (``run.config``, relative to ``manifests/``,
 with the run's ``--set`` overrides). Without either, done stages are shown as
 ``done`` unchecked. It also lists ``DIR/run/predictions`` and
 ``DIR/run/diagnostics`` (method, variant, rows).
+
+A running stage shows how long it has been running (from its ``.started``
+file) and the run's start separately. A ``satp assess`` out folder (with
+``assess.json``) is shown as its steps (:func:`assess_status`), not as a
+pipeline whose stages were never run.
 """
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Any
 
 from satp.contracts.layout import OutLayout, RunLayout
 from satp.contracts.paths import resolve_recorded
 from satp.io import read_json
+from satp.locks import holder_if_locked
+from satp.pipeline.config import PIPELINE_DIR, find_config, load_config, read_config
+from satp.pipeline.stages import STAGES, Ctx, stage_key
 
 STATES = ("done", "stale", "failed", "running", "interrupted", "disabled", "not run")
 
@@ -54,8 +63,6 @@ def _recorded_run(man: Path) -> dict | None:
 
 
 def _config(man: Path, config: str | Path | None, overrides: list[str] | None) -> tuple[Path | None, list[str], str]:
-    from satp.pipeline.runner import PIPELINE_DIR, find_config
-
     if config is not None:
         return find_config(config), list(overrides or []), "given"
     rec = _recorded_run(man)
@@ -97,6 +104,48 @@ def _why(done: dict, want: dict) -> str:
     return "; ".join(what) or "its key changed"
 
 
+def _running(started: Path, lock: dict) -> str:
+    """'for 3 min 12 s (since 14:02:11), by pid N': the stage's own start (its .started file), not the run's."""
+    try:
+        t0 = started.stat().st_mtime
+    except OSError:
+        return f"by pid {lock.get('pid', '?')} (run since {lock.get('since', '?')})"
+    secs = max(0.0, time.time() - t0)
+    took = f"{int(secs // 60)} min {int(secs % 60)} s" if secs >= 60 else f"{secs:.0f} s"
+    return (f"for {took} (since {time.strftime('%H:%M:%S', time.localtime(t0))}), by pid {lock.get('pid', '?')} "
+            f"(run since {lock.get('since', '?')})")
+
+
+def assess_status(out: str | Path) -> dict:
+    """The steps of a ``satp assess`` out folder (OUT/assess.json: its last call) and the methods it holds.
+
+    Each step is ``done`` (with its seconds; ``skipped``: up to date in that call), ``disabled`` (the
+    trained run has no such method), ``failed`` or ``not run`` (after a failed step). The trained run's
+    checkpoints are not re-hashed here: a new ``satp assess`` does that and skips what is up to date.
+    """
+    out = Path(out)
+    rec = read_json(OutLayout(out).assess_json)
+    man = OutLayout(out).manifests
+    steps = []
+    for name, state in rec.get("status", {}).items():
+        secs = rec.get("seconds", {}).get(name)
+        if state in ("ran", "skipped") and (man / f"{name}.json").exists():
+            took = f"{secs:.1f} s" if state == "ran" and isinstance(secs, (int, float)) else "up to date in that call"
+            steps.append({"stage": name, "state": "done", "detail": took})
+        elif state == "failed":
+            steps.append({"stage": name, "state": "failed", "detail": "failed in the last call (see assess.log)"})
+        elif state == "disabled":
+            steps.append({"stage": name, "state": "disabled", "detail": "the trained run has no such method"})
+        else:
+            steps.append({"stage": name, "state": "not run", "detail": ""})
+    run = OutLayout(out).run
+    return {"out": str(out), "kind": "assess", "config": None,
+            "config_source": f"satp assess of {rec.get('trained_run', '?')} on {rec.get('raw', '?')} "
+                              f"({rec.get('dataset', '?')})",
+            "overrides": [], "lock": holder_if_locked(out), "stages": steps,
+            "predictions": _outputs(RunLayout(run).predictions), "diagnostics": _outputs(RunLayout(run).diagnostics)}
+
+
 def status(out: str | Path, config: str | Path | None = None, overrides: list[str] | None = None) -> dict:
     """The state of every stage of the pipeline out folder ``out``, and the methods and variants it holds.
 
@@ -104,17 +153,21 @@ def status(out: str | Path, config: str | Path | None = None, overrides: list[st
     "state", "detail"}], "predictions": [{"method", "variant", "rows", "file"}], "diagnostics": [...]}.
     Raises FileNotFoundError when ``out`` is no pipeline out folder.
     """
-    from satp.locks import holder_if_locked
-    from satp.pipeline.runner import STAGES, Ctx, _stage_key, load_config
-
     out = Path(out)
     man = OutLayout(out).manifests
     run = out / "run"
+    if OutLayout(out).assess_json.exists() and config is None:
+        return assess_status(out)
     if not man.is_dir():
         raise FileNotFoundError(f"{man}: missing; {out} is no pipeline out folder "
                                 f"(run `satp run CONFIG --out {out}` first)")
     cfg_path, ovr, source = _config(man, config, overrides)
-    cfg = load_config(cfg_path, ovr) if cfg_path is not None else None
+    if cfg_path is None:
+        cfg = None
+    elif source == "given":  # checked as `satp run` would check it
+        cfg = load_config(cfg_path, ovr)
+    else:  # the run checked it when it ran; read only (checking it would import every stage function, torch too)
+        cfg = read_config(cfg_path, ovr)[1]
     ctx = None
     if cfg is not None:
         run_cfg = cfg.get("run", {})
@@ -131,7 +184,7 @@ def status(out: str | Path, config: str | Path | None = None, overrides: list[st
             if not st.enabled(ctx):
                 stages.append({"stage": st.name, "state": "disabled", "detail": "not enabled by the config"})
                 continue
-            want = _stage_key(ctx, st, keys)
+            want = stage_key(ctx, st, keys)
             expected = keys[st.name] = want["key"]
         again = "" if expected is None or started is None else (
             "; the next run resumes it" if (started or {}).get("key") == expected
@@ -140,8 +193,7 @@ def status(out: str | Path, config: str | Path | None = None, overrides: list[st
             state, detail = "failed", f"{failed.get('error', '?')}{again}"
         elif started is not None:
             if lock is not None:
-                who = f"pid {lock.get('pid', '?')} since {lock.get('since', '?')}" if lock else "another process"
-                state, detail = "running", f"by {who}"
+                state, detail = "running", _running(man / f"{st.name}.started", lock)
             else:
                 state, detail = "interrupted", f"begun, not finished, nobody running{again}"
         elif done is not None:
@@ -156,15 +208,18 @@ def status(out: str | Path, config: str | Path | None = None, overrides: list[st
         else:
             state, detail = "not run", ""
         stages.append({"stage": st.name, "state": state, "detail": detail})
-    return {"out": str(out), "config": str(cfg_path) if cfg_path else None, "config_source": source,
+    return {"out": str(out), "kind": "pipeline", "config": str(cfg_path) if cfg_path else None, "config_source": source,
             "overrides": ovr, "lock": lock, "stages": stages,
             "predictions": _outputs(RunLayout(run).predictions), "diagnostics": _outputs(RunLayout(run).diagnostics)}
 
 
 def format_status(st: dict) -> str:
     """The text ``satp status`` prints."""
-    lines = [f"{st['out']}: config {st['config'] or '-'} ({st['config_source']})"
-             + (f", --set {' '.join(st['overrides'])}" if st["overrides"] else "")]
+    if st.get("kind") == "assess":
+        lines = [f"{st['out']}: an assessment: {st['config_source']}; the steps of its last call:"]
+    else:
+        lines = [f"{st['out']}: config {st['config'] or '-'} ({st['config_source']})"
+                 + (f", --set {' '.join(st['overrides'])}" if st["overrides"] else "")]
     if st["lock"] is not None:
         lines.append(f"being written by pid {st['lock'].get('pid', '?')} (since {st['lock'].get('since', '?')})")
     w = max(len(s["stage"]) for s in st["stages"]) if st["stages"] else 5
@@ -177,4 +232,4 @@ def format_status(st: dict) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["status", "format_status", "STATES"]
+__all__ = ["status", "assess_status", "format_status", "STATES"]

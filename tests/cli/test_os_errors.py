@@ -99,7 +99,7 @@ def test_symlink_loops_in_an_interaction_folder(raw, tmp_path):
     (rt / "A").symlink_to("B")  # two links naming each other
     (rt / "B").symlink_to("A")
     (rt / SCEN / "up").symlink_to("../..")
-    res = _satp("ingest", "interaction", src, "--out", tmp_path / "ok")
+    res = _satp("ingest", "interaction", src, "--out", tmp_path / "ok", "--json")
     assert res.returncode == 0, res.stderr  # folder loops are not followed
     assert json.loads(res.stdout)["records"] == 1
     # a track file that is a link loop: one line naming it and the cause

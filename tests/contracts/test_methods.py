@@ -32,3 +32,12 @@ def test_parse_variant_reads_the_seed():
 def test_negative_seed_is_refused():
     with pytest.raises(ValueError, match="seed -1"):
         with_seed("default", -1)
+
+
+def test_baseline_names_are_the_registry_s():
+    """The torch-free list of baselines (pipeline stages, status, CLI help) is the registry's, in its order."""
+    from satp.contracts.methods import BASELINE_DIAGNOSTICS
+    from satp.stages.baselines import REGISTRY
+
+    assert list(BASELINE_DIAGNOSTICS) == list(REGISTRY)
+    assert BASELINE_DIAGNOSTICS == {n: b.diagnostics for n, b in REGISTRY.items()}

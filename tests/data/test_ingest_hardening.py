@@ -426,7 +426,7 @@ def test_unusable_scenario_skipped_reported_and_said(tmp_path, capsys):
 
 def test_strict_flag_cli_and_fatal_exit_code(tmp_path):
     raw = _two_scenarios(tmp_path)
-    res = CliRunner().invoke(app, ["ingest", "interaction", str(raw), "--out", str(tmp_path / "d1")])
+    res = CliRunner().invoke(app, ["ingest", "interaction", str(raw), "--out", str(tmp_path / "d1"), "--json"])
     assert res.exit_code == 0 and json.loads(res.stdout)["records_skipped"] == ["BAD_000"]
     assert "BAD_000 skipped" in res.stderr
     res = CliRunner().invoke(app, ["ingest", "interaction", str(raw), "--out", str(tmp_path / "d2"), "--strict"])

@@ -21,9 +21,17 @@ def test_record_fractions_with_calib():
     recs = [("sind", f"r{i:02d}") for i in range(10)]
     a = SplitSpec(fractions={"train": 0.5, "val": 0.1, "calib": 0.2, "test": 0.2}).assign(recs)
     assert [a[r] for r in recs] == ["train"] * 5 + ["val"] + ["calib"] * 2 + ["test"] * 2
-    # the default has no calib split, so existing assignments do not move
+    # the default 0.6 / 0.1 / 0.1 / 0.2 gives every split a record (satp synth sind's default of 10 records)
     d = SplitSpec().assign(recs)
-    assert [d[r] for r in recs] == ["train"] * 6 + ["val"] + ["test"] * 3
+    assert [d[r] for r in recs] == ["train"] * 6 + ["val"] + ["calib"] + ["test"] * 2
+
+
+@pytest.mark.parametrize("n,counts", [(4, (1, 1, 1, 1)), (5, (2, 1, 1, 1)), (8, (4, 1, 1, 2)), (23, (14, 2, 2, 5))])
+def test_default_fractions_give_every_split_a_record_when_there_are_enough(n, counts):
+    recs = [("sind", f"r{i:02d}") for i in range(n)]
+    a = list(SplitSpec().assign(recs).values())
+    assert tuple(a.count(s) for s in ("train", "val", "calib", "test")) == counts
+    assert a == sorted(a, key=["train", "val", "calib", "test"].index)  # still cut in record order
 
 
 def test_records_calib_from_toml(tmp_path):
@@ -49,7 +57,7 @@ def test_unknown_record_in_splits_file_fails_build_windows(tmp_path):
 
 
 def test_empty_val_split_refused_naming_fractions_and_records(tmp_path):
-    for r in range(3):  # 3 records, default 0.6 / 0.1 / 0.3: 2 train, 0 val, 1 test
+    for r in range(3):  # 3 records, default 0.6 / 0.1 / 0.1 / 0.2: too few for 4 splits: 2 train, 0 val, 1 test
         write_record(tmp_path, random_record(np.random.default_rng(r), 4, 20, record=f"r{r}"), record=f"r{r}")
     with pytest.raises(ValueError) as e:
         build_windows(tmp_path)

@@ -204,12 +204,13 @@ def test_split_rule_paper_and_overrides():
     recs = [("sind", f"rec{i:02d}") for i in range(23)] + [("interaction", "VA_000"), ("interaction", "VA_001")]
     a = SplitSpec().assign(recs)
     sind = [a[r] for r in recs[:23]]
-    assert sind.count("train") == 14 and sind.count("val") == 2 and sind.count("test") == 7
-    assert sind[:14] == ["train"] * 14 and sind[-7:] == ["test"] * 7  # sorted records, in order
+    # the paper's 16 train+val records and 7 held out (2 of them calib, for satp calibrate)
+    assert sind.count("train") == 14 and sind.count("val") == 2 and sind.count("calib") == 2 and sind.count("test") == 5
+    assert sind == ["train"] * 14 + ["val"] * 2 + ["calib"] * 2 + ["test"] * 5  # sorted records, in order
     assert a[("interaction", "VA_000")] == a[("interaction", "VA_001")] == "test"
     b = SplitSpec.from_obj({"records": {"rec22": "train", "sind/rec00": "test"}, "test_only": []}).assign(recs)
     assert b[("sind", "rec22")] == "train" and b[("sind", "rec00")] == "test"
-    assert b[("interaction", "VA_000")] == "train"  # 2 records: round(0.6) test -> 1 test, 0 val, 1 train
+    assert b[("interaction", "VA_000")] == "train"  # 2 records: round(0.4) = 0 test, too few for 4 splits
     per_ds = SplitSpec(fractions={"sind": {"train": 0.5, "test": 0.5}}).assign(recs[:4])
     assert list(per_ds.values()) == ["train", "train", "test", "test"]
     with pytest.raises(ValueError, match="sum to 1"):

@@ -89,9 +89,9 @@ def raws(tmp_path_factory):
 def test_second_ingest_exits_2_naming_the_first_and_first_stays_intact(tmp_path, raws):
     big, small = raws
     data, flag = tmp_path / "data", tmp_path / "paused"
-    first = _paused(_cli("ingest", "sind", big, "--out", data), flag)
+    first = _paused(_cli("ingest", "sind", big, "--out", data, "--json"), flag)
     try:
-        second = subprocess.run(_cli("ingest", "sind", small, "--out", data), env=_env(),
+        second = subprocess.run(_cli("ingest", "sind", small, "--out", data, "--json"), env=_env(),
                                 capture_output=True, text=True, timeout=120)
         assert second.returncode == 2, second.stderr
         lines = second.stderr.strip().splitlines()
@@ -116,7 +116,7 @@ def test_second_ingest_exits_2_naming_the_first_and_first_stays_intact(tmp_path,
 def test_second_ingest_with_wait_runs_after_the_first(tmp_path, raws):
     big, small = raws
     data, flag = tmp_path / "data", tmp_path / "paused"
-    first = _paused(_cli("ingest", "sind", big, "--out", data), flag)
+    first = _paused(_cli("ingest", "sind", big, "--out", data, "--json"), flag)
     threading.Timer(1.5, lambda: flag.unlink(missing_ok=True)).start()
     t0 = time.time()
     res = ingest_sind(small, data, wait=120)  # blocks until the first one has finished
@@ -132,14 +132,14 @@ def test_lock_of_a_killed_process_is_taken_over(tmp_path, raws):
     data, flag = tmp_path / "data", tmp_path / "paused"
     ingest_sind(small, data)
     before = _accounting(data)
-    first = _paused(_cli("ingest", "sind", big, "--out", data), flag)
+    first = _paused(_cli("ingest", "sind", big, "--out", data, "--json"), flag)
     first.send_signal(signal.SIGKILL)
     first.wait()
     flag.unlink(missing_ok=True)
     assert read_holder(data)["pid"] == first.pid  # left behind, pid no longer alive
     assert not locks.pid_alive(first.pid)
     assert _accounting(data) == before  # killed before its commit: the old state
-    res = subprocess.run(_cli("ingest", "sind", big, "--out", data), env=_env(), capture_output=True, text=True,
+    res = subprocess.run(_cli("ingest", "sind", big, "--out", data, "--json"), env=_env(), capture_output=True, text=True,
                          timeout=120)
     assert res.returncode == 0, res.stderr
     assert f"took over the lock of pid {first.pid}" in res.stderr

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from satp.pipeline import config
 from satp.pipeline import runner as pipeline
 from satp.pipeline.runner import ConfigError, run_pipeline
 
@@ -60,7 +61,7 @@ def stubbed(monkeypatch):
 
     for st in pipeline.STAGES:
         monkeypatch.setattr(st, "run", make(st))
-    monkeypatch.setattr(pipeline, "_targets", lambda: {})
+    monkeypatch.setattr(config, "_targets", lambda: {})
     return ran, crash
 
 

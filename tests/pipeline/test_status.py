@@ -18,6 +18,7 @@ import polars as pl
 import pytest
 from typer.testing import CliRunner
 
+from satp.pipeline import config
 from satp.pipeline import runner as pipeline
 from satp.cli import app
 from satp.locks import folder_lock
@@ -44,7 +45,7 @@ def stubbed(monkeypatch):
 
     for st in pipeline.STAGES:
         monkeypatch.setattr(st, "run", make(st))
-    monkeypatch.setattr(pipeline, "_targets", lambda: {})
+    monkeypatch.setattr(config, "_targets", lambda: {})
     return crash
 
 

@@ -47,7 +47,7 @@ from satp.data.ingest.sind import SindAdapter
 from satp.data.ingest.stage import TABLES, Stage
 from satp.data.ingest.stage import write_partition
 from satp.io import code_version, file_hash, make_manifest, manifest_matches
-from satp.locks import data_folder
+from satp.data.lock import data_folder
 from satp.parallel import check_backend, is_serial, map_records
 
 __all__ = ["IngestError", "ingest_sind", "ingest_interaction", "run_ingest", "SindAdapter", "InteractionAdapter"]

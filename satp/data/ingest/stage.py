@@ -65,7 +65,7 @@ def recover(data_dir: str | Path) -> list[str]:
     """Finish every ingest commit a killed process left half done (replay its journal), then remove the
     staging folders killed runs left; return the datasets whose commit was finished.
 
-    Call it holding the data folder's lock (:func:`satp.locks.data_folder`), before reading or writing
+    Call it holding the data folder's lock (:func:`satp.data.lock.data_folder`), before reading or writing
     the tables: a staging folder without a journal then belongs to no live process.
     """
     data_dir = Path(data_dir)

@@ -1,0 +1,100 @@
+"""Start-up of the ``satp`` command (issue 31): ``satp --help``, ``satp query`` and ``satp status``
+import no heavy library they do not use. A behaviour test (which modules get imported, read from
+``sys.modules`` of a fresh interpreter), not a timing test.
+"""
+
+from __future__ import annotations
+
+import inspect
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+HEAVY = ("torch", "matplotlib", "sklearn", "polars", "scipy")
+
+
+def _loaded(code: str) -> dict[str, bool]:
+    """Which of HEAVY (and pyarrow, pydantic, duckdb) a fresh interpreter has imported after ``code``."""
+    probe = ("import sys, json\n" + code + "\n"
+             f"print(json.dumps({{m: m in sys.modules for m in {HEAVY + ('pyarrow', 'pydantic', 'duckdb')!r}}}))")
+    out = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=120,
+                         env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_importing_the_cli_loads_no_heavy_library():
+    got = _loaded("import satp.cli")
+    assert not any(got[m] for m in HEAVY), got
+    assert not got["pyarrow"] and not got["pydantic"] and not got["duckdb"], got  # not even these
+
+
+def test_help_loads_no_heavy_library():
+    got = _loaded("from satp.cli import app\n"
+                  "from typer.testing import CliRunner\n"
+                  "r = CliRunner().invoke(app, ['--help'])\n"
+                  "assert r.exit_code == 0 and 'build-windows' in r.output, r.output")
+    assert not any(got[m] for m in HEAVY), got
+
+
+def test_the_modules_query_and_status_need_load_no_torch():
+    got = _loaded("import satp.cli, satp.query, satp.pipeline.status")
+    assert not any(got[m] for m in HEAVY), got
+
+
+def test_status_of_a_pipeline_folder_loads_no_torch(tmp_path):
+    """`satp status DIR` on a folder whose manifests record a config: read without importing a stage function."""
+    man = tmp_path / "out" / "manifests"
+    man.mkdir(parents=True)
+    cfg = ROOT / "pipeline" / "smoke.toml"
+    (man / "synth.json").write_text(json.dumps({"stage": "synth", "key": "x", "run": {"config": str(cfg), "overrides": []}}))
+    got = _loaded("from satp.cli import app\n"
+                  "from typer.testing import CliRunner\n"
+                  f"r = CliRunner().invoke(app, ['status', {str(tmp_path / 'out')!r}])\n"
+                  "assert r.exit_code == 0, r.output\n"
+                  "assert 'stale' in r.output and 'smoke.toml' in r.output, r.output")
+    assert not any(got[m] for m in HEAVY), got
+
+
+def test_query_loads_no_torch(tmp_path):
+    import polars as pl
+
+    run = tmp_path / "run"
+    (run / "predictions").mkdir(parents=True)
+    pl.DataFrame({"method": ["predictor"], "fde": [1.5]}).write_parquet(run / "predictions" / "predictor__default.parquet")
+    got = _loaded("from satp.cli import app\n"
+                  "from typer.testing import CliRunner\n"
+                  f"r = CliRunner().invoke(app, ['query', {str(run)!r}, 'SELECT count(*) AS n FROM predictions'])\n"
+                  "assert r.exit_code == 0 and '(1 rows)' in r.output, r.output")
+    assert not got["torch"] and not got["matplotlib"] and not got["sklearn"], got
+
+
+def test_build_windows_defaults_are_the_library_s():
+    """The CLI spells build_windows's defaults (so start-up imports no torch); they must stay equal."""
+    from typer.main import get_command
+
+    from satp.cli import app
+    from satp.data.windows import build_windows
+
+    cmd = get_command(app).commands["build-windows"]
+    lib = inspect.signature(build_windows).parameters
+    for p in cmd.params:
+        if p.name in lib and p.name not in ("splits", "require_splits") and lib[p.name].default is not inspect.Parameter.empty:
+            assert p.default == lib[p.name].default, p.name
+
+
+@pytest.mark.parametrize("args", [["calibrate", "--bogus", "x"], ["calibrate"], ["train", "sa"],
+                                  ["run", "smoke", "--until"], ["train", "baseline", "nope", "d", "--run", "r"],
+                                  ["replay", "r"], ["query", "."], ["ingest", "sind", "x"]])
+def test_usage_errors_are_one_line_exit_2(args):
+    out = subprocess.run([sys.executable, "-m", "satp", *args], cwd=ROOT, capture_output=True, text=True, timeout=120,
+                         env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin", "COLUMNS": "80"})
+    assert out.returncode == 2, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), out.stderr
+    assert "╭" not in out.stderr and "Usage:" not in out.stderr
+    assert "--help" in lines[0]  # says where to look
