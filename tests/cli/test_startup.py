@@ -98,3 +98,14 @@ def test_usage_errors_are_one_line_exit_2(args):
     assert len(lines) == 1 and lines[0].startswith("error: "), out.stderr
     assert "╭" not in out.stderr and "Usage:" not in out.stderr
     assert "--help" in lines[0]  # says where to look
+
+
+def test_shell_completion_is_offered():
+    from typer.testing import CliRunner
+
+    from satp.cli import app
+
+    res = CliRunner().invoke(app, ["--show-completion", "bash"], prog_name="satp")
+    assert res.exit_code == 0, res.output
+    assert "_SATP_COMPLETE=complete_bash" in res.output and "complete " in res.output
+    assert "--install-completion" in CliRunner().invoke(app, ["--help"], prog_name="satp").output

@@ -102,7 +102,7 @@ def test_next_ingest_finishes_a_half_done_commit_by_itself(states, tmp_path):
                           env=env, capture_output=True, text=True, timeout=180)
     assert proc.returncode == -9
     res = subprocess.run([sys.executable, "-m", "satp.cli", "ingest", "interaction",
-                          str(states["root"] / "raw_interaction"), "--out", str(data)],
+                          str(states["root"] / "raw_interaction"), "--out", str(data), "--json"],
                          env={**os.environ, "OMP_NUM_THREADS": "1"}, capture_output=True, text=True, timeout=180)
     assert res.returncode == 0, res.stderr
     assert json.loads(res.stdout)["skipped"] is True  # interaction unchanged
