@@ -133,12 +133,19 @@ def _agents(fake) -> pl.DataFrame:
 
 def test_docs_queries_run_and_are_right(fake):
     qs = _doc_queries()
-    assert len(qs) == 4
-    top, per_record, by_group, table1 = (json.loads(query(fake, q, "json")) for q in qs)
+    assert len(qs) == 5
+    top, per_track, per_record, by_group, table1 = (json.loads(query(fake, q, "json")) for q in qs)
     a = _agents(fake).sort("fde", "sample_id", "slot", descending=[True, False, False]).head(20)
     assert len(top) == 20
     assert [(r["sample_id"], r["slot"]) for r in top] == list(zip(a["sample_id"], a["slot"]))
     np.testing.assert_allclose([r["est_fde_m"] for r in top], a["score_fde"].round(3).to_numpy())
+    # one row per track: its worst window (the first query repeats a track's neighbouring windows)
+    w = (_agents(fake).sort("fde", "sample_id", descending=[True, False])
+         .unique(["dataset", "record", "track_id"], keep="first", maintain_order=True)
+         .sort(["fde", "dataset", "record", "track_id"], descending=[True, False, False, False]).head(20))
+    assert [(r["dataset"], r["record"], r["track_id"], r["sample_id"]) for r in per_track] == \
+        list(zip(w["dataset"], w["record"], w["track_id"], w["sample_id"]))
+    assert len({(r["dataset"], r["record"], r["track_id"]) for r in per_track}) == len(per_track)
     # SAS per record in SQL == satp.eval.metrics.sas
     ag = _agents(fake)
     assert len(per_record) == ag["record"].n_unique()
@@ -166,7 +173,7 @@ def test_sql_sas_handles_tied_scores(tmp_path):
     rng = np.random.default_rng(3)
     e = rng.gamma(2.0, 1.0, 200)
     s = np.where(rng.random(200) < 0.4, 0.0, np.round(e + rng.normal(0, 1, 200), 1))
-    sql = _doc_queries()[1]
+    sql = _doc_queries()[2]
     body = sql.split("),\nt AS", 1)[1]
     con = duckdb.connect()
     con.register("a0", pl.DataFrame({"dataset": "x", "record": "r", "e": e, "s": s}).to_arrow())
