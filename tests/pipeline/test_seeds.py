@@ -8,7 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from satp.pipeline import runner as R
+from satp.pipeline import runner
+from satp.pipeline import stages as R
 from satp.stages import baselines as B
 from satp.stages import sa as S
 
@@ -70,7 +71,7 @@ def test_seeds_are_validated(tmp_path, table, text):
     p = tmp_path / "c.toml"
     p.write_text(table)
     if text is None:
-        R.validate_config(p, tomllib.loads(table))
+        runner.validate_config(p, tomllib.loads(table))
     else:
-        with pytest.raises(R.ConfigError, match=text):
-            R.validate_config(p, tomllib.loads(table))
+        with pytest.raises(runner.ConfigError, match=text):
+            runner.validate_config(p, tomllib.loads(table))
