@@ -19,7 +19,7 @@ def report(
     """Write a self-contained HTML report (verdict, Tables I-VI beside the paper's, figures, efficiency) and/or
     the results as Markdown.
 
-    Example: satp report runs/demo/run --out reports/demo --markdown docs/results.md
+    Example: satp report runs/run --out runs/report (add --markdown results.md for the Markdown results)
     """
     if out is None and markdown is None:
         raise ValueError("give --out DIR (HTML report) and/or --markdown FILE")
