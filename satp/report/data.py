@@ -31,7 +31,7 @@ DISPLAY = {
     "floor_accel": "Floor: last-step acceleration (no learning, beyond the paper)",
     "floor_path": "Floor: predicted path length (no learning, beyond the paper)",
     "floor_fitted": "Floor: gradient-boosted kinematic regression (beyond the paper)",
-    "floor_gbt": "Floor: gradient-boosted full-history, neighbour and path regression, L1 (beyond the paper)",
+    "floor_gbt": "Floor: gradient-boosted trees, L1, on full-history kinematics, neighbours and the predicted path (beyond the paper)",
 }
 #: Row order of Table I (others follow alphabetically).
 METHOD_ORDER = ("mu_nmap", "mu_entropy", "mc_dropout", "ensemble", "ae", "sa", "joint",

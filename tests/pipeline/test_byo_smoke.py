@@ -10,6 +10,8 @@ import re
 from pathlib import Path
 
 import polars as pl
+
+from satp.stages.floors import FLOORS
 import pytest
 from typer.testing import CliRunner
 
@@ -31,7 +33,8 @@ def test_the_config_form_assessed_a_python_predictor_like_the_builtin_one(smoke)
     sub = RunLayout(out / "run").imported("cv_python")
     m = pl.read_parquet(RunLayout(sub).metrics)
     t1 = m.filter(pl.col("paper_table") == "I")
-    assert set(t1["method"]) == {"sa", "floor_speed", "floor_accel", "floor_path", "floor_fitted"}
+    # every floor (the strongest, floor_gbt, included) is the bar for an imported predictor too
+    assert set(t1["method"]) == {"sa", *FLOORS}
     assert set(t1["dataset"]) == {"sind", "interaction"}
     for t in ("bounds", "coverage", "alarms", "slices"):
         df = pl.read_parquet(sub / f"{t}.parquet")

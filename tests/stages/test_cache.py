@@ -60,8 +60,9 @@ def test_cache_equals_fresh_forward_pass(run):
     np.testing.assert_allclose(cache.array("gt"), gt, rtol=0, atol=1e-5)
     hist = np.asarray(store.array("hist_xy"))[s, :, :, v].transpose(0, 2, 1) - last[:, None]
     np.testing.assert_allclose(cache.array("hist"), hist, rtol=0, atol=1e-5)
+    # float32 values of up to ~20 m: one ulp is 1.9e-6 m there, so the bound is relative (a few ulps)
     np.testing.assert_allclose(cache.array("err"), np.linalg.norm(cache.array("pred") - cache.array("gt"), axis=-1),
-                               rtol=0, atol=1e-6)
+                               rtol=5e-7, atol=1e-6)
     row = CacheDataset(cache, split="test")[0]
     assert row["graph_features"].shape == (6, 64) and row["pred"].shape == (6, 2)
 
