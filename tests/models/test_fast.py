@@ -61,6 +61,16 @@ def test_plan_features_equal_the_encoder(B, n):
     assert err_plan < 1e-6
 
 
+def _assert_within_1e5_m_of_float64(outs: torch.Tensor, exact: torch.Tensor) -> None:
+    """outs, exact (4, N, T, 2): three predictor decoders (their mean trajectory, m) and the SA decoder."""
+    assert outs.shape == exact.shape == (4, 30, 6, 2)
+    err_traj = (outs[:3].mean(0).cumsum(1).double() - exact[:3].mean(0).cumsum(1)).abs().max()
+    err_sa = (outs[3].double() - exact[3]).abs().max()
+    print(f"error vs float64: trajectory {err_traj:.2e} m, SA decoder {err_sa:.2e}")
+    assert err_traj < 1e-5
+    assert err_sa < 1e-5
+
+
 def test_plan_decoding_matches_float64_to_1e5_m_and_the_sa_module_fuses():
     """The plan's stacked decoders (three predictor decoders + the SA module's) against the same decoders in
     float64, fed the plan's own features at a trained predictor's scale (|feature| <= 20).
@@ -81,12 +91,7 @@ def test_plan_decoding_matches_float64_to_1e5_m_and_the_sa_module_fuses():
         last = m.pack(x[:, :2, -1:], idx)
         outs = plan.decode(torch.stack([feat] * 4), torch.stack([last] * 4))
         exact = fused_seq2seq(decoders64, torch.stack([feat.double()] * 4), torch.stack([last.double()] * 4), 6)
-    assert outs.shape == (4, 30, 6, 2)
-    err_traj = (outs[:3].mean(0).cumsum(1).double() - exact[:3].mean(0).cumsum(1)).abs().max()
-    err_sa = (outs[3].double() - exact[3]).abs().max()
-    print(f"error vs float64: trajectory {err_traj:.2e} m, SA decoder {err_sa:.2e}")
-    assert err_traj < 1e-5
-    assert err_sa < 1e-5
+    _assert_within_1e5_m_of_float64(outs, exact)
 
 
 def test_lean_gru_step_is_the_gru_step():
@@ -122,9 +127,4 @@ def test_shared_decoding_folds_the_sa_normalisation():
         f64 = feat.double()
         xs = torch.stack([f64] * 3 + [(f64 - sa.feat_mean.double()) / sa.feat_std.double()])
         exact = fused_seq2seq(decoders64, xs, lasts.double(), 6)
-    assert outs.shape == (4, 30, 6, 2)
-    err_traj = (outs[:3].mean(0).cumsum(1).double() - exact[:3].mean(0).cumsum(1)).abs().max()
-    err_sa = (outs[3].double() - exact[3]).abs().max()
-    print(f"error vs float64: trajectory {err_traj:.2e} m, SA decoder {err_sa:.2e}")
-    assert err_traj < 1e-5
-    assert err_sa < 1e-5
+    _assert_within_1e5_m_of_float64(outs, exact)
