@@ -151,6 +151,18 @@ def _under_item(h: Headline) -> tuple[str, str]:
             "SAS says little.", ANCHORS["budget"])
 
 
+def _cells(t: pl.DataFrame, method: str, base: str, splits) -> tuple[list[str], int]:
+    """One headline row's cells (ADE, FDE per (dataset, split), mean [min-max] or '-') and its seed count."""
+    cells, n = [], 1
+    for ds, sp in splits:
+        for kind in ("ade", "fde"):
+            r = t.filter((pl.col("method") == method) & (pl.col("base") == base) & (pl.col("dataset") == ds)
+                         & (pl.col("split") == sp) & (pl.col("error_kind") == kind))
+            cells.append(spread(r.row(0, named=True)) if r.height else "-")
+            n = max(n, int(r["n_seeds"].max()) if r.height else 1)
+    return cells, n
+
+
 def headline_tables(h: Headline) -> list[Table]:
     """The trajectories table (predictor and constant velocity, ADE / FDE in m) and the SAS table (every
     diagnostic method: learned, baselines, floors; SAS ADE / FDE per test split; seeds; fewest optimiser steps)."""
@@ -163,15 +175,8 @@ def headline_tables(h: Headline) -> list[Table]:
         keys = sorted(t.select("method", "base").unique().rows(), key=lambda k: (k[0] != "predictor", k))
         rows = []
         for m, base in keys:
-            row = [label(m, base)]
-            n = 1
-            for ds, sp in splits:
-                for kind in ("ade", "fde"):
-                    r = t.filter((pl.col("method") == m) & (pl.col("base") == base) & (pl.col("dataset") == ds)
-                                 & (pl.col("split") == sp) & (pl.col("error_kind") == kind))
-                    row.append(spread(r.row(0, named=True)) if r.height else "-")
-                    n = max(n, int(r["n_seeds"].max()) if r.height else 1)
-            rows.append(row + [str(n)])
+            cells, n = _cells(t, m, base, splits)
+            rows.append([label(m, base), *cells, str(n)])
         out.append(Table("Trajectories: mean ADE / FDE (m, lower is better)", ANCHORS["trajectories"],
                          ["method"] + [f"{_ds(ds)} {k}" for ds, _ in splits for k in ("ADE", "FDE")] + ["seeds"],
                          rows, seed_note + "Test split, every target agent once."))
@@ -182,14 +187,8 @@ def headline_tables(h: Headline) -> list[Table]:
         rows, marked = [], []
         for m, base in keys:
             steps, under = steps_of(h.budgets, m, base)
-            row = [label(m, base), "floor (no deep learning)" if is_floor(m) else "learned"]
-            n = 1
-            for ds, sp in splits:
-                for kind in ("ade", "fde"):
-                    r = s.filter((pl.col("method") == m) & (pl.col("base") == base) & (pl.col("dataset") == ds)
-                                 & (pl.col("split") == sp) & (pl.col("error_kind") == kind))
-                    row.append(spread(r.row(0, named=True)) if r.height else "-")
-                    n = max(n, int(r["n_seeds"].max()) if r.height else 1)
+            cells, n = _cells(s, m, base, splits)
+            row = [label(m, base), "floor (no deep learning)" if is_floor(m) else "learned", *cells]
             row += [str(n), "-" if steps is None else f"{steps:,}" + (" (under-trained)" if under else "")]
             rows.append(row)
             marked.append(under)
