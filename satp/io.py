@@ -123,14 +123,15 @@ def read_json(path: str | os.PathLike) -> Any:
 
 def write_parquet(
     table: pa.Table, path: str | os.PathLike, metadata: dict[str, Any] | None = None,
-    use_dictionary: bool | list[str] = True,
+    use_dictionary: bool | list[str] = True, compression: str = "zstd",
 ) -> None:
     """Write an Arrow table atomically, with provenance in the key-value metadata.
 
     Deterministic: no timestamps are written, so the same table and metadata
     give byte-identical files. ``use_dictionary`` is passed to
     ``pyarrow.parquet.write_table`` (a list of column names limits dictionary
-    encoding to them, much faster for tables of noisy floats).
+    encoding to them, much faster for tables of noisy floats), and so is ``compression`` (``"lz4"``:
+    about a third less CPU than zstd for a third larger files).
     """
     import pyarrow.parquet as pq
 
@@ -139,7 +140,7 @@ def write_parquet(
         meta.update({k.encode(): json.dumps(v, sort_keys=True, default=str).encode() for k, v in metadata.items()})
     table = table.replace_schema_metadata(meta)
     with atomic_path(path) as tmp:
-        pq.write_table(table, tmp, compression="zstd", write_statistics=True, use_dictionary=use_dictionary)
+        pq.write_table(table, tmp, compression=compression, write_statistics=True, use_dictionary=use_dictionary)
 
 
 def read_parquet_metadata(path: str | os.PathLike) -> dict[str, Any]:

@@ -31,6 +31,7 @@ the tables, report and manifest are byte-identical to a serial ingest.
 
 from __future__ import annotations
 
+import itertools
 import os
 import re
 from concurrent.futures import ThreadPoolExecutor
@@ -211,12 +212,41 @@ def _ingest_record(adapter, rec: RawRecord, raw_dir: Path, hashes: dict, write, 
     return reps, info, None
 
 
+#: records read, checked and written at once by a serial ingest (threads: polars and pyarrow work outside the
+#: GIL, so while one record's partitions are written the next one is read); the output is the same
+READ_AHEAD = 2
+
+
 def _ingest_records(adapter, records: list[RawRecord], raw_dir: Path, hashes: dict, stage: Stage, strict: bool = False):
-    results = []
-    for rec in progress(records, desc=f"ingest {adapter.dataset}", unit="record", disable=len(records) < 2):
-        results.append(_ingest_record(adapter, rec, raw_dir, hashes, stage.write, strict, code_version()))
-        if results[-1][2] is None:
-            _tell(adapter.dataset, rec, results[-1][1]["tables"])
+    """Every record through :func:`_ingest_record` into ``stage``, ``READ_AHEAD`` at a time in threads; the
+    results (and ``stage.written``) in record order, so the output is that of one record after the other.
+    An error (strict, or fatal) is raised at its record, after the records before it; later ones are
+    cancelled."""
+    version = code_version()
+
+    def one(rec: RawRecord):
+        written: list[str] = []
+        res = _ingest_record(adapter, rec, raw_dir, hashes, lambda *a: written.append(stage.write(*a)), strict,
+                             version)
+        return res, written
+
+    results, written = [], []
+    with ThreadPoolExecutor(READ_AHEAD) as pool:
+        todo = iter(records)
+        futures = [pool.submit(one, rec) for rec in itertools.islice(todo, READ_AHEAD)]
+        try:
+            for rec in progress(records, desc=f"ingest {adapter.dataset}", unit="record", disable=len(records) < 2):
+                res, paths = futures.pop(0).result()
+                futures += [pool.submit(one, nxt) for nxt in itertools.islice(todo, 1)]
+                results.append(res)
+                written.extend(paths)
+                if res[2] is None:
+                    _tell(adapter.dataset, rec, res[1]["tables"])
+        except BaseException:
+            for f in futures:
+                f.cancel()
+            raise
+    stage.written[:] = written  # record order (the threads append as they finish)
     _tell_missing(adapter.dataset, records, results)
     return _merge_records(adapter, records, results)
 

@@ -211,11 +211,12 @@ def read_csv_checked(
 ) -> pl.DataFrame | None:
     """Read the ``dtypes`` columns present in ``path``, with a 1-based physical file line column.
 
-    Fast path: one typed read of every header column (the ``dtypes`` ones typed,
+    Fast path: one typed read of every column, the header with it (the ``dtypes`` ones typed,
     ``unused`` ones -- known columns the caller does not keep -- with their
     type, others as strings; all of them, so that a row with more fields than
     the header is caught).
-    If a cell does not parse, the file is first checked for what makes it
+    If that read fails, the header is read on its own and checked first (not UTF-8, required
+    columns); then, if a cell does not parse, the file is checked for what makes it
     unparseable (:func:`diagnose`: not UTF-8, more fields than the header, an
     unclosed or stray quote -> :class:`IngestError` naming the line and
     column), then re-read as strings and cast non-strictly, recording
@@ -224,7 +225,14 @@ def read_csv_checked(
     :func:`structure`). Returns None for an empty file. Raises
     :class:`IngestError` for a missing required column.
     """
-    header = read_header(path)
+    types = {**(unused or {}), **dtypes}
+    raw, err = _read_typed(path, types)  # one read: the header comes with it
+    if raw is None:  # unreadable as typed (or empty): check the header first, as the fallback read does
+        header = read_header(path)
+    else:
+        header = raw.columns
+        if any("\ufffd" in c for c in header):  # polars decodes the header lossily: say where the bad byte is
+            diagnose(path, header)
     if not header:
         rep.file_repairs.append("empty_file")
         return None
@@ -232,13 +240,10 @@ def read_csv_checked(
     rep.extra_columns = [c for c in header if c not in known]
     cols = [c for c in dtypes if c in header]
     _sniff(path, rep)
-    try:
-        types = {**(unused or {}), **dtypes}
-        raw = pl.read_csv(path, glob=False, infer_schema=False,
-                          schema_overrides={c: types.get(c, pl.String) for c in header})
+    if raw is not None:
         df = raw.select(cols).with_columns([pl.lit(False).alias(f"__invalid_{c}") for c in cols])
-    except pl.exceptions.ComputeError as e:
-        diagnose(path, header, e)
+    else:  # a cell that does not parse, or the file's structure: say where, else read leniently
+        diagnose(path, header, err)
         raw = _read_strings(path)
         df = _cast_lenient(raw, cols, dtypes)
     lines, reasons = structure(path, raw, header)
@@ -251,6 +256,19 @@ def read_csv_checked(
         df = df.select(LINE, pl.exclude(LINE))
     rep.rows_read = df.height
     return df
+
+
+def _read_typed(path: Path, types: dict[str, pl.DataType]) -> tuple[pl.DataFrame | None, Exception | None]:
+    """(the whole file, None): the ``types`` columns typed (names not in the header are ignored), every
+    other column a string; or (None, polars' error) when that read fails (a cell that does not parse, a
+    structural fault, no header at all): then the caller takes the careful path, header first, then the
+    diagnosis and a lenient read."""
+    if path.stat().st_size == 0:
+        return None, None
+    try:
+        return pl.read_csv(path, glob=False, infer_schema=False, schema_overrides=types), None
+    except (pl.exceptions.ComputeError, pl.exceptions.NoDataError) as e:
+        return None, e
 
 
 def _read_strings(path: Path) -> pl.DataFrame:

@@ -39,6 +39,7 @@ import os
 import shutil
 import time
 import uuid
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -51,6 +52,9 @@ from satp.io import read_json, write_json, write_parquet
 from satp.contracts.tables import partition_path
 
 TABLES = ("tracks", "vehicle_meta", "ped_meta", "traffic_lights", "recording_meta")
+#: Parquet codec of the ingested partitions: LZ4 (LZ4_RAW; polars, pyarrow and DuckDB read it) costs about
+#: two thirds of zstd's CPU when writing (the 68 INTERACTION recordings: 33 MB instead of 25 MB)
+COMPRESSION = "lz4"
 
 
 def to_arrow(df: pl.DataFrame, schema: pa.Schema) -> pa.Table:
@@ -59,6 +63,12 @@ def to_arrow(df: pl.DataFrame, schema: pa.Schema) -> pa.Table:
     if [f.type for f in a.schema] == schema.types:
         return pa.Table.from_arrays(a.columns, schema=schema)
     return a.cast(schema)
+
+
+@lru_cache(maxsize=None)
+def _arrow_schema(table: str) -> pa.Schema:
+    """The Arrow schema of ``table``'s partitions (its non-partition columns; built once per table)."""
+    return schemas.load(table).arrow_schema(exclude_partitions=True)
 
 
 def journal_path(data_dir: Path, dataset: str) -> Path:
@@ -206,11 +216,11 @@ def write_partition(root: Path, dataset: str, table: str, record: str, df: pl.Da
     :meth:`Stage.write`, and a worker process of a parallel ingest (:mod:`satp.parallel`; the
     parent collects the returned paths in record order).
     """
-    schema = schemas.load(table)
-    arrow = to_arrow(df, schema.arrow_schema(exclude_partitions=True))
+    arrow = to_arrow(df, _arrow_schema(table))
     path = partition_path(Path(root) / table, dataset=dataset, record=record)
     strings = [f.name for f in arrow.schema if pa.types.is_large_string(f.type) or pa.types.is_string(f.type)]
-    write_parquet(arrow, path, metadata={"satp_table": table, **metadata}, use_dictionary=strings)
+    write_parquet(arrow, path, metadata={"satp_table": table, **metadata}, use_dictionary=strings,
+                  compression=COMPRESSION)
     return str(path.relative_to(root))
 
 
@@ -228,9 +238,12 @@ class Stage:
         self.root = self.data_dir / f".{self.prefix}.tmp-{uuid.uuid4().hex[:8]}"
         self.written: list[str] = []
 
-    def write(self, table: str, record: str, df: pl.DataFrame, metadata: dict[str, Any]) -> None:
-        """Write one partition ``<table>/dataset=<d>/record=<r>/part-0.parquet`` into the stage."""
-        self.written.append(write_partition(self.root, self.dataset, table, record, df, metadata))
+    def write(self, table: str, record: str, df: pl.DataFrame, metadata: dict[str, Any]) -> str:
+        """Write one partition ``<table>/dataset=<d>/record=<r>/part-0.parquet`` into the stage; its path
+        relative to the stage is appended to ``written`` and returned."""
+        path = write_partition(self.root, self.dataset, table, record, df, metadata)
+        self.written.append(path)
+        return path
 
     def commit(self, files: dict[str, Any] | None = None) -> None:
         """Make the staged tables and ``files`` (name in DATA_DIR -> JSON object) current, at one point.

@@ -9,6 +9,7 @@ they are, never rounded). Plausibility bounds and time steps per dataset:
 
 from __future__ import annotations
 
+import numpy as np
 import polars as pl
 
 from satp.contracts import schemas
@@ -82,7 +83,7 @@ def canonical_tracks(df: pl.DataFrame, rep: FileReport, location: str, heading_c
     present = set(df.columns)
     df = ensure_columns(df, {**BASE_DTYPES, **{c: F64 for c in heading_cols}})
     df = apply_rejects(df, rep, [
-        ("missing_track_id", pl.col("track_id").is_null() | (pl.col("track_id").str.strip_chars() == "")),
+        ("missing_track_id", pl.col("track_id").is_null() | ~pl.col("track_id").str.contains(r"\S")),  # only spaces
         ("invalid_frame", pl.col("frame_id").is_null()),
         ("invalid_timestamp", ~finite("timestamp_ms")),
         ("invalid_xy", ~finite("x") | ~finite("y")),
@@ -127,7 +128,7 @@ def canonical_tracks(df: pl.DataFrame, rep: FileReport, location: str, heading_c
 def time_line(df: pl.DataFrame, nominal_ms: float) -> tuple[float, float, str]:
     """(step_ms, offset_ms, source) of a track file's own clock: timestamp_ms ~ offset + frame_id * step.
 
-    ``df``: rows with finite timestamps, frames ascending within each track. The step comes from the data:
+    ``df``: rows with finite timestamps, each track's rows together, frames ascending. The step comes from the data:
     (1) the median of the slopes (timestamp difference / frame difference) of the row pairs half a track
     apart (row i and row i + n/2 of a track of n rows): long baselines, so timestamp jitter hardly moves
     them, and a median, so a wild row moves it by at most two pairs (a Theil-Sen estimate on those
@@ -136,26 +137,49 @@ def time_line(df: pl.DataFrame, nominal_ms: float) -> tuple[float, float, str]:
     [0.5, 2] x the dataset's nominal one (too few rows, time running backwards) is not believed: then the
     nominal step is used (``source`` 'nominal', else 'data').
     """
-    f, ts = pl.col("frame_id").cast(F64), pl.col("timestamp_ms")
-    rows = df.select("track_id", f.alias("f"), ts.alias("ts"), pl.int_range(pl.len()).over("track_id").alias("i"),
-                     (pl.len().over("track_id") // 2).alias("lag"))
-    later = rows.select("track_id", "f", "ts", (pl.col("i") - pl.col("lag")).alias("i"))
-    pairs = rows.filter(pl.col("lag") > 0).join(later, on=["track_id", "i"], suffix="_b")
-    slopes = pairs.filter(pl.col("f_b") > pl.col("f")).select(
-        (pl.col("ts_b") - pl.col("ts")) / (pl.col("f_b") - pl.col("f"))).to_series()
-    step = float(slopes.median()) if slopes.len() else float("nan")
+    f = df["frame_id"].cast(F64).to_numpy()
+    ts = df["timestamp_ms"].to_numpy()
+    a, b = _half_track_pairs(df)
+    a, b = a[f[b] > f[a]], b[f[b] > f[a]]
+    slopes = (ts[b] - ts[a]) / (f[b] - f[a])
+    step = float(pl.Series(slopes).median()) if slopes.size else float("nan")
     if not (0.5 * nominal_ms <= step <= 2.0 * nominal_ms):
-        return nominal_ms, float(df.select((ts - f * nominal_ms).median()).item()), "nominal"
-    offset = float(df.select((ts - f * step).median()).item())
-    near = df.filter((ts - (offset + f * step)).abs() <= 0.25 * step)
-    if near.height >= 2 and near["frame_id"].n_unique() >= 2:
-        fx = near["frame_id"].cast(F64).to_numpy()
-        ty = near["timestamp_ms"].to_numpy()
+        return nominal_ms, float(pl.Series(ts - f * nominal_ms).median()), "nominal"
+    offset = float(pl.Series(ts - f * step).median())
+    near = np.abs(ts - (offset + f * step)) <= 0.25 * step
+    if near.sum() >= 2 and f[near].min() < f[near].max():
+        fx, ty = f[near], ts[near]
         fm, tm = fx.mean(), ty.mean()
-        b = float(((fx - fm) * (ty - tm)).sum() / ((fx - fm) ** 2).sum())
-        if 0.5 * nominal_ms <= b <= 2.0 * nominal_ms:
-            step, offset = b, float(tm - b * fm)
+        k = float(((fx - fm) * (ty - tm)).sum() / ((fx - fm) ** 2).sum())
+        if 0.5 * nominal_ms <= k <= 2.0 * nominal_ms:
+            step, offset = k, float(tm - k * fm)
     return step, offset, "data"
+
+
+def _half_track_pairs(df: pl.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    """Row indices (a, b) of the pairs half a track apart: row i and row i + n // 2 of each track of n >= 2
+    rows (``df``'s tracks contiguous: each track's rows together)."""
+    start = _track_starts(df)
+    n = np.diff(np.append(start, df.height))
+    track = np.repeat(np.arange(start.size), n)
+    lag = (n // 2)[track]
+    i = np.arange(df.height) - start[track]
+    a = np.flatnonzero((lag > 0) & (i + lag < n[track]))
+    return a, a + lag[a]
+
+
+def _track_starts(df: pl.DataFrame) -> np.ndarray:
+    """First row of each run of equal track ids of ``df`` (one per track when its tracks are contiguous)."""
+    tid = df["track_id"]
+    return np.flatnonzero((tid != tid.shift(1)).fill_null(True).to_numpy())
+
+
+def _track_runs(df: pl.DataFrame) -> pl.Series:
+    """The run number (0, 1, ...) of each row's run of equal track ids: a sorted integer key for windows
+    over contiguous tracks (cheaper than the string track id)."""
+    new = np.zeros(df.height, np.uint32)
+    new[_track_starts(df)[1:]] = 1
+    return pl.Series("__run", np.cumsum(new, dtype=np.uint32)).set_sorted()
 
 
 def reject_timestamps(df: pl.DataFrame, rep: FileReport, in_order: bool) -> pl.DataFrame:
@@ -180,10 +204,14 @@ def reject_timestamps(df: pl.DataFrame, rep: FileReport, in_order: bool) -> pl.D
     ts = pl.col("timestamp_ms")
     expected = offset + pl.col("frame_id").cast(F64) * step
     off = (ts - expected).abs() > b.step_tol * step
-    df = apply_rejects(df, rep, [("timestamp_frame_mismatch", off)])
-    earlier = ts.cum_max().shift(1).over("track_id")  # a window: evaluated once, on all rows, as a column
-    df = df.with_columns((ts <= earlier).fill_null(False).alias("__back"))
-    df = apply_rejects(df, rep, [("timestamp_not_monotonic", pl.col("__back"))]).drop("__back")
+    # monotonic among the rows the first rule keeps: after the latest time of the earlier kept rows of the
+    # track (a rejected row counts as -inf); a window over each track's run of rows (contiguous, a sorted
+    # integer key), evaluated once, on all rows, as a column
+    kept = pl.when(pl.col("__off")).then(float("-inf")).otherwise(ts)
+    df = df.with_columns(off.alias("__off")).with_columns(
+        (ts <= kept.cum_max().shift(1).over(_track_runs(df))).fill_null(False).alias("__back"))
+    df = apply_rejects(df, rep, [("timestamp_frame_mismatch", pl.col("__off")),
+                                 ("timestamp_not_monotonic", pl.col("__back"))]).drop("__off", "__back")
     if not in_order:
         df = df.sort("__order").drop("__order")
     return df
@@ -193,9 +221,10 @@ def _in_track_order(df: pl.DataFrame) -> bool:
     """True when every track's rows are contiguous with strictly increasing frames."""
     if df.height < 2:
         return True
-    same = pl.col("track_id") == pl.col("track_id").shift(1)
-    r = df.select(
-        (same & (pl.col("frame_id") <= pl.col("frame_id").shift(1))).any().alias("back"),
-        ((~same).fill_null(True).sum() == pl.col("track_id").n_unique()).alias("contiguous"),
-    ).row(0)
-    return (not r[0]) and bool(r[1])
+    start = _track_starts(df)
+    if df["track_id"].gather(start).n_unique() != start.size:  # a track id starts two runs
+        return False
+    f = df["frame_id"].to_numpy()
+    back = f[1:] <= f[:-1]
+    back[start[1:] - 1] = False  # a new track may start at any frame
+    return not back.any()
