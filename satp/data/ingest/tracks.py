@@ -89,10 +89,11 @@ def canonical_tracks(df: pl.DataFrame, rep: FileReport, location: str, heading_c
         ("invalid_xy", ~finite("x") | ~finite("y")),
         *bound_rules(rep.dataset, present),
     ])
-    in_order = _in_track_order(df)  # then no (track, frame) can repeat
+    start = _track_starts(df)
+    in_order = _in_track_order(df, start)  # then no (track, frame) can repeat
     if not in_order:
         df = reject_duplicates(df, rep, ["track_id", "frame_id"])
-    df = reject_timestamps(df, rep, in_order)
+    df = reject_timestamps(df, rep, in_order, start)
     df = count_empty(df, [c for c in NULLABLE if c in present])
     df = null_invalid(df, [*NULLABLE, *heading_cols])
     raw_t, typ, grp = map_agent_type(df, "agent_type")
@@ -137,14 +138,23 @@ def time_line(df: pl.DataFrame, nominal_ms: float) -> tuple[float, float, str]:
     [0.5, 2] x the dataset's nominal one (too few rows, time running backwards) is not believed: then the
     nominal step is used (``source`` 'nominal', else 'data').
     """
+    step, offset, source, _ = _clock(df, nominal_ms)
+    return step, offset, source
+
+
+def _clock(df: pl.DataFrame, nominal_ms: float, start: np.ndarray | None = None):
+    """:func:`time_line` and the arrays it used: (step, offset, source, (frame as float, timestamp_ms, first
+    row of each track)); ``start``: those first rows when known."""
+    start = _track_starts(df) if start is None else start
     f = df["frame_id"].cast(F64).to_numpy()
     ts = df["timestamp_ms"].to_numpy()
-    a, b = _half_track_pairs(df)
+    arrays = (f, ts, start)
+    a, b = _half_track_pairs(start, df.height)
     a, b = a[f[b] > f[a]], b[f[b] > f[a]]
     slopes = (ts[b] - ts[a]) / (f[b] - f[a])
     step = float(pl.Series(slopes).median()) if slopes.size else float("nan")
     if not (0.5 * nominal_ms <= step <= 2.0 * nominal_ms):
-        return nominal_ms, float(pl.Series(ts - f * nominal_ms).median()), "nominal"
+        return nominal_ms, float(pl.Series(ts - f * nominal_ms).median()), "nominal", arrays
     offset = float(pl.Series(ts - f * step).median())
     near = np.abs(ts - (offset + f * step)) <= 0.25 * step
     if near.sum() >= 2 and f[near].min() < f[near].max():
@@ -153,17 +163,16 @@ def time_line(df: pl.DataFrame, nominal_ms: float) -> tuple[float, float, str]:
         k = float(((fx - fm) * (ty - tm)).sum() / ((fx - fm) ** 2).sum())
         if 0.5 * nominal_ms <= k <= 2.0 * nominal_ms:
             step, offset = k, float(tm - k * fm)
-    return step, offset, "data"
+    return step, offset, "data", arrays
 
 
-def _half_track_pairs(df: pl.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+def _half_track_pairs(start: np.ndarray, rows: int) -> tuple[np.ndarray, np.ndarray]:
     """Row indices (a, b) of the pairs half a track apart: row i and row i + n // 2 of each track of n >= 2
-    rows (``df``'s tracks contiguous: each track's rows together)."""
-    start = _track_starts(df)
-    n = np.diff(np.append(start, df.height))
+    rows, the tracks contiguous, starting at the rows ``start`` (of ``rows``)."""
+    n = np.diff(np.append(start, rows))
     track = np.repeat(np.arange(start.size), n)
     lag = (n // 2)[track]
-    i = np.arange(df.height) - start[track]
+    i = np.arange(rows) - start[track]
     a = np.flatnonzero((lag > 0) & (i + lag < n[track]))
     return a, a + lag[a]
 
@@ -174,15 +183,27 @@ def _track_starts(df: pl.DataFrame) -> np.ndarray:
     return np.flatnonzero((tid != tid.shift(1)).fill_null(True).to_numpy())
 
 
-def _track_runs(df: pl.DataFrame) -> pl.Series:
-    """The run number (0, 1, ...) of each row's run of equal track ids: a sorted integer key for windows
-    over contiguous tracks (cheaper than the string track id)."""
-    new = np.zeros(df.height, np.uint32)
-    new[_track_starts(df)[1:]] = 1
-    return pl.Series("__run", np.cumsum(new, dtype=np.uint32)).set_sorted()
+def _not_monotonic(ts: np.ndarray, off: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """Rows whose time ``ts`` is not after that of every earlier row of their track, among the rows not
+    ``off`` (those count as -inf); tracks contiguous, starting at the rows ``start``.
+
+    When the kept rows' times rise within every track (the usual case: one comparison per row), no row
+    is; otherwise the latest earlier time of each row is a window over each track's run of rows.
+    """
+    first = np.zeros(ts.size, bool)
+    first[start] = True
+    run = np.cumsum(first) - 1
+    keep = np.flatnonzero(~off)
+    same = run[keep[1:]] == run[keep[:-1]]
+    if not (same & (ts[keep[1:]] <= ts[keep[:-1]])).any():
+        return np.zeros(ts.size, bool)
+    kept = pl.DataFrame({"k": np.where(off, -np.inf, ts), "r": run}).with_columns(pl.col("r").set_sorted())
+    earlier = kept.select(pl.col("k").cum_max().shift(1).over("r")).to_series().to_numpy()
+    return ts <= earlier  # NaN (no earlier row): False
 
 
-def reject_timestamps(df: pl.DataFrame, rep: FileReport, in_order: bool) -> pl.DataFrame:
+def reject_timestamps(df: pl.DataFrame, rep: FileReport, in_order: bool,
+                      start: np.ndarray | None = None) -> pl.DataFrame:
     """Keep the rows whose timestamp can be placed on the file's own time line; count the rest.
 
     The file's step and offset come from its data (:func:`time_line`; the step is reported beside the
@@ -191,7 +212,8 @@ def reject_timestamps(df: pl.DataFrame, rep: FileReport, in_order: bool) -> pl.D
     frame's time than its own (``timestamp_frame_mismatch``), or when it does not come after every earlier
     frame of its track (``timestamp_not_monotonic``: time standing still or running backwards while frames
     run forwards). Jitter below half a step, missing frames and a step other than the nominal one
-    (a 100 ms export of SinD, whose nominal step is 100.1 ms) are kept.
+    (a 100 ms export of SinD, whose nominal step is 100.1 ms) are kept. ``start``: the first row of each
+    track when ``in_order`` (:func:`_track_starts`), if known.
     """
     b = bounds(rep.dataset)
     rep.nominal_step_ms = b.step_ms
@@ -199,29 +221,24 @@ def reject_timestamps(df: pl.DataFrame, rep: FileReport, in_order: bool) -> pl.D
         return df
     if not in_order:
         df = df.with_row_index("__order").sort(["track_id", "frame_id"], maintain_order=True)
-    step, offset, source = time_line(df, b.step_ms)
+    step, offset, source, (f, ts, start) = _clock(df, b.step_ms, start if in_order else None)
     rep.step_ms, rep.step_source = step, source
-    ts = pl.col("timestamp_ms")
-    expected = offset + pl.col("frame_id").cast(F64) * step
-    off = (ts - expected).abs() > b.step_tol * step
-    # monotonic among the rows the first rule keeps: after the latest time of the earlier kept rows of the
-    # track (a rejected row counts as -inf); a window over each track's run of rows (contiguous, a sorted
-    # integer key), evaluated once, on all rows, as a column
-    kept = pl.when(pl.col("__off")).then(float("-inf")).otherwise(ts)
-    df = df.with_columns(off.alias("__off")).with_columns(
-        (ts <= kept.cum_max().shift(1).over(_track_runs(df))).fill_null(False).alias("__back"))
-    df = apply_rejects(df, rep, [("timestamp_frame_mismatch", pl.col("__off")),
-                                 ("timestamp_not_monotonic", pl.col("__back"))]).drop("__off", "__back")
+    off = np.abs(ts - (offset + f * step)) > b.step_tol * step
+    back = _not_monotonic(ts, off, start)
+    if off.any() or back.any():
+        df = df.with_columns(pl.Series("__off", off), pl.Series("__back", back))
+        df = apply_rejects(df, rep, [("timestamp_frame_mismatch", pl.col("__off")),
+                                     ("timestamp_not_monotonic", pl.col("__back"))]).drop("__off", "__back")
     if not in_order:
         df = df.sort("__order").drop("__order")
     return df
 
 
-def _in_track_order(df: pl.DataFrame) -> bool:
-    """True when every track's rows are contiguous with strictly increasing frames."""
+def _in_track_order(df: pl.DataFrame, start: np.ndarray) -> bool:
+    """True when every track's rows are contiguous with strictly increasing frames (``start``: the first
+    row of each run of equal track ids, :func:`_track_starts`)."""
     if df.height < 2:
         return True
-    start = _track_starts(df)
     if df["track_id"].gather(start).n_unique() != start.size:  # a track id starts two runs
         return False
     f = df["frame_id"].to_numpy()
