@@ -2,8 +2,9 @@
 
 Reads every ``vehicle_tracks_NNN.csv`` under ``../shared/data/interaction_full/recorded_trackfiles``
 (DR_USA_Intersection_GL, 60 recordings, and DR_USA_Intersection_EP0, 8: 1,785,400 rows in 68 files)
-and times, in the same run, each in its own subprocess (wall time inside the child, imports excluded; peak RSS from
-``resource.getrusage(RUSAGE_SELF).ru_maxrss``), ``--repeats`` times interleaved (medians):
+and times, in the same run, each in its own subprocess (wall time inside the child, imports excluded;
+CPU seconds of all its threads and peak RSS from ``resource.getrusage(RUSAGE_SELF)``), ``--repeats``
+times interleaved (medians):
 
 (a) ``satp.data.ingest.ingest_interaction`` of the folder (every check, repair, report, commit),
 (b) the bare read: ``pl.read_csv(f)`` of every file (the same 68 CSVs, nothing written),
@@ -11,8 +12,11 @@ and times, in the same run, each in its own subprocess (wall time inside the chi
 (d) once, after (a): ``resample`` (2 Hz) + ``build_windows`` (stride 1, 40 slots: the science run's
     windows, pipeline/interaction_gl.toml) of what (a) wrote, for their peak RSS (target: < 4 GB).
 
-Prints rows/s of each, the ratios a/b and a/c (target a/b <= 2) and the peak RSS. The machine is
-shared: only the ratios of one run mean anything. Exits 0 with one line when the data is absent.
+Prints rows/s of each, the ratios a/b and a/c (target a/b <= 2), the CPU seconds and the peak RSS.
+The machine is shared: only the ratios of one run mean anything; satp's ingest works on two records
+at once (threads), the bare read is one thread, so on a machine with idle cores the wall ratio is
+below the CPU ratio and on a saturated one it moves towards it. Exits 0 with one line when the data
+is absent.
 Usage: python benchmarks/bench_ingest_real.py [--raw DIR] [--repeats 3] [--no-windows]
 """
 
@@ -46,10 +50,11 @@ import json, resource, sys, time
 RAW, OUT = sys.argv[1], sys.argv[2]
 FILES = json.loads(sys.argv[3])
 {setup}
-t0 = time.perf_counter()
+r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
 {body}
-dt = time.perf_counter() - t0
-print(json.dumps({{"s": dt, "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}}))
+dt, r1 = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF)
+cpu = r1.ru_utime + r1.ru_stime - r0.ru_utime - r0.ru_stime
+print(json.dumps({{"s": dt, "cpu_s": cpu, "maxrss_mb": r1.ru_maxrss / 1024}}))
 """
 
 
@@ -84,13 +89,17 @@ def main() -> None:
             for name in res:  # interleaved: a load change hits every method alike
                 res[name].append(run_child(name, args.raw, Path(td) / f"{name}_{i}", files))
         med = {k: statistics.median(r["s"] for r in v) for k, v in res.items()}
+        cpu = {k: statistics.median(r["cpu_s"] for r in v) for k, v in res.items()}
         rss = {k: max(r["maxrss_mb"] for r in v) for k, v in res.items()}
         print(f"{len(files)} files, {rows:,} rows, {mb:.0f} MB CSV; medians of {args.repeats} interleaved repeats")
         for k in res:
-            print(f"  {k:18s} {med[k]:7.2f} s  {rows / med[k]:12,.0f} rows/s  peak RSS {rss[k]:7.0f} MB")
+            print(f"  {k:18s} {med[k]:7.2f} s  {rows / med[k]:12,.0f} rows/s  CPU {cpu[k]:6.2f} s  "
+                  f"peak RSS {rss[k]:7.0f} MB")
         print(f"  ratio satp ingest / bare polars read:     {med['a_satp_ingest'] / med['b_polars_read']:.2f}x "
               "(target <= 2x)")
         print(f"  ratio satp ingest / polars CSV->Parquet:  {med['a_satp_ingest'] / med['c_polars_parquet']:.2f}x")
+        print(f"  CPU seconds, satp ingest / bare read:     {cpu['a_satp_ingest'] / cpu['b_polars_read']:.2f}x "
+              "(all threads; what a loaded machine's wall ratio tends to)")
         if not args.no_windows:
             d = run_child("d_resample_windows", args.raw, Path(td) / "a_satp_ingest_0", files)
             print(f"  d_resample_windows {d['s']:7.2f} s  peak RSS {d['maxrss_mb']:7.0f} MB (target < 4096 MB)")
