@@ -133,3 +133,38 @@ def test_scenario_without_pedestrians_gives_one_line(tmp_path, capsys):
     rep = json.loads((tmp_path / "data" / "ingest_report.json").read_text())
     assert [rep["records"][f"interaction/DR_GL_{n:03d}"]["missing"] for n in range(4)] == [
         [f"pedestrian_tracks_{n:03d}.csv"] for n in range(4)]
+
+
+def test_two_records_in_flight_write_what_one_at_a_time_writes(tmp_path, monkeypatch, capsys):
+    """The serial ingest works on READ_AHEAD records at once (threads): the same Parquet bytes, partition
+    list, report and terminal lines as one record after the other; a strict error names its record and
+    nothing is committed."""
+    import satp.data.ingest as ingest
+
+    s = tmp_path / "raw" / "DR_X"
+    rows = "".join(f"{t},{f},{f * 100},car,{f * 0.5 + t},{t},1,0,0,4,2\n" for t in range(1, 4) for f in range(1, 30))
+    for n in range(6):
+        write(s / f"vehicle_tracks_{n:03d}.csv", VEH + rows)
+    write(s / "vehicle_tracks_002.csv", VEH + rows + "2,5,500,car,9,9,1,0,0,4,2\n")  # (track 2, frame 5) twice
+    write(s / "vehicle_tracks_004.csv", VEH + rows.replace("3,7,700,", "3,7,70000,"))  # off its time line
+    got = {}
+    for n in (1, 2):
+        monkeypatch.setattr(ingest, "READ_AHEAD", n)
+        data = tmp_path / f"data{n}"
+        out = ingest_interaction(tmp_path / "raw", data)
+        lines = capsys.readouterr().err.splitlines()
+        parts = {p.relative_to(data).as_posix(): p.read_bytes() for p in sorted(data.glob("*/**/*.parquet"))}
+        rep = json.loads((data / "ingest_report.json").read_text())
+        outputs = json.loads((data / "ingest_interaction.manifest.json").read_text())["outputs"]
+        got[n] = ({k: v for k, v in out.items() if k != "report"}, parts, rep, outputs, lines)
+    assert got[1] == got[2]
+    summary, parts, rep, outputs, _ = got[2]
+    assert outputs == [f"tracks/dataset=interaction/record=DR_X_{n:03d}/part-0.parquet" for n in range(6)]
+    assert len(parts) == 6 and (summary["rows_read"], summary["rows_rejected"], summary["rows_written"]) == (
+        6 * 87 + 1, 2, 6 * 87 - 1)
+    assert rep["files"]["interaction/DR_X/vehicle_tracks_002.csv"]["reasons"] == {"duplicate_track_frame": 1}
+    assert rep["files"]["interaction/DR_X/vehicle_tracks_004.csv"]["reasons"] == {"timestamp_frame_mismatch": 1}
+    write(s / "vehicle_tracks_003.csv", VEH.replace(",x,", ",xx,") + rows)  # a required column missing
+    with pytest.raises(ingest.IngestError, match=r"vehicle_tracks_003\.csv: line 1 \(header\): missing required"):
+        ingest_interaction(tmp_path / "raw", tmp_path / "strict", strict=True)
+    assert not [p for p in (tmp_path / "strict").rglob("*") if p.suffix in (".parquet", ".json")]

@@ -21,8 +21,9 @@ With ``strict=True`` the first such error stops the ingest instead; it also
 stops when no record at all could be ingested. Either way nothing is
 committed on an error.
 
-``backend`` / ``workers`` (default ``"local"``, 1: the records one after the
-other in this process) read the records in worker processes instead
+``backend`` / ``workers`` (default ``"local"``, 1: the records in this
+process, ``READ_AHEAD`` (2) at a time in threads, with the output of one after
+the other) read the records in worker processes instead
 (:func:`satp.parallel.map_records`: a local process pool, Dask or Ray), one
 task per record writing that record's partitions into the staging folder; the
 parent holds the lock, merges the report in record order and commits once, so
