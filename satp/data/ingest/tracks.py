@@ -9,6 +9,7 @@ they are, never rounded). Plausibility bounds and time steps per dataset:
 
 from __future__ import annotations
 
+import numpy as np
 import polars as pl
 
 from satp.contracts import schemas
@@ -82,16 +83,17 @@ def canonical_tracks(df: pl.DataFrame, rep: FileReport, location: str, heading_c
     present = set(df.columns)
     df = ensure_columns(df, {**BASE_DTYPES, **{c: F64 for c in heading_cols}})
     df = apply_rejects(df, rep, [
-        ("missing_track_id", pl.col("track_id").is_null() | (pl.col("track_id").str.strip_chars() == "")),
+        ("missing_track_id", pl.col("track_id").is_null() | ~pl.col("track_id").str.contains(r"\S")),  # only spaces
         ("invalid_frame", pl.col("frame_id").is_null()),
         ("invalid_timestamp", ~finite("timestamp_ms")),
         ("invalid_xy", ~finite("x") | ~finite("y")),
         *bound_rules(rep.dataset, present),
     ])
-    in_order = _in_track_order(df)  # then no (track, frame) can repeat
+    start = _track_starts(df)
+    in_order = _in_track_order(df, start)  # then no (track, frame) can repeat
     if not in_order:
         df = reject_duplicates(df, rep, ["track_id", "frame_id"])
-    df = reject_timestamps(df, rep, in_order)
+    df = reject_timestamps(df, rep, in_order, start)
     df = count_empty(df, [c for c in NULLABLE if c in present])
     df = null_invalid(df, [*NULLABLE, *heading_cols])
     raw_t, typ, grp = map_agent_type(df, "agent_type")
@@ -127,7 +129,7 @@ def canonical_tracks(df: pl.DataFrame, rep: FileReport, location: str, heading_c
 def time_line(df: pl.DataFrame, nominal_ms: float) -> tuple[float, float, str]:
     """(step_ms, offset_ms, source) of a track file's own clock: timestamp_ms ~ offset + frame_id * step.
 
-    ``df``: rows with finite timestamps, frames ascending within each track. The step comes from the data:
+    ``df``: rows with finite timestamps, each track's rows together, frames ascending. The step comes from the data:
     (1) the median of the slopes (timestamp difference / frame difference) of the row pairs half a track
     apart (row i and row i + n/2 of a track of n rows): long baselines, so timestamp jitter hardly moves
     them, and a median, so a wild row moves it by at most two pairs (a Theil-Sen estimate on those
@@ -136,29 +138,72 @@ def time_line(df: pl.DataFrame, nominal_ms: float) -> tuple[float, float, str]:
     [0.5, 2] x the dataset's nominal one (too few rows, time running backwards) is not believed: then the
     nominal step is used (``source`` 'nominal', else 'data').
     """
-    f, ts = pl.col("frame_id").cast(F64), pl.col("timestamp_ms")
-    rows = df.select("track_id", f.alias("f"), ts.alias("ts"), pl.int_range(pl.len()).over("track_id").alias("i"),
-                     (pl.len().over("track_id") // 2).alias("lag"))
-    later = rows.select("track_id", "f", "ts", (pl.col("i") - pl.col("lag")).alias("i"))
-    pairs = rows.filter(pl.col("lag") > 0).join(later, on=["track_id", "i"], suffix="_b")
-    slopes = pairs.filter(pl.col("f_b") > pl.col("f")).select(
-        (pl.col("ts_b") - pl.col("ts")) / (pl.col("f_b") - pl.col("f"))).to_series()
-    step = float(slopes.median()) if slopes.len() else float("nan")
+    step, offset, source, _ = _clock(df, nominal_ms)
+    return step, offset, source
+
+
+def _clock(df: pl.DataFrame, nominal_ms: float, start: np.ndarray | None = None):
+    """:func:`time_line` and the arrays it used: (step, offset, source, (frame as float, timestamp_ms, first
+    row of each track)); ``start``: those first rows when known."""
+    start = _track_starts(df) if start is None else start
+    f = df["frame_id"].cast(F64).to_numpy()
+    ts = df["timestamp_ms"].to_numpy()
+    arrays = (f, ts, start)
+    a, b = _half_track_pairs(start, df.height)
+    a, b = a[f[b] > f[a]], b[f[b] > f[a]]
+    slopes = (ts[b] - ts[a]) / (f[b] - f[a])
+    step = float(pl.Series(slopes).median()) if slopes.size else float("nan")
     if not (0.5 * nominal_ms <= step <= 2.0 * nominal_ms):
-        return nominal_ms, float(df.select((ts - f * nominal_ms).median()).item()), "nominal"
-    offset = float(df.select((ts - f * step).median()).item())
-    near = df.filter((ts - (offset + f * step)).abs() <= 0.25 * step)
-    if near.height >= 2 and near["frame_id"].n_unique() >= 2:
-        fx = near["frame_id"].cast(F64).to_numpy()
-        ty = near["timestamp_ms"].to_numpy()
+        return nominal_ms, float(pl.Series(ts - f * nominal_ms).median()), "nominal", arrays
+    offset = float(pl.Series(ts - f * step).median())
+    near = np.abs(ts - (offset + f * step)) <= 0.25 * step
+    if near.sum() >= 2 and f[near].min() < f[near].max():
+        fx, ty = f[near], ts[near]
         fm, tm = fx.mean(), ty.mean()
-        b = float(((fx - fm) * (ty - tm)).sum() / ((fx - fm) ** 2).sum())
-        if 0.5 * nominal_ms <= b <= 2.0 * nominal_ms:
-            step, offset = b, float(tm - b * fm)
-    return step, offset, "data"
+        k = float(((fx - fm) * (ty - tm)).sum() / ((fx - fm) ** 2).sum())
+        if 0.5 * nominal_ms <= k <= 2.0 * nominal_ms:
+            step, offset = k, float(tm - k * fm)
+    return step, offset, "data", arrays
 
 
-def reject_timestamps(df: pl.DataFrame, rep: FileReport, in_order: bool) -> pl.DataFrame:
+def _half_track_pairs(start: np.ndarray, rows: int) -> tuple[np.ndarray, np.ndarray]:
+    """Row indices (a, b) of the pairs half a track apart: row i and row i + n // 2 of each track of n >= 2
+    rows, the tracks contiguous, starting at the rows ``start`` (of ``rows``)."""
+    n = np.diff(np.append(start, rows))
+    track = np.repeat(np.arange(start.size), n)
+    lag = (n // 2)[track]
+    i = np.arange(rows) - start[track]
+    a = np.flatnonzero((lag > 0) & (i + lag < n[track]))
+    return a, a + lag[a]
+
+
+def _track_starts(df: pl.DataFrame) -> np.ndarray:
+    """First row of each run of equal track ids of ``df`` (one per track when its tracks are contiguous)."""
+    tid = df["track_id"]
+    return np.flatnonzero((tid != tid.shift(1)).fill_null(True).to_numpy())
+
+
+def _not_monotonic(ts: np.ndarray, off: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """Rows whose time ``ts`` is not after that of every earlier row of their track, among the rows not
+    ``off`` (those count as -inf); tracks contiguous, starting at the rows ``start``.
+
+    When the kept rows' times rise within every track (the usual case: one comparison per row), no row
+    is; otherwise the latest earlier time of each row is a window over each track's run of rows.
+    """
+    first = np.zeros(ts.size, bool)
+    first[start] = True
+    run = np.cumsum(first) - 1
+    keep = np.flatnonzero(~off)
+    same = run[keep[1:]] == run[keep[:-1]]
+    if not (same & (ts[keep[1:]] <= ts[keep[:-1]])).any():
+        return np.zeros(ts.size, bool)
+    kept = pl.DataFrame({"k": np.where(off, -np.inf, ts), "r": run}).with_columns(pl.col("r").set_sorted())
+    earlier = kept.select(pl.col("k").cum_max().shift(1).over("r")).to_series().to_numpy()
+    return ts <= earlier  # NaN (no earlier row): False
+
+
+def reject_timestamps(df: pl.DataFrame, rep: FileReport, in_order: bool,
+                      start: np.ndarray | None = None) -> pl.DataFrame:
     """Keep the rows whose timestamp can be placed on the file's own time line; count the rest.
 
     The file's step and offset come from its data (:func:`time_line`; the step is reported beside the
@@ -167,7 +212,8 @@ def reject_timestamps(df: pl.DataFrame, rep: FileReport, in_order: bool) -> pl.D
     frame's time than its own (``timestamp_frame_mismatch``), or when it does not come after every earlier
     frame of its track (``timestamp_not_monotonic``: time standing still or running backwards while frames
     run forwards). Jitter below half a step, missing frames and a step other than the nominal one
-    (a 100 ms export of SinD, whose nominal step is 100.1 ms) are kept.
+    (a 100 ms export of SinD, whose nominal step is 100.1 ms) are kept. ``start``: the first row of each
+    track when ``in_order`` (:func:`_track_starts`), if known.
     """
     b = bounds(rep.dataset)
     rep.nominal_step_ms = b.step_ms
@@ -175,27 +221,27 @@ def reject_timestamps(df: pl.DataFrame, rep: FileReport, in_order: bool) -> pl.D
         return df
     if not in_order:
         df = df.with_row_index("__order").sort(["track_id", "frame_id"], maintain_order=True)
-    step, offset, source = time_line(df, b.step_ms)
+    step, offset, source, (f, ts, start) = _clock(df, b.step_ms, start if in_order else None)
     rep.step_ms, rep.step_source = step, source
-    ts = pl.col("timestamp_ms")
-    expected = offset + pl.col("frame_id").cast(F64) * step
-    off = (ts - expected).abs() > b.step_tol * step
-    df = apply_rejects(df, rep, [("timestamp_frame_mismatch", off)])
-    earlier = ts.cum_max().shift(1).over("track_id")  # a window: evaluated once, on all rows, as a column
-    df = df.with_columns((ts <= earlier).fill_null(False).alias("__back"))
-    df = apply_rejects(df, rep, [("timestamp_not_monotonic", pl.col("__back"))]).drop("__back")
+    off = np.abs(ts - (offset + f * step)) > b.step_tol * step
+    back = _not_monotonic(ts, off, start)
+    if off.any() or back.any():
+        df = df.with_columns(pl.Series("__off", off), pl.Series("__back", back))
+        df = apply_rejects(df, rep, [("timestamp_frame_mismatch", pl.col("__off")),
+                                     ("timestamp_not_monotonic", pl.col("__back"))]).drop("__off", "__back")
     if not in_order:
         df = df.sort("__order").drop("__order")
     return df
 
 
-def _in_track_order(df: pl.DataFrame) -> bool:
-    """True when every track's rows are contiguous with strictly increasing frames."""
+def _in_track_order(df: pl.DataFrame, start: np.ndarray) -> bool:
+    """True when every track's rows are contiguous with strictly increasing frames (``start``: the first
+    row of each run of equal track ids, :func:`_track_starts`)."""
     if df.height < 2:
         return True
-    same = pl.col("track_id") == pl.col("track_id").shift(1)
-    r = df.select(
-        (same & (pl.col("frame_id") <= pl.col("frame_id").shift(1))).any().alias("back"),
-        ((~same).fill_null(True).sum() == pl.col("track_id").n_unique()).alias("contiguous"),
-    ).row(0)
-    return (not r[0]) and bool(r[1])
+    if df["track_id"].gather(start).n_unique() != start.size:  # a track id starts two runs
+        return False
+    f = df["frame_id"].to_numpy()
+    back = f[1:] <= f[:-1]
+    back[start[1:] - 1] = False  # a new track may start at any frame
+    return not back.any()
