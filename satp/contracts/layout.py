@@ -40,6 +40,11 @@ class DataLayout:
     def ingest_report(self) -> Path:
         return self.root / "ingest_report.json"
 
+    @property
+    def resample_manifest(self) -> Path:
+        """tracks_2hz/manifest.json: the resampler's key and parameters (hz, max_gap)."""
+        return self.tracks_2hz / "manifest.json"
+
 
 def member_index(folder: Path) -> int:
     """k of an ensemble member's folder ``member_<k>``."""
@@ -94,9 +99,22 @@ class RunLayout:
         """The folder of an SA variant's checkpoints (joint variants: RUN_DIR/joint, shared with the predictor)."""
         return self.joint if parse_variant(variant)["joint"] else self.sa_root / variant
 
+    def sa_checkpoint(self, variant: str) -> Path:
+        """The best checkpoint of an SA variant (a joint variant's: RUN_DIR/joint/best.pt)."""
+        return self.sa(variant) / "best.pt"
+
     @property
     def joint(self) -> Path:
         return self.root / "joint"
+
+    @property
+    def joint_checkpoint(self) -> Path:
+        return self.joint / "best.pt"
+
+    @property
+    def joint_cache(self) -> Path:
+        """RUN_DIR/joint/cache: the single-stage model's own stage-1 cache."""
+        return self.joint / "cache"
 
     @property
     def baselines(self) -> Path:
@@ -182,6 +200,14 @@ class OutLayout:
     @property
     def manifests(self) -> Path:
         return self.root / "manifests"
+
+    def manifest(self, step: str) -> Path:
+        """manifests/<step>.json: the key (and result) of a pipeline stage or an assess step that is done."""
+        return self.manifests / f"{step}.json"
+
+    @property
+    def report_index(self) -> Path:
+        return self.report / "index.html"
 
     @property
     def log(self) -> Path:

@@ -106,6 +106,11 @@ class MemmapFolder:
         self.meta = json.loads((self.path / "meta.json").read_text())
         self._arrays: dict[str, np.ndarray] = {}
 
+    @staticmethod
+    def exists(path: str | Path) -> bool:
+        """True when ``path`` holds such a folder (its meta.json: the writers swap the whole folder in at once)."""
+        return (Path(path) / "meta.json").exists()
+
     def array(self, name: str) -> np.ndarray:
         if name not in self._arrays:
             self._arrays[name] = np.load(self.path / f"{name}.npy", mmap_mode="r")

@@ -104,18 +104,18 @@ def _engine(ctx: Ctx) -> dict:
     return {k: run[k] for k in ("backend", "workers") if k in run}
 
 
-def _resample(ctx: Ctx) -> None:
+def _resample(ctx: Ctx) -> dict:
     from satp.data.resample import resample
 
-    resample(ctx.data, **_kw(ctx, "resample"), **_engine(ctx))
+    return resample(ctx.data, **_kw(ctx, "resample"), **_engine(ctx))
 
 
-def _windows(ctx: Ctx) -> None:
+def _windows(ctx: Ctx) -> dict:
     from satp.data.windows import build_windows
 
     kw = _kw(ctx, "windows")
     splits = ctx.section("windows").get("splits")
-    build_windows(ctx.data, splits=splits, **kw, **_engine(ctx))
+    return build_windows(ctx.data, splits=splits, **kw, **_engine(ctx))
 
 
 def _predictor(ctx: Ctx) -> None:
@@ -176,10 +176,10 @@ _BASELINE_METHODS = BASELINE_DIAGNOSTICS
 _BASELINES = BASELINES
 
 
-def _evaluate(ctx: Ctx) -> None:
+def _evaluate(ctx: Ctx) -> Any:  # the metrics table (polars)
     from satp.eval.evaluate import evaluate
 
-    evaluate(ctx.run, **{"seed": ctx.seed, **_kw(ctx, "evaluate")})
+    return evaluate(ctx.run, **{"seed": ctx.seed, **_kw(ctx, "evaluate")})
 
 
 def _floors(ctx: Ctx) -> None:

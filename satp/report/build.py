@@ -302,12 +302,13 @@ def _manifest(run_dir: Path) -> dict:
     return make_manifest("report", inputs, {"n_cases": N_CASES})
 
 
-def build_report(run_dir: str | Path, out_dir: str | Path) -> Path:
+def build_report(run_dir: str | Path, out_dir: str | Path, title: str | None = None) -> Path:
     """Write ``out_dir/index.html`` (self-contained) and ``out_dir/manifest.json``; return the HTML path.
 
     ``run_dir``: a RUN_DIR (``run.json``, ``predictions/``, ``diagnostics/``,
     ``metrics.parquet``, ``efficiency.parquet``) or a pipeline out directory
-    with ``run/`` inside.
+    with ``run/`` inside. ``title``: the page's title and heading (default: the run's kind;
+    ``satp assess`` names the data and the trained run).
     """
     run_dir, out_dir = Path(run_dir), Path(out_dir)
     if (run_dir / "run").is_dir() and not (run_dir / "run.json").exists():
@@ -332,7 +333,7 @@ def build_report(run_dir: str | Path, out_dir: str | Path) -> Path:
             + _replay_section(run_dir, out_dir) + predictors_section(run_dir))
     meta = (f"Run <code>{escape(str(run_dir))}</code> · satp {escape(satp.__version__)} · commit "
             f"{escape(git_commit()[:12])} · {date} UTC · self-contained, opens from disk")
-    html = page(predictor_title(run_dir) or "Self-aware trajectory prediction: run report", meta, body)
+    html = page(title or predictor_title(run_dir) or "Self-aware trajectory prediction: run report", meta, body)
     out = out_dir / "index.html"
     with atomic_path(out) as tmp:
         tmp.write_text(html, encoding="utf-8")

@@ -1,4 +1,5 @@
-"""The package's layers import only downward (DESIGN.md, "Package layout")."""
+"""The package's layers import only downward (DESIGN.md, "Package layout"): :data:`LAYER_ORDER` ranks every
+unit of satp and every import of every file (lazy ones inside functions included) must go to a lower rank."""
 
 from __future__ import annotations
 
@@ -8,17 +9,6 @@ from pathlib import Path
 import pytest
 
 PKG = Path(__file__).resolve().parents[2] / "satp"
-
-#: layer -> satp packages it must never import (lazily inside a function included)
-FORBIDDEN = {
-    "contracts": ("data", "models", "engine", "stages", "eval", "pipeline", "report", "cli", "online"),
-    "data": ("models", "engine", "stages", "eval", "pipeline", "report", "cli", "online"),
-    "models": ("data", "engine", "stages", "eval", "pipeline", "report", "cli", "online"),
-    "engine": ("stages", "eval", "pipeline", "report", "cli", "online"),
-    "stages": ("pipeline", "report", "cli", "online"),
-    "eval": ("pipeline", "report", "cli", "online"),
-    "report": ("pipeline", "cli", "online"),
-}
 
 
 def _imports(path: Path) -> set[str]:
@@ -32,20 +22,8 @@ def _imports(path: Path) -> set[str]:
     return {m for m in out if m.startswith("satp.")}
 
 
-def _layer_files():
-    for layer in FORBIDDEN:
-        for p in sorted((PKG / layer).rglob("*.py")):
-            yield layer, p
-
-
-@pytest.mark.parametrize("layer,path", list(_layer_files()), ids=lambda v: str(v.relative_to(PKG)) if isinstance(v, Path) else v)
-def test_layer_imports_only_downward(layer, path):
-    bad = sorted(m for m in _imports(path) if m.split(".")[1] in FORBIDDEN[layer])
-    assert not bad, f"{path.relative_to(PKG.parent)} ({layer}) imports {bad}"
-
-
 def test_every_layer_exists():
-    assert all((PKG / layer / "__init__.py").exists() for layer in FORBIDDEN)
+    assert all((PKG / u / "__init__.py").exists() or (PKG / f"{u}.py").exists() for u in RANK)
 
 
 def _module_of(path: Path) -> str:
@@ -104,6 +82,77 @@ def test_pipeline_modules_import_each_other_without_a_cycle():
 
 #: modules at the package root that every layer may use: they import no satp subpackage (lazily included)
 ROOT_UTILITIES = ("locks.py", "io.py", "console.py")
+
+
+#: The layers bottom to top (DESIGN.md, "Package layout"): a unit of satp (a sub-package or a module at the
+#: package root) imports, at the top of a file or lazily inside a function, only units of a lower rank. Units
+#: of one rank are siblings and import neither each other.
+LAYER_ORDER: tuple[tuple[str, ...], ...] = (
+    ("console", "io", "faults", "device", "parallel"),  # cross-cutting utilities: no satp import at all
+    ("locks", "contracts"),
+    ("data", "models"),
+    ("engine",),
+    ("stages",),
+    ("eval",),
+    ("query",),
+    ("report", "online"),
+    ("pipeline",),
+    ("cli",),
+    ("__main__",),
+)
+#: Modules a lower layer may import although they live in a higher one: pure functions with no satp import
+#: (test_pure_modules_import_nothing_of_satp keeps them so). satp.stages scores its baselines with them.
+PURE = ("satp.eval.metrics", "satp.eval.uncertainty")
+RANK = {u: r for r, units in enumerate(LAYER_ORDER) for u in units}
+
+
+def _unit(path: Path) -> str:
+    rel = path.relative_to(PKG)
+    return rel.parts[0] if len(rel.parts) > 1 else rel.stem
+
+
+def _upward(path: Path) -> list[str]:
+    """The satp modules ``path`` imports (lazily too) that are not of a lower layer than its own."""
+    me = _unit(path)
+    bad = []
+    for m in sorted(_imports(path)):
+        u = m.split(".")[1]
+        if u == me or not ((PKG / u).is_dir() or (PKG / f"{u}.py").is_file()):
+            continue  # the unit itself, or a name imported from satp/__init__ ("from satp import console" is a unit)
+        if RANK[u] >= RANK[me] and not any(m == p or m.startswith(p + ".") for p in PURE):
+            bad.append(m)
+    return bad
+
+
+def test_layer_order_names_every_unit_of_the_package():
+    units = {p.name for p in PKG.iterdir() if (p / "__init__.py").exists()}
+    units |= {p.stem for p in PKG.glob("*.py") if p.stem != "__init__"}
+    assert units == set(RANK), f"not in LAYER_ORDER: {sorted(units - set(RANK))}; gone: {sorted(set(RANK) - units)}"
+
+
+@pytest.mark.parametrize("path", sorted(p for p in PKG.rglob("*.py") if p.parent != PKG or p.stem != "__init__"),
+                         ids=lambda p: str(p.relative_to(PKG)))
+def test_every_import_goes_down_the_layer_order(path):
+    """Lazy imports inside functions count: a function-level ``from satp.data... import`` in a lower layer is
+    the same upward dependency as one at the top of the file, only hidden."""
+    bad = _upward(path)
+    assert not bad, f"{path.relative_to(PKG.parent)} ({_unit(path)}, rank {RANK[_unit(path)]}) imports upward: {bad}"
+
+
+def test_upward_finds_a_lazy_upward_import(tmp_path, monkeypatch):
+    fake = PKG / "locks.py"
+    src = "def f():\n    from satp.data.ingest.stage import recover\n    return recover\n"
+    monkeypatch.setattr(Path, "read_text", lambda self, *a, **k: src if self == fake else _read(self, *a, **k))
+    assert _upward(fake) == ["satp.data.ingest.stage", "satp.data.ingest.stage.recover"]
+
+
+_read = Path.read_text
+
+
+@pytest.mark.parametrize("module", PURE)
+def test_pure_modules_import_nothing_of_satp(module):
+    path = PKG.parent / (module.replace(".", "/") + ".py")
+    assert not _imports(path), f"{module} is imported from below its layer, so it must import nothing of satp"
 
 
 @pytest.mark.parametrize("name", ROOT_UTILITIES)
