@@ -205,6 +205,14 @@ class OutLayout:
         """manifests/<step>.json: the key (and result) of a pipeline stage or an assess step that is done."""
         return self.manifests / f"{step}.json"
 
+    def started(self, stage: str) -> Path:
+        """manifests/<stage>.started: the key of a pipeline stage begun and not finished (resumed when unchanged)."""
+        return self.manifests / f"{stage}.started"
+
+    def failed(self, stage: str) -> Path:
+        """manifests/<stage>.failed: the key and error of a pipeline stage's last attempt that raised."""
+        return self.manifests / f"{stage}.failed"
+
     @property
     def report_index(self) -> Path:
         return self.report / "index.html"

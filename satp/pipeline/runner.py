@@ -91,13 +91,13 @@ class _LogFile(logging.FileHandler):
 _clear = clear_outputs
 
 
-def _will_run(ahead: list[Stage], forced: set[str], man_dir: Path, states: dict[str, str]) -> list[str]:
+def _will_run(ahead: list[Stage], forced: set[str], lay: OutLayout, states: dict[str, str]) -> list[str]:
     """The stages of ``ahead`` (the one starting now first) that will run, as far as is known now: forced, without a
     done manifest, or downstream of one that runs (its inputs' keys change). See :mod:`satp.pipeline.eta`."""
     running = {n for n, v in states.items() if v == "ran"} | {ahead[0].name}
     out = [ahead[0].name]
     for st in ahead[1:]:
-        if st.name in forced or not (man_dir / f"{st.name}.json").exists() or running & set(st.deps):
+        if st.name in forced or not lay.manifest(st.name).exists() or running & set(st.deps):
             running.add(st.name)
             out.append(st.name)
     return out
@@ -128,7 +128,7 @@ def run_pipeline(
         if s is not None and s not in STAGE_NAMES:
             raise ConfigError(f"unknown stage '{s}'; stages: {', '.join(STAGE_NAMES)}")
     cfg = load_config(Path(config), overrides)
-    with folder_lock(Path(out), wait=wait), data_folder(Path(out) / "data", wait=wait), shared_engine():
+    with folder_lock(Path(out), wait=wait), data_folder(OutLayout(out).data, wait=wait), shared_engine():
         return _run_pipeline(config, cfg, out, from_stage, until, force, quiet, verbose, report_dir, overrides)
 
 
@@ -164,7 +164,8 @@ def _run_pipeline(
               report_dir=Path(report_dir) if report_dir else OutLayout(out).report,
               device=run_cfg.get("device", "auto"), seed=int(run_cfg.get("seed", 0)))
     handlers = _setup_logging(out, quiet, verbose)
-    man_dir = OutLayout(out).manifests
+    lay = OutLayout(out)
+    man_dir = lay.manifests
     man_dir.mkdir(parents=True, exist_ok=True)
     lo = STAGE_NAMES.index(from_stage) if from_stage else 0
     hi = STAGE_NAMES.index(until) if until else len(STAGE_NAMES) - 1
@@ -192,17 +193,17 @@ def _run_pipeline(
             manifest = _stage_key(ctx, stage, keys)
             keys[stage.name] = manifest["key"]
             manifest["run"] = run_rec  # which config made it: `satp status` recomputes the keys from it
-            done_path = man_dir / f"{stage.name}.json"
+            done_path = lay.manifest(stage.name)
             if not (lo <= i <= hi):
                 states[stage.name] = "out of range"
                 continue
             done = done_path.exists() and read_json(done_path).get("key") == manifest["key"]
             if done and stage.name not in forced:
                 states[stage.name] = "skipped"
-                (man_dir / f"{stage.name}.failed").unlink(missing_ok=True)  # e.g. an input unreadable last time
+                lay.failed(stage.name).unlink(missing_ok=True)  # e.g. an input unreadable last time
                 log.info(f"[{stage.name}] up to date, skipped")
                 continue
-            started = man_dir / f"{stage.name}.started"
+            started = lay.started(stage.name)
             resumable = (started.exists() and read_json(started).get("key") == manifest["key"]
                          and stage.name not in forced)
             if not resumable:
@@ -210,10 +211,10 @@ def _run_pipeline(
             done_path.unlink(missing_ok=True)
             write_json(started, manifest)
             where = progress_text(todo.index(stage) + 1, len(todo), time.perf_counter() - t_all,
-                                  _will_run(todo[todo.index(stage):], forced, man_dir, states), durations)
+                                  _will_run(todo[todo.index(stage):], forced, lay, states), durations)
             log.info(f"[{stage.name}] {'resuming' if resumable else 'running'}: {stage.help} ({where})")
             t0 = time.perf_counter()
-            (man_dir / f"{stage.name}.failed").unlink(missing_ok=True)
+            lay.failed(stage.name).unlink(missing_ok=True)
             try:
                 with console.quiet(quiet), console.copy_to(_console_log.info):
                     stage.run(ctx)
@@ -222,7 +223,7 @@ def _run_pipeline(
                 states[stage.name] = "failed"
                 log.error(f"[{stage.name}] FAILED after {time.perf_counter() - t0:.1f} s: {type(e).__name__}: {e}")
                 try:  # on a full disk this may fail too: the stage's own error is the one to report
-                    write_json(man_dir / f"{stage.name}.failed", {**manifest, "error": f"{type(e).__name__}: {e}"})
+                    write_json(lay.failed(stage.name), {**manifest, "error": f"{type(e).__name__}: {e}"})
                 except OSError as e2:
                     log.error(f"[{stage.name}] could not record the failure in {man_dir}: {e2}")
                 raise
@@ -240,7 +241,7 @@ def _run_pipeline(
             states[current] = "failed"
             log.error(f"[{current}] FAILED before it started: {type(e).__name__}: {e}")
             try:
-                write_json(man_dir / f"{current}.failed", {"stage": current, "run": run_rec,
+                write_json(lay.failed(current), {"stage": current, "run": run_rec,
                                                             "error": f"{type(e).__name__}: {e}"})
             except OSError as e2:
                 log.error(f"[{current}] could not record the failure in {man_dir}: {e2}")

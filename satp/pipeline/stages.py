@@ -252,11 +252,11 @@ STAGES: list[Stage] = [
     Stage("predictor", ("windows",), _predictor, lambda c: True, lambda c: [RunLayout(c.run).predictor],
           help="train the GRIP++-style predictor"),
     Stage("cache", ("predictor",), _cache, lambda c: True,
-          lambda c: [RunLayout(c.run).cache, RunLayout(c.run).predictions / "predictor__default.parquet"],
+          lambda c: [RunLayout(c.run).cache, RunLayout(c.run).table("predictions", "predictor")],
           help="cache predictions and graph features"),
     Stage("sa", ("cache",), _sa, _has("sa"), lambda c: [RunLayout(c.run).sa_root], help="train the self-awareness module"),
     Stage("floors", ("cache",), _floors, _has("floors"),
-          lambda c: [RunLayout(c.run).floors_manifest, *[RunLayout(c.run).diagnostics / f"{m}__default.parquet"
+          lambda c: [RunLayout(c.run).floors_manifest, *[RunLayout(c.run).table("diagnostics", m)
                                                          for m in ("floor_speed", "floor_accel", "floor_path",
                                                                    "floor_fitted", "floor_gbt")]],
           help="no-learning floors: kinematic scores and a fitted regression"),

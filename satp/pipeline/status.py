@@ -124,12 +124,12 @@ def assess_status(out: str | Path) -> dict:
     checkpoints are not re-hashed here: a new ``satp assess`` does that and skips what is up to date.
     """
     out = Path(out)
-    rec = read_json(OutLayout(out).assess_json)
-    man = OutLayout(out).manifests
+    lay = OutLayout(out)
+    rec = read_json(lay.assess_json)
     steps = []
     for name, state in rec.get("status", {}).items():
         secs = rec.get("seconds", {}).get(name)
-        if state in ("ran", "skipped") and (man / f"{name}.json").exists():
+        if state in ("ran", "skipped") and lay.manifest(name).exists():
             took = f"{secs:.1f} s" if state == "ran" and isinstance(secs, (int, float)) else "up to date in that call"
             steps.append({"stage": name, "state": "done", "detail": took})
         elif state == "failed":
@@ -154,8 +154,9 @@ def status(out: str | Path, config: str | Path | None = None, overrides: list[st
     Raises FileNotFoundError when ``out`` is no pipeline out folder.
     """
     out = Path(out)
-    man = OutLayout(out).manifests
-    run = out / "run"
+    lay = OutLayout(out)
+    man = lay.manifests
+    run = lay.run
     if OutLayout(out).assess_json.exists() and config is None:
         return assess_status(out)
     if not man.is_dir():
@@ -171,14 +172,14 @@ def status(out: str | Path, config: str | Path | None = None, overrides: list[st
     ctx = None
     if cfg is not None:
         run_cfg = cfg.get("run", {})
-        ctx = Ctx(config_path=cfg_path, config=cfg, out=out, report_dir=out / "report",
+        ctx = Ctx(config_path=cfg_path, config=cfg, out=out, report_dir=lay.report,
                   device=run_cfg.get("device", "auto"), seed=int(run_cfg.get("seed", 0)))
     lock = holder_if_locked(out)
     keys: dict[str, str] = {}
     stages = []
     for st in STAGES:
-        done, started, failed = (_read(man / f"{st.name}{ext}") if (man / f"{st.name}{ext}").exists() else None
-                                 for ext in (".json", ".started", ".failed"))
+        done, started, failed = (_read(p) if p.exists() else None
+                                 for p in (lay.manifest(st.name), lay.started(st.name), lay.failed(st.name)))
         expected, want = None, {}
         if ctx is not None:
             if not st.enabled(ctx):
@@ -193,7 +194,7 @@ def status(out: str | Path, config: str | Path | None = None, overrides: list[st
             state, detail = "failed", f"{failed.get('error', '?')}{again}"
         elif started is not None:
             if lock is not None:
-                state, detail = "running", _running(man / f"{st.name}.started", lock)
+                state, detail = "running", _running(lay.started(st.name), lock)
             else:
                 state, detail = "interrupted", f"begun, not finished, nobody running{again}"
         elif done is not None:
