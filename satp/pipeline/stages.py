@@ -212,7 +212,7 @@ def _bench(ctx: Ctx) -> None:
 def _report(ctx: Ctx) -> None:
     from satp.report import build_report
 
-    build_report(ctx.run, ctx.report_dir)
+    build_report(ctx.run, ctx.report_dir, title=ctx.section("report").get("title"))
 
 
 def _predictors(ctx: Ctx) -> None:

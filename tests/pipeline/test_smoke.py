@@ -37,7 +37,8 @@ def test_every_stage_ran_and_wrote_its_outputs(smoke_run):
     for f in ("metrics.parquet", "efficiency.parquet", "predictions/predictor__default.parquet",
               "diagnostics/sa__concat-lstm-distance.parquet"):
         assert (run / f).exists(), f
-    assert (out / "report" / "index.html").exists()
+    html = (out / "report" / "index.html").read_text()
+    assert "<title>satp smoke run</title>" in html and "<h1>satp smoke run</h1>" in html  # [report] title
     m = pl.read_parquet(run / "metrics.parquet")
     t1 = m.filter(pl.col("paper_table") == "I")
     assert set(t1["method"]) == {"sa", "mu_nmap", "mu_entropy", "mc_dropout", "ensemble", "ae", "floor_speed",
