@@ -30,7 +30,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from satp.device import resolve  # noqa: E402
-from satp.models.grip import ConvTemporalGraphical, GripConfig, count_parameters  # noqa: E402
+from satp.models.grip import ConvTemporalGraphical, GripConfig, GripPredictor, count_parameters  # noqa: E402
 from satp.eval.bench import predictor_frame_fn
 from satp.engine.frozen import build_adapter
 from satp.engine.batches import gather_batch, masked_errors
@@ -56,14 +56,16 @@ def padded_windows(out: Path, n: int, v_small: int = 48, V: int = 120, seed: int
 
 
 def train_throughput(adapter, store, ids, batch_size, steps, all_slots, grip_order=False) -> float:
-    """Training samples/s; ``grip_order``: every graph convolution in GRIP++'s order (conv, then aggregate)."""
-    own = ConvTemporalGraphical.forward
+    """Training samples/s; ``grip_order``: GRIP++'s computation, every graph convolution in its order (conv, then
+    aggregate) and its three Seq2Seq decoders run module by module (``GripPredictor.decode_modules``)."""
+    own, own_dec = ConvTemporalGraphical.forward, GripPredictor.decode_packed
     if grip_order:
         ConvTemporalGraphical.forward = ConvTemporalGraphical.conv_first
+        GripPredictor.decode_packed = GripPredictor.decode_modules
     try:
         return _train_throughput(adapter, store, ids, batch_size, steps, all_slots)
     finally:
-        ConvTemporalGraphical.forward = own
+        ConvTemporalGraphical.forward, GripPredictor.decode_packed = own, own_dec
 
 
 def _train_throughput(adapter, store, ids, batch_size, steps, all_slots) -> float:
