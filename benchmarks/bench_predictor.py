@@ -30,7 +30,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from satp.device import resolve  # noqa: E402
-from satp.models.grip import ConvTemporalGraphical, GripConfig, GripPredictor, count_parameters  # noqa: E402
+from satp.models.grip import ConvTemporalGraphical, GripConfig, count_parameters  # noqa: E402
 from satp.eval.bench import predictor_frame_fn
 from satp.engine.frozen import build_adapter
 from satp.engine.batches import gather_batch, masked_errors
@@ -56,30 +56,27 @@ def padded_windows(out: Path, n: int, v_small: int = 48, V: int = 120, seed: int
 
 
 def train_throughput(adapter, store, ids, batch_size, steps, all_slots, grip_order=False) -> float:
-    """Training samples/s; ``grip_order``: GRIP++'s computation, every graph convolution in its order (conv, then
-    aggregate) and its three Seq2Seq decoders run module by module (``GripPredictor.decode_modules``)."""
-    own, own_dec = ConvTemporalGraphical.forward, GripPredictor.decode_packed
+    """Training samples/s; ``grip_order``: every graph convolution in GRIP++'s order (conv, then aggregate)."""
+    own = ConvTemporalGraphical.forward
     if grip_order:
         ConvTemporalGraphical.forward = ConvTemporalGraphical.conv_first
-        GripPredictor.decode_packed = GripPredictor.decode_modules
     try:
         return _train_throughput(adapter, store, ids, batch_size, steps, all_slots)
     finally:
-        ConvTemporalGraphical.forward, GripPredictor.decode_packed = own, own_dec
+        ConvTemporalGraphical.forward = own
 
 
 def _train_throughput(adapter, store, ids, batch_size, steps, all_slots) -> float:
+    """Each step gathers its batch from ``store`` inside the clock (as GRIP++'s own loop loads its batches, and as
+    :func:`satp.engine.training.fit` does), so that a ratio against ``fit`` compares like with like."""
     adapter.train()
     opt = torch.optim.Adam(adapter.parameters(), lr=1e-3)
-    batches = [gather_batch(store, ids[i * batch_size:(i + 1) * batch_size]) for i in range(steps + 2)]
+    batches = [ids[i * batch_size:(i + 1) * batch_size] for i in range(steps + 2)]
 
-    def step(b):
+    def step(b_ids):
+        b = gather_batch(store, b_ids)
         opt.zero_grad(set_to_none=True)
-        out = adapter.predict(b, "target", all_slots=all_slots)
-        err, mask = masked_errors(out, b)
-        m = mask.float()
-        loss = (err * m).sum() / m.sum().clamp(min=1)
-        loss.backward()
+        step_loss(adapter, b, all_slots).backward()
         opt.step()
 
     for b in batches[:2]:  # warm-up
@@ -90,6 +87,14 @@ def _train_throughput(adapter, store, ids, batch_size, steps, all_slots) -> floa
         step(b)
     sync(adapter)
     return steps * batch_size / (time.perf_counter() - t0)
+
+
+def step_loss(adapter, b: dict, all_slots: bool) -> torch.Tensor:
+    """The benchmark's training loss of batch ``b``: mean distance (m) over the target agents' valid steps."""
+    out = adapter.predict(b, "target", all_slots=all_slots)
+    err, mask = masked_errors(out, b)
+    m = mask.float()
+    return (err * m).sum() / m.sum().clamp(min=1)
 
 
 def sync(adapter) -> None:

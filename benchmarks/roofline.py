@@ -18,8 +18,9 @@ same arithmetic cannot beat it); the same ratio per piece. ``--train`` adds ``tr
 satp's predictor training loop (:func:`satp.engine.training.fit`, one epoch, the data path
 and loss of :func:`satp.stages.predictor.train_predictor`) in samples/s over GRIP++'s
 computation (``benchmarks/bench_predictor.py``: every graph convolution in GRIP++'s order,
-the decoders over all 120 slots, batches gathered before the clock starts) on the same data,
-interleaved.
+the decoders over all 120 slots, each batch gathered inside the clock as fit does) on the same data,
+interleaved; and ``train_flop_ratio``: GRIP++'s FLOPs of one training step (forward + backward) over
+satp's (the work satp skips; at equal arithmetic rates ``train_ratio`` would be this).
 
 The frame: ``--agents`` (default 17) agents streamed at 10 Hz onto the 2 Hz grid (T_h = T_f = 6,
 V = 120 slots, radius 20 m): pedestrians at 1-1.8 m/s and cars at 3-10 m/s, slowly turning, in
@@ -315,8 +316,38 @@ def training(args) -> dict:
             h = res["history"][-1]
             ours.append(h["samples"] / h["seconds"])
             grip.append(train_throughput(adapter, store, ids, bs, steps, all_slots=True, grip_order=True))
+        f_ours, f_grip = train_flops(adapter, store, ids[:bs], loss_fn)
     o, g = statistics.median(ours), statistics.median(grip)
-    return {"train_sps": o, "train_sps_gripp": g, "train_ratio": o / g, "train_batch": bs, "train_steps": steps}
+    return {"train_sps": o, "train_sps_gripp": g, "train_ratio": o / g, "train_batch": bs, "train_steps": steps,
+            "train_gflop_batch": f_ours / 1e9, "train_gflop_batch_gripp": f_grip / 1e9,
+            "train_flop_ratio": f_grip / f_ours}
+
+
+def train_flops(adapter, store, ids: np.ndarray, loss_fn) -> tuple[int, int]:
+    """FLOPs (matmuls, convolutions; ``FlopCounterMode``) of one training step's forward + backward on the batch
+    ``ids``: satp's loss (``loss_fn``, as ``fit`` calls it) and GRIP++'s computation (``bench_predictor``). Their
+    ratio is what satp's loop would gain at GRIP++'s arithmetic rate: the work it skips."""
+    from bench_predictor import step_loss
+
+    from satp.engine.batches import gather_batch
+    from satp.models.grip import ConvTemporalGraphical
+
+    def flops(fn) -> int:
+        fc = FlopCounterMode(display=False)
+        with fc:
+            fn().backward()
+        adapter.model.zero_grad(set_to_none=True)
+        return int(fc.get_total_flops())
+
+    adapter.train()
+    ours = flops(lambda: loss_fn(adapter.model, torch.from_numpy(ids)))
+    own = ConvTemporalGraphical.forward
+    ConvTemporalGraphical.forward = ConvTemporalGraphical.conv_first
+    try:
+        grip = flops(lambda: step_loss(adapter, gather_batch(store, ids), all_slots=True))
+    finally:
+        ConvTemporalGraphical.forward = own
+    return ours, grip
 
 
 def main() -> None:
@@ -370,7 +401,9 @@ def main() -> None:
               f"floor {v['floor_ms']:5.2f} ms  {r}")
     if a.train:
         print(f"training: satp {res['train_sps']:.1f} samples/s, GRIP++'s computation {res['train_sps_gripp']:.1f} "
-              f"samples/s: {res['train_ratio']:.2f}x (target >= 4)")
+              f"samples/s: {res['train_ratio']:.2f}x (target >= 4); work per batch of {res['train_batch']} "
+              f"{res['train_gflop_batch']:.2f} vs {res['train_gflop_batch_gripp']:.2f} GFLOP: "
+              f"{res['train_flop_ratio']:.2f}x")
 
 
 if __name__ == "__main__":

@@ -29,3 +29,6 @@ def test_roofline_json_has_the_keys():
     assert r["flops"] > 0 and r["floor_ms"] > 0 and r["p99_ms"] >= r["p50_ms"] > 0
     assert abs(r["p50_ratio"] - r["p50_ms"] / r["floor_ms"]) < 1e-9 * r["p50_ratio"]
     assert abs(r["train_ratio"] - r["train_sps"] / r["train_sps_gripp"]) < 1e-9 * r["train_ratio"]
+    # GRIP++'s computation decodes every slot and convolves before it aggregates: more work than satp's loop
+    assert r["train_gflop_batch_gripp"] > r["train_gflop_batch"] > 0
+    assert abs(r["train_flop_ratio"] - r["train_gflop_batch_gripp"] / r["train_gflop_batch"]) < 1e-9 * r["train_flop_ratio"]

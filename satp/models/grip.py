@@ -70,18 +70,7 @@ class ConvTemporalGraphical(nn.Module):
         """x (B, C_in, T, V), A (B, K, V, V) -> (B, C_out, T, V)."""
         if x.shape[1] < self.conv.out_channels // self.k:
             return self.aggregate_first(x, A)
-        return self.conv_then_hops(x, A)
-
-    def conv_then_hops(self, x: torch.Tensor, A: torch.Tensor) -> torch.Tensor:
-        """:meth:`conv_first` with the aggregation as one batched product per hop, summed (``baddbmm``) on the
-        convolution's own layout: no permuted copy of the K * C_out channels (einsum's), forward or backward."""
-        y = self.conv(x)
-        n, kc, t, v = y.shape
-        y = y.view(n, self.k, (kc // self.k) * t, v)
-        out = torch.bmm(y[:, 0], A[:, 0])
-        for k in range(1, self.k):
-            out = torch.baddbmm(out, y[:, k], A[:, k])
-        return out.view(n, kc // self.k, t, A.shape[-1])
+        return self.conv_first(x, A)
 
     def conv_first(self, x: torch.Tensor, A: torch.Tensor) -> torch.Tensor:
         """GRIP++'s own order: convolution, then aggregation."""
@@ -200,21 +189,11 @@ class GripPredictor(nn.Module):
         In inference (no grad, no active dropout) the decoders run fused
         (:func:`fused_seq2seq`: the same GRU equations, all decoders at once with
         batched matmuls), which gives the module-by-module result to float
-        rounding at a fraction of the per-call overhead. Training (grad enabled)
-        runs them fused too (:func:`train_seq2seq`: the same dropout masks, drawn
-        in the modules' order, so a seeded run draws what the modules would);
-        MC-dropout sampling (no grad, dropout on) uses the modules themselves
-        (:meth:`decode_modules`).
+        rounding at a fraction of the per-call overhead; training and MC-dropout
+        sampling use the modules themselves.
         """
         if not torch.is_grad_enabled() and not any(d.dropout.training for d in self.decoders):
             return fused_seq2seq(self.decoders, feat, last, self.cfg.future).mean(0)
-        if torch.is_grad_enabled():
-            return train_seq2seq(self.decoders, feat, last, self.cfg.future).mean(0)
-        return self.decode_modules(feat, last)
-
-    def decode_modules(self, feat: torch.Tensor, last: torch.Tensor) -> torch.Tensor:
-        """:meth:`decode_packed` module by module (GRIP++'s own computation): feat (N, T_h, 64), last (N, 1, 2)
-        -> (N, T_f, 2)."""
         out = self.decoders[0](feat, last, self.cfg.future)
         for dec in self.decoders[1:]:
             out = out + dec(feat, last, self.cfg.future)
@@ -350,61 +329,6 @@ def seq2seq_gates_loop(gi0: torch.Tensor, last: torch.Tensor, enc: List[List[tor
             gi = torch.baddbmm(ws[2], y, ws[0])
             h[k] = gru_step_lean(gi, h[k], ws[1], ws[3]) if lean else _gru_step(gi, h[k], ws[1], ws[3])
             y = h[k]
-        inp = torch.baddbmm(b_out, y, w_out) + inp
-        preds.append(inp)
-    return torch.stack(preds, dim=2)
-
-
-def train_seq2seq(decoders, feat: torch.Tensor, last: torch.Tensor, steps: int) -> torch.Tensor:
-    """D same-shaped :class:`Seq2Seq` modules at once, differentiable (training): feat (N, T_h, F) shared by all,
-    last (N, 1, 2) -> (D, N, steps, 2), module d's output at [d] (``decoders[d](feat, last, steps)`` to float
-    rounding, gradients included; ``tests/models/test_train_decoders.py``).
-
-    The weights are stacked per call (``torch.stack`` of the parameters, so the gradients reach each module's
-    own); every decoder's first encoder layer input gates are one (N * T_h, F) x (F, D * 3H) product; the
-    GRU steps are :func:`gru_step_lean` on (D, N, H) states with batched matmuls. Dropout (each module's
-    ``dropout``, when training): the masks ``nn.Dropout`` would draw, of shape (N, 1, H) per decoder step,
-    drawn in the modules' order (decoder 0's six steps, then decoder 1's, ...) before the first step, so a
-    seeded run uses the very masks (and RNG state after) of the module-by-module loop.
-    """
-    D = len(decoders)
-    N, T, F = feat.shape
-    enc, dec, w_out, b_out = stack_seq2seq(decoders)
-    H = enc[0][1].shape[1]
-    masks = None
-    drop = decoders[0].dropout
-    if drop.training and drop.p > 0:
-        if any(d.dropout.p != drop.p or not d.dropout.training for d in decoders):
-            raise ValueError("train_seq2seq: the decoders' dropout differs; run them one by one")
-        keep = 1.0 - drop.p
-        masks = feat.new_empty(D, steps, N, H)
-        for d in range(D):  # nn.Dropout: empty_like(o).bernoulli_(1 - p).div_(1 - p), o (N, 1, H), per step
-            for s in range(steps):
-                masks[d, s] = feat.new_empty(N, 1, H).bernoulli_(keep)[:, 0]
-        masks.div_(keep)
-    w0 = torch.cat([d.encoder.weight_ih_l0 for d in decoders]).t()  # (F, D * 3H)
-    b0 = torch.cat([d.encoder.bias_ih_l0 for d in decoders])
-    gi0 = torch.addmm(b0, feat.reshape(N * T, F), w0).view(N, T, D, 3 * H).permute(2, 0, 1, 3)  # (D, N, T, 3H)
-    h: List[torch.Tensor] = []
-    xs = None
-    for k, ws in enumerate(enc):
-        gi = gi0 if k == 0 else torch.baddbmm(ws[2], xs, ws[0]).view(D, N, T, -1)
-        hk = feat.new_zeros(D, N, H)
-        outs = []
-        for t in range(T):
-            hk = gru_step_lean(gi[:, :, t], hk, ws[1], ws[3])
-            outs.append(hk)
-        h.append(hk)
-        xs = torch.stack(outs, dim=2).reshape(D, N * T, H)
-    inp = last[:, 0].expand(D, N, last.shape[-1])
-    preds = []
-    for s in range(steps):
-        y = inp
-        for k, ws in enumerate(dec):
-            h[k] = gru_step_lean(torch.baddbmm(ws[2], y, ws[0]), h[k], ws[1], ws[3])
-            y = h[k]
-        if masks is not None:
-            y = y * masks[:, s]
         inp = torch.baddbmm(b_out, y, w_out) + inp
         preds.append(inp)
     return torch.stack(preds, dim=2)

@@ -40,28 +40,9 @@ def test_aggregate_first_equals_conv_first(dtype, tol):
         assert float((a - b).abs().max() / a.abs().max()) < tol
 
 
-@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-12), (torch.float32, 1e-5)])
-def test_per_hop_products_equal_the_einsum(dtype, tol):
-    torch.manual_seed(1)
-    gcn = ConvTemporalGraphical(64, 64, 3).to(dtype)
-    _, A = _inputs(dtype)
-    x = torch.randn(3, 64, 6, 20, dtype=dtype, requires_grad=True)
-    A.requires_grad_()
-    outs, grads = [], []
-    for f in (gcn.conv_first, gcn.conv_then_hops):
-        y = f(x, A)
-        w = torch.linspace(-1, 1, y.numel(), dtype=dtype).view_as(y)
-        grads.append(torch.autograd.grad((y * w).sum(), [x, A, gcn.conv.weight, gcn.conv.bias]))
-        outs.append(y.detach())
-    assert outs[1].shape == (3, 64, 6, 20)
-    assert float((outs[0] - outs[1]).abs().max() / outs[0].abs().max()) < tol
-    for a, b in zip(*grads):
-        assert float((a - b).abs().max() / a.abs().max()) < tol
-
-
 def test_forward_picks_the_cheaper_order():
     first, later = ConvTemporalGraphical(4, 64, 3), ConvTemporalGraphical(64, 64, 3)
     x4, A = _inputs(torch.float32)
     x64 = torch.randn(3, 64, 6, 20)
     assert torch.equal(first(x4, A), first.aggregate_first(x4, A))
-    assert torch.equal(later(x64, A), later.conv_then_hops(x64, A))
+    assert torch.equal(later(x64, A), later.conv_first(x64, A))
