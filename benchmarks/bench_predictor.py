@@ -67,17 +67,16 @@ def train_throughput(adapter, store, ids, batch_size, steps, all_slots, grip_ord
 
 
 def _train_throughput(adapter, store, ids, batch_size, steps, all_slots) -> float:
+    """Each step gathers its batch from ``store`` inside the clock (as GRIP++'s own loop loads its batches, and as
+    :func:`satp.engine.training.fit` does), so that a ratio against ``fit`` compares like with like."""
     adapter.train()
     opt = torch.optim.Adam(adapter.parameters(), lr=1e-3)
-    batches = [gather_batch(store, ids[i * batch_size:(i + 1) * batch_size]) for i in range(steps + 2)]
+    batches = [ids[i * batch_size:(i + 1) * batch_size] for i in range(steps + 2)]
 
-    def step(b):
+    def step(b_ids):
+        b = gather_batch(store, b_ids)
         opt.zero_grad(set_to_none=True)
-        out = adapter.predict(b, "target", all_slots=all_slots)
-        err, mask = masked_errors(out, b)
-        m = mask.float()
-        loss = (err * m).sum() / m.sum().clamp(min=1)
-        loss.backward()
+        step_loss(adapter, b, all_slots).backward()
         opt.step()
 
     for b in batches[:2]:  # warm-up
@@ -88,6 +87,14 @@ def _train_throughput(adapter, store, ids, batch_size, steps, all_slots) -> floa
         step(b)
     sync(adapter)
     return steps * batch_size / (time.perf_counter() - t0)
+
+
+def step_loss(adapter, b: dict, all_slots: bool) -> torch.Tensor:
+    """The benchmark's training loss of batch ``b``: mean distance (m) over the target agents' valid steps."""
+    out = adapter.predict(b, "target", all_slots=all_slots)
+    err, mask = masked_errors(out, b)
+    m = mask.float()
+    return (err * m).sum() / m.sum().clamp(min=1)
 
 
 def sync(adapter) -> None:
