@@ -35,6 +35,8 @@ def train_sa_cmd(
     kinematics: bool = typer.Option(False, "--kinematics", help="Beyond the paper: the agent's own history as an input."),
     patience: int = typer.Option(None, help="Early stopping: epochs without improvement (default: none)."),
     no_graph: bool = typer.Option(False, "--no-graph", help="Fusion full: zero the graph feature (the -nograph ablation)."),
+    residual: str = typer.Option(None, "--residual", help="Fusion full: 'floor_gbt' = the hybrid (-resid-gbt): "
+                                 "floor_gbt's estimate plus a learned correction (not a pure learned module)."),
     min_steps: str = typer.Option(None, "--min-steps", help="Train at least N optimiser steps, or 'predictor': the "
                                   "predictor's steps (epochs past --epochs; early stopping waits)."),
     force: bool = typer.Option(False, "--force", help="Retrain even when the manifest matches."),
@@ -54,7 +56,7 @@ def train_sa_cmd(
         res = train_sa(run_dir, fusion=fusion, estimator=estimator, label=label, source=source, epochs=epochs,
                        batch_size=batch_size, lr=lr, step_size=step_size, gamma=gamma, seed=seed, device=dev,
                        select=select, frame=frame, kinematics=kinematics, patience=patience, graph=not no_graph,
-                       min_steps=int(min_steps) if min_steps and min_steps.isdigit() else min_steps, force=force)
+                       residual=residual, min_steps=int(min_steps) if min_steps and min_steps.isdigit() else min_steps, force=force)
         if distributed.is_main():
             _echo(res)
 

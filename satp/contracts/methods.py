@@ -25,6 +25,10 @@ ESTIMATORS = ("lstm", "mlp", "conv", "none")
 LABELS = ("distance", "position", "velocity")
 FRAMES = ("world", "agent")
 SOURCES = ("train", "val", "kfold")
+#: Beyond the paper (issue 29): a *hybrid* variant of the ``full`` module estimates floor_gbt's per-step
+#: estimate plus a learned correction (``residual = "floor_gbt"``); its name ends in ``-resid-gbt``. It is not
+#: a pure learned module: the report labels it and counts it apart (:func:`is_hybrid`).
+RESIDUALS = {"floor_gbt": "resid-gbt"}
 
 #: The SA variants of Tables II (fusion x estimator) and III (label).
 TABLE_II = frozenset(f"{f}-{e}-distance" for f in FUSIONS for e in ESTIMATORS)
@@ -74,10 +78,12 @@ def canonical(name: str) -> str:
 
 def variant_name(fusion: str = "concat", estimator: str = "lstm", label: str = "distance",
                  source: str = "train", joint: bool = False, frame: str = "world", kinematics: bool = False,
-                 graph: bool = True) -> str:
-    """``concat-lstm-distance`` [``-agent``] [``-kin``] [``-nograph``] [``-src_val`` | ``-src_kfold``] [``-joint``].
+                 graph: bool = True, residual: str | None = None) -> str:
+    """``concat-lstm-distance`` [``-agent``] [``-kin``] [``-nograph``] [``-resid-gbt``] [``-src_val`` |
+    ``-src_kfold``] [``-joint``].
 
-    ``graph=False`` (``-nograph``): the ablation of the ``full`` module with its graph feature zeroed."""
+    ``graph=False`` (``-nograph``): the ablation of the ``full`` module with its graph feature zeroed;
+    ``residual="floor_gbt"`` (``-resid-gbt``): the hybrid on top of floor_gbt (:data:`RESIDUALS`)."""
     for what, value, allowed in (("fusion", fusion, ALL_FUSIONS), ("estimator", estimator, ESTIMATORS),
                                  ("label", label, LABELS), ("frame", frame, FRAMES), ("source", source, SOURCES)):
         if value not in allowed:
@@ -89,19 +95,26 @@ def variant_name(fusion: str = "concat", estimator: str = "lstm", label: str = "
                          f"frame 'agent', kinematics true), got {estimator}/{label}/{frame}/kinematics={kinematics}")
     if not graph and fusion != FULL:
         raise ValueError(f"graph = false (the zeroed-graph ablation) needs fusion {FULL!r}, got {fusion!r}")
+    if residual is not None and residual not in RESIDUALS:
+        raise ValueError(f"residual {residual!r}; expected one of {list(RESIDUALS)} (or none)")
+    if residual is not None and (fusion != FULL or source != "train"):
+        raise ValueError(f"residual {residual!r} (the hybrid) needs fusion {FULL!r} and source 'train', got "
+                         f"fusion {fusion!r}, source {source!r}")
     if joint and fusion == FULL:
         raise ValueError(f"fusion {FULL!r} has no joint (single-stage) variant")
     name = f"{fusion}-{estimator}-{label}"
     name += "-agent" if frame == "agent" else ""
     name += "-kin" if kinematics else ""
     name += "" if graph else "-nograph"
+    name += f"-{RESIDUALS[residual]}" if residual is not None else ""
     if source != "train":
         name += f"-src_{source}"
     return name + ("-joint" if joint else "")
 
 
 def parse_variant(variant: str) -> dict:
-    """Inverse of :func:`variant_name` -> {fusion, estimator, label, source, joint, frame, kinematics, graph, seed}.
+    """Inverse of :func:`variant_name` -> {fusion, estimator, label, source, joint, frame, kinematics, graph,
+    residual (None or a :data:`RESIDUALS` key), seed}.
 
     A seed suffix (:func:`with_seed`) is accepted and returned as ``seed`` (``None`` without one)."""
     variant, seed = split_seed(variant)
@@ -109,8 +122,15 @@ def parse_variant(variant: str) -> dict:
     if len(parts) < 3:
         raise ValueError(f"SA variant {variant!r}: expected <fusion>-<estimator>-<label>[-src_X][-joint]")
     out = {"fusion": parts[0], "estimator": parts[1], "label": parts[2], "source": "train", "joint": False,
-           "frame": "world", "kinematics": False, "graph": True, "seed": seed}
-    for p in parts[3:]:
+           "frame": "world", "kinematics": False, "graph": True, "residual": None, "seed": seed}
+    rest = parts[3:]
+    suffix = {v: k for k, v in RESIDUALS.items()}
+    for i in range(len(rest) - 1):  # the two-part residual suffix, e.g. "resid-gbt"
+        if f"{rest[i]}-{rest[i + 1]}" in suffix:
+            out["residual"] = suffix[f"{rest[i]}-{rest[i + 1]}"]
+            rest = rest[:i] + rest[i + 2:]
+            break
+    for p in rest:
         if p == "joint":
             out["joint"] = True
         elif p == "agent":
@@ -124,3 +144,12 @@ def parse_variant(variant: str) -> dict:
         else:
             raise ValueError(f"SA variant {variant!r}: unknown suffix {p!r}")
     return out
+
+
+def is_hybrid(variant: str) -> bool:
+    """True for an SA variant that learns a residual on top of a fitted floor (``-resid-gbt``): a hybrid,
+    not a pure learned module. False for any other name (a baseline's ``default`` or ``seed1`` included)."""
+    try:
+        return parse_variant(variant)["residual"] is not None
+    except ValueError:
+        return False

@@ -63,6 +63,14 @@ def predictor_runner(run_dir: str | Path, device: str = "auto", plan: bool = Tru
                   "eager" if predictor is adapter else "plan")
 
 
+def refuse_hybrid(module: SAModule, variant: str) -> None:
+    """A hybrid SA variant (``-resid-gbt``) needs floor_gbt's estimate, which only the batch stages compute
+    (:func:`satp.stages.sa.hybrid_floor`): no runner or online method runs it (a ValueError saying so)."""
+    if module.cfg.residual:
+        raise ValueError(f"SA variant {variant} is a hybrid on {module.cfg.residual} (its input is the floor's "
+                         "estimate, computed by the batch stages only): it has no online or benchmark runner")
+
+
 def sa_runner(run_dir: str | Path, variant: str, device: str = "auto", plan: bool = True) -> Runner:
     """Predictor + self-awareness module (:func:`satp.engine.frozen.load_sa`): ``est`` (N, T_f) is the
     module's per-step error estimate (m, :func:`satp.models.sa.step_estimates`), as its diagnostics hold.
@@ -70,6 +78,7 @@ def sa_runner(run_dir: str | Path, variant: str, device: str = "auto", plan: boo
     ``plan=False``: the eager modules, for the benchmark's comparison."""
     adapter, pmeta = load_predictor(run_dir, device)
     module = load_sa(run_dir, variant, device)
+    refuse_hybrid(module, variant)
     label = module.cfg.label
     p = inference_plan(adapter, module) if plan else None
 

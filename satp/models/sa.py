@@ -84,6 +84,13 @@ graph-feature part of the input is zeros, whatever the feature holds, so the
 estimate does not depend on it at all; what the full variant gains over it
 is what the graph feature carries.
 
+The hybrid (``residual="floor_gbt"``, suffix ``-resid-gbt``; beyond the paper, and *not* a pure learned
+module): the ``full`` module's input vector also holds floor_gbt's T_f per-step estimates (m, standardised
+with the rest), and its output is ReLU(floor + ``out_scale`` * MLP(...)): floor_gbt's estimate plus a learned
+correction, trained with the same L1 loss. The decoder starts at zero, so the untrained hybrid is floor_gbt
+exactly. The floor estimates come from :func:`satp.stages.sa.hybrid_floor` (cross-fitted by record on the
+training rows); :meth:`SAModule.forward` takes them as ``floor`` (N, T_f).
+
 Parameter count with the paper's configuration (concat-lstm-distance, F = 64):
 Seq2Seq 78,242 + encoder 250 + LSTM 40,800 + decoder 51 = **119,343**, which with
 the 496,302-parameter GRIP++ predictor gives Table I's 615,645.
@@ -124,6 +131,7 @@ class SAConfig:
     graph: bool = True  # fusion "full": False zeroes the graph feature (the -nograph ablation)
     rich_hidden: int = 256  # fusion "full": MLP width
     rich_layers: int = 2  # fusion "full": hidden layers
+    residual: str | None = None  # fusion "full": "floor_gbt" = the hybrid (est = floor estimate + correction)
 
     def __post_init__(self):
         for name, allowed in (("fusion", ALL_FUSIONS), ("estimator", ESTIMATORS), ("label", LABELS),
@@ -132,9 +140,9 @@ class SAConfig:
                 raise ValueError(f"SAConfig.{name} = {getattr(self, name)!r}; expected one of {allowed}")
         if self.frame == "agent" and self.label != "distance":
             raise ValueError(f"SAConfig.frame = 'agent' needs label 'distance' (rotation invariant), got {self.label!r}")
-        if self.fusion == FULL:  # the one combination variant_name spells; raises with the reason otherwise
+        if self.fusion == FULL or self.residual is not None:  # the combinations variant_name spells (raises)
             variant_name(self.fusion, self.estimator, self.label, frame=self.frame, kinematics=self.kinematics,
-                         graph=self.graph)
+                         graph=self.graph, residual=self.residual)
         elif not self.graph:
             raise ValueError(f"SAConfig.graph = False needs fusion {FULL!r}, got {self.fusion!r}")
 
@@ -144,17 +152,23 @@ class SAConfig:
 
     @property
     def full_dim(self) -> int:
-        """Length of :func:`full_inputs`'s vector: graph T_h F + history 2 T_h + prediction 2 T_f + kinematics."""
+        """Length of the full module's input vector: graph T_h F + history 2 T_h + prediction 2 T_f + kinematics
+        (:func:`full_inputs`), + the floor's T_f per-step estimates for a hybrid (``residual``)."""
         th, tf = self.history, self.future
         kin = (th - 1) + (th - 2) + (th - 2) + tf + (tf - 1) + 1
-        return th * self.feature_dim + 2 * th + 2 * tf + kin
+        return th * self.feature_dim + 2 * th + 2 * tf + kin + (tf if self.residual else 0)
 
     @property
     def needs_hist(self) -> bool:
         return self.frame == "agent" or self.kinematics
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """The fields; ``residual`` only when set, so a non-hybrid variant's config (and the manifest hashed
+        from it) is what it was before the field existed."""
+        d = asdict(self)
+        if d["residual"] is None:
+            del d["residual"]
+        return d
 
     @property
     def out_dim(self) -> int:
@@ -226,8 +240,13 @@ class SAModule(nn.Module):
                              "mlp": lambda: _PerStepMLP(w, cfg.layers),
                              "conv": lambda: _StepConv(w, cfg.layers, cfg.conv_kernel)}[cfg.estimator]()
             self.decoder = nn.Linear(w, d)
-        # start at est = out_scale (the mean label) so the final ReLU is open for every agent
-        nn.init.constant_(self.decoder.bias, 1.0)
+        # start at est = out_scale (the mean label) so the final ReLU is open for every agent; a hybrid starts
+        # at its floor's estimate (a zero correction)
+        if cfg.residual:
+            nn.init.zeros_(self.decoder.weight)
+            nn.init.zeros_(self.decoder.bias)
+        else:
+            nn.init.constant_(self.decoder.bias, 1.0)
         self.register_buffer("feat_mean", torch.zeros(cfg.feature_dim))
         self.register_buffer("feat_std", torch.ones(cfg.feature_dim))
         self.register_buffer("pos_scale", torch.ones(()))
@@ -235,9 +254,10 @@ class SAModule(nn.Module):
 
     @torch.no_grad()
     def fit_normalisation(self, feature: torch.Tensor, pred: torch.Tensor, label: torch.Tensor,
-                          hist: torch.Tensor | None = None) -> None:
+                          hist: torch.Tensor | None = None, floor: torch.Tensor | None = None) -> None:
         """Set the buffers from training rows: feature (N,T_h,F), pred (N,T_f,2), label (N,T_f,D);
-        ``hist`` (N,T_h,2) for fusion ``full`` (its ``rich_mean`` / ``rich_std``)."""
+        ``hist`` (N,T_h,2) for fusion ``full`` (its ``rich_mean`` / ``rich_std``); ``floor`` (N,T_f) m,
+        the floor's estimates, for a hybrid."""
         f = feature.double().reshape(-1, feature.shape[-1])
         self.feat_mean.copy_(f.mean(0).float())
         self.feat_std.copy_(f.std(0, unbiased=False).clamp(min=1e-3).float())
@@ -246,25 +266,38 @@ class SAModule(nn.Module):
         if self.cfg.full:
             if hist is None:
                 raise ValueError("SA fusion 'full' needs hist to fit its normalisation")
-            rest = self._rest_inputs(pred.double(), hist.double())
+            rest = self._rest_inputs(pred.double(), hist.double(), None if floor is None else floor.double())
             self.rich_mean.copy_(rest.mean(0).float())
             self.rich_std.copy_(rest.std(0, unbiased=False).clamp(min=1e-3).float())
 
-    def _rest_inputs(self, pred: torch.Tensor, hist: torch.Tensor) -> torch.Tensor:
-        """Fusion ``full``'s non-graph inputs (N, full_dim - T_h F), unstandardised (module docstring)."""
+    def _rest_inputs(self, pred: torch.Tensor, hist: torch.Tensor, floor: torch.Tensor | None = None) -> torch.Tensor:
+        """Fusion ``full``'s non-graph inputs (N, full_dim - T_h F), unstandardised (module docstring); a
+        hybrid's end with the floor's per-step estimates ``floor`` (N, T_f) m."""
         rot = heading_rotation(hist)
-        return full_inputs(pred @ rot.to(pred.dtype), hist @ rot.to(hist.dtype), self.pos_scale.to(pred.dtype))
+        x = full_inputs(pred @ rot.to(pred.dtype), hist @ rot.to(hist.dtype), self.pos_scale.to(pred.dtype))
+        if self.cfg.residual:
+            if floor is None:
+                raise ValueError(f"SA hybrid (residual {self.cfg.residual!r}) needs the floor's estimate (floor=)")
+            x = torch.cat([x, floor.to(x.dtype)], dim=-1)
+        return x
 
-    def forward_full(self, feature: torch.Tensor, pred: torch.Tensor, hist: torch.Tensor | None) -> torch.Tensor:
-        """Fusion ``full``: (N,T_h,F), (N,T_f,2), (N,T_h,2) -> (N, T_f, D) metres (module docstring)."""
+    def forward_full(self, feature: torch.Tensor, pred: torch.Tensor, hist: torch.Tensor | None,
+                     floor: torch.Tensor | None = None) -> torch.Tensor:
+        """Fusion ``full``: (N,T_h,F), (N,T_f,2), (N,T_h,2) -> (N, T_f, D) metres (module docstring).
+
+        A hybrid (``cfg.residual``): ``floor`` (N, T_f) the floor's per-step estimate (m) is an input too, and
+        the output is ReLU(floor + out_scale * MLP(...)): the floor's estimate plus a learned correction (the
+        decoder starts at zero, so an untrained hybrid is the floor exactly)."""
         if hist is None:
             raise ValueError("SA fusion 'full' needs hist")
         dt = feature.dtype
-        rest = (self._rest_inputs(pred.to(dt), hist.to(dt)) - self.rich_mean) / self.rich_std
+        rest = (self._rest_inputs(pred.to(dt), hist.to(dt), floor) - self.rich_mean) / self.rich_std
         g = self.normalise(feature).flatten(1) if self.cfg.graph else feature.new_zeros(
             (feature.shape[0], self.cfg.history * self.cfg.feature_dim))
         h = self.encoder(torch.cat([g, rest], dim=-1))
         out = self.decoder(h).reshape(-1, self.cfg.future, self.cfg.out_dim)
+        if self.cfg.residual:
+            return torch.relu(floor.to(dt)[..., None] + out * self.out_scale)
         return torch.relu(out) * self.out_scale
 
     def process_feature(self, feature: torch.Tensor) -> torch.Tensor:
@@ -304,9 +337,11 @@ class SAModule(nn.Module):
         h = self.temporal(self.encoder(self.fuse(g, pred.to(g.dtype), hist)))
         return torch.relu(self.decoder(h)) * self.out_scale
 
-    def forward(self, feature: torch.Tensor, pred: torch.Tensor, hist: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, feature: torch.Tensor, pred: torch.Tensor, hist: torch.Tensor | None = None,
+                floor: torch.Tensor | None = None) -> torch.Tensor:
+        """-> (N, T_f, D) m; ``floor`` (N, T_f): the floor's estimate, for a hybrid only (``cfg.residual``)."""
         if self.cfg.full:
-            return self.forward_full(feature, pred, hist)
+            return self.forward_full(feature, pred, hist, floor)
         return self.estimate(self.process_feature(feature), pred, hist)
 
 

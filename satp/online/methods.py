@@ -36,7 +36,7 @@ import torch
 
 from satp.contracts.methods import SA_DEFAULT, canonical, parse_variant
 from satp.engine.frozen import load_joint_adapter, load_predictor, load_sa
-from satp.engine.runners import frozen_predictor, inference_plan, predict_with_sa
+from satp.engine.runners import frozen_predictor, inference_plan, predict_with_sa, refuse_hybrid
 from satp.models.sa import step_estimates
 from satp.stages.baselines import DIAG_METHODS, REGISTRY, baseline, load_runner
 
@@ -84,7 +84,9 @@ def load_method(run_dir: str | Path, method: str = "sa", variant: str | None = N
         variant = variant or SA_DEFAULT
         joint = parse_variant(variant)["joint"]
         adapter, _ = load_joint_adapter(run_dir, device) if joint else load_predictor(run_dir, device)
-        return sa_method(adapter, load_sa(run_dir, variant, device), variant, "joint" if joint else "predictor")
+        module = load_sa(run_dir, variant, device)
+        refuse_hybrid(module, variant)
+        return sa_method(adapter, module, variant, "joint" if joint else "predictor")
     if variant not in (None, "default"):
         raise ValueError(f"method {m} has no variants (got variant {variant!r}); variants are for method sa")
     if m == "predictor":

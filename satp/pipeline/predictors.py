@@ -36,7 +36,8 @@ def run_sa_variants(run_dir: str | Path) -> list[dict]:
     for cfg_path in sorted(RunLayout(run_dir).sa_root.glob("*/config.json")):
         cfg = read_json(cfg_path)
         sa = cfg.get("sa_config", {})
-        kw = {k: sa[k] for k in ("fusion", "estimator", "label", "frame", "kinematics") if k in sa}
+        kw = {k: sa[k] for k in ("fusion", "estimator", "label", "frame", "kinematics", "graph", "residual")
+              if k in sa}
         kw.update(source=cfg.get("source", "train"), select=cfg.get("select", "sas"))
         man = cfg_path.parent / "manifest.json"
         train = read_json(man).get("params", {}).get("train", {}) if man.exists() else {}

@@ -139,6 +139,8 @@ def _sa(ctx: Ctx) -> None:
     for v in variants:
         for seed in _seeds(cfg):  # [sa] seeds: each variant once per seed, named <variant>-seed<k>
             kw = {} if seed is None else {"seed": seed, "name_seed": True}
+            if v.get("residual") and "floor_seed" not in v:  # a hybrid's floor_gbt: the floors stage's seed
+                kw["floor_seed"] = ctx.seed
             sa.train_sa(ctx.run, device=ctx.device, **{**common, **v, **kw})
 
 

@@ -66,7 +66,7 @@ def render_budgets(df: pl.DataFrame | None) -> str:
             "<th>batch</th><th>lr</th><th>patience</th><th>wall s</th><th>stopped early</th><th>converged</th></tr>")
     body = []
     for r in df.iter_rows(named=True):  # one row per trained model: presentation only
-        name = display(r["method"]) + ("" if r["variant"] == "default" else f" [{r['variant']}]")
+        name = display(r["method"], r["variant"]) + ("" if r["variant"] == "default" else f" [{r['variant']}]")
         conv = "yes" if r["converged"] else '<b class="bad">no</b>'
         ratio = "-" if not r["ref_steps"] else f"{r['steps'] / r['ref_steps']:.2f}x"
         under = '<b class="bad">yes</b>' if r["under_trained"] else ("-" if r["method"] == "predictor" else "no")

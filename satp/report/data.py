@@ -13,6 +13,7 @@ from pathlib import Path
 import polars as pl
 
 from satp.contracts.layout import DataLayout, RunLayout
+from satp.contracts.methods import is_hybrid
 from satp.query import connect, resolve
 
 #: Display names of the methods (column ``method``).
@@ -47,8 +48,16 @@ GROUP_DISPLAY = {
 DATASET_DISPLAY = {"sind": "SinD", "interaction": "INTERACTION"}
 
 
-def display(method: str) -> str:
-    """The report's name of a method; an unlisted ``floor_*`` is named as a floor."""
+#: The report's name of a hybrid SA variant (``-resid-gbt``: floor_gbt's estimate plus a learned correction), so
+#: that no reader takes it for a pure learned module.
+HYBRID_DISPLAY = "Hybrid: floor_gbt + learned residual (beyond the paper; not a pure learned module)"
+
+
+def display(method: str, variant: str | None = None) -> str:
+    """The report's name of a method; an unlisted ``floor_*`` is named as a floor; an SA ``variant`` that is a
+    hybrid (:func:`satp.contracts.methods.is_hybrid`) is named :data:`HYBRID_DISPLAY`."""
+    if method == "sa" and variant is not None and is_hybrid(variant):
+        return HYBRID_DISPLAY
     if method not in DISPLAY and method.startswith("floor_"):
         return f"Floor: {method.removeprefix('floor_')} (beyond the paper)"
     return DISPLAY.get(method, method)

@@ -87,7 +87,7 @@ def _thin(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _label(method: str, variant: str) -> str:
-    return display(method) + ("" if variant == "default" else f" [{variant}]")
+    return display(method, variant) + ("" if variant == "default" else f" [{variant}]")
 
 
 def cutoff_figure(scores: pl.DataFrame, dataset: str, methods: list[tuple[str, str]]) -> str | None:

@@ -42,7 +42,7 @@ def _label(method: str, variant: str) -> str:
         return f"constant radius ({variant})"
     if variant in (DEFAULT_VARIANT, SA_DEFAULT):
         return display(method)
-    return f"{display(method)} [{variant}]"
+    return f"{display(method, variant)} [{variant}]"
 
 
 def _order(pairs) -> list[tuple[str, str]]:

@@ -4,6 +4,9 @@ Method roles (generic, so new methods need no code here):
 
 * a *floor* is every diagnostic method whose name starts with ``floor_`` (no deep learning);
 * the *predictor* (and constant velocity, ``cv``) are trajectories, not diagnostics;
+* a *hybrid* is an SA variant that learns a residual on top of a fitted floor (``-resid-gbt``:
+  floor_gbt's estimate plus a learned correction, :func:`satp.contracts.methods.is_hybrid`); it is
+  neither a floor nor a pure learned module, and the verdict counts it apart;
 * every other diagnostic method is a *learned self-awareness method* (the SA module's variants,
   the single-stage variant, MU, MC dropout, the ensemble, the AE, and whatever is added).
 
@@ -26,7 +29,7 @@ from pathlib import Path
 import polars as pl
 
 from satp.contracts.layout import RunLayout
-from satp.contracts.methods import DEFAULT_VARIANT, SA, split_seed
+from satp.contracts.methods import DEFAULT_VARIANT, SA, is_hybrid as _hybrid_variant, split_seed
 
 #: Diagnostic methods that were trained by another folder's training (budget.json owner).
 TRAINED_BY = {"mu_nmap": "mu", "mu_entropy": "mu", "mc_dropout": "predictor"}
@@ -37,14 +40,20 @@ SAS_TABLES = ("I", "II", "III", "IV")
 KEY = ["method", "base", "dataset", "split", "error_kind"]
 
 
-def is_floor(method: str) -> bool:
-    """A no-learning floor (``floor_*``)."""
+def is_floor(method: str, base: str | None = None) -> bool:
+    """A no-learning floor (``floor_*``); ``base``: ignored (the predicates of :func:`best` take both)."""
     return method.startswith("floor_")
 
 
-def is_learned_sa(method: str) -> bool:
-    """A learned self-awareness method: every diagnostic method but the floors (and the trajectories)."""
-    return not is_floor(method) and method not in TRAJECTORIES
+def is_hybrid(method: str, base: str | None = None) -> bool:
+    """An SA variant ``base`` that learns a residual on top of a fitted floor (``-resid-gbt``)."""
+    return method == SA and base is not None and _hybrid_variant(base)
+
+
+def is_learned_sa(method: str, base: str | None = None) -> bool:
+    """A pure learned self-awareness method: every diagnostic method but the floors, the hybrids (when ``base``,
+    the variant, is given) and the trajectories."""
+    return not is_floor(method) and method not in TRAJECTORIES and not is_hybrid(method, base)
 
 
 def with_seed_columns(df: pl.DataFrame) -> pl.DataFrame:
@@ -216,9 +225,11 @@ def headline(run_dir: Path, metrics: pl.DataFrame | None, budgets: pl.DataFrame 
 
 
 def best(sas: pl.DataFrame, dataset: str, split: str, kind: str, which) -> dict | None:
-    """The row of highest mean SAS among methods with ``which(method)`` true (None when there is none)."""
+    """The row of highest mean SAS among the (method, base variant) rows with ``which(method, base)`` true (None
+    when there is none)."""
     d = sas.filter((pl.col("dataset") == dataset) & (pl.col("split") == split) & (pl.col("error_kind") == kind))
-    d = d.filter(pl.col("method").is_in([m for m in d["method"].unique().to_list() if which(m)]))
+    keep = [i for i, (m, b) in enumerate(zip(d["method"].to_list(), d["base"].to_list())) if which(m, b)]
+    d = d[keep]
     d = d.filter(pl.col("mean").is_not_nan())
     if d.height == 0:
         return None

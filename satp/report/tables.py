@@ -67,7 +67,7 @@ def parse_variant(variant: str) -> dict[str, str]:
 
 def _row_header(table: str, r: dict, many_methods: bool) -> list[str]:
     """Header cells of a row: its label column(s)."""
-    name = display(r["method"])
+    name = display(r["method"], r["variant"])
     var = "" if r["variant"] == "default" else r["variant"]
     pv = parse_variant(r["variant"])
     if table == "II":

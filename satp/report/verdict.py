@@ -1,9 +1,10 @@
 """The verdict box and the headline tables, as plain cells rendered to HTML (the report) or Markdown
 (``satp report --markdown``, ``docs/results.md``).
 
-Verdict items, per test split (one per dataset): the learned self-awareness method with the highest SAS (ADE,
-FDE), whether it beats the strongest floor (the best ``floor_*``), whether the predictor beats constant
-velocity (ADE, FDE); then conformal coverage against its target and every under-trained method. Each item
+Verdict items, per test split (one per dataset): the pure learned self-awareness method with the highest SAS
+(ADE, FDE), whether it beats the strongest floor (the best ``floor_*``); where the run has a hybrid (an SA
+variant learning a residual on top of floor_gbt, ``-resid-gbt``), the best hybrid against the same floor, as a
+separate item (it is never counted as a learned module); whether the predictor beats constant velocity (ADE, FDE); then conformal coverage against its target and every under-trained method. Each item
 names the table behind it (an anchor of the report). Orders between methods follow
 :func:`satp.report.results.ordering` (seed-aware).
 """
@@ -18,7 +19,7 @@ import polars as pl
 from satp.contracts.methods import DEFAULT_VARIANT
 from satp.report.data import DATASET_DISPLAY, display, method_rank
 from satp.report.results import (
-    UNDER_TRAINED, Headline, best, is_floor, is_learned_sa, ordering, spread, steps_of,
+    UNDER_TRAINED, Headline, best, is_floor, is_hybrid, is_learned_sa, ordering, spread, steps_of,
 )
 
 #: Anchors of the tables the verdict links to.
@@ -38,7 +39,7 @@ class Table:
 
 
 def label(method: str, base: str) -> str:
-    return display(method) + ("" if base == DEFAULT_VARIANT else f" [{base}]")
+    return display(method, base) + ("" if base == DEFAULT_VARIANT else f" [{base}]")
 
 
 def _ds(dataset: str) -> str:
@@ -81,6 +82,16 @@ def verdict_items(h: Headline) -> list[tuple[str, str]]:
                     text += (f"; strongest floor {label(f['method'], f['base'])} {spread(f)} ({_seeds(f)}): it "
                              f"{_order_text(better, status, 'the floor')}.")
                 items.append((text, ANCHORS["sas"]))
+                hb = best(h.sas, ds, sp, kind, is_hybrid)
+                if hb is not None:
+                    text = (f"{name}, SAS {kind.upper()}, hybrid (floor_gbt's estimate plus a learned correction; not "
+                            f"counted as a learned module above): best {label(hb['method'], hb['base'])} {spread(hb)} "
+                            f"({_seeds(hb)})")
+                    if f is not None:
+                        better, status = ordering(hb, f)
+                        text += (f"; strongest floor {spread(f)} ({_seeds(f)}): it "
+                                 f"{_order_text(better, status, 'the floor')}.")
+                    items.append((text if text.endswith(".") else text + ".", ANCHORS["sas"]))
         if h.trajectories is not None:
             t = h.trajectories.filter((pl.col("dataset") == ds) & (pl.col("split") == sp))
             parts = []
@@ -188,7 +199,9 @@ def headline_tables(h: Headline) -> list[Table]:
         for m, base in keys:
             steps, under = steps_of(h.budgets, m, base)
             cells, n = _cells(s, m, base, splits)
-            row = [label(m, base), "floor (no deep learning)" if is_floor(m) else "learned", *cells]
+            kind = ("floor (no deep learning)" if is_floor(m) else
+                    "hybrid (floor_gbt + learned residual)" if is_hybrid(m, base) else "learned")
+            row = [label(m, base), kind, *cells]
             row += [str(n), "-" if steps is None else f"{steps:,}" + (" (under-trained)" if under else "")]
             rows.append(row)
             marked.append(under)
@@ -221,7 +234,8 @@ def verdict_html(h: Headline) -> str:
     lis = "".join(f"<li>{escape(text)} <a href='#{a}'>[table]</a></li>" for text, a in verdict_items(h))
     return (f"<section id='verdict' class='verdict'><h2>Verdict</h2><ul>{lis}</ul>"
             "<p class='cap'>Learned self-awareness methods: every diagnostic method except the floors "
-            "(<code>floor_*</code>, no deep learning). Orders are established only when every seed of one "
+            "(<code>floor_*</code>, no deep learning) and the hybrids (<code>-resid-gbt</code>: floor_gbt's "
+            "estimate plus a learned correction, reported apart). Orders are established only when every seed of one "
             "method is above every seed of the other.</p></section>")
 
 

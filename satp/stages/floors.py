@@ -296,3 +296,72 @@ def feature_table(run_dir: str | Path) -> pl.DataFrame:
     idx = store.index.sort("row")
     return idx.with_columns(*[pl.Series(k, v) for k, v in feats.items()],
                             pl.Series("ade", ade), pl.Series("fde", fde).fill_nan(None))
+
+
+# -- floor_gbt's estimate as an input of a learned module (the hybrid, issue 29) -------------------
+#: Record folds of the cross-fitted floor_gbt estimate on the stage-2 training rows (fewer when there are
+#: fewer training records; at least 2).
+CROSSFIT_FOLDS = 5
+
+
+def record_folds(groups: np.ndarray, k: int = CROSSFIT_FOLDS) -> np.ndarray:
+    """Fold (0..k'-1) of every row, whole groups (records) per fold: scikit-learn's ``GroupKFold`` (the
+    largest groups first, each to the fold with the fewest rows so far; deterministic), with
+    k' = min(k, number of groups). ``groups``: (N,) any hashable labels. A single group is a ValueError
+    (no row could get an estimate from a model that did not see its record)."""
+    from sklearn.model_selection import GroupKFold
+
+    n = len(np.unique(groups))
+    if n < 2:
+        raise ValueError(f"cross-fitting by record needs >= 2 training records, found {n}")
+    k = min(k, n)
+    fold = np.full(len(groups), -1, dtype=np.int64)
+    for f, (_, held) in enumerate(GroupKFold(n_splits=k).split(np.zeros(len(groups)), groups=groups)):
+        fold[held] = f
+    return fold
+
+
+def crossfit_gbt(X: np.ndarray, err: np.ndarray, fold: np.ndarray, seed: int = 0) -> np.ndarray:
+    """Out-of-fold floor_gbt estimates (N, T_f) m: the rows of fold f predicted by :func:`fit_gbt`
+    (floor_gbt's exact settings) fitted on the rows of every other fold. X (N, F), err (N, T_f), fold (N,)."""
+    out = np.zeros(err.shape, dtype=np.float64)
+    for f in np.unique(fold):
+        held = fold == f
+        out[held] = predict_floor(fit_gbt(X[~held], err[~held], seed), X[held])
+    return out
+
+
+def gbt_hybrid_inputs(store: CacheStore, windows: WindowStore, seed: int = 0,
+                      folds: int = CROSSFIT_FOLDS) -> dict[str, np.ndarray]:
+    """floor_gbt's per-step estimate of every cache row (row order) as a learned module's input:
+
+    * the stage-2 training rows (``satp.stages.sa.source_rows(store, "train")``): out of fold, cross-fitted by
+      record (:func:`record_folds` over (dataset, record); each fold's models fitted on the other folds'
+      rows), so no training row's estimate comes from a model that saw its record (an in-sample estimate
+      is biased low on the rows the trees fitted);
+    * every other row: floor_gbt fitted on all the training rows, the model the floor's own row reports
+      (:func:`fitted_models`).
+
+    Returns est (M, T_f) float64 m, fold (M,) int64 (-1: not a training row), fit_rows (the training rows).
+    """
+    from satp.stages.sa import source_rows
+
+    X = gbt_features(store, windows)
+    fit_rows, _ = source_rows(store, "train", seed)
+    err = np.asarray(store.array("err"), dtype=np.float64)
+    idx = store.index.sort("row")
+    groups = (idx["dataset"] + "/" + idx["record"]).to_numpy()[fit_rows]
+    fold = np.full(len(idx), -1, dtype=np.int64)
+    fold[fit_rows] = record_folds(groups, folds)
+    models, _ = fitted_models("floor_gbt", store, X, seed)
+    est = predict_floor(models, X)
+    est[fit_rows] = crossfit_gbt(X[fit_rows], err[fit_rows], fold[fit_rows], seed)
+    return {"est": est, "fold": fold, "fit_rows": fit_rows}
+
+
+def gbt_on_new_rows(trained: CacheStore, trained_windows: WindowStore, store: CacheStore, windows: WindowStore,
+                    seed: int = 0) -> np.ndarray:
+    """floor_gbt fitted on the stage-2 training rows of the ``trained`` run, applied to every row of another
+    cache ``store`` (row order): (M, T_f) m (the hybrid's input on new data, ``satp assess``)."""
+    models, _ = fitted_models("floor_gbt", trained, gbt_features(trained, trained_windows), seed)
+    return predict_floor(models, gbt_features(store, windows))

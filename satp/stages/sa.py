@@ -32,6 +32,12 @@ Rows a variant learns from (``source``):
   predictor's, so the module would be trained on features it never sees at
   test time); asking for it raises a clear error.
 
+The hybrid (``residual = "floor_gbt"``, ``-resid-gbt``, :mod:`satp.models.sa`): floor_gbt's estimate plus a
+learned correction. floor_gbt's estimate on the fit rows is out of fold, cross-fitted by record
+(:func:`hybrid_floor`): an in-sample estimate of a tree model on its own training rows is biased low and would
+teach the correction the wrong offset; every other row gets floor_gbt fitted on all the fit rows (the model
+the floor's own row reports). It has no online runner (the online API has no floor_gbt).
+
 Diagnostics: est_t = the module's per-step Euclidean error estimate (m,
 :func:`satp.models.sa.step_estimates`), score_ade = mean_t est_t, score_fde =
 est_{T_f}; pred_method/pred_variant = predictor/default (joint: joint/default).
@@ -39,6 +45,7 @@ est_{T_f}; pred_method/pred_variant = predictor/default (joint: joint/default).
 
 from __future__ import annotations
 
+import hashlib
 import shutil
 from pathlib import Path
 
@@ -79,9 +86,12 @@ def cache_hash(cache_dir: str | Path) -> str:
 
 
 # -- data ---------------------------------------------------------------------------------
-def gather_rows(store: CacheStore, rows, label: str, device: torch.device | str = "cpu") -> dict:
+def gather_rows(store: CacheStore, rows, label: str, device: torch.device | str = "cpu",
+                floor: np.ndarray | None = None) -> dict:
     """-> feature (N,T_h,F), pred, gt (N,T_f,2), hist (N,T_h,2), err (N,T_f), label (N,T_f,D) float32
-    tensors on ``device``, and mask (N,T_f) bool of the steps whose label is known, or None when all are.
+    tensors on ``device``, and mask (N,T_f) bool of the steps whose label is known, or None when all are;
+    with ``floor`` (M, T_f) m, per cache row (a hybrid's floor estimates, :func:`hybrid_floor`), also
+    ``floor`` (N, T_f) float32, those of ``rows``.
 
     A future step the windows did not observe (cache ``fut_mask``, ``target_policy = "t0"``) has no
     error: its gt is replaced by the prediction (err and label 0) and the mask leaves it out of the
@@ -101,7 +111,45 @@ def gather_rows(store: CacheStore, rows, label: str, device: torch.device | str 
             m = m & torch.cat([torch.ones_like(m[:, :1]), m[:, :-1]], 1)
         t["mask"] = m
     t["label"] = t["err"][..., None] if label == "distance" else make_label(t["pred"], t["gt"], label)
+    if floor is not None:
+        t["floor"] = torch.from_numpy(np.ascontiguousarray(floor[r], dtype=np.float32)).to(device)
     return t
+
+
+def run_module(module: SAModule, b: dict) -> torch.Tensor:
+    """The module's output (N, T_f, D) on a :func:`gather_rows` batch (a hybrid reads its ``floor``)."""
+    return module(b["feature"], b["pred"], b["hist"], b.get("floor"))
+
+
+# -- the hybrid's floor input (residual = "floor_gbt") ------------------------------------------
+def hybrid_floor(run_dir: str | Path, store: CacheStore, seed: int = 0) -> np.ndarray:
+    """floor_gbt's per-step estimate (M, T_f) float64 m of every row of RUN_DIR's cache, as a hybrid's input:
+    cross-fitted by record on the stage-2 training rows, the all-training-rows model elsewhere
+    (:func:`satp.stages.floors.gbt_hybrid_inputs`; ``seed``: the regressors' ``random_state``, the floors
+    stage's run seed). Computed once per (cache, windows, floor_gbt settings, folds, seed) and kept in
+    ``RUN_DIR/sa/.floor_gbt/`` (est.npy, fold.npy, manifest.json), so every seed and variant reads the same."""
+    from satp.contracts.paths import run_data_dir
+    from satp.contracts.window_store import WindowStore
+    from satp.engine.batches import data_hash
+    from satp.io import atomic_path, manifest_matches
+    from satp.stages import floors
+
+    run_dir = Path(run_dir)
+    wdir = run_data_dir(run_dir) / "windows"
+    folder = RunLayout(run_dir).sa_root / ".floor_gbt"
+    manifest = make_manifest("sa.floor_gbt", {"cache": cache_hash(store.path), "windows": data_hash(wdir)},
+                             {"gbt": floors.GBT_STRONG_PARAMS, "folds": floors.CROSSFIT_FOLDS, "seed": seed})
+    if manifest_matches(folder / "manifest.json", manifest) and (folder / "est.npy").exists():
+        return np.load(folder / "est.npy")
+    say(f"[sa] floor_gbt estimates for the hybrid: cross-fitting by record ({floors.CROSSFIT_FOLDS} folds at most)")
+    got = floors.gbt_hybrid_inputs(store, WindowStore(wdir), seed)
+    with atomic_path(folder) as tmp:
+        tmp.mkdir(parents=True)
+        np.save(tmp / "est.npy", got["est"])
+        np.save(tmp / "fold.npy", got["fold"])
+        write_json(tmp / "manifest.json", {**manifest, "folds_used": int(got["fold"].max() + 1),
+                                           "fit_rows": int(len(got["fit_rows"]))})
+    return got["est"]
 
 
 def time_block_holdout(samples: pl.DataFrame, frac: float, hz: float, history: int, future: int) -> pl.DataFrame:
@@ -166,35 +214,37 @@ def source_rows(store: CacheStore, source: str, seed: int = 0,
 # -- estimates ----------------------------------------------------------------------------
 @torch.no_grad()
 def estimate(module: SAModule, store: CacheStore, rows: np.ndarray | None = None, batch_size: int = 8192,
-             quiet: bool = True) -> np.ndarray:
-    """Per-step error estimates est (M, T_f) float64 (metres) of cache ``rows`` (all rows when None)."""
+             quiet: bool = True, floor: np.ndarray | None = None) -> np.ndarray:
+    """Per-step error estimates est (M, T_f) float64 (metres) of cache ``rows`` (all rows when None);
+    ``floor``: a hybrid's floor estimates of every cache row (:func:`hybrid_floor`)."""
     rows = np.arange(len(store)) if rows is None else np.asarray(rows)
     dev = next(module.parameters()).device
     module.eval()
     outs = []
     for s in progress(range(0, len(rows), batch_size), desc="sa estimate", disable=quiet):
-        b = gather_rows(store, rows[s:s + batch_size], "distance", dev)
-        outs.append(step_estimates(module(b["feature"], b["pred"], b["hist"]), module.cfg.label)
+        b = gather_rows(store, rows[s:s + batch_size], "distance", dev, floor)
+        outs.append(step_estimates(run_module(module, b), module.cfg.label)
                     .double().cpu().numpy())
     return np.concatenate(outs) if outs else np.zeros((0, store.array("err").shape[1]))
 
 
 @torch.no_grad()
-def mean_loss(module: SAModule, store: CacheStore, rows: np.ndarray, batch_size: int = 8192) -> float:
+def mean_loss(module: SAModule, store: CacheStore, rows: np.ndarray, batch_size: int = 8192,
+              floor: np.ndarray | None = None) -> float:
     """Eq. 2 averaged over ``rows`` (metres)."""
     dev = next(module.parameters()).device
     tot = 0.0
     for s in range(0, len(rows), batch_size):
-        b = gather_rows(store, rows[s:s + batch_size], module.cfg.label, dev)
-        tot += float(sa_loss(module(b["feature"], b["pred"], b["hist"]), b["label"], b["mask"])) * len(b["err"])
+        b = gather_rows(store, rows[s:s + batch_size], module.cfg.label, dev, floor)
+        tot += float(sa_loss(run_module(module, b), b["label"], b["mask"])) * len(b["err"])
     return tot / max(len(rows), 1)
 
 
-def _val_sas(module: SAModule, store: CacheStore, rows: np.ndarray) -> float:
+def _val_sas(module: SAModule, store: CacheStore, rows: np.ndarray, floor: np.ndarray | None = None) -> float:
     """Mean of the ADE and FDE SAS (Eq. 3) over cache ``rows``; 0 when undefined."""
     from satp.eval.metrics import sas
 
-    est = estimate(module, store, rows)
+    est = estimate(module, store, rows, floor=floor)
     ade, fde = agent_errors(np.asarray(store.array("err")[rows], dtype=np.float64))  # NaN: unobserved
     last = ~np.isnan(fde)
     v = 0.5 * (sas(ade, est.mean(1)) + sas(fde[last], est[last, -1]))
@@ -225,10 +275,10 @@ def summarise(est: np.ndarray, err: np.ndarray, split: np.ndarray) -> dict:
 
 
 def _write_diag(module: SAModule | None, store: CacheStore, run_dir: Path, variant: str, pred_method: str,
-                metadata: dict, est: np.ndarray | None = None) -> dict:
+                metadata: dict, est: np.ndarray | None = None, floor: np.ndarray | None = None) -> dict:
     """Diagnose every cache row (or write the estimates ``est`` of all of them, in row order);
-    pred_method/pred_variant from the cache meta (method/variant) when recorded."""
-    est = estimate(module, store) if est is None else est
+    pred_method/pred_variant from the cache meta (method/variant) when recorded; ``floor``: a hybrid's."""
+    est = estimate(module, store, floor=floor) if est is None else est
     sa, sf = scores(torch.from_numpy(est))
     index = store.index.sort("row")
     pm, pv = store.meta.get("method", pred_method), store.meta.get("variant", "default")
@@ -261,6 +311,8 @@ def train_sa(
     kinematics: bool = False,
     patience: int | None = None,
     graph: bool = True,
+    residual: str | None = None,
+    floor_seed: int | None = None,
     min_steps: int | str | None = None,
     name_seed: bool = False,
     force: bool = False,
@@ -283,6 +335,12 @@ def train_sa(
         min_steps: train at least this many optimiser steps (epochs past ``epochs``, early stopping
             held until then; :class:`~satp.engine.training.TrainConfig`); ``"predictor"``: the stage-1
             predictor's steps (RUN_DIR/predictor/budget.json), the fair-budget rule of issue 29.
+        residual: ``"floor_gbt"`` (fusion ``full`` only; suffix ``-resid-gbt``): a *hybrid*, not a pure learned
+            module: its estimate is floor_gbt's per-step estimate plus a learned correction, floor_gbt's estimate
+            also an input (:mod:`satp.models.sa`). The training rows' floor estimates are cross-fitted by record
+            (:func:`hybrid_floor`), every other row's come from floor_gbt fitted on all training rows.
+        floor_seed: floor_gbt's ``random_state`` for a hybrid (default ``seed``; the pipeline passes the run seed,
+            the floors stage's).
         name_seed: the variant's name carries ``-seed<seed>`` (:func:`satp.contracts.methods.with_seed`;
             one seed of a multi-seed run, ``[sa] seeds``).
 
@@ -297,20 +355,29 @@ def train_sa(
     if select not in ("sas", "loss"):
         raise ValueError(f"select {select!r}; expected 'sas' or 'loss'")
     variant = with_seed(variant_name(fusion, estimator, label, source, frame=frame, kinematics=kinematics,
-                                     graph=graph), seed if name_seed else None)
+                                     graph=graph, residual=residual), seed if name_seed else None)
     store = CacheStore(RunLayout(run_dir).cache)
     shp = store.meta.get("shapes", {})
     T_h, F = (shp.get("graph_features") or list(store.array("graph_features").shape))[1:]
     base = (config or SAConfig()).to_dict()
     base.update(fusion=fusion, estimator=estimator, label=label, feature_dim=int(F), history=int(T_h),
-                future=int(store.array("err").shape[1]), frame=frame, kinematics=kinematics, graph=graph)
+                future=int(store.array("err").shape[1]), frame=frame, kinematics=kinematics, graph=graph,
+                residual=residual)
     cfg = SAConfig(**base)
     chash = cache_hash(store.path)
     out = sa_dir(run_dir, variant)
-    manifest = make_manifest("sa", {"cache": chash}, {"variant": variant, "source": source, "sa": cfg.to_dict(),
-                                                      "train": tcfg.to_dict(), "select": select})
+    floor = None
+    inputs = {"cache": chash}
+    if residual is not None:
+        floor_seed = seed if floor_seed is None else int(floor_seed)
+        floor = hybrid_floor(run_dir, store, floor_seed)
+        inputs["floor"] = hashlib.sha256(np.ascontiguousarray(floor).tobytes()).hexdigest()
+    manifest = make_manifest("sa", inputs, {"variant": variant, "source": source, "sa": cfg.to_dict(),
+                                            "train": tcfg.to_dict(), "select": select})
     meta = {"sa_config": cfg.to_dict(), "variant": variant, "source": source, "cache_hash": chash, "select": select,
             "cache_meta": store.meta, "git_commit": git_commit()}
+    if residual is not None:
+        meta["floor_seed"] = floor_seed
     diag = table_path(run_dir, "diagnostics", "sa", variant)
     seed_everything(seed)
     fit_rows, val_rows = source_rows(store, source, seed)  # raises for source kfold: before anything is touched
@@ -319,8 +386,8 @@ def train_sa(
     def work(folder: Path) -> dict:
         module = SAModule(cfg)
         norm_rows = np.sort(np.random.default_rng(seed).permutation(fit_rows)[:NORM_ROWS])
-        nb = gather_rows(store, norm_rows, label)
-        module.fit_normalisation(nb["feature"], nb["pred"], nb["label"], nb["hist"])
+        nb = gather_rows(store, norm_rows, label, floor=floor)
+        module.fit_normalisation(nb["feature"], nb["pred"], nb["label"], nb["hist"], nb.get("floor"))
         module.to(dev)
         n_params = count_parameters(module)
         if not quiet:
@@ -328,13 +395,13 @@ def train_sa(
                 f"{len(val_rows)}")
 
         def loss_fn(m: SAModule, rows) -> torch.Tensor:
-            b = gather_rows(store, rows, label, dev)
-            return sa_loss(m(b["feature"], b["pred"], b["hist"]), b["label"], b["mask"])
+            b = gather_rows(store, rows, label, dev, floor)
+            return sa_loss(run_module(m, b), b["label"], b["mask"])
 
         def val_fn(m: SAModule) -> dict:
-            rec = {"val_loss": mean_loss(m, store, val_rows)}
+            rec = {"val_loss": mean_loss(m, store, val_rows, floor=floor)}
             if select == "sas":
-                rec["val_neg_sas"] = -_val_sas(m, store, val_rows)
+                rec["val_neg_sas"] = -_val_sas(m, store, val_rows, floor)
             return rec
 
         res = fit(module, IndexDataset(fit_rows), loss_fn, val_fn, folder, tcfg,
@@ -343,7 +410,7 @@ def train_sa(
                   val_rows=len(val_rows))
         w = distributed.world()
         faults.point(f"sa.trained:rank{w[0] if w else 0}")  # a test holds a rank here: the commit must wait for it
-        est_of_best.append(estimate(load_sa(run_dir, variant, device, folder=folder), store))
+        est_of_best.append(estimate(load_sa(run_dir, variant, device, folder=folder), store, floor=floor))
         if distributed.is_main():
             write_json(folder / "config.json", {k: v for k, v in meta.items() if k != "git_commit"})
         return {"variant": variant, "parameters": n_params, "best": res["best"], "history": res["history"],
@@ -362,7 +429,7 @@ def train_sa(
     if result["skipped"]:
         if not Path(result.get("diagnostics", "")).exists():
             result.update(_write_diag(load_sa(run_dir, variant, device), store, run_dir, variant, "predictor",
-                                      _prov(variant, chash, out, seed)))
+                                      _prov(variant, chash, out, seed), floor=floor))
         return {**result, "manifest": str(out / "manifest.json")}
     result.update(_write_diag(None, store, run_dir, variant, "predictor", _prov(variant, chash, out, seed),
                               est=est_of_best[0]))
@@ -400,9 +467,29 @@ def diagnose_cache(run_dir: str | Path, variant: str, cache_dir: str | Path, out
     joint = parse_variant(variant)["joint"]
     ckdir = RunLayout(run_dir).joint if joint else sa_dir(run_dir, variant)
     store = CacheStore(cdir)
-    seed = load_checkpoint(ckdir / "best.pt")["train_config"]["seed"] if (ckdir / "best.pt").exists() else 0
-    return _write_diag(load_sa(run_dir, variant, device), store, Path(out_run_dir), variant,
-                       "joint" if joint else "predictor", _prov(variant, cache_hash(cdir), ckdir, seed))
+    ck = load_checkpoint(ckdir / "best.pt") if (ckdir / "best.pt").exists() else None
+    seed = ck["train_config"]["seed"] if ck is not None else 0
+    module = load_sa(run_dir, variant, device)
+    floor = None
+    if module.cfg.residual:
+        floor = _floor_for(run_dir, store, out_run_dir, (ck or {}).get("meta", {}).get("floor_seed", seed))
+    return _write_diag(module, store, Path(out_run_dir), variant, "joint" if joint else "predictor",
+                       _prov(variant, cache_hash(cdir), ckdir, seed), floor=floor)
+
+
+def _floor_for(run_dir: str | Path, store: CacheStore, out_run_dir: str | Path, seed: int) -> np.ndarray:
+    """A hybrid's floor input for every row of ``store``: RUN_DIR's own cache -> :func:`hybrid_floor`; another
+    cache (``satp assess``: OUT_RUN_DIR's, its windows beside it) -> floor_gbt fitted on RUN_DIR's stage-2
+    training rows (:func:`satp.stages.floors.gbt_on_new_rows`), never on the new data."""
+    from satp.contracts.paths import run_data_dir
+    from satp.contracts.window_store import WindowStore
+    from satp.stages.floors import gbt_on_new_rows
+
+    own = CacheStore(RunLayout(run_dir).cache)
+    if Path(store.path).resolve() == Path(own.path).resolve():
+        return hybrid_floor(run_dir, own, seed)
+    return gbt_on_new_rows(own, WindowStore(run_data_dir(run_dir) / "windows"), store,
+                           WindowStore(run_data_dir(out_run_dir) / "windows"), seed)
 
 
 def remove_sa(run_dir: str | Path, variant: str) -> None:
