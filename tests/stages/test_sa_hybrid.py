@@ -171,3 +171,26 @@ def test_hybrid_trains_and_scores_end_to_end_on_the_smoke_run(smoke_copy):
     assert m.height > 0 and m["sas"].is_finite().all()
     again = train_sa(run, **HYBRID, epochs=2, batch_size=256, device="cpu", quiet=True)
     assert again["skipped"]  # the floor estimates are read back: the manifest matches
+    from satp.engine.runners import sa_runner
+    from satp.online.methods import load_method
+
+    with pytest.raises(ValueError, match="is a hybrid on floor_gbt"):
+        sa_runner(run, v, "cpu")
+    with pytest.raises(ValueError, match="no online or benchmark runner"):
+        load_method(run, "sa", v, "cpu")
+
+
+def test_pipeline_passes_the_run_seed_as_the_hybrids_floor_seed(tmp_path, monkeypatch):
+    """[sa] variants with residual: each seed's training gets floor_seed = the run seed (the floors stage's
+    random_state), so every seed reads the same floor estimates; other variants get no floor_seed."""
+    from satp.pipeline import stages as S
+    from satp.stages import sa as sa_stage
+
+    calls = []
+    monkeypatch.setattr(sa_stage, "train_sa", lambda run, **kw: calls.append(kw))
+    ctx = S.Ctx(config_path=tmp_path / "c.toml", out=tmp_path, report_dir=tmp_path, seed=7,
+                config={"sa": {"seeds": [0, 1], "epochs": 2, "variants": [{}, dict(HYBRID)]}})
+    S._sa(ctx)
+    assert [(c.get("residual"), c["seed"], c.get("floor_seed")) for c in calls] == [
+        (None, 0, None), (None, 1, None), ("floor_gbt", 0, 7), ("floor_gbt", 1, 7)]
+    assert all(c["name_seed"] and c["epochs"] == 2 for c in calls)
