@@ -22,8 +22,13 @@ demo: venv
 lint: venv
 	$(BIN)/ruff check .
 
+# Two pytest-xdist workers, one file each at a time (--dist loadfile keeps a module's fixtures in one
+# worker; tests/conftest.py gives each worker one torch thread and builds the session's smoke run once).
+# TEST_WORKERS=0 runs in this process; TEST_WORKERS=auto one worker per core.
+TEST_WORKERS ?= 2
+
 test: lint
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadfile
 
 bench: venv
 	for f in benchmarks/bench_*.py; do $(BIN)/python $$f || exit 1; done

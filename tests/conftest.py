@@ -4,33 +4,75 @@
 seed 2; a 1-epoch GRIP++ predictor with 16 channels; its stage-1 cache), trained
 once per session and copied for every module that asks, so modules may change
 their copy freely.
+
+``smoke_template``: ``satp run pipeline/smoke.toml`` once per session, read-only;
+``smoke_copy`` is a module's private copy.
+
+Under pytest-xdist (``make test`` runs ``pytest -n 2 --dist loadfile``) each worker
+uses one intra-op thread (two workers on two cores), and the session templates
+are built once per test run, not once per worker: the first worker that asks
+builds it under a file lock in the run's shared temporary folder, the others
+wait for it and read the same folder.
 """
 
 from __future__ import annotations
 
+import json
+import os
 import shutil
 from pathlib import Path
+from typing import Callable
 
 import pytest
 import torch
+from filelock import FileLock
 
 from satp.models.grip import GripConfig
 
 TINY_GRIP = GripConfig(channels=16, hidden=8, n_blocks=1)
 
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # one thread per worker: two workers on two cores, and subprocesses the tests start inherit it
+    os.environ["OMP_NUM_THREADS"] = "1"
+    os.environ["MKL_NUM_THREADS"] = "1"
+    torch.set_num_threads(1)
 
-@pytest.fixture(scope="session")
-def _tiny_cached_template(tmp_path_factory) -> Path:
+
+def shared_once(tmp_path_factory, name: str, build: Callable[[Path], dict | None]) -> tuple[Path, dict]:
+    """A folder ``name`` filled by ``build(folder)`` once per test run -> (folder, build's JSON-able result).
+
+    Without xdist: a fresh temporary folder. Under xdist: one folder in the temporary
+    root shared by the run's workers (``getbasetemp().parent``), built by the first worker
+    under a file lock; the result is kept beside it as ``name.json`` for the others.
+    """
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        root = tmp_path_factory.mktemp(name)
+        return root, build(root) or {}
+    base = tmp_path_factory.getbasetemp().parent
+    root, done = base / name, base / f"{name}.json"
+    with FileLock(str(base / f"{name}.lock")):
+        if not done.exists():
+            shutil.rmtree(root, ignore_errors=True)  # a worker that failed half-way
+            root.mkdir()
+            res = build(root) or {}
+            done.write_text(json.dumps(res))
+        return root, json.loads(done.read_text())
+
+
+def _build_tiny(root: Path) -> None:
     from satp.stages.cache import build_cache
     from satp.stages.predictor import train_predictor
     from tests._dummies import make_windows
 
     torch.set_num_threads(1)
-    root = tmp_path_factory.mktemp("tiny-template")
     make_windows(root / "data" / "windows", n_samples=18, V=8, seed=2)
     train_predictor(root / "data", root / "run", epochs=1, batch_size=6, device="cpu", config=TINY_GRIP, quiet=True)
     build_cache(root / "run", device="cpu", batch_size=6, quiet=True)
-    return root
+
+
+@pytest.fixture(scope="session")
+def _tiny_cached_template(tmp_path_factory) -> Path:
+    return shared_once(tmp_path_factory, "tiny-template", _build_tiny)[0]
 
 
 @pytest.fixture(scope="module")
@@ -48,15 +90,14 @@ def smoke_template(tmp_path_factory) -> tuple[Path, dict]:
     Read-only: a test that re-runs or changes the run takes :func:`smoke_copy`.
     ``SATP_TEST_SMOKE_OUT=<dir>`` reuses an existing smoke out folder (for iterating on tests).
     """
-    import os
-
     from satp.pipeline.runner import PIPELINE_DIR, run_pipeline
 
     given = os.environ.get("SATP_TEST_SMOKE_OUT")
     if given:
         return Path(given), {}
-    out = tmp_path_factory.mktemp("smoke-template") / "out"
-    return out, run_pipeline(PIPELINE_DIR / "smoke.toml", out, quiet=True)
+    root, res = shared_once(tmp_path_factory, "smoke-template",
+                            lambda root: run_pipeline(PIPELINE_DIR / "smoke.toml", root / "out", quiet=True))
+    return root / "out", res
 
 
 @pytest.fixture(scope="module")
@@ -66,3 +107,24 @@ def smoke_copy(smoke_template, tmp_path_factory) -> tuple[Path, dict]:
     dst = tmp_path_factory.mktemp("smoke") / "out"
     shutil.copytree(out, dst, symlinks=True)
     return dst, res
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """Under xdist: the first file that reads the session's smoke run goes first, the other such files last.
+
+    ``--dist loadfile`` hands out files in this order, so one worker builds the smoke run at the start
+    while the other works through the files that do not need it; by the time the rest of the smoke
+    files come up, the run is there and no worker waits on the lock. Without xdist the order is kept.
+    """
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        return
+    smoke = [it.nodeid.split("::")[0] for it in items if "smoke_template" in it.fixturenames]
+    if not smoke:
+        return
+    first, rest = smoke[0], set(smoke[1:]) - {smoke[0]}
+
+    def rank(it) -> int:
+        f = it.nodeid.split("::")[0]
+        return 0 if f == first else 2 if f in rest else 1
+
+    items[:] = sorted(items, key=rank)  # stable: the order inside each group is pytest's
