@@ -1,6 +1,6 @@
 """``satp assess``: a trained smoke run on recordings it has never seen, nothing retrained (issue 17, part 1).
 
-One smoke run (pipeline/smoke.toml, every method trained) is shared by the module; it is
+The session's smoke run (pipeline/smoke.toml, every method trained; a module copy) is the trained run; it is
 assessed on a synthetic INTERACTION-format intersection of another seed, geometry and map
 offset, on recordings that do not fit it (too short, 1 Hz, kilometres), on files without
 agent_type, and on the real INTERACTION sample in ../shared/data when it is there.
@@ -17,10 +17,8 @@ import pytest
 
 from satp.pipeline.assess import assess
 from satp.io import file_hash, tree_hash
-from satp.pipeline.runner import PIPELINE_DIR, run_pipeline
 from satp.data.synth import synth_interaction
 
-SMOKE = PIPELINE_DIR / "smoke.toml"
 SCENARIO = "SYN_Assess_Skewed"
 REAL = Path(__file__).resolve().parents[3] / "shared" / "data" / "interaction"
 
@@ -47,10 +45,9 @@ def write_tracks(folder: Path, seconds: float = 30.0, hz: float = 10.0, scale: f
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("assess_trained") / "out"
-    run_pipeline(SMOKE, out, quiet=True, until="evaluate")  # every training stage; no bench or report needed
-    return out
+def trained(smoke_copy) -> Path:
+    """A copy of the session's smoke run (tests/conftest.py; every training stage), rather than a second run."""
+    return smoke_copy[0]
 
 
 @pytest.fixture(scope="module")
