@@ -1,7 +1,8 @@
 """Fault points for the crash tests: make this process die or pause at a named step.
 
-Library code calls :func:`point` at the steps whose interruption matters (the
-ingest commit, :mod:`satp.data.ingest.stage`). Nothing happens unless the
+Library code calls :func:`point` at the steps whose interruption matters (every
+multi-file commit, :mod:`satp.commit`: ``<stage>.commit:<step>``; a folder swap,
+:func:`satp.io.swap_folder`: ``io.swap:<step>``). Nothing happens unless the
 environment asks for it, so the cost in normal runs is one dictionary lookup:
 
 - ``SATP_KILL_AT=<name>``: the process sends itself SIGKILL at the point
@@ -12,7 +13,7 @@ environment asks for it, so the cost in normal runs is one dictionary lookup:
   removes it, so a test can act while it holds a lock (the first time it
   reaches the point only).
 
-``tests/pipeline/test_concurrency.py`` and ``tests/data/test_ingest_commit.py`` use them
+``tests/pipeline/test_concurrency.py``, ``tests/data/test_ingest_commit.py`` and ``tests/test_commit.py`` use them
 with real subprocesses.
 """
 

@@ -36,7 +36,8 @@ def _tmp_sibling(path: Path) -> Path:
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary sibling path; on success rename it onto ``path``.
 
-    Works for files and directories. An existing target is replaced. On an
+    Works for files and directories. An existing target is replaced; an existing folder is never
+    missing, not even for a moment (:func:`swap_folder`). On an
     exception the temporary path is removed and nothing is visible. An OS
     error that names no file is re-raised naming ``path``, and a full disk
     that a library reports as another exception (polars' ``ComputeError``,
@@ -45,14 +46,13 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    restore_swapped(path)
     tmp = _tmp_sibling(path)
     try:
         yield tmp
         if path.is_dir() and not path.is_symlink():
-            old = _tmp_sibling(path)
-            path.rename(old)
-            tmp.rename(path)
-            shutil.rmtree(old, ignore_errors=True)
+            old = swap_folder(tmp, path)
+            shutil.rmtree(old, ignore_errors=True) if old.is_dir() else old.unlink(missing_ok=True)
         else:
             os.replace(tmp, path)
     except BaseException as e:
@@ -64,6 +64,91 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         if named is not None:
             raise named from e
         raise
+
+
+RENAME_EXCHANGE = 2  # linux/fs.h
+_AT_FDCWD = -100
+
+
+def _renameat2_exchange(a: Path, b: Path) -> bool:
+    """Swap the two paths in one step (Linux ``renameat2(RENAME_EXCHANGE)``); False where the system or the
+    file system has no such call (then the caller falls back to two renames)."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        fn = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    if fn(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), RENAME_EXCHANGE) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP):
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
+#: tests set it to exercise the two-rename fallback of :func:`swap_folder` on Linux
+_EXCHANGE = _renameat2_exchange
+
+
+def _swap_sibling(path: Path) -> Path:
+    return path.with_name(f".{path.name}.swap-{uuid.uuid4().hex[:8]}")
+
+
+def swap_folder(new: str | os.PathLike, dest: str | os.PathLike) -> Path:
+    """Put the folder ``new`` at the existing folder ``dest``; return where the old ``dest`` now is (the
+    caller removes it). ``dest`` is never missing: on Linux the two are exchanged in one step
+    (``renameat2(RENAME_EXCHANGE)``: the old folder ends at ``new``'s path); elsewhere (or on a file system
+    without it) the old folder is first renamed to the backup ``.<name>.swap-<hex>`` and the new one then
+    renamed into place, and a kill -9 between the two (fault point ``io.swap:aside``) is undone by
+    :func:`restore_swapped`, which the next :func:`atomic_path` of ``dest`` and every commit recovery
+    (:func:`satp.commit.recover`) run first.
+    """
+    from satp.faults import point
+
+    new, dest = Path(new), Path(dest)
+    if _EXCHANGE(new, dest):
+        point("io.swap:exchanged")
+        return new
+    backup = _swap_sibling(dest)
+    dest.rename(backup)
+    point("io.swap:aside")
+    new.rename(dest)
+    return backup
+
+
+def restore_swapped(path: str | os.PathLike) -> bool:
+    """Undo a two-rename folder swap that a kill interrupted (:func:`swap_folder`): ``path`` missing and its
+    backup ``.<name>.swap-<hex>`` present -> the backup goes back to ``path``. Backups of a finished swap
+    (``path`` present) are removed. True when ``path`` was restored."""
+    path = Path(path)
+    backups = sorted(path.parent.glob(f".{glob_escape(path.name)}.swap-*")) if path.parent.is_dir() else []
+    restored = False
+    for b in backups:
+        if not path.exists() and not path.is_symlink():
+            b.rename(path)
+            restored = True
+        else:
+            shutil.rmtree(b, ignore_errors=True) if b.is_dir() else b.unlink(missing_ok=True)
+    return restored
+
+
+def restore_swapped_in(folder: str | os.PathLike) -> int:
+    """:func:`restore_swapped` for every swap backup directly in ``folder``; the count restored."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return 0
+    names = {p.name.rsplit(".swap-", 1)[0][1:] for p in folder.glob(".*.swap-*")}
+    return sum(restore_swapped(folder / n) for n in sorted(names))
+
+
+def glob_escape(name: str) -> str:
+    """``name`` with glob's special characters escaped."""
+    import glob
+
+    return glob.escape(name)
 
 
 _NO_SPACE = ("no space left on device", "os error 28", "errno 28")

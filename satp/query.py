@@ -10,11 +10,11 @@
 * the pipeline's out directory (``DIR`` with ``DIR/data`` and ``DIR/run``),
   which sees both.
 
-A reader never sees half an ingest commit: a commit a killed ingest left half
-done is finished first, under the folder's lock, and a query that an ingest
-commit overlapped is run again (:func:`satp.data.ingest.stage.settle`,
-:func:`~satp.data.ingest.stage.consistent_read`); where neither can be done
-(no write access) it is refused in one line saying what to run.
+A reader never sees half a commit (an ingest's, calibrate's, evaluate's, ...):
+a commit a killed writer left half done is finished first, under the folder's
+lock, and a query that a commit overlapped is run again
+(:func:`satp.commit.settle`, :func:`~satp.commit.consistent_read`); where
+neither can be done (no write access) it is refused in one line saying what to run.
 
 Views (only those whose files exist): ``tracks``, ``tracks_2hz`` (hive
 partitions ``dataset`` / ``record`` as strings, exactly the names ingested:
@@ -163,10 +163,11 @@ def connect(path: str | Path) -> duckdb.DuckDBPyConnection:
     import duckdb
 
     data, run = resolve(path)
-    if data is not None:
-        from satp.data.ingest.stage import settle  # lazy: `satp query --help` needs no polars
+    from satp.commit import settle
 
-        settle(data)  # a commit a killed ingest left half done is finished first (or refused: one line)
+    for folder in (data, run):  # a commit a killed writer left half done is finished first (or refused: one line)
+        if folder is not None:
+            settle(folder)
     con = duckdb.connect(":memory:")
     for name, expr in _view_sources(data, run).items():
         con.execute(f"CREATE VIEW {name} AS SELECT * FROM {expr}")
@@ -246,10 +247,10 @@ def query(path: str | Path, sql: str, fmt: str = "table") -> str:
         finally:
             con.close()
 
-    # all old or all new: re-read when an ingest committed into the data folder while the query ran
-    from satp.data.ingest.stage import consistent_read
+    # all old or all new: re-read when a commit (ingest, calibrate, evaluate, ...) ran while the query read
+    from satp.commit import consistent_read
 
-    cols, rows = consistent_read(resolve(path)[0], read)
+    cols, rows = consistent_read(resolve(path), read)
     return _format(cols, rows, fmt)
 
 

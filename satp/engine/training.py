@@ -43,10 +43,10 @@ process.
 from __future__ import annotations
 
 import json
+import os
 import random
 import shutil
 import time
-import uuid
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable
@@ -230,21 +230,37 @@ def remove_outputs(paths: Iterable[str | Path]) -> None:
 def commit_staging(work: str | Path, final: str | Path, stale_outputs: Iterable[str | Path] = ()) -> Path:
     """Replace ``final`` by the finished staging folder ``work``, removing ``stale_outputs`` first.
 
-    The old model's predictions / diagnostics (``stale_outputs``) go before the swap, so
-    they never sit beside the new model; the swap is two renames, so a kill leaves either
-    the old or the new folder visible (never a half-written one).
+    One :class:`satp.commit.Commit` in the run folder (the nearest folder above ``final`` with
+    a run.json): the old model's predictions / diagnostics (``stale_outputs``) go and the new
+    folder is exchanged with the old one at one point, so a reader never sees the new model
+    beside the old one's tables, nor no model folder at all; a kill -9 in the middle is
+    finished by the next reader or writer of the run folder (:func:`satp.commit.settle`).
     """
-    work, final = Path(work), Path(final)
-    remove_outputs(stale_outputs)
-    if final.exists():
-        old = final.parent / f".{final.name}.tmp-{uuid.uuid4().hex[:8]}"
-        final.rename(old)
-        work.rename(final)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        final.parent.mkdir(parents=True, exist_ok=True)
-        work.rename(final)
+    from satp.commit import Commit
+
+    work, final = Path(work).absolute(), Path(final).absolute()
+    stale = [Path(p).absolute() for p in stale_outputs]
+    folder = run_root(final)
+    if not all(folder in p.parents for p in stale):
+        folder = Path(os.path.commonpath([final.parent, *(p.parent for p in stale)]))
+    final.parent.mkdir(parents=True, exist_ok=True)
+    # the new folder in, the old model's tables out, at one point (satp.commit; the folder is never missing)
+    with Commit(folder, f"train-{final.relative_to(folder).as_posix().replace('/', '-')}", stage="train",
+                of=final.relative_to(folder).as_posix(), hint="satp status {folder}") as c:
+        for p in stale:
+            c.remove(p.relative_to(folder), label=f"remove:{p.relative_to(folder).as_posix()}")
+        c.adopt(final.relative_to(folder), work, label="folder")
+        c.commit()
     return final
+
+
+def run_root(path: str | Path) -> Path:
+    """The run folder ``path`` is in (the nearest folder above it with a run.json), else its parent."""
+    path = Path(path).absolute()
+    for d in path.parents:
+        if (d / "run.json").exists():
+            return d
+    return path.parent
 
 
 def make_loader(dataset: Dataset, cfg: TrainConfig, epoch: int, shuffle: bool = True) -> DataLoader:

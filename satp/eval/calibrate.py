@@ -82,6 +82,7 @@ import polars as pl
 from satp.contracts.layout import DataLayout, RunLayout
 from satp.eval import metrics as M
 from satp.contracts.agents import AGENT_GROUPS
+from satp.commit import Commit, settle
 from satp.contracts.paths import run_data_dir
 from satp.eval import alarms as A
 from satp.eval import conformal as C
@@ -516,6 +517,7 @@ def calibrate(
               "failure_threshold": failure_threshold, "step_tau": step_tau, "top_p": top_p,
               "failure_per_group": failure_per_group, "recall": recall, "budget": budget, "slice_alpha": slice_alpha,
               "eps": eps, "n_boot": n_boot, "seed": seed, "calib_split": calib_split, "test_split": test_split}
+    settle(run)  # its inputs as one state: a commit a killed writer left half done is finished first
     manifest = make_manifest("calibrate", _inputs(run, data), params)
     paths = {t: run / f"{t}.parquet" for t in TABLES}
     if not force and all(p.exists() for p in paths.values()) and manifest_matches(run / MANIFEST_NAME, manifest):
@@ -577,9 +579,12 @@ def calibrate(
     manifest["skipped_methods"] = skipped
     meta = {"stage": "calibrate", "inputs": manifest["inputs"], "params": params, "manifest_key": manifest["key"],
             "code_version": manifest["code_version"]}
-    for t in TABLES:
-        write_parquet(tables[t].to_arrow().cast(load_schema(t).arrow_schema()), paths[t], metadata=meta)
-    write_json(run / MANIFEST_NAME, manifest)
+    with Commit(run, "calibrate", hint="satp calibrate {folder}") as c:  # the 4 tables + manifest at one point
+        for t in TABLES:
+            write_parquet(tables[t].to_arrow().cast(load_schema(t).arrow_schema()), c.path(paths[t].name),
+                          metadata=meta)
+        write_json(c.path(MANIFEST_NAME), manifest)
+        c.commit()
     return {**tables, "skipped": False, "skipped_methods": skipped, "paths": {k: str(v) for k, v in paths.items()}}
 
 

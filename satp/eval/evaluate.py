@@ -41,6 +41,7 @@ import polars as pl
 from satp.contracts.layout import RunLayout
 from satp.eval import metrics as M
 from satp.console import progress
+from satp.commit import Commit, settle
 from satp.io import file_hash, make_manifest, manifest_matches, write_json, write_parquet
 from satp.contracts.methods import METHOD_ORDER, SA, SA_DEFAULT, SA_JOINT, TABLE_II, TABLE_III  # noqa: F401
 from satp.contracts.schemas import load as load_schema
@@ -227,14 +228,17 @@ def evaluate(run_dir: str | Path, n_boot: int = 200, seed: int = 0) -> pl.DataFr
     run_dir = Path(run_dir)
     out = RunLayout(run_dir).metrics
     params = {"n_boot": int(n_boot), "seed": int(seed), "split": SPLIT}
+    settle(run_dir)  # its inputs as one state: a commit a killed writer left half done is finished first
     manifest = make_manifest("evaluate", _inputs(run_dir), params)
     if out.exists() and manifest_matches(run_dir / MANIFEST_NAME, manifest):
         return read_metrics(out)
     df = compute_metrics(load_joined(run_dir), n_boot=n_boot, seed=seed)
     meta = {"stage": "evaluate", "inputs": manifest["inputs"], "params": params, "manifest_key": manifest["key"],
             "code_version": manifest["code_version"]}
-    write_parquet(df.to_arrow().cast(load_schema("metrics").arrow_schema()), out, metadata=meta)
-    write_json(run_dir / MANIFEST_NAME, manifest)
+    with Commit(run_dir, "evaluate", hint="satp evaluate {folder}") as c:  # metrics + manifest at one point
+        write_parquet(df.to_arrow().cast(load_schema("metrics").arrow_schema()), c.path(out.name), metadata=meta)
+        write_json(c.path(MANIFEST_NAME), manifest)
+        c.commit()
     return df
 
 

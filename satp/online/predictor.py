@@ -118,9 +118,10 @@ class SelfAwarePredictor:
         if (run / "run").is_dir() and not (run / "run.json").exists():
             run = run / "run"
         data = Path(data_dir) if data_dir is not None else run_data_dir(run)
-        from satp.data.ingest.stage import settle
+        from satp.commit import settle
 
-        settle(data)  # one state of the data folder (a commit a killed ingest left half done is finished first)
+        settle(data)  # one state of each folder (a commit a killed writer left half done is finished first)
+        settle(run)
         mpath = data / "windows" / "meta.json"
         if not mpath.exists():
             raise FileNotFoundError(f"{mpath}: missing; run `satp build-windows {data}`")

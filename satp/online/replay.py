@@ -23,6 +23,7 @@ import numpy as np
 import polars as pl
 import torch
 
+from satp.commit import Commit
 from satp.console import progress
 from satp.io import write_parquet
 
@@ -121,16 +122,21 @@ def replay(run_dir: str | Path, raw_record: str | Path, method: str = "sa", vari
     meta = {"dataset": dataset, "record": record, "raw_record": str(raw_record), "predicting_steps": predicting,
             "calibrated": p.calibration is not None, "alpha": alpha, "mondrian": mondrian, "torch": torch.__version__}
     paths = {"latency": out / "latency.parquet"}
-    write_parquet(latency.to_arrow(), paths["latency"], metadata=meta)
-    if results:
-        paths["predictions"] = out / "predictions.parquet"
-        table = pl.concat([r.to_polars() for r in results], how="vertical_relaxed")
-        write_parquet(table.to_arrow(), paths["predictions"], metadata=meta)
-    if animate:
-        from satp.online.animate import write_animation
+    with Commit(out, "replay", hint="satp replay ... --out {folder}") as c:  # every file of the replay at one point
+        write_parquet(latency.to_arrow(), c.path("latency.parquet"), metadata=meta)
+        if results:
+            paths["predictions"] = out / "predictions.parquet"
+            table = pl.concat([r.to_polars() for r in results], how="vertical_relaxed")
+            write_parquet(table.to_arrow(), c.path("predictions.parquet"), metadata=meta)
+        else:
+            c.remove("predictions.parquet")  # an older replay's, of frames this one did not predict
+        if animate:
+            from satp.online.animate import write_animation
 
-        paths["html"] = write_animation(out / "replay.html", tracks, results, p.hz,
-                                        title=f"{dataset}/{record}: {p.method.method} {p.method.variant}")
+            write_animation(c.path("replay.html"), tracks, results, p.hz,
+                            title=f"{dataset}/{record}: {p.method.method} {p.method.variant}")
+            paths["html"] = out / "replay.html"
+        c.commit()
     return {"latency": latency, "predicting": predicting, "paths": {k: str(v) for k, v in paths.items()},
             "results": results, "dataset": dataset, "record": record}
 

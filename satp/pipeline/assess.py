@@ -61,7 +61,7 @@ from satp.contracts.layout import DataLayout, OutFolders, OutLayout, RunLayout
 from satp.pipeline.stages import clear_outputs
 from satp.stages.baselines import REGISTRY
 from satp import console
-from satp.contracts.paths import RUN_JSON_VERSION, record_path, write_run_json
+from satp.contracts.paths import RUN_JSON_VERSION, record_path
 from satp.io import code_version, file_hash, make_manifest, manifest_matches, read_json, tree_hash, write_json
 
 DATASETS = ("sind", "interaction")
@@ -723,9 +723,7 @@ def write_assessment_json(c: _Ctx) -> None:
     want = {"version": RUN_JSON_VERSION, "data_dir": record_path(c.data, c.run), "assessment": _record(c)}
     if path.exists() and read_json(path) == want:
         return
-    path.unlink(missing_ok=True)
-    write_run_json(c.run, c.data)
-    write_json(path, {**read_json(path), "assessment": want["assessment"]})
+    write_json(path, want)  # one replace: run.json is never missing nor without its assessment
 
 
 def assess(
@@ -759,13 +757,12 @@ def assess(
     if not raw.exists():
         raise FileNotFoundError(f"{raw}: no such raw folder")
     trained = open_run(run)
-    if trained.data is not None:  # read as one state: a commit a killed ingest left half done is finished first
-        from satp.data.ingest.stage import settle
+    from satp.commit import settle
 
+    settle(trained.run)  # read as one state: a commit a killed writer left half done is finished first
+    if trained.data is not None:
         settle(trained.data)
     if (out / "data").is_dir():
-        from satp.data.ingest.stage import settle
-
         settle(out / "data")
     if out.resolve() == trained.run.resolve() or trained.run.resolve() in out.resolve().parents:
         raise ValueError(f"--out {out}: inside the trained run {trained.run}; give a folder of its own")

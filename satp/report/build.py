@@ -26,7 +26,7 @@ from satp.contracts.methods import SA_DEFAULT, split_seed
 from satp.eval.bench import with_paths
 from satp.eval.evaluate import read_metrics
 from satp.contracts.paths import run_data_dir
-from satp.data.ingest.stage import settle
+from satp.commit import Commit, settle
 from satp.io import (
     atomic_path, file_hash, git_commit, make_manifest, read_parquet_metadata, tree_hash, write_json,
 )
@@ -315,8 +315,9 @@ def build_report(run_dir: str | Path, out_dir: str | Path) -> Path:
     if not run_dir.is_dir():
         raise FileNotFoundError(f"{run_dir}: no such run directory")
     data = run_data_dir(run_dir, required=False)
+    settle(run_dir)  # one state of each folder: a commit a killed writer left half done is finished first
     if data is not None:
-        settle(data)  # one state of the data folder: a commit a killed ingest left half done is finished first
+        settle(data)
     date = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M:%S")
     facts = run_facts(run_dir)
     metrics = read_metrics(RunLayout(run_dir).metrics)
@@ -334,7 +335,8 @@ def build_report(run_dir: str | Path, out_dir: str | Path) -> Path:
             f"{escape(git_commit()[:12])} · {date} UTC · self-contained, opens from disk")
     html = page(predictor_title(run_dir) or "Self-aware trajectory prediction: run report", meta, body)
     out = out_dir / "index.html"
-    with atomic_path(out) as tmp:
-        tmp.write_text(html, encoding="utf-8")
-    write_json(out_dir / "manifest.json", _manifest(run_dir))
+    with Commit(out_dir, "report", hint="satp report {folder}") as c:  # the page and its manifest at one point
+        c.path("index.html").write_text(html, encoding="utf-8")
+        write_json(c.path("manifest.json"), _manifest(run_dir))
+        c.commit()
     return out

@@ -29,6 +29,7 @@ import numpy as np
 import polars as pl
 import torch
 
+from satp.commit import Commit
 from satp.contracts.layout import DataLayout, RunLayout
 from satp.console import progress
 from satp.contracts.cache_store import CACHE_ARRAYS, FUT_MASK, write_cache
@@ -146,6 +147,12 @@ def cache_predictor(
             "cache": str(cache_path) if cache_path else None, "predictions": str(pred_path) if pred_path else None}
 
 
+def _unstaged(res: dict, root: Path, run_dir: Path) -> dict:
+    """``res`` with the paths it names under the staging folder ``root`` named where they are committed."""
+    fix = lambda p: str(run_dir / Path(p).relative_to(root)) if p else p  # noqa: E731
+    return {**res, "cache": fix(res.get("cache")), "predictions": fix(res.get("predictions"))}
+
+
 def build_cache(run_dir: str | Path, device: str = "auto", batch_size: int = 64, force: bool = False,
                 quiet: bool = False) -> dict:
     """``satp cache RUN_DIR``: cache the run's trained predictor and write predictor + cv predictions.
@@ -177,9 +184,16 @@ def build_cache_for(run_dir: str | Path, data_dir: str | Path, out_run_dir: str 
         return {**read_json(cache_dir / "manifest.json").get("result", {}), "skipped": True}
     prov = {"predictor_checkpoint_hash": pmeta["checkpoint_hash"], "predictor_git_commit": pmeta.get("git_commit"),
             "predictor_epoch": pmeta.get("epoch"), "grip_config": pmeta["grip_config"]}
-    res = cache_predictor(predictor, windows, cache_dir, out_run_dir, "predictor", "default", batch_size, prov, quiet)
-    cv = cache_predictor(ConstantVelocity(int(pmeta["grip_config"]["future"])), windows, None, out_run_dir, "cv",
-                         "default", batch_size, {"baseline": "constant velocity"}, quiet)
-    manifest["result"] = {"predictor": res, "cv": cv}
-    write_json(cache_dir / "manifest.json", manifest)
+    # the cache (with its manifest) and both predictions tables at one point (satp.commit)
+    with Commit(out_run_dir, "cache", hint="satp cache {folder}") as c:
+        staged = c.path(cache_dir.relative_to(out_run_dir))
+        for m in ("predictor", "cv"):
+            c.path(table_path(out_run_dir, "predictions", m).relative_to(out_run_dir))
+        res = cache_predictor(predictor, windows, staged, c.root, "predictor", "default", batch_size, prov, quiet)
+        cv = cache_predictor(ConstantVelocity(int(pmeta["grip_config"]["future"])), windows, None, c.root, "cv",
+                             "default", batch_size, {"baseline": "constant velocity"}, quiet)
+        res, cv = (_unstaged(r, c.root, out_run_dir) for r in (res, cv))
+        manifest["result"] = {"predictor": res, "cv": cv}
+        write_json(staged / "manifest.json", manifest)
+        c.commit()
     return {**manifest["result"], "skipped": False, "manifest": str(cache_dir / "manifest.json")}

@@ -58,6 +58,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
+from satp.commit import Commit
 from satp.contracts.layout import RunLayout
 from satp.contracts.agents import AGENT_GROUPS
 from satp.contracts.cache_store import CacheStore
@@ -270,18 +271,21 @@ def run_floors(run_dir: str | Path, methods: list[str] | tuple[str, ...] = FLOOR
     index = store.index.sort("row")
     meta = {"stage": "floors", "manifest_key": manifest["key"]}
     est, n_fit = floor_estimates(methods, store, windows, None, seed)
-    for m in methods:
-        e = est[m]
-        if m in FITTED:
-            feats = FF.feature_names(int(windows.meta["history"]), e.shape[1]) if m == "floor_gbt" else list(FEATURES)
-            params = GBT_STRONG_PARAMS if m == "floor_gbt" else GBT_PARAMS
-            say(f"[floors] {m}: {n_fit[m]} training rows, {e.shape[1]} models, {len(feats)} features")
-            write_diagnostics(run_dir, m, "default", "predictor", "default", index, e, e.mean(1), e[:, -1],
-                              {**meta, "features": feats, "fit_rows": int(n_fit[m]), "gbt": params, "seed": seed})
-        else:
-            write_diagnostics(run_dir, m, "default", "predictor", "default", index, e, e[:, 0], e[:, 0],
-                              {**meta, "features": list(FEATURES)})
-    write_json(mpath, manifest)
+    with Commit(run_dir, "floors", hint="satp train floors {folder}") as c:  # every table + manifest at one point
+        for m in methods:
+            c.path(paths[m].relative_to(run_dir))
+            e = est[m]
+            if m in FITTED:
+                feats = FF.feature_names(int(windows.meta["history"]), e.shape[1]) if m == "floor_gbt" else list(FEATURES)
+                params = GBT_STRONG_PARAMS if m == "floor_gbt" else GBT_PARAMS
+                say(f"[floors] {m}: {n_fit[m]} training rows, {e.shape[1]} models, {len(feats)} features")
+                write_diagnostics(c.root, m, "default", "predictor", "default", index, e, e.mean(1), e[:, -1],
+                                  {**meta, "features": feats, "fit_rows": int(n_fit[m]), "gbt": params, "seed": seed})
+            else:
+                write_diagnostics(c.root, m, "default", "predictor", "default", index, e, e[:, 0], e[:, 0],
+                                  {**meta, "features": list(FEATURES)})
+        write_json(c.path(mpath.relative_to(run_dir)), manifest)
+        c.commit()
     return {m: str(p) for m, p in paths.items()}
 
 

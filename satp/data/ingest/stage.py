@@ -4,12 +4,13 @@ All partitions of an ingest are first written under a hidden staging folder
 ``DATA_DIR/.ingest-<dataset>.tmp-<hex>/`` (outside every table folder, so no
 reader's glob sees it), together with the files that must change with them
 (``ingest_report.json``, ``ingest_<dataset>.manifest.json``).
-:meth:`Stage.commit` then writes the journal
+:meth:`Stage.commit` then commits it through :class:`satp.commit.Commit` (the one
+mechanism every multi-file commit uses): the journal
 ``DATA_DIR/.ingest-<dataset>.commit.json`` (one atomic rename: **the commit
-point**) naming the staging folder, the tables and the files, and replays it:
-each table's ``<table>/dataset=<d>`` folder is swapped for the staged one by
-directory renames (other datasets' partitions are untouched), then the files
-replace theirs, then the journal is removed.
+point**) names the staging folder, the tables and the files, and is replayed:
+each table's ``<table>/dataset=<d>`` folder is exchanged with the staged one
+(:func:`satp.io.swap_folder`: never missing; other datasets' partitions are
+untouched), then the files replace theirs, then the journal is removed.
 
 A kill -9 before the journal exists leaves the previous tables and report as
 they were (the next run removes the stale staging folder); a kill -9 after it
@@ -23,7 +24,7 @@ at each step through :func:`satp.faults.point` (``ingest.commit:<step>``).
 Readers take no lock, so between a kill and the next writer a folder would be
 half old, half new. Every reader (``satp query`` / :func:`satp.query.connect`,
 ``satp report``, ``satp assess``, the online predictor and ``satp replay``)
-therefore calls :func:`settle` first: a journal that no live process holds is
+therefore calls :func:`settle` (:func:`satp.commit.settle`) first: a journal that no live process holds is
 replayed there, under the lock; a live writer's commit (a few renames) is
 waited for; where neither is possible (no write access, a writer slower than
 10 s) the reader refuses with one line (:class:`HalfCommitted`, exit code 2)
@@ -35,9 +36,7 @@ Tested per fault point with real subprocesses in ``tests/data/test_ingest_commit
 
 from __future__ import annotations
 
-import os
 import shutil
-import time
 import uuid
 from pathlib import Path
 from typing import Any
@@ -45,8 +44,11 @@ from typing import Any
 import polars as pl
 import pyarrow as pa
 
+from satp.commit import Commit, HalfCommitted, consistent_read, generation, journals  # noqa: F401 (re-exported)
+from satp.commit import journal_path as commit_journal
+from satp.commit import recover as commit_recover
+from satp.commit import settle as commit_settle
 from satp.contracts import schemas
-from satp.faults import point
 from satp.io import read_json, write_json, write_parquet
 from satp.contracts.tables import partition_path
 
@@ -62,7 +64,7 @@ def to_arrow(df: pl.DataFrame, schema: pa.Schema) -> pa.Table:
 
 
 def journal_path(data_dir: Path, dataset: str) -> Path:
-    return Path(data_dir) / f".ingest-{dataset}.commit.json"
+    return commit_journal(data_dir, f"ingest-{dataset}")
 
 
 def clean_stale(data_dir: Path, prefix: str) -> int:
@@ -75,128 +77,25 @@ def clean_stale(data_dir: Path, prefix: str) -> int:
 
 
 def recover(data_dir: str | Path) -> list[str]:
-    """Finish every ingest commit a killed process left half done (replay its journal), then remove the
-    staging folders killed runs left; return the datasets whose commit was finished.
+    """Finish every commit a killed process left half done in ``data_dir`` (:func:`satp.commit.recover`),
+    then remove the staging folders killed ingests left; return the datasets whose commit was finished.
 
     Call it holding the data folder's lock (:func:`satp.data.lock.data_folder`), before reading or writing
-    the tables: a staging folder without a journal then belongs to no live process.
+    the tables: an ingest staging folder without a journal then belongs to no live process.
     """
     data_dir = Path(data_dir)
     if not data_dir.is_dir():
         return []
-    done = [_replay(data_dir, j) for j in sorted(data_dir.glob(".ingest-*.commit.json"))]
+    done = [n.removeprefix("ingest-") for n in commit_recover(data_dir)]
     for p in data_dir.glob(".ingest-*.tmp-*"):
         shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
     return done
 
 
-class HalfCommitted(OSError):
-    """A data folder holds an ingest commit that is not finished and cannot be finished now (exit code 2)."""
-
-
-def journals(data_dir: str | Path) -> list[Path]:
-    """The commit journals in ``data_dir``: ingests whose commit began and has not ended."""
-    d = Path(data_dir)
-    return sorted(d.glob(".ingest-*.commit.json")) if d.is_dir() else []
-
-
-def generation(data_dir: str | Path) -> tuple:
-    """What changes at every ingest commit of ``data_dir``: its journals and the identity (inode, mtime) of
-    the report and manifests the commit replaces last. Equal before and after a read: no commit ran
-    in between, so the read saw one state."""
-    d = Path(data_dir)
-    files = [d / "ingest_report.json", *sorted(d.glob("ingest_*.manifest.json"))] if d.is_dir() else []
-    stats = []
-    for f in files:
-        try:
-            st = f.stat()
-            stats.append((f.name, st.st_ino, st.st_mtime_ns))
-        except FileNotFoundError:
-            stats.append((f.name, None, None))
-    return tuple(j.name for j in journals(d)), tuple(stats)
-
-
 def settle(data_dir: str | Path, wait_s: float = 10.0) -> list[str]:
-    """Make ``data_dir`` readable as one state before a reader (query, report, assess, replay) reads it.
-
-    Nothing to do without a journal. A journal that no live process holds (its ingest was killed
-    mid-commit: the tables are half old, half new) is finished here, under the folder's lock
-    (:func:`recover`; the terminal says so). A journal of a live writer is its commit in progress (a few
-    renames): waited for, at most ``wait_s`` seconds. Raises :class:`HalfCommitted` (one line: what
-    to run) when the commit can be finished neither way (no write access, or the writer takes longer).
-    Returns the datasets whose commit was finished here.
-    """
-    from satp.console import say
-    from satp.locks import FolderBusy, folder_lock, holder_if_locked
-
-    data_dir = Path(data_dir)
-    deadline = time.monotonic() + wait_s
-    while journals(data_dir):
-        holder = holder_if_locked(data_dir)
-        if holder is None:
-            try:
-                with folder_lock(data_dir, wait=False):
-                    done = recover(data_dir)
-            except FolderBusy:
-                continue  # a writer took it a moment ago: wait for its commit as below
-            except PermissionError as e:
-                names = ", ".join(read_json(j).get("dataset", "?") for j in journals(data_dir))
-                raise HalfCommitted(
-                    f"{data_dir}: the ingest of {names} was killed in the middle of its commit, so its tables are "
-                    "half old, half new, and this process may not finish it "
-                    f"({e.strerror}); with write access, run `satp resample {data_dir}` (or any writer of "
-                    "the folder), which finishes the commit first") from None
-            if done:
-                say(f"note: {data_dir}: finished the ingest commit of {', '.join(done)} that a killed process "
-                    "left half done (the tables were half old, half new)")
-            return done
-        if time.monotonic() > deadline:
-            raise HalfCommitted(f"{data_dir}: pid {holder.get('pid')} is committing an ingest (the tables are "
-                                "changing); run the command again when it has finished")
-        time.sleep(0.05)
-    return []
-
-
-def consistent_read(data_dir: str | Path | None, read, tries: int = 3):
-    """``read()`` of a data folder that no ingest commit changed in the middle (settled first; retried when a
-    commit ran meanwhile). ``data_dir`` None: just ``read()``."""
-    if data_dir is None:
-        return read()
-    for _ in range(tries):
-        settle(data_dir)
-        before = generation(data_dir)
-        out = read()
-        if generation(data_dir) == before:
-            return out
-    raise HalfCommitted(f"{data_dir}: ingests kept committing while it was read ({tries} tries); run it again")
-
-
-def _replay(data_dir: Path, jpath: Path) -> str:
-    """Carry out a commit journal to the end; every step can be repeated after a crash."""
-    j = read_json(jpath)
-    ds, root = j["dataset"], data_dir / j["stage"]
-    trash = root / "old"
-    for table, has_new in j["tables"].items():
-        dest = data_dir / table / f"dataset={ds}"
-        new = root / table / f"dataset={ds}"
-        if has_new and not new.exists():
-            continue  # swapped in before the crash
-        if dest.exists():  # the old partitions of this dataset
-            trash.mkdir(parents=True, exist_ok=True)
-            dest.rename(trash / f"{table}-{uuid.uuid4().hex[:8]}")
-        if has_new:
-            dest.parent.mkdir(parents=True, exist_ok=True)
-            new.rename(dest)
-        point(f"ingest.commit:table:{table}")
-    for name in j["files"]:
-        staged = root / "files" / name
-        if staged.exists():
-            os.replace(staged, data_dir / name)
-        point(f"ingest.commit:file:{name}")
-    jpath.unlink()
-    point("ingest.commit:done")
-    shutil.rmtree(root, ignore_errors=True)
-    return ds
+    """:func:`satp.commit.settle` of a data folder (the readers' rule: module docstring); the datasets whose
+    ingest commit was finished here."""
+    return [n.removeprefix("ingest-") for n in commit_settle(data_dir, wait_s)]
 
 
 def write_partition(root: Path, dataset: str, table: str, record: str, df: pl.DataFrame,
@@ -235,26 +134,23 @@ class Stage:
     def commit(self, files: dict[str, Any] | None = None) -> None:
         """Make the staged tables and ``files`` (name in DATA_DIR -> JSON object) current, at one point.
 
-        Writes the files into the stage, then the journal (the commit point),
-        then replays it (:func:`_replay`). Raises only before the journal
-        exists (nothing changed) or during the replay (the journal stays; the
+        A :class:`satp.commit.Commit` over the staging folder: a table this ingest has replaces its
+        ``<table>/dataset=<d>`` folder, one it lacks removes it, then the files replace theirs. Raises
+        only before the journal exists (nothing changed) or during the replay (the journal stays; the
         next :func:`recover` finishes it).
         """
-        files = files or {}
-        for name, obj in files.items():
-            write_json(self.root / "files" / name, obj)
-        point("ingest.commit:staged")
-        tables = {t: (self.root / t / f"dataset={self.dataset}").exists() for t in self.tables}
-        self.root.mkdir(parents=True, exist_ok=True)
-        write_json(journal_path(self.data_dir, self.dataset),
-                   {"version": 1, "dataset": self.dataset, "stage": self.root.name, "tables": tables,
-                    "files": sorted(files)})
-        point("ingest.commit:journal")
-        _replay(self.data_dir, journal_path(self.data_dir, self.dataset))
+        c = Commit(self.data_dir, self.prefix, stage="ingest", of=self.dataset, hint="satp resample {folder}",
+                   root=self.root)
+        for t in self.tables:
+            rel = f"{t}/dataset={self.dataset}"
+            c.entries[rel] = {"path": rel, "new": (self.root / rel).exists(), "label": f"table:{t}"}
+        for name, obj in (files or {}).items():
+            write_json(c.path(name), obj)
+        c.commit()
 
     def abort(self) -> None:
         """Drop the stage, unless it is committed (its journal exists: :func:`recover` finishes it)."""
         j = journal_path(self.data_dir, self.dataset)
-        if j.exists() and read_json(j).get("stage") == self.root.name:
+        if j.exists() and read_json(j).get("root", read_json(j).get("stage")) == self.root.name:
             return
         shutil.rmtree(self.root, ignore_errors=True)

@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
+from satp.commit import Commit
 from satp.console import progress, say
 from satp.contracts.layout import RunLayout
 from satp.contracts.methods import DEFAULT_VARIANT, SEED_PREFIX, canonical, with_seed
@@ -237,12 +238,20 @@ def diagnose(run_dir: str | Path, method: str, device: str = "auto", splits: tup
     meta = {"method": base, "checkpoints": runner.checkpoints, "data_hash": data_hash(store.path),
             "parameters": runner.params, "git_commit": git_commit(), "splits": list(splits or [])}
     out = {}
-    if spec.predictions:
-        out[f"predictions/{base}"] = str(write_predictions(dest, base, variant, index, r["pred_world"],
-                                                            r["gt_world"], {**meta, **spec.extra}))
-    for name, (est, ade, fde, pred_method) in spec.tables(r, T).items():
-        pv = variant if pred_method == base else DEFAULT_VARIANT  # ae diagnoses the predictor's trajectory
-        out[f"diagnostics/{name}"] = str(write_diagnostics(dest, name, variant, pred_method, pv, index,
-                                                           est, ade, fde, meta))
+    # its predictions and diagnostics tables at one point (satp.commit): written into the staging folder
+    with Commit(dest, f"diagnose-{base}-{variant}", stage="diagnose", of=base,
+                hint=f"satp diagnose {{folder}} --method {method}") as c:
+        def staged(p: Path) -> str:
+            c.path(p.relative_to(c.root))
+            return str(dest / p.relative_to(c.root))
+
+        if spec.predictions:
+            out[f"predictions/{base}"] = staged(write_predictions(c.root, base, variant, index, r["pred_world"],
+                                                                  r["gt_world"], {**meta, **spec.extra}))
+        for name, (est, ade, fde, pred_method) in spec.tables(r, T).items():
+            pv = variant if pred_method == base else DEFAULT_VARIANT  # ae diagnoses the predictor's trajectory
+            out[f"diagnostics/{name}"] = staged(write_diagnostics(c.root, name, variant, pred_method, pv, index,
+                                                                  est, ade, fde, meta))
+        c.commit()
     say(f"[diagnose {base}] {len(index)} agents, parameters {runner.params:,}")
     return out
