@@ -118,6 +118,20 @@ def test_a_reader_after_a_kill_at_each_commit_step_sees_old_or_new(states, stage
     assert not [p.name for p in run.iterdir() if ".tmp-" in p.name]  # a dead writer's staging folder is gone
 
 
+def test_the_next_writer_finishes_a_half_done_commit_by_itself(states, tmp_path, capsys):
+    """No reader in between: the next `calibrate` finds the journal, finishes it under the lock, then sees its
+    manifest match (the killed run's parameters) and skips."""
+    run = tmp_path / "run"
+    shutil.copytree(states["calibrate"]["old"], run)
+    assert _satp("calibrate", str(run), *ARGS["calibrate"][1],
+                 kill="calibrate.commit:file:alarms.parquet").returncode == -9
+    assert journal_path(run, "calibrate").exists()
+    capsys.readouterr()
+    res = calibrate(run, alphas=[0.1, 0.2], n_boot=0)
+    assert "finished the calibrate commit" in capsys.readouterr().err
+    assert res["skipped"] is True and snapshot(run) == states["calibrate"]["new_snap"] and not journals(run)
+
+
 def test_without_write_access_a_reader_refuses_in_one_line(states, tmp_path, monkeypatch):
     """A half-done calibrate commit in a folder this process may not write: refused, saying what to run."""
     from satp import locks
