@@ -59,7 +59,8 @@ def test_predictor_on_two_processes_is_written_once_skips_and_loads_in_one(root,
     pdir = run / "predictor"
     assert json.loads((pdir / "budget.json").read_text())["world_size"] == 2
     assert len(_curve(run)) == 3  # rank 0 logged each epoch once
-    assert not [p.name for p in run.iterdir() if p.name.startswith(".")]  # no staging folder left
+    # no staging folder nor journal left (the run folder's lock file stays: satp.commit committed under it)
+    assert not [p.name for p in run.iterdir() if p.name.startswith(".") and not p.name.startswith(".satp.lock")]
     # one process's run on the same global batches starts alike (per-rank BatchNorm statistics and dropout
     # draws differ, so the curves are close, not equal; the exact match is tests/parallel/test_ddp.py's)
     one = _ok(_run([*SATP, "train", "predictor", "data", "--run", "one", *TRAIN], root))
