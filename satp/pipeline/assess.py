@@ -57,7 +57,7 @@ from pathlib import Path
 
 from satp import console
 from satp.contracts.layout import OutLayout
-from satp.contracts.paths import RUN_JSON_VERSION, record_path, write_run_json
+from satp.contracts.paths import RUN_JSON_VERSION, record_path
 from satp.io import code_version, make_manifest, manifest_matches, read_json, write_json
 from satp.pipeline.assess_fit import (SCALE_FACTOR, check_frame_rate, check_length, check_scale,  # noqa: F401
                                       ingest_notes, motion_scale, reference_scale, windows_scale)
@@ -125,9 +125,7 @@ def write_assessment_json(c: AssessCtx) -> None:
     want = {"version": RUN_JSON_VERSION, "data_dir": record_path(c.data, c.run), "assessment": _record(c)}
     if path.exists() and read_json(path) == want:
         return
-    path.unlink(missing_ok=True)
-    write_run_json(c.run, c.data)
-    write_json(path, {**read_json(path), "assessment": want["assessment"]})
+    write_json(path, want)  # one replace: run.json is never missing nor without its assessment
 
 
 def assess(
@@ -161,9 +159,10 @@ def assess(
     if not raw.exists():
         raise FileNotFoundError(f"{raw}: no such raw folder")
     trained = open_run(run)
-    from satp.data.ingest.stage import settle
+    from satp.commit import settle
 
-    if trained.data is not None:  # read as one state: a commit a killed ingest left half done is finished first
+    settle(trained.run)  # read as one state: a commit a killed writer left half done is finished first
+    if trained.data is not None:
         settle(trained.data)
     if OutLayout(out).data.is_dir():
         settle(OutLayout(out).data)

@@ -88,8 +88,10 @@ ROOT_UTILITIES = ("locks.py", "io.py", "console.py")
 #: package root) imports, at the top of a file or lazily inside a function, only units of a lower rank. Units
 #: of one rank are siblings and import neither each other.
 LAYER_ORDER: tuple[tuple[str, ...], ...] = (
-    ("console", "io", "faults", "device", "parallel"),  # cross-cutting utilities: no satp import at all
+    ("faults",),  # fault points for the kill tests: no satp import at all
+    ("console", "io", "device", "parallel"),  # cross-cutting utilities (io's commits have fault points)
     ("locks", "contracts"),
+    ("commit",),  # one journal for every multi-file commit (uses locks, faults, io)
     ("data", "models"),
     ("engine",),
     ("stages",),
