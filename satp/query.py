@@ -23,8 +23,10 @@ see :mod:`satp.contracts.tables`, and DuckDB's hive reader percent-decodes them,
 second decoding is applied here), ``windows`` (=
 ``windows/index.parquet``), ``samples`` (``windows/samples.parquet``),
 ``predictions``, ``diagnostics`` (all ``<method>__<variant>.parquet`` files,
-columns unioned by name), ``metrics``, ``efficiency``, and the tables of
-``satp calibrate``: ``bounds``, ``coverage``, ``alarms``, ``slices``. Units are those of the
+columns unioned by name), ``test_sets`` (the test set(s) of every test window), ``metrics``,
+``efficiency``, and the tables of ``satp calibrate``: ``bounds``, ``coverage``, ``alarms``,
+``slices``. ``metrics`` and the calibrate tables have a column ``test_set`` beside ``dataset``
+(a run written before test sets: ``test_set = dataset``). Units are those of the
 schemas in ``schemas/*.json`` (metres, seconds, ms). A run holding further predictors
 (``RUN_DIR/predictors/<NAME>/``, ``satp import-predictions``) also has ``predictor_summary``
 (per predictor and split: ADE, FDE, SAS; :func:`satp.eval.predictors.predictor_summary`) and
@@ -51,8 +53,8 @@ if TYPE_CHECKING:  # duckdb and pyarrow are imported when a query runs: `satp qu
 __all__ = ["resolve", "connect", "views", "query", "schema", "VIEWS", "PREDICTOR_VIEWS"]
 
 #: Every view name, in the order ``--schema`` lists them (``satp query --help`` lists them with :data:`VIEW_HELP`).
-VIEWS = ("tracks", "tracks_2hz", "windows", "samples", "predictions", "diagnostics", "metrics", "efficiency",
-         "bounds", "coverage", "alarms", "slices")
+VIEWS = ("tracks", "tracks_2hz", "windows", "samples", "predictions", "diagnostics", "test_sets", "metrics",
+         "efficiency", "bounds", "coverage", "alarms", "slices")
 #: The views of a run that holds further predictors (``RUN_DIR/predictors/``), listed after :data:`VIEWS`.
 PREDICTOR_VIEWS = ("predictor_summary", "predictor_metrics")
 
@@ -64,7 +66,8 @@ VIEW_HELP = {
     "samples": "one row per window sample, with its split",
     "predictions": "every method's predicted and true positions per agent and step (m)",
     "diagnostics": "every method's error estimates per agent and step",
-    "metrics": "AUCOC / SAS of Tables I-VI (column paper_table)",
+    "test_sets": "the test set(s) of every test window (satp evaluate; [evaluate] test_sets)",
+    "metrics": "AUCOC / SAS of Tables I-VI (column paper_table) per dataset and test set",
     "efficiency": "parameters and time per frame (satp bench-inference)",
     "bounds": "conformal bound radius (m) per agent, step, alpha and mode (satp calibrate)",
     "coverage": "achieved coverage and radius per method, alpha, mode and agent group (satp calibrate)",
@@ -145,13 +148,16 @@ def _view_sources(data: Path | None, run: Path | None) -> dict[str, str]:
         for name in ("predictions", "diagnostics"):
             if any((run / name).glob("*.parquet")):
                 src[name] = f"read_parquet({_sql_str(run / name / '*.parquet')}, union_by_name=1)"
-        for name in ("metrics", "efficiency", "bounds", "coverage", "alarms", "slices"):  # satp calibrate: the last 4
+        for name in ("test_sets", "metrics", "efficiency", "bounds", "coverage", "alarms", "slices"):  # calibrate: last 4
             if (run / f"{name}.parquet").exists():
                 src[name] = f"read_parquet({_sql_str(run / f'{name}.parquet')})"
         import pyarrow.parquet as pq
 
         if "metrics" in src and "table" in pq.read_schema(RunLayout(run).metrics).names:  # before paper_table
             src["metrics"] = f'(SELECT * EXCLUDE ("table"), "table" AS paper_table FROM {src["metrics"]})'
+        for name in ("metrics", "bounds", "coverage", "alarms", "slices"):  # written before test sets
+            if name in src and "test_set" not in pq.read_schema(run / f"{name}.parquet").names:
+                src[name] = f"(SELECT *, dataset AS test_set FROM {src[name]})"
     return src
 
 

@@ -134,6 +134,11 @@ class RunLayout:
         return self.root / "metrics.parquet"
 
     @property
+    def test_sets(self) -> Path:
+        """RUN_DIR/test_sets.parquet: the test set(s) of every test window (satp evaluate; satp.eval.test_sets)."""
+        return self.root / "test_sets.parquet"
+
+    @property
     def metrics_manifest(self) -> Path:
         return self.root / "metrics.manifest.json"
 

@@ -26,6 +26,18 @@ Which calibration rows a test dataset gets
     and is marked ``shift = true``: **the conformal guarantee does not hold
     under distribution shift**; its coverage is an empirical check only.
 
+Test sets
+    Every table is computed per test set (column ``test_set``), the grouping
+    ``satp evaluate`` wrote to ``RUN_DIR/test_sets.parquet``
+    (:mod:`satp.eval.test_sets`; without it one set per dataset). A test set
+    gets the calibration rows of its dataset (above). It is marked
+    ``shift = true`` when its dataset has no calib rows of its own, and also
+    when none of its windows shares a location with a calibration window (a
+    new intersection of a dataset calibrated elsewhere; the locations come
+    from ``DATA_DIR/windows/samples.parquet``). In the real benchmark the calib
+    split is GL recordings: the GL test set is in distribution, the EP0 set
+    (dataset ``interaction`` too) is a shift set.
+
 Bounds (:mod:`satp.eval.conformal`)
     Normalised split conformal with score :math:`e(t) / \max(\hat e(t), \varepsilon)`
     in the modes ``per_step`` (one quantile per step), ``joint`` (one quantile
@@ -85,6 +97,7 @@ from satp.contracts.agents import AGENT_GROUPS
 from satp.contracts.paths import run_data_dir
 from satp.eval import alarms as A
 from satp.eval import conformal as C
+from satp.eval import test_sets as TS
 from satp.eval.evaluate import scan_tables
 from satp.eval.slices import SLICE_KINDS, sas_cluster_bootstrap, slice_labels
 from satp.io import file_hash, make_manifest, manifest_matches, read_json, tree_hash, write_json, write_parquet
@@ -101,7 +114,7 @@ MIN_TRACKS = 30
 TABLES = ("bounds", "coverage", "alarms", "slices")
 MANIFEST_NAME = "calibrate.manifest.json"
 _JOIN = ["sample_id", "slot", "step"]
-_AGENT = ["split", "dataset", "sample_id", "slot"]
+_AGENT = ["split", "dataset", "test_set", "sample_id", "slot"]
 
 
 # ---------------------------------------------------------------- training splits
@@ -189,9 +202,10 @@ def check_calibration_rows(run_dir: str | Path, calib_agents: pl.DataFrame, cali
 def load_rows(run_dir: str | Path, splits: tuple[str, ...]) -> pl.DataFrame:
     """Per-step rows of ``splits`` for every diagnostic and the constant-radius floor of every trajectory.
 
-    Columns: method, variant, pred_method, pred_variant, split, dataset, record, track_id, sample_id,
-    slot, agent_group, step, est, score_fde, err (m), fde (m). Raises ValueError naming a diagnostic
-    whose trajectory rows are missing.
+    Columns: method, variant, pred_method, pred_variant, split, dataset, test_set, record, track_id,
+    sample_id, slot, agent_group, step, est, score_fde, err (m), fde (m); a test row appears once per test
+    set of its window (``RUN_DIR/test_sets.parquet``; without it ``test_set = dataset``), other rows have
+    ``test_set = dataset``. Raises ValueError naming a diagnostic whose trajectory rows are missing.
     """
     run = Path(run_dir)
     keep = pl.col("split").is_in(list(splits))
@@ -203,6 +217,7 @@ def load_rows(run_dir: str | Path, splits: tuple[str, ...]) -> pl.DataFrame:
     if dup.height:
         raise ValueError(f"{run / 'predictions'}: {dup.height} duplicated (method, variant, sample_id, slot, step) "
                          f"key(s), first: {dup.sort(pkeys).row(0)[:-1]}")
+    pred = TS.attach(pred, TS.read(run))  # one copy of a test row per test set of its window
     diag = (scan_tables(run, "diagnostics", "diagnostics").filter(keep)
             .select("method", "variant", "pred_method", "pred_variant", *_JOIN, "est", "score_fde")).collect()
     joined = diag.join(pred, on=pkeys, how="left")
@@ -216,7 +231,7 @@ def load_rows(run_dir: str | Path, splits: tuple[str, ...]) -> pl.DataFrame:
         pl.format("{}:{}", "pred_method", "pred_variant"))
     const = pred.with_columns(pl.lit(CONSTANT).alias("method"), label.alias("variant"), pl.lit(1.0).alias("est"),
                               pl.lit(1.0).alias("score_fde"))
-    cols = ["method", "variant", "pred_method", "pred_variant", "split", "dataset", "record", "track_id",
+    cols = ["method", "variant", "pred_method", "pred_variant", "split", "dataset", "test_set", "record", "track_id",
             "sample_id", "slot", "agent_group", "step", "est", "score_fde", "err", "fde"]
     return pl.concat([joined.select(cols), const.select(cols)])
 
@@ -307,6 +322,17 @@ def _seed(seed: int, key: tuple) -> int:
     return int(np.random.SeedSequence([seed, crc]).generate_state(1)[0])
 
 
+def _seed_key(base: dict) -> tuple:
+    """The bootstrap key of a row's ``base``: its values with the test set in the dataset's place (so a run
+    with one test set per dataset draws what it drew before test sets existed)."""
+    return (base["test_set"], *(v for k, v in base.items() if k not in ("dataset", "test_set")))
+
+
+def _test_sets(tset: np.ndarray, ds: np.ndarray) -> list[tuple[str, str]]:
+    """(test set, its dataset) of the test agents, sorted by test set."""
+    return sorted(set(zip(tset.tolist(), ds.tolist())))
+
+
 def _sources(cal_ds: np.ndarray, test_datasets: list[str]) -> dict[str, tuple[np.ndarray, bool]]:
     """Test dataset -> (mask of the calib rows used, shift): its own calib rows, else all (shift)."""
     have = set(cal_ds.tolist())
@@ -336,7 +362,7 @@ def _coverage_rows(cell, sel_c, sel_t, shift, alphas, modes, eps, base, n_boot: 
                     fin = np.isfinite(r[m])
                     # the calibration fixed, the test tracks resampled: how much the coverage moves with them
                     lo, hi = M.cluster_mean_ci(np.all(err_t[m] <= r[m], axis=1).astype(float), track[m], n_boot,
-                                               _seed(seed, (*base.values(), alpha, mode, calib, g)))
+                                               _seed(seed, (*_seed_key(base), alpha, mode, calib, g)))
                     rows.append({**base, "agent_group": g, "alpha": float(alpha), "mode": mode, "calibration": calib,
                                  "shift": shift, "n_calib": n_cal, **C.coverage(err_t[m], r[m]),
                                  "joint_coverage_lo": _nan_none(lo), "joint_coverage_hi": _nan_none(hi),
@@ -392,7 +418,7 @@ def _slice_rows(cell, labels, sel_c, sel_t, shift, failed_c, failed_t, alpha, ep
                 warnings.simplefilter("ignore", RuntimeWarning)  # undefined SAS / one-class AUROC are null
                 sas = M.sas(fde[m], score_t[m]) if m.sum() > 1 else float("nan")
                 lo, hi = sas_cluster_bootstrap(fde[m], score_t[m], track[m], n_boot,
-                                               _seed(seed, (*base.values(), kind, val)))
+                                               _seed(seed, (*_seed_key(base), kind, val)))
                 auroc = A.auroc(score_t[m], failed_t[m])
             q_m = C.fit_bounds(err_c[mc], est_c[mc], alpha, "joint", eps)
             cg = C.coverage(err_t[m], r_glob[m])
@@ -426,7 +452,7 @@ def _bounds_frame(cell, sel_t, q: np.ndarray, r: np.ndarray, alpha: float, mode:
     rep = lambda c: np.repeat(a[c].to_numpy(), T)  # noqa: E731
     return pl.DataFrame({
         "sample_id": rep("sample_id"), "slot": rep("slot"), "step": np.tile(np.arange(1, T + 1, dtype=np.int8), len(a)),
-        "dataset": rep("dataset"), "split": rep("split"), "agent_group": rep("agent_group"),
+        "dataset": rep("dataset"), "test_set": rep("test_set"), "split": rep("split"), "agent_group": rep("agent_group"),
         "method": cell["method"], "variant": cell["variant"], "alpha": float(alpha), "mode": mode,
         "radius": r.ravel(),
     })
@@ -446,6 +472,7 @@ def _table(name: str, rows: list[dict] | pl.DataFrame, sort: list[str]) -> pl.Da
 def _inputs(run: Path, data_dir: Path | None) -> dict[str, str]:
     files = sorted((RunLayout(run).predictions).glob("*.parquet")) + sorted((RunLayout(run).diagnostics).glob("*.parquet"))
     files += [RunLayout(run).predictor / "config.json"] + sorted((RunLayout(run).sa_root).glob("*/config.json"))
+    files += [RunLayout(run).test_sets]  # the test sets satp evaluate defined (absent: one per dataset)
     out = {str(f.relative_to(run)): file_hash(f) for f in files if f.exists()}
     if data_dir is not None:
         for name in ("vehicle_meta",):
@@ -532,6 +559,8 @@ def calibrate(
     check_calibration_rows(run, cal_agents, calib_split, data)
     agents = rows.filter(pl.col("step") == 1).select("dataset", "record", "track_id", "sample_id", "slot").unique()
     labels_all = slice_labels(data, agents)
+    samples = DataLayout(data).windows / "samples.parquet" if data is not None else None
+    locs = TS.locations(data) if samples is not None and samples.exists() else None
     fname = _failure_name(failure, failure_threshold, step_tau, top_p, failure_per_group)
     cov, alarm, sl, bounds, skipped = [], [], [], [], []
     for cell in _cells(rows):  # per method / variant
@@ -545,12 +574,21 @@ def calibrate(
         labels = ag.select("sample_id", "slot", "agent_group").join(labels_all.drop("dataset", "record", "track_id"),
                                                      on=["sample_id", "slot"], how="left", maintain_order="left")
         ds = ag["dataset"].to_numpy().astype(str)
-        for d, (src, shift) in _sources(ds[is_c], sorted(set(ds[is_t].tolist()))).items():
+        tset = ag["test_set"].to_numpy().astype(str)
+        loc = (None if locs is None else
+               ag.select("sample_id").join(locs, on="sample_id", how="left", maintain_order="left")["location"]
+               .to_numpy())
+        sources = _sources(ds[is_c], sorted(set(ds[is_t].tolist())))
+        for t, d in _test_sets(tset[is_t], ds[is_t]):  # per test set
+            src, shift = sources[d]
             sel_c = is_c.copy()
             sel_c[is_c] = src
-            sel_t = is_t & (ds == d)
-            base = {"dataset": d, "split": test_split, "method": cell["method"], "variant": cell["variant"],
-                    "pred_method": cell["pred_method"], "pred_variant": cell["pred_variant"]}
+            sel_t = is_t & (tset == t)
+            if loc is not None and not shift:  # a location no calibration window comes from: a shift set
+                shift = not bool(np.isin(loc[sel_t], loc[sel_c]).any())
+            base = {"dataset": d, "test_set": t, "split": test_split, "method": cell["method"],
+                    "variant": cell["variant"], "pred_method": cell["pred_method"],
+                    "pred_variant": cell["pred_variant"]}
             crow = _coverage_rows(cell, sel_c, sel_t, shift, alphas, modes, eps, base, n_boot, seed)
             cov.extend(crow)
             for alpha in bounds_alphas:
@@ -567,12 +605,12 @@ def calibrate(
     if not cov:
         raise ValueError(f"calibrate: no method has both {calib_split} and {test_split} rows: {skipped}")
     tables = {
-        "coverage": _table("coverage", cov, ["dataset", "method", "variant", "calibration", "mode", "alpha",
-                                             "agent_group"]),
-        "alarms": _table("alarms", alarm, ["dataset", "method", "variant", "agent_group"]),
-        "slices": _table("slices", sl, ["dataset", "method", "variant", "slice_kind", "slice"]),
-        "bounds": _table("bounds", pl.concat(bounds), ["method", "variant", "alpha", "mode", "dataset", "sample_id",
-                                                       "slot", "step"]),
+        "coverage": _table("coverage", cov, ["dataset", "test_set", "method", "variant", "calibration", "mode",
+                                             "alpha", "agent_group"]),
+        "alarms": _table("alarms", alarm, ["dataset", "test_set", "method", "variant", "agent_group"]),
+        "slices": _table("slices", sl, ["dataset", "test_set", "method", "variant", "slice_kind", "slice"]),
+        "bounds": _table("bounds", pl.concat(bounds), ["method", "variant", "alpha", "mode", "dataset", "test_set",
+                                                       "sample_id", "slot", "step"]),
     }
     manifest["skipped_methods"] = skipped
     meta = {"stage": "calibrate", "inputs": manifest["inputs"], "params": params, "manifest_key": manifest["key"],

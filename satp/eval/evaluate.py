@@ -8,6 +8,12 @@ every dataset present (the in-distribution test split and each test-only shift
 set) and writes ``RUN_DIR/metrics.parquet`` (schema ``metrics``) plus
 ``RUN_DIR/metrics.manifest.json``.
 
+Every row is computed per *test set* (column ``test_set``, beside ``dataset``):
+``test_sets`` (``[evaluate] test_sets``, :mod:`satp.eval.test_sets`) groups the
+test windows: one set per dataset by default (``test_set = dataset``), one per
+location, or named sets. The assignment is written to
+``RUN_DIR/test_sets.parquet``, which ``satp calibrate`` and the report read.
+
 Rows (``agent_group = 'all'`` except Table VI):
 
 * I: every diagnostic method's default variant (``default``; for ``sa``
@@ -38,16 +44,18 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from satp.contracts.layout import RunLayout
+from satp.contracts.layout import DataLayout, RunLayout
 from satp.eval import metrics as M
 from satp.console import progress
 from satp.io import file_hash, make_manifest, manifest_matches, write_json, write_parquet
 from satp.contracts.methods import METHOD_ORDER, SA, SA_DEFAULT, SA_JOINT, TABLE_II, TABLE_III  # noqa: F401
 from satp.contracts.schemas import load as load_schema
+from satp.contracts.paths import run_data_dir
+from satp.eval import test_sets as TS
 
 MANIFEST_NAME = "metrics.manifest.json"
 SPLIT = "test"
-_GROUP_KEYS = ["method", "variant", "dataset", "error_kind", "agent_group"]
+_GROUP_KEYS = ["method", "variant", "dataset", "test_set", "error_kind", "agent_group"]
 _JOIN = ["sample_id", "slot", "step"]
 
 
@@ -92,7 +100,7 @@ def _scan_valid(files: list[Path], schema_name: str) -> pl.LazyFrame:
 def load_joined(run_dir: str | Path) -> pl.DataFrame:
     """Per-step test rows of every diagnostic with its trajectory's errors.
 
-    Columns: method, variant, dataset, sample_id, slot, step, agent_group,
+    Columns: method, variant, dataset, record, sample_id, slot, step, agent_group,
     est, score_ade, score_fde, err, ade, fde (errors in metres). Raises
     ValueError naming the diagnostic when its trajectory rows are missing or
     duplicated.
@@ -101,7 +109,7 @@ def load_joined(run_dir: str | Path) -> pl.DataFrame:
     diag = (
         scan_tables(run_dir, "diagnostics", "diagnostics")
         .filter(pl.col("split") == SPLIT)
-        .select("method", "variant", "pred_method", "pred_variant", "dataset", *_JOIN,
+        .select("method", "variant", "pred_method", "pred_variant", "dataset", "record", *_JOIN,
                 "agent_group", "est", "score_ade", "score_fde")
     )
     pred = (
@@ -130,7 +138,7 @@ def load_joined(run_dir: str | Path) -> pl.DataFrame:
 
 def _long_rows(joined: pl.DataFrame) -> pl.DataFrame:
     """One row per (group key, agent or agent-step) with columns error, score; deterministic order."""
-    keys = ["method", "variant", "dataset", "sample_id", "slot"]
+    keys = ["method", "variant", "dataset", "test_set", "sample_id", "slot"]
     agents = joined.group_by(keys).agg(pl.col("agent_group", "ade", "fde", "score_ade", "score_fde").first())
     kinds = [
         agents.select(*keys, "agent_group", pl.lit(k).alias("error_kind"),
@@ -189,20 +197,26 @@ def compute_metrics(joined: pl.DataFrame, n_boot: int = 200, seed: int = 0) -> p
     """The metrics table (schema ``metrics``) from :func:`load_joined`'s frame, sorted rows.
 
     SAS is null where it is undefined (all errors equal); ``sas_lo/hi`` are
-    null when ``n_boot == 0``.
+    null when ``n_boot == 0``. A frame without column ``test_set`` (no test sets attached:
+    :func:`satp.eval.test_sets.attach`) is grouped per dataset (``test_set = dataset``). A row's
+    bootstrap seed depends on (method, variant, test set, error kind, agent group), so a run with one
+    set per dataset gets the numbers it got before test sets existed.
     """
+    if "test_set" not in joined.columns:
+        joined = joined.with_columns(pl.col("dataset").alias("test_set"))
     long = _long_rows(joined)
     groups = long.partition_by(_GROUP_KEYS, as_dict=True, maintain_order=True)
     rows = []
     for key, g in progress(groups.items(), desc="evaluate", unit="group", disable=None):
-        method, variant, dataset, kind, group = key
-        stats = _metric_row(g["error"].to_numpy(), g["score"].to_numpy(), n_boot, _row_seed(seed, key))
+        method, variant, dataset, test_set, kind, group = key
+        seed_key = (method, variant, test_set, kind, group)
+        stats = _metric_row(g["error"].to_numpy(), g["score"].to_numpy(), n_boot, _row_seed(seed, seed_key))
         for table in _tables_of_key(method, variant, kind, group):
             rows.append({"paper_table": table, "method": method, "variant": variant, "dataset": dataset,
-                         "split": SPLIT, "error_kind": kind, "agent_group": group, **stats})
+                         "test_set": test_set, "split": SPLIT, "error_kind": kind, "agent_group": group, **stats})
     schema = load_schema("metrics")
     df = pl.DataFrame(rows, schema=schema.polars_schema())
-    df = df.sort(["paper_table", "method", "variant", "dataset", "split", "error_kind", "agent_group"])
+    df = df.sort(["paper_table", "method", "variant", "dataset", "test_set", "split", "error_kind", "agent_group"])
     schema.validate(df, source="metrics")
     undefined = df.filter(pl.col("sas").is_null())
     if undefined.height:
@@ -212,30 +226,61 @@ def compute_metrics(joined: pl.DataFrame, n_boot: int = 200, seed: int = 0) -> p
     return df
 
 
-def _inputs(run_dir: Path) -> dict[str, str]:
+def _inputs(run_dir: Path, data_dir: Path | None) -> dict[str, str]:
     files = _files(run_dir, "predictions") + _files(run_dir, "diagnostics")
-    return {str(f.relative_to(run_dir)): file_hash(f) for f in files}
+    out = {str(f.relative_to(run_dir)): file_hash(f) for f in files}
+    if data_dir is not None and (DataLayout(data_dir).windows / "samples.parquet").exists():
+        out["data:windows/samples.parquet"] = file_hash(DataLayout(data_dir).windows / "samples.parquet")
+    return out
 
 
-def evaluate(run_dir: str | Path, n_boot: int = 200, seed: int = 0) -> pl.DataFrame:
-    """Compute and write ``RUN_DIR/metrics.parquet``; return the metrics frame.
+def evaluate(run_dir: str | Path, n_boot: int = 200, seed: int = 0, test_sets: TS.Spec = TS.DEFAULT,
+             data_dir: str | Path | None = None) -> pl.DataFrame:
+    """Compute and write ``RUN_DIR/metrics.parquet`` and ``RUN_DIR/test_sets.parquet``; return the metrics.
 
-    Skips the work when ``RUN_DIR/metrics.manifest.json`` matches the input
-    file hashes, ``n_boot`` and ``seed``. The Parquet key-value metadata
-    holds the same provenance (input hashes, n_boot, seed, manifest key).
+    ``test_sets``: how the test windows are grouped (:mod:`satp.eval.test_sets`: ``"dataset"``,
+    ``"location"`` or a table of named sets); ``data_dir``: DATA_DIR for the windows' locations (default:
+    run.json's). Skips the work when ``RUN_DIR/metrics.manifest.json`` matches the input file hashes,
+    ``n_boot``, ``seed`` and ``test_sets``. The Parquet key-value metadata holds the same provenance.
     """
     run_dir = Path(run_dir)
+    test_sets = TS.check_spec(test_sets)
+    data = Path(data_dir) if data_dir is not None else (
+        run_data_dir(run_dir, required=False) if TS.needs_location(test_sets) else None)
     out = RunLayout(run_dir).metrics
-    params = {"n_boot": int(n_boot), "seed": int(seed), "split": SPLIT}
-    manifest = make_manifest("evaluate", _inputs(run_dir), params)
-    if out.exists() and manifest_matches(run_dir / MANIFEST_NAME, manifest):
+    params = {"n_boot": int(n_boot), "seed": int(seed), "split": SPLIT, "test_sets": test_sets}
+    manifest = make_manifest("evaluate", _inputs(run_dir, data if TS.needs_location(test_sets) else None), params)
+    if out.exists() and RunLayout(run_dir).test_sets.exists() and manifest_matches(run_dir / MANIFEST_NAME, manifest):
         return read_metrics(out)
-    df = compute_metrics(load_joined(run_dir), n_boot=n_boot, seed=seed)
+    joined = load_joined(run_dir)
+    sets = TS.assign(joined.select("sample_id", "dataset", "record"), test_sets, data)
+    df = compute_metrics(TS.attach(joined, sets), n_boot=n_boot, seed=seed)
     meta = {"stage": "evaluate", "inputs": manifest["inputs"], "params": params, "manifest_key": manifest["key"],
             "code_version": manifest["code_version"]}
+    write_parquet(sets.to_arrow().cast(load_schema("test_sets").arrow_schema()), RunLayout(run_dir).test_sets,
+                  metadata=meta)
     write_parquet(df.to_arrow().cast(load_schema("metrics").arrow_schema()), out, metadata=meta)
     write_json(run_dir / MANIFEST_NAME, manifest)
     return df
+
+
+def trajectory_errors(run_dir: str | Path, split: str = SPLIT) -> pl.DataFrame:
+    """Mean ADE / FDE (m) of every trajectory in ``RUN_DIR/predictions`` (predictor, cv, ...) per test set.
+
+    Columns method, variant, dataset, test_set, split, ade, fde, n (target agents, each once). The sets are
+    ``RUN_DIR/test_sets.parquet``'s (one per dataset without it). An agent whose last step is unobserved has
+    no FDE (``target_policy = "t0"``) and is left out of that mean only.
+    """
+    run_dir = Path(run_dir)
+    pred = (scan_tables(run_dir, "predictions", "predictions").filter(pl.col("split") == split)
+            .group_by("method", "variant", "dataset", "sample_id", "slot").agg(pl.col("ade", "fde").first())
+            .collect())
+    pred = TS.attach(pred, TS.read(run_dir) if split == SPLIT else None)
+    return (pred.group_by("method", "variant", "dataset", "test_set")
+            .agg(pl.col("ade").mean(), pl.col("fde").mean(), pl.len().alias("n"))
+            .with_columns(pl.lit(split).alias("split"))
+            .select("method", "variant", "dataset", "test_set", "split", "ade", "fde", "n")
+            .sort("method", "variant", "dataset", "test_set"))
 
 
 def read_metrics(path: str | Path) -> pl.DataFrame | None:
@@ -254,11 +299,13 @@ def _label(method: str, variant: str) -> str:
 
 
 def headline(metrics_df: pl.DataFrame) -> str:
-    """Compact text table: Table I rows, method x dataset, cells 'SAS ADE / SAS FDE'."""
+    """Compact text table: Table I rows, method x test set, cells 'SAS ADE / SAS FDE'."""
     t = metrics_df.filter((pl.col("paper_table") == "I") & (pl.col("agent_group") == "all")
                           & pl.col("error_kind").is_in(["ade", "fde"]))
     if t.height == 0:
         return "(no Table I rows)"
+    if "test_set" in t.columns:  # a run written before test sets: per dataset
+        t = t.with_columns(pl.col("test_set").alias("dataset"))
     datasets = sorted(t["dataset"].unique().to_list())
     fmt = lambda x: "   nan" if x is None else f"{0.0 if abs(x) < 5e-4 else x:6.3f}"  # noqa: E731
     cells: dict[tuple[str, str], dict[str, dict[str, str]]] = {}
@@ -267,9 +314,11 @@ def headline(metrics_df: pl.DataFrame) -> str:
     order = lambda mv: (METHOD_ORDER.index(mv[0]) if mv[0] in METHOD_ORDER else len(METHOD_ORDER), mv)  # noqa: E731
     keys = sorted(cells, key=order)
     w = max(len("method"), *(len(_label(*k)) for k in keys))
-    lines = ["SAS ADE / SAS FDE (test split)", f"{'method':<{w}}  " + "  ".join(f"{d:>15}" for d in datasets)]
+    cw = [max(15, len(d)) for d in datasets]
+    lines = ["SAS ADE / SAS FDE (test split)",
+             f"{'method':<{w}}  " + "  ".join(f"{d:>{c}}" for d, c in zip(datasets, cw))]
     for k in keys:
         vals = [cells[k].get(d, {}) for d in datasets]
         lines.append(f"{_label(*k):<{w}}  " + "  ".join(
-            f"{v.get('ade', '-'):>6} / {v.get('fde', '-'):>6}" for v in vals))
+            f"{v.get('ade', '-'):>6} / {v.get('fde', '-'):>6}".rjust(c) for v, c in zip(vals, cw)))
     return "\n".join(lines)

@@ -37,7 +37,7 @@ def _sas(t: pl.DataFrame, method: str, variant: str, what: str) -> pl.DataFrame:
 
 
 def _sa_of(run: Path, label: str) -> pl.DataFrame | None:
-    """A run's self-awareness results on the test split (all agents; SAS averaged over datasets): the
+    """A run's self-awareness results on the test split (all agents; SAS averaged over test sets): the
     paper's SA variant (else the first), the best SA variant and the best no-learning floor by mean SAS."""
     m = RunLayout(run).metrics
     if not m.exists():
@@ -46,7 +46,8 @@ def _sa_of(run: Path, label: str) -> pl.DataFrame | None:
     df = df.rename({"table": "paper_table"}) if "table" in df.columns else df
     t = df.filter(((pl.col("method") == SA) | pl.col("method").str.starts_with("floor_"))
                   & (pl.col("agent_group") == "all") & pl.col("error_kind").is_in(["ade", "fde"])) \
-        .unique(["method", "variant", "dataset", "split", "error_kind"], keep="first", maintain_order=True)
+        .unique(["method", "variant", "dataset", *(["test_set"] if "test_set" in df.columns else []), "split",
+                 "error_kind"], keep="first", maintain_order=True)  # one row per test set
     if t.height == 0:
         return None
     mean = t.group_by("method", "variant").agg(pl.col("sas").mean()).sort("sas", "method", "variant",

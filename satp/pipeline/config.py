@@ -76,7 +76,9 @@ RANGES: dict[str, dict[str, float]] = {
     "max_agents": {"ge": 1},
     "neighbor_radius": {"gt": 0},
     "max_hop": {"ge": 0},
-    # evaluate / calibrate
+    # evaluate / calibrate ([evaluate] test_sets = "dataset" | "location" | a table NAME = {location = ...}: the
+    # test sets every table and the report show one by one; its type is satp.eval.test_sets.Spec, an argument of
+    # satp.eval.evaluate.evaluate; calibrate and the report read the sets evaluate wrote, RUN_DIR/test_sets.parquet)
     "n_boot": {"ge": 0},
     "alphas": {"gt": 0, "lt": 1},
     "bounds_alphas": {"gt": 0, "lt": 1},
@@ -367,6 +369,13 @@ def validate_config(path: Path, cfg: dict, origin: dict[str, dict[str, str]] | N
             check_table(path, f"{dotted}[{i}]" if isinstance(node, list) else dotted,
                         {k: v for k, v in item.items() if not (dotted == "sa" and k == "variants")}, fn=target,
                         origin=origin.get(dotted))
+    if "test_sets" in cfg.get("evaluate", {}):  # the filters of named sets: satp.eval.test_sets.check_spec
+        from satp.eval.test_sets import check_spec
+
+        try:
+            check_spec(cfg["evaluate"]["test_sets"])
+        except ValueError as e:
+            raise ConfigError(f"{path}: [evaluate] {e}") from None
 
 
 def parse_override(item: str) -> tuple[list[str], Any]:

@@ -176,10 +176,18 @@ _BASELINE_METHODS = BASELINE_DIAGNOSTICS
 _BASELINES = BASELINES
 
 
+def _evaluate_kw(ctx: Ctx) -> dict:
+    """[evaluate]'s keyword arguments; ``test_sets`` may be a table ([evaluate.test_sets]: named sets)."""
+    kw = _kw(ctx, "evaluate")
+    if "test_sets" in ctx.section("evaluate"):
+        kw["test_sets"] = ctx.section("evaluate")["test_sets"]
+    return kw
+
+
 def _evaluate(ctx: Ctx) -> None:
     from satp.eval.evaluate import evaluate
 
-    evaluate(ctx.run, **{"seed": ctx.seed, **_kw(ctx, "evaluate")})
+    evaluate(ctx.run, **{"seed": ctx.seed, **_evaluate_kw(ctx)})
 
 
 def _floors(ctx: Ctx) -> None:
@@ -222,7 +230,7 @@ def _predictors(ctx: Ctx) -> None:
     from satp.pipeline.predictors import add_predictors
 
     add_predictors(ctx.run, ctx.section("predictors"), ctx.config_path.parent, ctx.device, ctx.seed,
-                   _kw(ctx, "evaluate"), ctx.section("calibrate"), quiet=console.is_quiet())
+                   _evaluate_kw(ctx), ctx.section("calibrate"), quiet=console.is_quiet())
 
 
 def _predictor_files(ctx: Ctx) -> dict[str, Path]:
@@ -268,7 +276,8 @@ STAGES: list[Stage] = [
         for b in _BASELINES
     ],
     Stage("evaluate", ("cache", "sa", "floors", "joint", *_BASELINES), _evaluate, _has("evaluate"),
-          lambda c: [RunLayout(c.run).metrics], help="cutoff curves, AUCOC, SAS"),
+          lambda c: [RunLayout(c.run).metrics, RunLayout(c.run).test_sets],
+          help="cutoff curves, AUCOC, SAS per test set"),
     Stage("calibrate", ("cache", "sa", "floors", "joint", *_BASELINES, "evaluate"), _calibrate,
           _has("calibrate"), lambda c: [c.run / f"{t}.parquet" for t in ("bounds", "coverage", "alarms", "slices")],
           help="conformal error bounds, failure alarms, scenario slices"),

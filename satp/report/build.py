@@ -34,7 +34,7 @@ from satp.report import figures, paper
 from satp.report.guarantees import guarantees_section
 from satp.report.budget import render_budgets, training_budgets
 from satp.report.data import (
-    DATASET_DISPLAY, METHOD_ORDER, agent_scores, agent_steps, dataset_rank, display, method_rank, read_optional,
+    DATASET_DISPLAY, METHOD_ORDER, agent_scores, by_test_set, agent_steps, dataset_rank, display, method_rank, read_optional,
     run_facts,
 )
 from satp.report.page import img, json_details, kv_table, page, section
@@ -319,7 +319,7 @@ def build_report(run_dir: str | Path, out_dir: str | Path) -> Path:
         settle(data)  # one state of the data folder: a commit a killed ingest left half done is finished first
     date = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M:%S")
     facts = run_facts(run_dir)
-    metrics = read_metrics(RunLayout(run_dir).metrics)
+    metrics = by_test_set(read_metrics(RunLayout(run_dir).metrics))
     eff = read_optional(RunLayout(run_dir).efficiency)
     scores = agent_scores(run_dir)
     sa_variant = primary_sa_variant(metrics, scores)

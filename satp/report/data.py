@@ -66,6 +66,16 @@ def split_rank(split: str) -> tuple[int, str]:
     return ({"test": 0, "val": 1, "train": 2}.get(split, 3), split)
 
 
+def by_test_set(df: pl.DataFrame | None) -> pl.DataFrame | None:
+    """``df`` with column ``dataset`` holding the test set (column ``test_set`` of metrics, coverage, alarms,
+    slices: :mod:`satp.eval.test_sets`), so every table and figure of the report that is keyed by dataset shows
+    one entry per test set. With the default sets (one per dataset, ``test_set = dataset``) nothing changes; a
+    table written before test sets existed (no ``test_set``) is returned as it is."""
+    if df is None or "test_set" not in df.columns:
+        return df
+    return df.with_columns(pl.col("test_set").alias("dataset"))
+
+
 def read_optional(path: Path) -> pl.DataFrame | None:
     """``pl.read_parquet(path)`` or None when the file is absent."""
     return pl.read_parquet(path) if path.exists() else None

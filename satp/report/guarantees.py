@@ -28,7 +28,7 @@ import polars as pl
 from matplotlib.figure import Figure
 
 from satp.contracts.methods import DEFAULT_VARIANT, SA_DEFAULT
-from satp.report.data import DATASET_DISPLAY, GROUP_DISPLAY, dataset_rank, display, method_rank
+from satp.report.data import DATASET_DISPLAY, GROUP_DISPLAY, by_test_set, dataset_rank, display, method_rank
 from satp.report.figures import COLORS, png_b64
 from satp.report.page import img, section
 
@@ -145,7 +145,7 @@ def radius_figure(cov: pl.DataFrame, sa_variant: str | None = None) -> str | Non
 
 
 def failure_scores(run_dir: Path) -> dict[tuple[str, str, str], tuple[np.ndarray, np.ndarray]] | None:
-    """``{(method, variant, dataset): (failed, score)}`` of the test agents, with the calibrate stage's label."""
+    """``{(method, variant, test set): (failed, score)}`` of the test agents, with the calibrate stage's label."""
     from satp.eval import calibrate as cal
     from satp.io import read_json
 
@@ -159,7 +159,7 @@ def failure_scores(run_dir: Path) -> dict[tuple[str, str, str], tuple[np.ndarray
         return None
     out = {}
     for cell in cal._cells(rows.filter(pl.col("method") != cal.CONSTANT)):
-        ds = cell["agents"]["dataset"].to_numpy().astype(str)
+        ds = cell["agents"]["test_set"].to_numpy().astype(str)  # per test set, as the tables (by_test_set)
         for d in sorted(set(ds.tolist()), key=dataset_rank):
             sel = ds == d
             out[(cell["method"], cell["variant"], d)] = cal.failure_labels(
@@ -323,8 +323,8 @@ def guarantees_section(run_dir: Path, sa_variant: str | None = None) -> str:
     paths = {t: run_dir / f"{t}.parquet" for t in ("coverage", "alarms", "slices")}
     if not paths["coverage"].exists():
         return section("Guarantees and alarms", NOT_RUN.replace("<p ", "<p id='coverage' ", 1), "guarantees")
-    cov = pl.read_parquet(paths["coverage"])
-    al, sl = (pl.read_parquet(paths[t]) if paths[t].exists() else None for t in ("alarms", "slices"))
+    cov = by_test_set(pl.read_parquet(paths["coverage"]))
+    al, sl = (by_test_set(pl.read_parquet(paths[t])) if paths[t].exists() else None for t in ("alarms", "slices"))
     alpha = ALPHA if (cov["alpha"] - ALPHA).abs().min() < 1e-9 else float(cov["alpha"].min())
     out = ["<p class='cap'>Conformal error bounds and failure alarms fitted on the calib split (held out from both "
            "training stages) and evaluated on the test split. Split conformal guarantees coverage of at least "

@@ -12,6 +12,11 @@ Seeds: a multi-seed run names each seed's variant with :func:`satp.contracts.met
 A *row* of the headline is one (method, variant without its seed); its value is the mean over
 its seeds, with the min-max spread.
 
+Test sets: every headline frame is per *test set* (:mod:`satp.eval.test_sets`); its column ``dataset``
+holds the test set's name (:func:`satp.report.data.by_test_set`: the dataset itself with the default
+sets, one per dataset), and :meth:`Headline.test_splits` orders them as ``RUN_DIR/test_sets.parquet``
+does (``set_order``).
+
 **Ordering rule** (:func:`ordering`): "A ranks above B" is *established* only when every seed of A
 is above every seed of B (min over A's seeds > max over B's seeds, so the two spreads do not
 overlap) and at least one of them has more than one seed; when both have one seed the order is
@@ -27,6 +32,8 @@ import polars as pl
 
 from satp.contracts.layout import RunLayout
 from satp.contracts.methods import DEFAULT_VARIANT, SA, split_seed
+from satp.eval import test_sets as TS
+from satp.report.data import by_test_set
 
 #: Diagnostic methods that were trained by another folder's training (budget.json owner).
 TRAINED_BY = {"mu_nmap": "mu", "mu_entropy": "mu", "mc_dropout": "predictor"}
@@ -64,7 +71,7 @@ def sas_rows(metrics: pl.DataFrame | None) -> pl.DataFrame | None:
     error_kind, sas, n. None when there are none."""
     if metrics is None:
         return None
-    m = metrics.filter(pl.col("paper_table").is_in(SAS_TABLES) & (pl.col("agent_group") == "all")
+    m = by_test_set(metrics).filter(pl.col("paper_table").is_in(SAS_TABLES) & (pl.col("agent_group") == "all")
                        & pl.col("error_kind").is_in(["ade", "fde"]))
     if m.height == 0:
         return None
@@ -106,21 +113,17 @@ def ordering(a: dict, b: dict, higher_is_better: bool = True) -> tuple[bool, str
 
 
 def trajectory_rows(run_dir: Path, split: str = "test") -> pl.DataFrame | None:
-    """Mean ADE / FDE (m) per dataset of the predictor's and constant velocity's trajectories on ``split``:
-    columns method, variant, base, seed, dataset, split, ade, fde, n (agents). None without predictions."""
-    parts = []
-    for m in TRAJECTORIES:
-        for p in sorted(RunLayout(run_dir).predictions.glob(f"{m}__*.parquet")):
-            variant = p.stem.split("__", 1)[1]
-            d = (pl.scan_parquet(p).filter(pl.col("split") == split)
-                 .unique(subset=["dataset", "sample_id", "slot"])
-                 .group_by("dataset").agg(pl.col("ade").mean(), pl.col("fde").mean(), pl.len().alias("n"))
-                 .collect())
-            parts.append(d.with_columns(pl.lit(m).alias("method"), pl.lit(variant).alias("variant"),
-                                        pl.lit(split).alias("split")))
-    if not parts:
+    """Mean ADE / FDE (m) per test set of the predictor's and constant velocity's trajectories on ``split``
+    (:func:`satp.eval.evaluate.trajectory_errors`): columns method, variant, base, seed, dataset (the test set),
+    split, ade, fde, n (agents). None without predictions."""
+    from satp.eval.evaluate import trajectory_errors
+
+    if not any(RunLayout(run_dir).predictions.glob(f"{m}__*.parquet") for m in TRAJECTORIES):
         return None
-    df = pl.concat(parts, how="diagonal_relaxed")
+    df = trajectory_errors(run_dir, split).filter(pl.col("method").is_in(TRAJECTORIES))
+    if df.height == 0:
+        return None
+    df = by_test_set(df).drop("test_set")
     return with_seed_columns(df).select("method", "variant", "base", "seed", "dataset", "split", "ade", "fde", "n")
 
 
@@ -167,15 +170,21 @@ class Headline:
     budgets: pl.DataFrame | None       # budget_rows, with base / seed
     coverage: pl.DataFrame | None      # coverage at alpha: method, base, dataset, shift, mean/min/max, n_seeds
     alpha: float | None
+    set_order: dict[str, int] | None = None  # test set -> position (RUN_DIR/test_sets.parquet); None: by name
 
-    def test_splits(self) -> list[tuple[str, str]]:
+    def rank(self, name: str) -> tuple:
+        """Sort key of a test set (the ``dataset`` column): its ``set_order``, then SinD first, then by name."""
         from satp.report.data import dataset_rank
 
+        order = self.set_order or {}
+        return (order.get(name, len(order)), *dataset_rank(name))
+
+    def test_splits(self) -> list[tuple[str, str]]:
         rows = set()
         for df in (self.sas, self.trajectories):
             if df is not None:
                 rows |= set(df.filter(pl.col("split") == "test").select("dataset", "split").unique().rows())
-        return sorted(rows, key=lambda r: dataset_rank(r[0]))
+        return sorted(rows, key=lambda r: self.rank(r[0]))
 
 
 def coverage_rows(run_dir: Path, alpha: float = 0.1) -> tuple[pl.DataFrame | None, float | None]:
@@ -184,7 +193,7 @@ def coverage_rows(run_dir: Path, alpha: float = 0.1) -> tuple[pl.DataFrame | Non
     p = RunLayout(run_dir).root / "coverage.parquet"
     if not p.exists():
         return None, None
-    cov = pl.read_parquet(p)
+    cov = by_test_set(pl.read_parquet(p))
     if cov.height == 0:
         return None, None
     a = alpha if (cov["alpha"] - alpha).abs().min() < 1e-9 else float(cov["alpha"].min())
@@ -212,7 +221,8 @@ def headline(run_dir: Path, metrics: pl.DataFrame | None, budgets: pl.DataFrame 
     if b is not None:
         b = with_seed_columns(b)
     cov, a = coverage_rows(run_dir, alpha)
-    return Headline(sas=sas, trajectories=traj, budgets=b, coverage=cov, alpha=a)
+    return Headline(sas=sas, trajectories=traj, budgets=b, coverage=cov, alpha=a,
+                    set_order=TS.order(TS.read(run_dir)) or None)
 
 
 def best(sas: pl.DataFrame, dataset: str, split: str, kind: str, which) -> dict | None:

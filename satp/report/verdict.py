@@ -1,7 +1,7 @@
 """The verdict box and the headline tables, as plain cells rendered to HTML (the report) or Markdown
 (``satp report --markdown``, ``docs/results.md``).
 
-Verdict items, per test split (one per dataset): the learned self-awareness method with the highest SAS (ADE,
+Verdict items, per test set (one per dataset by default; :mod:`satp.eval.test_sets`): the learned self-awareness method with the highest SAS (ADE,
 FDE), whether it beats the strongest floor (the best ``floor_*``), whether the predictor beats constant
 velocity (ADE, FDE); then conformal coverage against its target and every under-trained method. Each item
 names the table behind it (an anchor of the report). Orders between methods follow
@@ -119,7 +119,7 @@ def _coverage_items(h: Headline) -> list[tuple[str, str]]:
         return [("Conformal coverage: not computed in this run (no coverage.parquet).", ANCHORS["coverage"])]
     target = 1 - h.alpha
     out = []
-    for ds in sorted(h.coverage["dataset"].unique().to_list(), key=lambda d: (d != "sind", d)):
+    for ds in sorted(h.coverage["dataset"].unique().to_list(), key=h.rank):  # per test set
         c = h.coverage.filter(pl.col("dataset") == ds)
         shift = bool(c["shift"].any())
         lo, hi = float(c["min"].min()), float(c["max"].max())

@@ -218,7 +218,7 @@ def test_perfect_constant_and_own_trajectory(metrics, fake):
 def test_provenance_manifest_and_skip(run_dir, metrics):
     out = run_dir / "metrics.parquet"
     meta = read_parquet_metadata(out)
-    assert meta["params"] == {"n_boot": 50, "seed": 0, "split": "test"}
+    assert meta["params"] == {"n_boot": 50, "seed": 0, "split": "test", "test_sets": "dataset"}
     assert meta["inputs"]["diagnostics/sa__concat-lstm-distance.parquet"] == file_hash(
         run_dir / "diagnostics/sa__concat-lstm-distance.parquet")
     assert len(meta["inputs"]) == 10
