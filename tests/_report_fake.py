@@ -101,7 +101,8 @@ def _metric_rows(table, method, variant, per_agent: pl.DataFrame, kinds, groups=
                 sas = M.sas(e, s)
                 lo, hi = M.sas_bootstrap(e, s, n_boot=40, seed=seed)
             rows.append({
-                "paper_table": table, "method": method, "variant": variant, "dataset": key[0], "split": key[1],
+                "paper_table": table, "method": method, "variant": variant, "dataset": key[0], "test_set": key[0],
+                "split": key[1],
                 "error_kind": k, "agent_group": key[2] if groups else "all", "n": int(e.size),
                 "mean_error": float(e.mean()), "aucoc_random": M.aucoc_random(e), "aucoc": M.aucoc(e, s),
                 "aucoc_optimal": M.aucoc_optimal(e), "sas": sas, "sas_lo": lo, "sas_hi": hi,

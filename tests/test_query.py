@@ -36,7 +36,9 @@ def _views(path) -> list[str]:
         con.close()
 
 
-CAL = ("bounds", "coverage", "alarms", "slices")  # written by satp calibrate, which the fake run has not run
+# written by satp evaluate (test_sets.parquet: the fake run writes its metrics itself) and satp calibrate (the
+# rest), which the fake run has not run
+CAL = ("test_sets", "bounds", "coverage", "alarms", "slices")
 
 
 def test_views_per_kind_of_path(fake, tmp_path):

@@ -1,10 +1,11 @@
 """The real benchmark's pipeline on three real INTERACTION GL recordings (skipped when the data is absent).
 
-Three recordings of ``../shared/data/interaction_full`` (DR_USA_Intersection_GL 000 train, 001 val,
-002 test), with the quick config's settings (pipeline/interaction_gl_quick.toml) and tiny budgets:
-ingest -> windows -> predictor (one short epoch) -> cache -> one SA variant -> floors -> metrics ->
-report. Checks the row accounting of every file against the CSV itself, that the record names keep
-the scenario, and that every query view the run has answers.
+Five recordings of ``../shared/data/interaction_full`` (DR_USA_Intersection_GL 000 train, 001 val,
+054 calib, 002 test; DR_USA_Intersection_EP0 007 test), with the quick config's settings
+(pipeline/interaction_gl_quick.toml: its two test sets, GL and EP0) and tiny budgets: ingest -> windows
+-> predictor (one short epoch) -> cache -> one SA variant -> floors -> metrics -> calibrate -> report.
+Checks the row accounting of every file against the CSV itself, that the record names keep the
+scenario, that every query view the run has answers, and that both test sets are reported one by one.
 """
 
 from __future__ import annotations
@@ -24,11 +25,13 @@ REPO = Path(__file__).resolve().parent.parent
 #: ../shared/data beside the repository (as tests/test_real_samples.py finds it); SATP_SHARED_DATA
 #: points a checkout elsewhere (a git worktree) at the same folder
 SHARED = Path(os.environ.get("SATP_SHARED_DATA", REPO.parent / "shared" / "data"))
-GL = SHARED / "interaction_full" / "recorded_trackfiles" / "DR_USA_Intersection_GL"
-pytestmark = pytest.mark.skipif(not GL.is_dir(), reason=f"{GL} not present")
+TRACKS = SHARED / "interaction_full" / "recorded_trackfiles"
+GL, EP0 = TRACKS / "DR_USA_Intersection_GL", TRACKS / "DR_USA_Intersection_EP0"
+pytestmark = pytest.mark.skipif(not (GL.is_dir() and EP0.is_dir()), reason=f"{GL} or {EP0} not present")
 
 RECORDS = {"DR_USA_Intersection_GL_000": "train", "DR_USA_Intersection_GL_001": "val",
-           "DR_USA_Intersection_GL_002": "test"}
+           "DR_USA_Intersection_GL_054": "calib", "DR_USA_Intersection_GL_002": "test",
+           "DR_USA_Intersection_EP0_007": "test"}
 CONFIG = """
 [run]
 name = "real_gl_test"
@@ -71,6 +74,15 @@ methods = ["floor_speed", "floor_accel", "floor_path", "floor_fitted"]
 [evaluate]
 n_boot = 5
 
+[evaluate.test_sets]
+GL = {{ location = "DR_USA_Intersection_GL" }}
+EP0 = {{ location = "DR_USA_Intersection_EP0" }}
+
+[calibrate]
+alphas = [0.1]
+bounds_alphas = [0.1]
+n_boot = 5
+
 [report]
 title = "three GL recordings"
 """
@@ -79,10 +91,10 @@ title = "three GL recordings"
 @pytest.fixture(scope="module")
 def gl_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("gl")
-    raw = root / "raw" / "recorded_trackfiles" / "DR_USA_Intersection_GL"
-    raw.mkdir(parents=True)
-    for rec in RECORDS:
-        shutil.copyfile(GL / f"vehicle_tracks_{rec[-3:]}.csv", raw / f"vehicle_tracks_{rec[-3:]}.csv")
+    for rec in RECORDS:  # <scenario>_<NNN>
+        raw = root / "raw" / "recorded_trackfiles" / rec[:-4]
+        raw.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(TRACKS / rec[:-4] / f"vehicle_tracks_{rec[-3:]}.csv", raw / f"vehicle_tracks_{rec[-3:]}.csv")
     recs = "{ " + ", ".join(f'{k} = "{v}"' for k, v in RECORDS.items()) + " }"
     cfg = root / "gl.toml"
     cfg.write_text(CONFIG.format(raw=(root / "raw").as_posix(), records=recs))
@@ -96,7 +108,7 @@ def test_rows_read_are_written_plus_rejected_per_file(gl_run):
     assert res["status"]["report"] == "ran" and (out / "report" / "index.html").stat().st_size > 10_000
     rep = json.loads((out / "data" / "ingest_report.json").read_text())
     files = {v["path"]: v for v in rep["files"].values()}
-    assert sorted(files) == [f"recorded_trackfiles/DR_USA_Intersection_GL/vehicle_tracks_{r[-3:]}.csv" for r in RECORDS]
+    assert sorted(files) == sorted(f"recorded_trackfiles/{r[:-4]}/vehicle_tracks_{r[-3:]}.csv" for r in RECORDS)
     con = connect(out)
     written = dict(con.execute("SELECT record, count(*) FROM tracks GROUP BY 1").fetchall())
     for path, f in files.items():
@@ -110,7 +122,8 @@ def test_every_view_answers_and_the_splits_are_the_records(gl_run):
     _, out, _ = gl_run
     con = connect(out)
     have = views(con)
-    assert set(have) == {"tracks", "tracks_2hz", "windows", "samples", "predictions", "diagnostics", "metrics"}
+    assert set(have) == {"tracks", "tracks_2hz", "windows", "samples", "predictions", "diagnostics", "test_sets",
+                         "metrics", "bounds", "coverage", "alarms", "slices"}
     for v in have:
         assert con.execute(f"SELECT count(*) FROM {v}").fetchone()[0] > 0, v
     split = dict(con.execute("SELECT DISTINCT record, split FROM samples").fetchall())
@@ -142,27 +155,38 @@ def test_assess_goes_through_on_a_roundabout_never_trained_on(gl_run, tmp_path):
     assert "pedestrian" in groups
 
 
-def test_per_test_set_tool_equals_evaluate_on_one_location(gl_run):
-    """tools/test_sets.py groups by location what `satp evaluate` groups by dataset: with one test
-    location (GL 002) its SAS and mean errors are the metrics table's."""
-    import importlib.util
+def test_both_test_sets_are_reported_one_by_one(gl_run):
+    """[evaluate.test_sets] GL / EP0: metrics, trajectories, coverage and the report's verdict per test set; the GL
+    set's metrics are `compute_metrics` over the GL test windows alone, exactly; GL is calibrated in distribution
+    (calib is a GL recording), EP0 is a shift set."""
+    from satp.eval.evaluate import compute_metrics, load_joined, trajectory_errors
 
-    spec = importlib.util.spec_from_file_location("test_sets", REPO / "tools" / "test_sets.py")
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
     _, out, _ = gl_run
-    got = tool.sas_by_location(out / "run", out / "data", n_boot=0)
-    assert set(got["dataset"]) == {"DR_USA_Intersection_GL"}
-    want = pl.read_parquet(out / "run" / "metrics.parquet").filter(
-        (pl.col("paper_table") == "I") & (pl.col("agent_group") == "all") & pl.col("error_kind").is_in(["ade", "fde"]))
-    key = ["method", "variant", "error_kind"]
-    j = got.select(*key, "n", "sas", "mean_error").join(want.select(*key, "n", "sas", "mean_error"), on=key)
-    assert j.height == want.height > 0
-    assert (j["n"] == j["n_right"]).all() and (j["sas"] == j["sas_right"]).all()
-    assert (j["mean_error"] == j["mean_error_right"]).all()
-    traj = tool.trajectory_errors(out / "run", out / "data")
-    assert set(traj["method"]) == {"predictor", "cv"} and set(traj["location"]) == {"DR_USA_Intersection_GL"}
+    run = out / "run"
     con = connect(out)
-    n = con.execute("SELECT count(DISTINCT (sample_id, slot)) FROM predictions WHERE split = 'test' "
-                    "AND method = 'predictor'").fetchone()[0]
-    assert traj.filter(pl.col("method") == "predictor")["agents"].item() == n
+    m = pl.read_parquet(run / "metrics.parquet").filter(
+        (pl.col("paper_table") == "I") & (pl.col("agent_group") == "all") & pl.col("error_kind").is_in(["ade", "fde"]))
+    assert set(m.select("dataset", "test_set").unique().rows()) == {("interaction", "GL"), ("interaction", "EP0")}
+    for name, loc in (("GL", "DR_USA_Intersection_GL"), ("EP0", "DR_USA_Intersection_EP0")):
+        ids = [r[0] for r in con.execute(f"SELECT sample_id FROM samples WHERE split = 'test' AND location = '{loc}'")
+               .fetchall()]
+        assert ids and sorted(ids) == sorted(r[0] for r in con.execute(
+            f"SELECT sample_id FROM test_sets WHERE test_set = '{name}'").fetchall())
+        alone = compute_metrics(load_joined(run).filter(pl.col("sample_id").is_in(ids)), n_boot=0)
+        key = ["paper_table", "method", "variant", "error_kind", "agent_group"]
+        j = m.filter(pl.col("test_set") == name).join(alone, on=key, suffix="_alone")
+        assert j.height == m.filter(pl.col("test_set") == name).height > 0
+        for c in ("n", "sas", "aucoc", "mean_error"):
+            assert (j[c] == j[f"{c}_alone"]).all(), (name, c)
+        n = con.execute("SELECT count(DISTINCT (p.sample_id, p.slot)) FROM predictions p JOIN samples s USING "
+                        f"(sample_id) WHERE p.split = 'test' AND p.method = 'predictor' AND s.location = '{loc}'"
+                        ).fetchone()[0]
+        tr = trajectory_errors(run).filter(pl.col("test_set") == name)
+        assert set(tr["method"]) == {"predictor", "cv"} and (tr["n"] == n).all()
+    cov = pl.read_parquet(run / "coverage.parquet").filter(pl.col("method") != "constant")
+    assert dict(cov.select("test_set", "shift").unique().rows()) == {"GL": False, "EP0": True}
+    html = (out / "report" / "index.html").read_text()
+    for text in ("GL (test), SAS ADE", "EP0 (test), SAS FDE", "GL (test), the predictor&#x27;s trajectories",
+                 "Conformal coverage, GL (in distribution)", "Conformal coverage, EP0 (shift set"):
+        assert text in html, text
+    assert html.index("GL (test), SAS ADE") < html.index("EP0 (test), SAS ADE")  # the order of the config

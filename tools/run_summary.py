@@ -18,6 +18,8 @@ from pathlib import Path
 
 import polars as pl
 
+from satp.report.data import by_test_set  # the column dataset holds the test set (satp.eval.test_sets)
+
 TRAJ = ("predictor", "cv", "ensemble", "mu")
 
 
@@ -48,8 +50,8 @@ def trajectories(run: Path, split: str = "test") -> list[str]:
 
 
 def headline(run: Path, split: str = "test") -> list[str]:
-    """SAS ADE / FDE of Table I's rows per dataset (all agents)."""
-    d = pl.read_parquet(run / "metrics.parquet").filter(
+    """SAS ADE / FDE of Table I's rows per test set (all agents; the dataset by default)."""
+    d = by_test_set(pl.read_parquet(run / "metrics.parquet")).filter(
         (pl.col("paper_table") == "I") & (pl.col("split") == split) & (pl.col("agent_group") == "all"))
     ds = sorted(d["dataset"].unique())
     wide = (d.with_columns(pl.format("{} / {}", pl.col("method"), pl.col("variant")).alias("row"))
@@ -71,7 +73,7 @@ def coverage(run: Path, alpha: float, split: str = "test") -> list[str]:
     p = run / "coverage.parquet"
     if not p.exists():
         return []
-    d = pl.read_parquet(p).filter((pl.col("alpha") == alpha) & (pl.col("mode") == "joint")
+    d = by_test_set(pl.read_parquet(p)).filter((pl.col("alpha") == alpha) & (pl.col("mode") == "joint")
                                   & (pl.col("agent_group") == "all") & (pl.col("split") == split)
                                   & (pl.col("calibration") == "global")).sort("dataset", "method", "variant")
     rows = ["| dataset | method / variant | joint coverage [95 % interval] | mean radius (m) |", "|---|---|---|---|"]

@@ -234,3 +234,34 @@ def test_calibrate_per_test_set_new_location_is_a_shift_set(run, arrays):
     assert dict(b.group_by("test_set").len().iter_rows()) == {"A": 12, "B": 16, "S": 8}
     for t in ("alarms", "slices"):
         assert set(res[t]["test_set"]) == {"A", "B", "S"}, t
+
+
+# ------------------------------------------------------------------ the report
+
+
+def test_headline_and_verdict_per_test_set_in_config_order(run, arrays):
+    from satp.report.results import headline
+    from satp.report.verdict import headline_tables, verdict_items
+
+    m = evaluate(run, n_boot=0, test_sets={"B": {"location": "B"}, "A": {"location": "A"},
+                                           "SinD": {"dataset": "sind"}})
+    calibrate(run, alphas=[0.2], bounds_alphas=[0.2], modes=["joint"], n_boot=0, force=True)
+    h = headline(run, m, None, alpha=0.2)
+    assert h.test_splits() == [("B", "test"), ("A", "test"), ("SinD", "test")]
+    items = [t for t, _ in verdict_items(h)]
+    mask = _mask(arrays, location="B")
+    sa = M.sas(arrays["err"][mask, -1], arrays["est"][mask, -1])
+    fl = M.sas(arrays["err"][mask, -1], arrays["floor"][mask, -1])
+    want = (f"B (test), SAS FDE: best learned self-awareness method Ours (self-awareness) [concat-lstm-distance] "
+            f"{sa:.3f} (one seed)")
+    assert any(t.startswith(want) for t in items), items
+    assert any(t.startswith("B (test), SAS FDE") and f" {fl:.3f} (one seed)" in t for t in items)
+    pa, ca = arrays["err"][mask].mean(1).mean(), arrays["cv"][mask].mean(1).mean()
+    assert f"B (test), the predictor's trajectories: ADE {pa:.3f} m against {ca:.3f} m: it beats constant velocity" \
+        in " ".join(items)
+    cov = [t for t in items if t.startswith("Conformal coverage")]
+    assert [t.split(":")[0] for t in cov] == ["Conformal coverage, B (shift set", "Conformal coverage, A (in distribution)",
+                                              "Conformal coverage, SinD (shift set"]
+    traj = headline_tables(h)[0]
+    assert traj.header == ["method", "B ADE", "B FDE", "A ADE", "A FDE", "SinD ADE", "SinD FDE", "seeds"]
+    assert traj.rows[0][:3] == ["Predictor (GRIP++-style)", f"{pa:.3f}", f"{arrays['err'][mask, -1].mean():.3f}"]

@@ -51,7 +51,7 @@ def _coverage(run: Path) -> None:
     for (ds, m, v), cov in COVERAGE.items():
         for alpha, shift_cov in ((0.1, cov), (0.2, cov - 0.1)):
             for cal in ("global", "mondrian"):
-                rows.append({"dataset": ds, "split": "test", "agent_group": "all", "method": m, "variant": v,
+                rows.append({"dataset": ds, "test_set": ds, "split": "test", "agent_group": "all", "method": m, "variant": v,
                              "pred_method": "predictor", "pred_variant": "default", "alpha": alpha, "mode": "joint",
                              "calibration": cal, "shift": ds == "interaction", "n": 50, "n_calib": 40,
                              "joint_coverage": shift_cov, "joint_coverage_lo": shift_cov - 0.05,
