@@ -168,10 +168,13 @@ def test_both_test_sets_are_reported_one_by_one(gl_run):
         (pl.col("paper_table") == "I") & (pl.col("agent_group") == "all") & pl.col("error_kind").is_in(["ade", "fde"]))
     assert set(m.select("dataset", "test_set").unique().rows()) == {("interaction", "GL"), ("interaction", "EP0")}
     for name, loc in (("GL", "DR_USA_Intersection_GL"), ("EP0", "DR_USA_Intersection_EP0")):
-        ids = [r[0] for r in con.execute(f"SELECT sample_id FROM samples WHERE split = 'test' AND location = '{loc}'")
-               .fetchall()]
+        ids = [r[0] for r in con.execute(  # the evaluated windows: test windows with a diagnosed agent
+            "SELECT DISTINCT sample_id FROM diagnostics JOIN samples USING (sample_id) WHERE diagnostics.split = 'test' "
+            f"AND location = '{loc}'").fetchall()]
         assert ids and sorted(ids) == sorted(r[0] for r in con.execute(
             f"SELECT sample_id FROM test_sets WHERE test_set = '{name}'").fetchall())
+        assert con.execute("SELECT count(*) FROM samples WHERE split = 'test' AND n_targets > 0 AND sample_id NOT IN "
+                           "(SELECT sample_id FROM test_sets)").fetchone()[0] == 0  # no evaluated window left out
         alone = compute_metrics(load_joined(run).filter(pl.col("sample_id").is_in(ids)), n_boot=0)
         key = ["paper_table", "method", "variant", "error_kind", "agent_group"]
         j = m.filter(pl.col("test_set") == name).join(alone, on=key, suffix="_alone")
