@@ -44,7 +44,7 @@ def test_every_stage_ran_and_the_report_and_views_exist(real_run):
     assert (out / "report" / "index.html").stat().st_size > 10_000
     con = connect(out)
     assert set(views(con)) == {"tracks", "tracks_2hz", "windows", "samples", "predictions", "diagnostics",
-                               "metrics", "efficiency", "bounds", "coverage", "alarms", "slices"}
+                               "test_sets", "metrics", "efficiency", "bounds", "coverage", "alarms", "slices"}
     recs = dict(con.execute("SELECT dataset, count(DISTINCT record) FROM samples GROUP BY 1").fetchall())
     assert recs == {"sind": 2, "interaction": 1}  # Tianjin's sample holds no tracks
     splits = {r[0] for r in con.execute("SELECT DISTINCT split FROM samples").fetchall()}
