@@ -625,15 +625,17 @@ def summary(coverage: pl.DataFrame, alarms: pl.DataFrame, alpha: float = 0.1) ->
     """Text: joint coverage and mean radius at ``alpha`` (global, all agents) and failure AUROC, per method."""
     c = coverage.filter((pl.col("mode") == "joint") & (pl.col("calibration") == "global")
                         & (pl.col("agent_group") == "all") & ((pl.col("alpha") - alpha).abs() < 1e-9))
-    a = alarms.filter(pl.col("agent_group") == "all").select("dataset", "method", "variant", "auroc", "test_recall",
-                                                             "test_false_alarm_rate")
-    t = c.join(a, on=["dataset", "method", "variant"], how="left").sort("dataset", "method", "variant")
+    key = ["dataset", "test_set", "method", "variant"]  # one line per test set (the dataset by default)
+    if "test_set" not in coverage.columns or "test_set" not in alarms.columns:  # tables written before test sets
+        c, alarms = (df.with_columns(pl.col("dataset").alias("test_set")) for df in (c, alarms))
+    a = alarms.filter(pl.col("agent_group") == "all").select(*key, "auroc", "test_recall", "test_false_alarm_rate")
+    t = c.join(a, on=key, how="left").sort(key)
     lines = [f"joint coverage at alpha = {alpha:g} (target {1 - alpha:g}), mean radius (m), failure AUROC; "
              f"shift = no guarantee under distribution shift",
              f"{'dataset':<20} {'method':<12} {'variant':<30} {'cover':>6} {'radius':>7} {'AUROC':>6}"]
     fmt = lambda x: "     -" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:6.3f}"  # noqa: E731
     for r in t.iter_rows(named=True):  # one line per method: presentation only
-        ds = r["dataset"] + (" (shift)" if r["shift"] else "")
+        ds = r["test_set"] + (" (shift)" if r["shift"] else "")
         lines.append(f"{ds:<20} {r['method']:<12} {r['variant']:<30} {fmt(r['joint_coverage'])} "
                      f"{r['mean_radius']:7.3f} {fmt(r['auroc'])}")
     return "\n".join(lines)

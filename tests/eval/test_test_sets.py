@@ -17,7 +17,7 @@ from satp.contracts.schemas import load as load_schema
 from satp.eval import conformal as C
 from satp.eval import metrics as M
 from satp.eval import test_sets as TS
-from satp.eval.calibrate import calibrate
+from satp.eval.calibrate import calibrate, summary
 from satp.eval.evaluate import compute_metrics, evaluate, load_joined, trajectory_errors
 from satp.pipeline.config import ConfigError, validate_config
 from satp.query import connect
@@ -234,6 +234,9 @@ def test_calibrate_per_test_set_new_location_is_a_shift_set(run, arrays):
     assert dict(b.group_by("test_set").len().iter_rows()) == {"A": 12, "B": 16, "S": 8}
     for t in ("alarms", "slices"):
         assert set(res[t]["test_set"]) == {"A", "B", "S"}, t
+    lines = summary(res["coverage"], res["alarms"], alpha=0.2).splitlines()[2:]
+    assert [ln.split()[0] for ln in lines if " sa " in ln] == ["A", "B", "S"]
+    assert sum(" sa " in ln for ln in lines) == 3 and all("(shift)" in ln for ln in lines if ln.startswith("B "))
 
 
 # ------------------------------------------------------------------ the report
