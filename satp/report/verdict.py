@@ -1,10 +1,12 @@
 """The verdict box and the headline tables, as plain cells rendered to HTML (the report) or Markdown
 (``satp report --markdown``, ``docs/results.md``).
 
-Verdict items, per test split (one per dataset): the pure learned self-awareness method with the highest SAS
-(ADE, FDE), whether it beats the strongest floor (the best ``floor_*``); where the run has a hybrid (an SA
-variant learning a residual on top of floor_gbt, ``-resid-gbt``), the best hybrid against the same floor, as a
-separate item (it is never counted as a learned module); whether the predictor beats constant velocity (ADE, FDE); then conformal coverage against its target and every under-trained method. Each item
+Verdict items, per test set (one per dataset by default; :mod:`satp.eval.test_sets`): the pure learned
+self-awareness method with the highest SAS (ADE, FDE), whether it beats the strongest floor (the best
+``floor_*``); where the run has a hybrid (an SA variant learning a residual on top of floor_gbt,
+``-resid-gbt``), the best hybrid against the same floor, as a separate item (it is never counted as a learned
+module); whether the predictor beats constant velocity (ADE, FDE); then conformal coverage against its target
+and every under-trained method. Each item
 names the table behind it (an anchor of the report). Orders between methods follow
 :func:`satp.report.results.ordering` (seed-aware).
 """
@@ -130,7 +132,7 @@ def _coverage_items(h: Headline) -> list[tuple[str, str]]:
         return [("Conformal coverage: not computed in this run (no coverage.parquet).", ANCHORS["coverage"])]
     target = 1 - h.alpha
     out = []
-    for ds in sorted(h.coverage["dataset"].unique().to_list(), key=lambda d: (d != "sind", d)):
+    for ds in sorted(h.coverage["dataset"].unique().to_list(), key=h.rank):  # per test set
         c = h.coverage.filter(pl.col("dataset") == ds)
         shift = bool(c["shift"].any())
         lo, hi = float(c["min"].min()), float(c["max"].max())
