@@ -22,8 +22,11 @@ does (``set_order``).
 
 **Ordering rule** (:func:`ordering`): "A ranks above B" is *established* only when every seed of A
 is above every seed of B (min over A's seeds > max over B's seeds, so the two spreads do not
-overlap) and at least one of them has more than one seed; when both have one seed the order is
-that seed's ("one seed"); otherwise it is *not established*.
+overlap), at least one of them has more than one seed, and, where the rows carry the test set's
+bootstrap interval (SAS), that gap between the spreads is wider than the larger of the two methods'
+95 % half-intervals (mean over seeds): seeds that agree on a gap smaller than the test set's own
+sampling noise do not make an order ("within noise"). When both have one seed the order is that
+seed's ("one seed"); otherwise it is *not established*.
 """
 
 from __future__ import annotations
@@ -85,15 +88,19 @@ def sas_rows(metrics: pl.DataFrame | None) -> pl.DataFrame | None:
     if m.height == 0:
         return None
     m = m.unique(subset=["method", "variant", "dataset", "split", "error_kind"], keep="first", maintain_order=True)
-    return with_seed_columns(m.select("method", "variant", "dataset", "split", "error_kind", "sas", "n"))
+    half = ((pl.col("sas_hi") - pl.col("sas_lo")) / 2).alias("half") if {"sas_lo", "sas_hi"} <= set(m.columns) \
+        else pl.lit(None, dtype=pl.Float64).alias("half")
+    return with_seed_columns(m.select("method", "variant", "dataset", "split", "error_kind", "sas", "n", half))
 
 
 def over_seeds(df: pl.DataFrame, value: str, keys: list[str] = KEY) -> pl.DataFrame:
-    """Mean, min, max and number of seeds of ``value`` per ``keys`` (the seeds are the rows of a key)."""
+    """Mean, min, max and number of seeds of ``value`` per ``keys`` (the seeds are the rows of a key); with a
+    ``half`` column (the bootstrap half-interval of each seed's value), its mean over the seeds too."""
+    extra = [pl.col("half").mean().alias("half")] if "half" in df.columns else []
     return (df.group_by(keys, maintain_order=True)
             .agg(pl.col(value).mean().alias("mean"), pl.col(value).min().alias("min"),
                  pl.col(value).max().alias("max"), pl.len().alias("n_seeds"),
-                 pl.col("seed").sort().alias("seeds"))
+                 pl.col("seed").sort().alias("seeds"), *extra)
             .sort(keys))
 
 
@@ -106,19 +113,23 @@ def spread(r: dict, nd: int = 3) -> str:
 
 def ordering(a: dict, b: dict, higher_is_better: bool = True) -> tuple[bool, str]:
     """(whether a's mean is better than b's, status of that order by the module's ordering rule:
-    'established', 'not established' (the seeds disagree: the spreads overlap) or 'one seed').
+    'established', 'not established' (the seeds disagree: the spreads overlap), 'within noise' (the seeds
+    agree, by less than the larger bootstrap half-interval) or 'one seed').
 
-    ``a`` / ``b``: rows of :func:`over_seeds` (mean, min, max, n_seeds)."""
+    ``a`` / ``b``: rows of :func:`over_seeds` (mean, min, max, n_seeds; optional ``half``: the mean bootstrap
+    half-interval, None or missing when unknown)."""
     sign = 1.0 if higher_is_better else -1.0
     better = sign * a["mean"] > sign * b["mean"]
     if a["n_seeds"] <= 1 and b["n_seeds"] <= 1:
         return better, "one seed"
     hi, lo = (a, b) if better else (b, a)
-    if sign > 0:
-        apart = hi["min"] > lo["max"]
-    else:
-        apart = hi["max"] < lo["min"]
-    return better, "established" if apart else "not established"
+    gap = hi["min"] - lo["max"] if sign > 0 else lo["min"] - hi["max"]
+    if gap <= 0:
+        return better, "not established"
+    halves = [r.get("half") for r in (a, b) if r.get("half") is not None]
+    if halves and gap <= max(halves):
+        return better, "within noise"
+    return better, "established"
 
 
 def trajectory_rows(run_dir: Path, split: str = "test") -> pl.DataFrame | None:

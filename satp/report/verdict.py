@@ -59,7 +59,10 @@ def _order_text(better: bool, status: str, what: str) -> str:
         return f"{verb} (one seed)"
     if status == "not established":
         return f"{verb} on average, order not established (the seeds' spreads overlap)"
-    return f"{verb} (established: no seed overlaps)"
+    if status == "within noise":
+        return (f"{verb} on average, order not established (every seed is on one side, by less than the test "
+                "set's 95 % bootstrap half-interval)")
+    return f"{verb} (established: no seed overlaps, by more than the bootstrap half-interval)"
 
 
 def verdict_items(h: Headline) -> list[tuple[str, str]]:
@@ -213,7 +216,8 @@ def headline_tables(h: Headline) -> list[Table]:
                          seed_note + "Test split, all agents. Optimiser steps: the fewest over the method's seeds "
                          "(and ensemble members; MU's NMaP and entropy share the MU predictor's training, MC dropout "
                          "is the predictor's). Ordering rule: A ranks above B only when every seed of A is above "
-                         "every seed of B; otherwise the order is not established.", marked))
+                         "every seed of B by more than the larger of their 95 % bootstrap half-intervals; "
+                         "otherwise the order is not established.", marked))
     return out
 
 

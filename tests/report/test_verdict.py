@@ -109,6 +109,13 @@ def test_ordering_rule_exact_cases():
     # lower is better (trajectory errors): 1.0-1.2 m against 1.3-1.5 m is an established win
     assert ordering(many(1.0, 1.2), many(1.3, 1.5), higher_is_better=False) == (True, "established")
     assert ordering(many(1.0, 1.4), many(1.3, 1.5), higher_is_better=False) == (True, "not established")
+    # seeds that agree by less than the test set's bootstrap half-interval make no order
+    noisy = lambda lo, hi, half: {**many(lo, hi), "half": half}  # noqa: E731
+    assert ordering(noisy(0.71, 0.80, 0.02), one(0.70)) == (True, "within noise")  # gap 0.01 <= 0.02
+    assert ordering(noisy(0.71, 0.80, 0.005), {**one(0.70), "half": 0.02}) == (True, "within noise")  # the larger
+    assert ordering(noisy(0.73, 0.80, 0.02), {**one(0.70), "half": 0.02}) == (True, "established")  # 0.03 > 0.02
+    assert ordering(noisy(0.71, 0.80, None), one(0.70)) == (True, "established")  # no interval: the seeds' rule
+    assert ordering(noisy(0.60, 0.69, 0.02), one(0.70)) == (False, "within noise")
 
 
 # ------------------------------------------------------------------ verdict

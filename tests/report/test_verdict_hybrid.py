@@ -42,7 +42,7 @@ def test_a_hybrid_above_the_floor_is_not_a_learned_module_beating_it():
     assert hybrid.startswith("SinD (test), SAS ADE, hybrid (floor_gbt's estimate plus a learned correction; not "
                              "counted as a learned module above): best " + HYBRID_DISPLAY + f" [{HYB}] 0.860 "
                              "[0.850-0.870] (3 seeds); strongest floor 0.800 (one seed): it beats the floor "
-                             "(established: no seed overlaps).")
+                             "(established: no seed overlaps, by more than the bootstrap half-interval).")
 
 
 def test_headline_table_names_the_hybrid_and_its_kind():
