@@ -306,7 +306,8 @@ STEPS: list[Step] = [
            params=lambda c: {**_device(c), "seed": c.settings["evaluate"]["seed"]},
            enabled=lambda c, b=b: b in c.trained.baselines)
       for b in BASELINES],
-    Step("evaluate", _METHOD_STEPS, _evaluate, lambda c: [c.run_layout.metrics, c.run_layout.metrics_manifest],
+    Step("evaluate", _METHOD_STEPS, _evaluate, lambda c: [c.run_layout.metrics, c.run_layout.test_sets,
+                                                          c.run_layout.metrics_manifest],
          params=lambda c: c.settings["evaluate"],
          enabled=lambda c: bool(c.trained.sa_variants or c.trained.joint_variant or c.trained.baselines
                                 or c.trained.floors)),

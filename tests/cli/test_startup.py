@@ -100,11 +100,17 @@ def test_usage_errors_are_one_line_exit_2(args):
     assert "--help" in lines[0]  # says where to look
 
 
-def test_shell_completion_is_offered():
+def test_shell_completion_is_offered(monkeypatch):
+    import typer._completion_shared
+    import typer.completion
     from typer.testing import CliRunner
 
     from satp.cli import app
 
+    # typer detects the user's shell from the parent processes (shellingham); under a test runner's worker
+    # (pytest-xdist, CI) there may be none, so the shell is given here: the test is about what satp offers
+    for mod in (typer.completion, typer._completion_shared):
+        monkeypatch.setattr(mod, "_get_shell_name", lambda: "bash")
     res = CliRunner().invoke(app, ["--show-completion", "bash"], prog_name="satp")
     assert res.exit_code == 0, res.output
     assert "_SATP_COMPLETE=complete_bash" in res.output and "complete " in res.output

@@ -97,7 +97,7 @@ def test_variant_names_round_trip():
     assert S.variant_name(joint=True) == "concat-lstm-distance-joint"
     assert S.parse_variant("add-conv-position-src_val") == {
         "fusion": "add", "estimator": "conv", "label": "position", "source": "val", "joint": False,
-        "frame": "world", "kinematics": False, "graph": True, "seed": None}
+        "frame": "world", "kinematics": False, "graph": True, "residual": None, "seed": None}
     with pytest.raises(ValueError):
         S.variant_name("sum", "lstm", "distance")
 
