@@ -108,13 +108,16 @@ def write_diagnostics(
     score_ade: np.ndarray,
     score_fde: np.ndarray,
     metadata: dict | None = None,
+    to: str | Path | None = None,
 ) -> Path:
-    """Write a diagnostic method's output.
+    """Write a diagnostic method's output; return its path in ``run_dir``.
 
     Args:
         index: M agent rows with :data:`AGENT_COLUMNS`.
         est: (M, T_f) estimated error (or per-step score) at each future step.
         score_ade, score_fde: (M,) per-agent diagnostics used against ADE and FDE.
+        to: write there instead (a commit's staged path, :meth:`satp.commit.Commit.path`); the returned path
+            is still the table's place in ``run_dir``, where the commit puts it.
     """
     est = np.asarray(est, dtype=np.float64)
     M, T = est.shape
@@ -137,7 +140,7 @@ def write_diagnostics(
     df = sch.conform(df)
     sch.validate(df, source=f"diagnostics {method}/{variant}")
     path = table_path(run_dir, "diagnostics", method, variant)
-    write_parquet(df.to_arrow(), path, metadata=metadata)
+    write_parquet(df.to_arrow(), Path(to) if to is not None else path, metadata=metadata)
     return path
 
 

@@ -24,12 +24,14 @@ from satp.io import manifest_matches, read_json, write_json
 
 def train_or_skip(out_dir: Path, manifest: dict, force: bool, work: Callable[[Path], dict],
                   tcfg: TrainConfig | None = None, stale_outputs: Callable[[], list] = list,
-                  stale_meta: tuple[dict, tuple[str, ...]] = ({}, ()), require: str | None = None) -> dict:
+                  stale_meta: tuple[dict, tuple[str, ...]] = ({}, ()), require: str | None = None,
+                  new_outputs: Callable[[Path], dict] | None = None) -> dict:
     """Run ``work(folder)`` unless ``out_dir/manifest.json`` matches ``manifest``; record its result there.
 
     ``work`` trains into the staging folder it is given and returns a JSON-able result;
     ``stale_outputs()`` lists the tables made from the old model, removed when the new one
-    is committed. A staging folder left by a kill is resumed only when it was started for
+    is committed; ``new_outputs(folder)`` (rank 0) the new model's tables, ``{final path: write(staged
+    path)}``, written into the same commit (:func:`satp.engine.training.commit_staging`). A staging folder left by a kill is resumed only when it was started for
     the same manifest key, the same ``tcfg`` and the same ``meta[k]`` for ``stale_meta =
     (meta, keys)``. ``require``: a file that must exist in ``out_dir`` for a skip (e.g.
     ``best.pt``). Returns the result plus ``skipped`` (bool).
@@ -50,7 +52,7 @@ def train_or_skip(out_dir: Path, manifest: dict, force: bool, work: Callable[[Pa
     if distributed.is_main():
         write_json(stage / "manifest.json", {**manifest, "result": result})
         (stage / "pending.json").unlink()
-        commit_staging(stage, out_dir, stale_outputs())
+        commit_staging(stage, out_dir, stale_outputs(), new_outputs(stage) if new_outputs else None)
     distributed.barrier()
     return {**result, "skipped": False}
 

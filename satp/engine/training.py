@@ -227,28 +227,33 @@ def remove_outputs(paths: Iterable[str | Path]) -> None:
             p.unlink(missing_ok=True)
 
 
-def commit_staging(work: str | Path, final: str | Path, stale_outputs: Iterable[str | Path] = ()) -> Path:
+def commit_staging(work: str | Path, final: str | Path, stale_outputs: Iterable[str | Path] = (),
+                   writers: dict[Path, Callable[[Path], Any]] | None = None) -> Path:
     """Replace ``final`` by the finished staging folder ``work``, removing ``stale_outputs`` first.
 
     One :class:`satp.commit.Commit` in the run folder (the nearest folder above ``final`` with
-    a run.json): the old model's predictions / diagnostics (``stale_outputs``) go and the new
-    folder is exchanged with the old one at one point, so a reader never sees the new model
-    beside the old one's tables, nor no model folder at all; a kill -9 in the middle is
-    finished by the next reader or writer of the run folder (:func:`satp.commit.settle`).
+    a run.json): the old model's predictions / diagnostics (``stale_outputs``) go, the new model's
+    tables (``writers``: final path -> ``write(staged_path)``, e.g. its diagnostics) come, and the
+    new folder is exchanged with the old one, all at one point, so a reader never sees the new model
+    beside the old one's tables or without its own, nor no model folder at all; a kill -9 in the
+    middle is finished by the next reader or writer of the run folder (:func:`satp.commit.settle`).
     """
     from satp.commit import Commit
 
     work, final = Path(work).absolute(), Path(final).absolute()
     stale = [Path(p).absolute() for p in stale_outputs]
+    new = {Path(p).absolute(): w for p, w in (writers or {}).items()}
     folder = run_root(final)
-    if not all(folder in p.parents for p in stale):
-        folder = Path(os.path.commonpath([final.parent, *(p.parent for p in stale)]))
+    if not all(folder in p.parents for p in [*stale, *new]):
+        folder = Path(os.path.commonpath([final.parent, *(p.parent for p in [*stale, *new])]))
     final.parent.mkdir(parents=True, exist_ok=True)
     # the new folder in, the old model's tables out, at one point (satp.commit; the folder is never missing)
     with Commit(folder, f"train-{final.relative_to(folder).as_posix().replace('/', '-')}", stage="train",
                 of=final.relative_to(folder).as_posix(), hint="satp status {folder}") as c:
         for p in stale:
             c.remove(p.relative_to(folder), label=f"remove:{p.relative_to(folder).as_posix()}")
+        for p, write in new.items():
+            write(c.path(p.relative_to(folder), label=f"table:{p.name}"))
         c.adopt(final.relative_to(folder), work, label="folder")
         c.commit()
     return final

@@ -275,15 +275,17 @@ def summarise(est: np.ndarray, err: np.ndarray, split: np.ndarray) -> dict:
 
 
 def _write_diag(module: SAModule | None, store: CacheStore, run_dir: Path, variant: str, pred_method: str,
-                metadata: dict, est: np.ndarray | None = None, floor: np.ndarray | None = None) -> dict:
+                metadata: dict, est: np.ndarray | None = None, floor: np.ndarray | None = None,
+                to: Path | None = None) -> dict:
     """Diagnose every cache row (or write the estimates ``est`` of all of them, in row order);
-    pred_method/pred_variant from the cache meta (method/variant) when recorded; ``floor``: a hybrid's."""
+    pred_method/pred_variant from the cache meta (method/variant) when recorded; ``floor``: a hybrid's;
+    ``to``: the staged path of a commit (the table's place in ``run_dir`` is still what is returned)."""
     est = estimate(module, store, floor=floor) if est is None else est
     sa, sf = scores(torch.from_numpy(est))
     index = store.index.sort("row")
     pm, pv = store.meta.get("method", pred_method), store.meta.get("variant", "default")
     path = write_diagnostics(run_dir, "sa", variant, pm, pv, index, est, sa.numpy(), sf.numpy(),
-                             metadata=metadata)
+                             metadata=metadata, to=to)
     return {"diagnostics": str(path),
             "summary": summarise(est, np.asarray(store.array("err"), dtype=np.float64), index["split"].to_numpy())}
 
@@ -420,10 +422,19 @@ def train_sa(
                                      store.index.sort("row")["split"].to_numpy())}
 
     # trains beside the old module (RUN_DIR/sa/.<variant>.new/, resumable); it replaces sa/<variant>/ when done,
-    # removing the old module's diagnostics in the same step; the new ones are written from the committed
-    # checkpoint (killed before that, a rerun finds the manifest matching and the diagnostics missing, and writes them)
+    # and its diagnostics replace the old module's in the same commit (a reader sees the old module with its
+    # table or the new one with its own; a folder of an older version without them gets them on the rerun)
+    written: dict = {}
+
+    def new_outputs(stage: Path) -> dict:
+        def write(to: Path) -> None:
+            written.update(_write_diag(None, store, run_dir, variant, "predictor", _prov(variant, chash, stage, seed),
+                                       est=est_of_best[0], to=to))
+        return {diag: write}
+
     result = train_or_skip(out, manifest, force, work, tcfg, lambda: [diag],
-                           stale_meta=(meta, ("sa_config", "cache_hash", "source", "select")), require="best.pt")
+                           stale_meta=(meta, ("sa_config", "cache_hash", "source", "select")), require="best.pt",
+                           new_outputs=new_outputs)
     if not distributed.is_main():  # under torchrun: rank 0 writes the diagnostics
         return {**result, "manifest": str(out / "manifest.json")}
     if result["skipped"]:
@@ -431,8 +442,7 @@ def train_sa(
             result.update(_write_diag(load_sa(run_dir, variant, device), store, run_dir, variant, "predictor",
                                       _prov(variant, chash, out, seed), floor=floor))
         return {**result, "manifest": str(out / "manifest.json")}
-    result.update(_write_diag(None, store, run_dir, variant, "predictor", _prov(variant, chash, out, seed),
-                              est=est_of_best[0]))
+    result.update(written)
     return {**result, "manifest": str(out / "manifest.json")}
 
 

@@ -166,6 +166,35 @@ def test_unchanged_variant_is_skipped(run, trained):
     assert file_hash(run / "run" / "sa" / "concat-lstm-distance" / "best.pt") == h
 
 
+def test_a_retrained_module_and_its_diagnostics_are_one_commit(tiny_cached_run, monkeypatch):
+    """The new module folder, its diagnostics table (and the old table's removal) are entries of ONE journal
+    (satp.commit), so a reader sees the old module with its table or the new one with its own."""
+    import satp.commit as C
+
+    run_dir = tiny_cached_run / "run"
+    S.train_sa(run_dir, epochs=1, batch_size=8, device="cpu", quiet=True)
+    old = pl.read_parquet(run_dir / "diagnostics" / "sa__concat-lstm-distance.parquet")
+    commits = []
+    real = C.Commit.commit
+
+    def spy(self, *a, **k):
+        commits.append({rel: dict(e) for rel, e in self.entries.items()})
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(C.Commit, "commit", spy)
+    res = S.train_sa(run_dir, epochs=2, batch_size=8, device="cpu", quiet=True, force=True)
+    trains = [c for c in commits if "sa/concat-lstm-distance" in c]
+    assert len(trains) == 1
+    entries = trains[0]
+    assert entries["sa/concat-lstm-distance"]["new"] and "src" in entries["sa/concat-lstm-distance"]
+    assert entries["diagnostics/sa__concat-lstm-distance.parquet"]["new"]
+    new = pl.read_parquet(run_dir / "diagnostics" / "sa__concat-lstm-distance.parquet")
+    assert res["diagnostics"] == str(run_dir / "diagnostics" / "sa__concat-lstm-distance.parquet")
+    assert new.height == old.height and not new["est"].equals(old["est"])  # the new module's estimates
+    meta = read_parquet_metadata(run_dir / "diagnostics" / "sa__concat-lstm-distance.parquet")
+    assert meta["checkpoint_hash"] == file_hash(run_dir / "sa" / "concat-lstm-distance" / "best.pt")
+
+
 def test_val_source_learns_from_val_rows_only(tmp_path):
     # val samples of the dummy are t0 = 0.5, 2, 3.5, ... s (every 1.5 s) of one record: enough for a time split
     make_windows(tmp_path / "data" / "windows", n_samples=90, V=4, seed=2)
