@@ -94,7 +94,7 @@ MUTANTS: list[tuple[str, str, str, str, tuple[str, ...]]] = [
     ("sa-velocity-label-first-step-zero", "satp/models/sa.py",
      "prepend=torch.zeros_like(p[:, :1])", "prepend=p[:, :1]", (SA_REF,)),
     ("sa-estimate-ignores-label", "satp/stages/sa.py",
-     'b["hist"]), module.cfg.label)', 'b["hist"]), "distance")',
+     'run_module(module, b), module.cfg.label)', 'run_module(module, b), "distance")',
      (SA_REF,)),
     ("joint-sa-loss-unmasked", "satp/stages/joint.py",
      'sa_loss(est, err.detach()[..., None], mask)', 'sa_loss(est, err.detach()[..., None])', (MASKED,)),
