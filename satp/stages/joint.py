@@ -8,6 +8,8 @@ is loaded by :func:`satp.engine.frozen.load_joint_adapter`, its SA half by ``loa
 
 from __future__ import annotations
 
+import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -21,13 +23,14 @@ from satp.contracts.paths import write_run_json
 from satp.contracts.window_store import WindowStore
 from satp.device import resolve
 from satp.engine.batches import data_hash, gather_batch, masked_errors, split_ids, windows_path
-from satp.engine.frozen import build_adapter, grip_config_for
+from satp.engine.frozen import build_adapter, grip_config_for, load_sa
 from satp.engine.training import (IndexDataset, TrainConfig, begin_staging, checkpoint_stale, commit_staging, fit,
                                   load_checkpoint, resolve_min_steps, seed_everything)
 from satp.io import file_hash, git_commit, make_manifest, manifest_matches, read_json, write_json
 from satp.models.sa import SAConfig, SAModule, count_parameters, sa_loss
 from satp.stages.cache import cache_predictor
-from satp.stages.sa import NORM_ROWS, diagnose_sa
+from satp.contracts.cache_store import CacheStore
+from satp.stages.sa import NORM_ROWS, _prov, _write_diag, cache_hash, diagnose_sa
 
 
 
@@ -177,9 +180,20 @@ def train_joint(
     result = {"variant": variant, "best": res["best"], "history": res["history"], "epochs_run": res["epochs_run"],
               "parameters": {"predictor": count_parameters(joint.adapter), "sa": count_parameters(sa)},
               "best_checkpoint_hash": file_hash(work / "best.pt")}
+    # the new model's cache (in its staging folder), predictions and diagnostics (in a hidden folder beside the
+    # run's tables) are made first; they, the folder swap and the removal of the old model's tables are one commit
+    tmp = run_dir / ".joint-outputs.new"
+    shutil.rmtree(tmp, ignore_errors=True)
+    cres = cache_predictor(joint.adapter, store.path, work / "cache", tmp, "joint", "default",
+                           meta={"joint_checkpoint_hash": result["best_checkpoint_hash"], "lambda": lam}, quiet=quiet)
+    # the SA half as diagnose_sa loads it (from the staged checkpoint), so the table is what the entry points give
+    diag = _write_diag(load_sa(run_dir, variant, device, folder=work), CacheStore(work / "cache"), tmp, variant,
+                       "joint", _prov(variant, cache_hash(work / "cache"), work, seed))
+    staged = {pred_path: Path(cres["predictions"]), diag_path: Path(diag["diagnostics"])}
+    result = {**result, "predictions": str(pred_path), "metrics": cres["metrics"], **diag,
+              "diagnostics": str(diag_path), "outputs_written": True}
     write_json(work / "manifest.json", {**manifest, "result": result})
-    # the old joint model's predictions and diagnostics go in the same step as the swap
     stale = [*outputs_of(run_dir, "joint"), *sorted((RunLayout(run_dir).diagnostics).glob("sa__*-joint.parquet"))]
-    commit_staging(work, out, stale)
-    result = write_outputs(joint, result)
+    commit_staging(work, out, stale, {final: (lambda to, src=src: os.replace(src, to)) for final, src in staged.items()})
+    shutil.rmtree(tmp, ignore_errors=True)
     return {**result, "skipped": False, "manifest": str(out / "manifest.json")}

@@ -254,6 +254,38 @@ def test_joint_training_writes_predictions_and_diagnostics(run):
     assert two_stage is None or set(dict(sa.named_buffers())) == set(dict(two_stage.named_buffers()))
 
 
+def test_joint_model_its_cache_predictions_and_diagnostics_are_one_commit(tiny_cached_run, monkeypatch):
+    """The retrained joint model (with its cache), its predictions and diagnostics, and the old ones' removal are
+    entries of ONE journal; the diagnostics equal what diagnose_sa computes from the committed model."""
+    import satp.commit as C
+
+    r = tiny_cached_run / "run"
+    kw = dict(lam=0.1, epochs=1, batch_size=6, device="cpu", grip_config=TINY, sa_config=SMALL_SA, quiet=True)
+    J.train_joint(tiny_cached_run / "data", r, **kw)
+    commits, real = [], C.Commit.commit
+
+    def spy(self, *a, **k):
+        commits.append({rel: dict(e) for rel, e in self.entries.items()})
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(C.Commit, "commit", spy)
+    res = J.train_joint(tiny_cached_run / "data", r, force=True, seed=1, **kw)
+    mine = [c for c in commits if "joint" in c]
+    assert len(mine) == 1
+    e = mine[0]
+    assert e["joint"]["new"] and e["predictions/joint__default.parquet"]["new"]
+    assert e["diagnostics/sa__concat-lstm-distance-joint.parquet"]["new"]
+    assert not (r / ".joint-outputs.new").exists()
+    assert res["diagnostics"] == str(r / "diagnostics" / "sa__concat-lstm-distance-joint.parquet")
+    d = pl.read_parquet(r / "diagnostics" / "sa__concat-lstm-distance-joint.parquet")
+    assert set(d["pred_method"]) == {"joint"}
+    S.diagnose_sa(r, "concat-lstm-distance-joint", "cpu")  # recomputed from the committed model and cache
+    again = pl.read_parquet(r / "diagnostics" / "sa__concat-lstm-distance-joint.parquet")
+    assert again.equals(d)  # the committed table is what the entry point computes from the committed model
+    assert read_parquet_metadata(r / "predictions" / "joint__default.parquet")["joint_checkpoint_hash"] == \
+        file_hash(r / "joint" / "best.pt")
+
+
 def test_cli_help_and_train(run):
     runner = CliRunner()
     for cmd in ("sa", "joint"):
