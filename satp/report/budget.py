@@ -45,10 +45,13 @@ def _method_of(rel: Path) -> tuple[str, str]:
 
 
 def training_budgets(run_dir: str | Path) -> pl.DataFrame | None:
-    """One row per training folder of RUN_DIR with a ``budget.json`` (None when there is none)."""
+    """One row per training folder of RUN_DIR with a ``budget.json`` (None when there is none); a training still
+    in its hidden staging folder (``.<name>.new/``: running, or killed and not yet resumed) is not a result."""
     run_dir = Path(run_dir)
     rows = []
     for f in sorted(run_dir.glob("**/budget.json")):
+        if any(part.startswith(".") for part in f.parent.relative_to(run_dir).parts):
+            continue
         rec = json.loads(f.read_text())
         method, variant = _method_of(f.parent.relative_to(run_dir))
         rows.append({"method": method, "variant": variant, **{k: rec.get(k) for k in COLUMNS[2:]}})
