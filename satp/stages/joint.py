@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from satp.contracts.cache_store import CacheStore
 from satp.contracts.layout import RunLayout
 from satp.contracts.methods import variant_name
 from satp.contracts.outputs import outputs_of, table_path
@@ -29,8 +30,7 @@ from satp.engine.training import (IndexDataset, TrainConfig, begin_staging, chec
 from satp.io import file_hash, git_commit, make_manifest, manifest_matches, read_json, write_json
 from satp.models.sa import SAConfig, SAModule, count_parameters, sa_loss
 from satp.stages.cache import cache_predictor
-from satp.contracts.cache_store import CacheStore
-from satp.stages.sa import NORM_ROWS, _prov, _write_diag, cache_hash, diagnose_sa
+from satp.stages.sa import NORM_ROWS, _prov, _write_diag, cache_hash
 
 
 
@@ -110,15 +110,18 @@ def train_joint(
     diag_path = RunLayout(run_dir).diagnostics / f"sa__{variant}.parquet"
     pred_path = table_path(run_dir, "predictions", "joint", "default")
 
-    def write_outputs(joint: JointModel, result: dict) -> dict:
-        """The committed joint model's cache, predictions and diagnostics; the manifest's full result."""
-        ck_hash = file_hash(out / "best.pt")
-        cres = cache_predictor(joint.adapter, store.path, out / "cache", run_dir, "joint", "default",
+    def write_outputs(joint: JointModel, result: dict, model_dir: Path, tables: Path) -> dict:
+        """The joint model's cache (``model_dir/cache``), predictions and diagnostics (under ``tables``, laid out
+        as RUN_DIR) and ``model_dir/manifest.json`` with the full result (paths named where they are committed).
+        The diagnostics come from the SA half as :func:`diagnose_sa` loads it, so the table is the entry points'."""
+        ck_hash = file_hash(model_dir / "best.pt")
+        cres = cache_predictor(joint.adapter, store.path, model_dir / "cache", tables, "joint", "default",
                                meta={"joint_checkpoint_hash": ck_hash, "lambda": lam}, quiet=quiet)
-        diag = diagnose_sa(run_dir, variant, device)
-        result = {**result, "predictions": cres["predictions"], "metrics": cres["metrics"],
-                  "best_checkpoint_hash": ck_hash, **diag, "outputs_written": True}
-        write_json(out / "manifest.json", {**manifest, "result": result})
+        diag = _write_diag(load_sa(run_dir, variant, device, folder=model_dir), CacheStore(model_dir / "cache"),
+                           tables, variant, "joint", _prov(variant, cache_hash(model_dir / "cache"), model_dir, seed))
+        result = {**result, "predictions": str(pred_path), "metrics": cres["metrics"], "best_checkpoint_hash": ck_hash,
+                  **diag, "diagnostics": str(diag_path), "outputs_written": True}
+        write_json(model_dir / "manifest.json", {**manifest, "result": result})
         return result
 
     if not force and manifest_matches(out / "manifest.json", manifest) and (out / "best.pt").exists():
@@ -128,7 +131,7 @@ def train_joint(
             # killed between the swap and the outputs: write them from the committed model
             joint = JointModel(build_adapter(gcfg, radius, max_hop), SAModule(scfg)).to(dev)
             joint.load_state_dict(load_checkpoint(out / "best.pt", map_location=dev)["model"])
-            res = write_outputs(joint.eval(), res)
+            res = write_outputs(joint.eval(), res, out, run_dir)
         return {**res, "skipped": True}
     meta = {"grip_config": gcfg.to_dict(), "sa_config": scfg.to_dict(), "train_config": tcfg.to_dict(),
             "data_hash": dhash, "lambda": lam, "radius": radius, "max_hop": max_hop, "variant": variant,
@@ -184,15 +187,8 @@ def train_joint(
     # run's tables) are made first; they, the folder swap and the removal of the old model's tables are one commit
     tmp = run_dir / ".joint-outputs.new"
     shutil.rmtree(tmp, ignore_errors=True)
-    cres = cache_predictor(joint.adapter, store.path, work / "cache", tmp, "joint", "default",
-                           meta={"joint_checkpoint_hash": result["best_checkpoint_hash"], "lambda": lam}, quiet=quiet)
-    # the SA half as diagnose_sa loads it (from the staged checkpoint), so the table is what the entry points give
-    diag = _write_diag(load_sa(run_dir, variant, device, folder=work), CacheStore(work / "cache"), tmp, variant,
-                       "joint", _prov(variant, cache_hash(work / "cache"), work, seed))
-    staged = {pred_path: Path(cres["predictions"]), diag_path: Path(diag["diagnostics"])}
-    result = {**result, "predictions": str(pred_path), "metrics": cres["metrics"], **diag,
-              "diagnostics": str(diag_path), "outputs_written": True}
-    write_json(work / "manifest.json", {**manifest, "result": result})
+    result = write_outputs(joint, result, work, tmp)
+    staged = {p: tmp / p.relative_to(run_dir) for p in (pred_path, diag_path)}
     stale = [*outputs_of(run_dir, "joint"), *sorted((RunLayout(run_dir).diagnostics).glob("sa__*-joint.parquet"))]
     commit_staging(work, out, stale, {final: (lambda to, src=src: os.replace(src, to)) for final, src in staged.items()})
     shutil.rmtree(tmp, ignore_errors=True)
