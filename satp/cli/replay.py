@@ -52,13 +52,15 @@ def replay_cmd(
 
 
 def trained_sa_variants(run_dir: Path) -> list[str]:
-    """The SA variants RUN_DIR has a trained checkpoint of (two-stage ones, then the joint one)."""
+    """The SA variants RUN_DIR has a trained checkpoint of (two-stage ones, then the joint one and one per
+    joint seed, ``...-joint-seed<k>``)."""
     from satp.contracts.layout import RunLayout
-    from satp.contracts.methods import SA_JOINT
+    from satp.contracts.methods import SA_JOINT, split_seed, with_seed
 
     lay = RunLayout(run_dir)
     names = sorted(p.parent.name for p in lay.sa_root.glob("*/best.pt") if not p.parent.name.startswith("."))
-    return names + ([SA_JOINT] if (lay.joint / "best.pt").exists() else [])
+    seeds = [with_seed(SA_JOINT, split_seed(d.name)[1]) for d in lay.joint_seed_dirs() if (d / "best.pt").exists()]
+    return names + ([SA_JOINT] if (lay.joint / "best.pt").exists() else []) + seeds
 
 
 def check_variant(run_dir: Path, method: str, variant: str | None) -> None:

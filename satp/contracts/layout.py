@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from satp.contracts.methods import DEFAULT_VARIANT, canonical, parse_variant
+from satp.contracts.methods import DEFAULT_VARIANT, SEED_PREFIX, canonical, parse_variant, with_seed
 
 
 @dataclass(frozen=True)
@@ -96,8 +96,10 @@ class RunLayout:
         return self.root / "sa"
 
     def sa(self, variant: str) -> Path:
-        """The folder of an SA variant's checkpoints (joint variants: RUN_DIR/joint, shared with the predictor)."""
-        return self.joint if parse_variant(variant)["joint"] else self.sa_root / variant
+        """The folder of an SA variant's checkpoints (joint variants: RUN_DIR/joint, shared with the predictor;
+        one seed's of a multi-seed joint run, ``...-joint-seed<k>``: RUN_DIR/joint-seed<k>, :meth:`joint_dir`)."""
+        pv = parse_variant(variant)
+        return self.joint_dir(pv["seed"]) if pv["joint"] else self.sa_root / variant
 
     def sa_checkpoint(self, variant: str) -> Path:
         """The best checkpoint of an SA variant (a joint variant's: RUN_DIR/joint/best.pt)."""
@@ -106,6 +108,15 @@ class RunLayout:
     @property
     def joint(self) -> Path:
         return self.root / "joint"
+
+    def joint_dir(self, seed: int | None = None) -> Path:
+        """RUN_DIR/joint (``seed`` None: the single-seed model), else RUN_DIR/joint-seed<k>: one seed's model of
+        a multi-seed run (``[joint] seeds``; its cache inside it, its tables named ``joint__seed<k>``)."""
+        return self.root / with_seed("joint", seed)
+
+    def joint_seed_dirs(self) -> list[Path]:
+        """The RUN_DIR/joint-seed<k>/ folders (the models of a multi-seed joint run), sorted by name."""
+        return sorted(p for p in self.root.glob(f"joint-{SEED_PREFIX}*") if p.is_dir())
 
     @property
     def joint_checkpoint(self) -> Path:

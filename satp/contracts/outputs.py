@@ -144,18 +144,24 @@ def write_diagnostics(
     return path
 
 
-def outputs_of(run_dir: str | Path, method: str = "predictor") -> list[Path]:
+def outputs_of(run_dir: str | Path, method: str = "predictor", variant: str | None = None) -> list[Path]:
     """The tables made from ``method``'s trajectories: predictions/<method>__*.parquet and every
-    diagnostics table whose pred_method is ``method`` (they go when that model is replaced)."""
+    diagnostics table whose pred_method is ``method`` (they go when that model is replaced); ``variant``:
+    only those of that trajectory variant (predictions/<method>__<variant>.parquet, pred_variant ``variant``:
+    one seed's model of a multi-seed run is replaced alone)."""
+    import pyarrow.compute as pc
     import pyarrow.parquet as pq
 
     run_dir = Path(run_dir)
-    out = sorted((RunLayout(run_dir).predictions).glob(f"{method}__*.parquet"))
+    out = sorted((RunLayout(run_dir).predictions).glob(f"{method}__{variant or '*'}.parquet"))
     for p in sorted((RunLayout(run_dir).diagnostics).glob("*.parquet")):
         try:
-            pm = set(pq.read_table(p, columns=["pred_method"]).column("pred_method").to_pylist())
+            t = pq.read_table(p, columns=["pred_method"] if variant is None else ["pred_method", "pred_variant"])
         except Exception:  # unreadable: leave it to `satp evaluate` to report
             continue
-        if method in pm:
+        hit = pc.equal(t.column("pred_method"), method)
+        if variant is not None:
+            hit = pc.and_(hit, pc.equal(t.column("pred_variant"), variant))
+        if pc.any(hit).as_py():
             out.append(p)
     return out

@@ -95,13 +95,14 @@ def load_sa(run_dir: str | Path, variant: str = SA_DEFAULT, device: str = "auto"
     return freeze(module, dev)
 
 
-def load_joint_adapter(run_dir: str | Path, device: str = "auto"):
-    """The predictor half of RUN_DIR/joint/best.pt as a frozen GripAdapter in eval mode.
+def load_joint_adapter(run_dir: str | Path, device: str = "auto", variant: str | None = None):
+    """The predictor half of RUN_DIR/joint/best.pt as a frozen GripAdapter in eval mode (``variant``: a
+    ``-joint`` SA variant naming whose model: ``...-joint-seed<k>`` reads RUN_DIR/joint-seed<k>/best.pt).
 
     Returns (adapter, meta): meta is the checkpoint's (grip_config, sa_config, lambda, radius (m),
     max_hop, variant, ...) plus checkpoint_hash. Its SA half is :func:`load_sa` of the ``-joint`` variant.
     """
-    path = RunLayout(run_dir).joint / "best.pt"
+    path = (RunLayout(run_dir).sa(variant) if variant else RunLayout(run_dir).joint) / "best.pt"
     if not path.exists():
         raise FileNotFoundError(f"{path}: no joint checkpoint; run `satp train joint DATA_DIR --run {run_dir}`")
     dev = resolve(device)

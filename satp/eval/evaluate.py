@@ -49,7 +49,7 @@ from satp.eval import metrics as M
 from satp.console import progress
 from satp.commit import Commit, settle
 from satp.io import file_hash, make_manifest, manifest_matches, write_json, write_parquet
-from satp.contracts.methods import METHOD_ORDER, SA, SA_DEFAULT, SA_JOINT, TABLE_II, TABLE_III  # noqa: F401
+from satp.contracts.methods import METHOD_ORDER, SA, SA_DEFAULT, SA_JOINT, TABLE_II, TABLE_III, split_seed  # noqa: F401
 from satp.contracts.schemas import load as load_schema
 from satp.contracts.paths import run_data_dir
 from satp.eval import test_sets as TS
@@ -64,6 +64,8 @@ def tables_for(method: str, variant: str) -> list[str]:
     """The ADE/FDE tables (of I-IV) that a (method, variant) belongs to, for agent_group 'all'."""
     if method != SA:
         return ["I"]
+    if split_seed(variant)[0] == SA_JOINT:  # the single-stage model, one seed of it too: Table IV
+        return ["IV"]
     out = []
     if variant == SA_DEFAULT:
         out.append("I")

@@ -83,7 +83,7 @@ def load_method(run_dir: str | Path, method: str = "sa", variant: str | None = N
     if m == "sa":
         variant = variant or SA_DEFAULT
         joint = parse_variant(variant)["joint"]
-        adapter, _ = load_joint_adapter(run_dir, device) if joint else load_predictor(run_dir, device)
+        adapter, _ = load_joint_adapter(run_dir, device, variant) if joint else load_predictor(run_dir, device)
         module = load_sa(run_dir, variant, device)
         refuse_hybrid(module, variant)
         return sa_method(adapter, module, variant, "joint" if joint else "predictor")

@@ -303,7 +303,7 @@ _TOP = {
     "report": {"title"},
     "predictors": None,  # [predictors.NAME] tables: satp.pipeline.predictors.check_predictors
 }
-_EXTRA = {"windows": {"splits"}, "sa": {"variants", "seeds"}, "replay": {"record"},
+_EXTRA = {"windows": {"splits"}, "sa": {"variants", "seeds"}, "joint": {"seeds"}, "replay": {"record"},
           **{f"baselines.{b}": {"seeds"} for b in BASELINES}}
 
 

@@ -152,7 +152,17 @@ def _seeds(cfg: dict) -> list[int | None]:
 def _joint(ctx: Ctx) -> None:
     from satp.stages.joint import train_joint
 
-    train_joint(ctx.data, ctx.run, device=ctx.device, **{"seed": ctx.seed, **_kw(ctx, "joint")})
+    kw = {"seed": ctx.seed, **_kw(ctx, "joint", drop=("seeds",))}
+    for seed in _seeds(ctx.section("joint")):  # [joint] seeds: one model per seed, RUN_DIR/joint-seed<k>
+        train_joint(ctx.data, ctx.run, device=ctx.device, **{**kw, **({} if seed is None else
+                                                                       {"seed": seed, "name_seed": True})})
+
+
+def _joint_outputs(ctx: Ctx) -> list[Path]:
+    """RUN_DIR/joint, every RUN_DIR/joint-seed<k> and their tables (a seed no longer configured goes too)."""
+    lay = RunLayout(ctx.run)
+    return [lay.joint, *lay.joint_seed_dirs(), *sorted(lay.predictions.glob("joint__*.parquet")),
+            *sorted(lay.diagnostics.glob("sa__*-joint.parquet")), *sorted(lay.diagnostics.glob("sa__*-joint-seed*.parquet"))]
 
 
 def _baseline(name: str) -> Callable[[Ctx], None]:
@@ -270,7 +280,7 @@ STAGES: list[Stage] = [
                                                          for m in ("floor_speed", "floor_accel", "floor_path",
                                                                    "floor_fitted", "floor_gbt")]],
           help="no-learning floors: kinematic scores and a fitted regression"),
-    Stage("joint", ("windows",), _joint, _has("joint"), lambda c: [RunLayout(c.run).joint],
+    Stage("joint", ("windows",), _joint, _has("joint"), _joint_outputs,
           help="single-stage predictor + module (Table IV)"),
     *[
         Stage(b, ("cache",), _baseline(b), _baseline_enabled(b), lambda c, b=b: [RunLayout(c.run).baselines / b],

@@ -25,6 +25,7 @@ from matplotlib.collections import PatchCollection  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
 
+from satp.contracts.methods import split_seed  # noqa: E402
 from satp.eval.metrics import cutoff_curve  # noqa: E402
 from satp.report import paper  # noqa: E402
 from satp.report.data import DATASET_DISPLAY, GROUP_DISPLAY, display, split_rank  # noqa: E402
@@ -50,7 +51,7 @@ def family(method: str, variant: str) -> str:
         return "floor"
     if method.startswith("mu_"):
         return "mu"
-    if method == "joint" or (method == "sa" and variant.endswith("-joint")):
+    if method == "joint" or (method == "sa" and split_seed(variant)[0].endswith("-joint")):  # a seed's too
         return "joint"
     return method
 

@@ -13,6 +13,7 @@ from html import escape
 
 import polars as pl
 
+from satp.contracts.methods import split_seed
 from satp.report import paper
 from satp.report.data import DATASET_DISPLAY, GROUP_DISPLAY, dataset_rank, display, method_rank, split_rank
 
@@ -80,7 +81,7 @@ def _row_header(table: str, r: dict, many_methods: bool) -> list[str]:
         rest = f' ({pv["fusion"]}-{pv["estimator"]}{"-" + pv["suffix"] if pv.get("suffix") else ""})' if "fusion" in pv else ""
         return [escape(lab + rest)]
     if table == "IV":
-        single = r["method"] == "joint" or r["variant"].endswith("-joint")
+        single = r["method"] == "joint" or split_seed(r["variant"])[0].endswith("-joint")  # a seed's too
         proc = "Single-stage (weighting)" if single else "Two-stage (ours)" if r["method"] == "sa" else name
         return [escape(proc + (f" [{var}]" if var else ""))]
     if table == "V":

@@ -18,7 +18,7 @@ from torch import nn
 
 from satp.contracts.cache_store import CacheStore
 from satp.contracts.layout import RunLayout
-from satp.contracts.methods import variant_name
+from satp.contracts.methods import DEFAULT_VARIANT, variant_name, with_seed
 from satp.contracts.outputs import outputs_of, table_path
 from satp.contracts.paths import write_run_json
 from satp.contracts.window_store import WindowStore
@@ -71,6 +71,7 @@ def train_joint(
     sa_config: SAConfig | None = None,
     patience: int | None = None,
     min_steps: int | str | None = None,
+    name_seed: bool = False,
     force: bool = False,
     quiet: bool = False,
 ) -> dict:
@@ -88,6 +89,10 @@ def train_joint(
     and diagnostics/sa__<fusion>-<estimator>-<label>-joint.parquet (pred_method joint).
     ``min_steps``: at least that many optimiser steps (``"predictor"``: the stage-1 predictor's, from
     RUN_DIR/predictor/budget.json; :class:`~satp.engine.training.TrainConfig`).
+    ``name_seed``: one seed of a multi-seed run (``[joint] seeds``): the model goes to RUN_DIR/joint-seed<k>/
+    (:meth:`~satp.contracts.layout.RunLayout.joint_dir`), its tables are predictions/joint__seed<k>.parquet and
+    diagnostics/sa__<fusion>-<estimator>-<label>-joint-seed<k>.parquet (pred_variant seed<k>), and its commit
+    replaces only that seed's model and tables.
     """
 
     data_dir, run_dir = Path(data_dir), Path(run_dir)
@@ -101,21 +106,23 @@ def train_joint(
     base = (sa_config or SAConfig()).to_dict()
     base.update(feature_dim=gcfg.channels, history=int(wm["history"]), future=int(wm["future"]))
     scfg = SAConfig(**base)
-    variant = variant_name(scfg.fusion, scfg.estimator, scfg.label, joint=True)
+    tag = seed if name_seed else None  # the seed in the names (None: the single-seed names)
+    variant = with_seed(variant_name(scfg.fusion, scfg.estimator, scfg.label, joint=True), tag)
+    pvariant = with_seed(DEFAULT_VARIANT, tag)  # the trajectories' variant: default, or seed<k>
     dhash = data_hash(store.path)
     radius, max_hop = float(wm["neighbor_radius"]), int(wm["max_hop"])
-    out = RunLayout(run_dir).joint
+    out = RunLayout(run_dir).joint_dir(tag)
     manifest = make_manifest("joint", {"windows": dhash}, {"grip": gcfg.to_dict(), "sa": scfg.to_dict(),
                                                            "train": tcfg.to_dict(), "lambda": lam, "radius": radius})
     diag_path = RunLayout(run_dir).diagnostics / f"sa__{variant}.parquet"
-    pred_path = table_path(run_dir, "predictions", "joint", "default")
+    pred_path = table_path(run_dir, "predictions", "joint", pvariant)
 
     def write_outputs(joint: JointModel, result: dict, model_dir: Path, tables: Path) -> dict:
         """The joint model's cache (``model_dir/cache``), predictions and diagnostics (under ``tables``, laid out
         as RUN_DIR) and ``model_dir/manifest.json`` with the full result (paths named where they are committed).
         The diagnostics come from the SA half as :func:`diagnose_sa` loads it, so the table is the entry points'."""
         ck_hash = file_hash(model_dir / "best.pt")
-        cres = cache_predictor(joint.adapter, store.path, model_dir / "cache", tables, "joint", "default",
+        cres = cache_predictor(joint.adapter, store.path, model_dir / "cache", tables, "joint", pvariant,
                                meta={"joint_checkpoint_hash": ck_hash, "lambda": lam}, quiet=quiet)
         diag = _write_diag(load_sa(run_dir, variant, device, folder=model_dir), CacheStore(model_dir / "cache"),
                            tables, variant, "joint", _prov(variant, cache_hash(model_dir / "cache"), model_dir, seed))
@@ -185,11 +192,13 @@ def train_joint(
               "best_checkpoint_hash": file_hash(work / "best.pt")}
     # the new model's cache (in its staging folder), predictions and diagnostics (in a hidden folder beside the
     # run's tables) are made first; they, the folder swap and the removal of the old model's tables are one commit
-    tmp = run_dir / ".joint-outputs.new"
+    tmp = run_dir / f".{out.name}-outputs.new"
     shutil.rmtree(tmp, ignore_errors=True)
     result = write_outputs(joint, result, work, tmp)
     staged = {p: tmp / p.relative_to(run_dir) for p in (pred_path, diag_path)}
-    stale = [*outputs_of(run_dir, "joint"), *sorted((RunLayout(run_dir).diagnostics).glob("sa__*-joint.parquet"))]
+    stale = [*outputs_of(run_dir, "joint", pvariant),  # this seed's tables only (the others' models stay)
+             *sorted((RunLayout(run_dir).diagnostics).glob(f"sa__*-{with_seed('joint', tag)}.parquet"))]
+    stale = list(dict.fromkeys(stale))
     commit_staging(work, out, stale, {final: (lambda to, src=src: os.replace(src, to)) for final, src in staged.items()})
     shutil.rmtree(tmp, ignore_errors=True)
     return {**result, "skipped": False, "manifest": str(out / "manifest.json")}

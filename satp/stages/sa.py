@@ -459,7 +459,7 @@ def diagnose_sa(run_dir: str | Path, variant: str = SA_DEFAULT, device: str = "a
     """
     run_dir = Path(run_dir)
     joint = parse_variant(variant)["joint"]
-    cdir = RunLayout(run_dir).joint / "cache" if joint else RunLayout(run_dir).cache
+    cdir = RunLayout(run_dir).sa(variant) / "cache" if joint else RunLayout(run_dir).cache
     return diagnose_cache(run_dir, variant, cdir, run_dir, device)
 
 
@@ -475,7 +475,7 @@ def diagnose_cache(run_dir: str | Path, variant: str, cache_dir: str | Path, out
     """
     run_dir, cdir = Path(run_dir), Path(cache_dir)
     joint = parse_variant(variant)["joint"]
-    ckdir = RunLayout(run_dir).joint if joint else sa_dir(run_dir, variant)
+    ckdir = RunLayout(run_dir).sa(variant) if joint else sa_dir(run_dir, variant)
     store = CacheStore(cdir)
     ck = load_checkpoint(ckdir / "best.pt") if (ckdir / "best.pt").exists() else None
     seed = ck["train_config"]["seed"] if ck is not None else 0

@@ -1,8 +1,10 @@
-"""``seeds`` in [sa] / [baselines.<name>] (issue 29): each variant trains once per seed under a seed-suffixed
+"""``seeds`` in [sa] / [joint] / [baselines.<name>] (issue 29): each variant trains once per seed under a seed-suffixed
 name; without ``seeds`` the calls and names are exactly as before."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import tomllib
 from pathlib import Path
 
@@ -11,6 +13,7 @@ import pytest
 from satp.pipeline import runner
 from satp.pipeline import stages as R
 from satp.stages import baselines as B
+from satp.stages import joint as J
 from satp.stages import sa as S
 
 
@@ -66,7 +69,8 @@ def test_baseline_without_seeds_is_unchanged(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("table,text", [("[sa]\nseeds = [0, 1]\n", None), ("[sa]\nseeds = [0, -1]\n", "seeds"),
                                         ("[sa]\nseeds = 3\n", "seeds"),
-                                        ("[baselines]\nmethods = [\"mu\"]\n[baselines.mu]\nseeds = [1]\n", None)])
+                                        ("[baselines]\nmethods = [\"mu\"]\n[baselines.mu]\nseeds = [1]\n", None),
+                                        ("[joint]\nlam = 0.1\nseeds = [0, 1, 2]\n", None)])
 def test_seeds_are_validated(tmp_path, table, text):
     p = tmp_path / "c.toml"
     p.write_text(table)
@@ -75,3 +79,45 @@ def test_seeds_are_validated(tmp_path, table, text):
     else:
         with pytest.raises(runner.ConfigError, match=text):
             runner.validate_config(p, tomllib.loads(table))
+
+
+def _spy_joint(monkeypatch) -> list[dict]:
+    calls: list[dict] = []
+    monkeypatch.setattr(J, "train_joint", lambda data, run, **kw: calls.append(kw) or {})
+    return calls
+
+
+def test_joint_without_seeds_trains_once_with_the_run_seed(tmp_path, monkeypatch):
+    calls = _spy_joint(monkeypatch)
+    R._joint(_ctx(tmp_path, {"joint": {"lam": 0.1, "epochs": 2}}))
+    assert calls == [{"device": "cpu", "seed": 7, "lam": 0.1, "epochs": 2}]
+
+
+def test_joint_seeds_train_once_per_seed_with_suffixed_names(tmp_path, monkeypatch):
+    calls = _spy_joint(monkeypatch)
+    R._joint(_ctx(tmp_path, {"joint": {"lam": 0.1, "epochs": 2, "seeds": [0, 2]}}))
+    assert calls == [{"device": "cpu", "seed": s, "lam": 0.1, "epochs": 2, "name_seed": True} for s in (0, 2)]
+
+
+@pytest.mark.parametrize("value,message", [
+    ("[0, -1]", "[joint] seeds = [0, -1]: -1: Input should be greater than or equal to 0; "
+                "allowed: a list of integers >= 0"),
+    ("3", "[joint] seeds = 3: Input should be a valid list; allowed: a list of integers >= 0"),
+    ('["a"]', '[joint] seeds = ["a"]: Input should be a valid integer; allowed: a list of integers >= 0')])
+def test_bad_joint_seeds_give_one_line_naming_the_file_and_key(tmp_path, value, message):
+    p = tmp_path / "c.toml"
+    p.write_text(f"[joint]\nseeds = {value}\n")
+    with pytest.raises(runner.ConfigError) as e:
+        runner.validate_config(p, tomllib.loads(p.read_text()))
+    assert str(e.value) == f"{p}: {message}"
+
+
+def test_cli_bad_joint_seeds_one_line_exit_2(tmp_path):
+    smoke = runner.PIPELINE_DIR / "smoke.toml"
+    res = subprocess.run([sys.executable, "-m", "satp.cli", "run", str(smoke), "--out", str(tmp_path / "o"),
+                          "--set", "joint.seeds=[0, -1]"], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2
+    assert res.stderr.strip().splitlines() == [
+        f"error: {smoke}: [joint] seeds = [0, -1] (from --set joint.seeds=[0, -1]): -1: Input should be greater "
+        "than or equal to 0; allowed: a list of integers >= 0"]
+    assert not (tmp_path / "o").exists()
