@@ -20,7 +20,8 @@ The config is the one given (``config=``, ``--config``), else the one the
 run recorded in its manifests (``run.config``, relative to ``manifests/``,
 with the run's ``--set`` overrides). Without either, done stages are shown as
 ``done`` unchecked. It also lists ``DIR/run/predictions`` and
-``DIR/run/diagnostics`` (method, variant, rows).
+``DIR/run/diagnostics`` (method, variant, rows), and the same two of every further predictor of the run
+(``[predictors.NAME]``, bring your own: ``DIR/run/predictors/NAME/``, a run folder of its own).
 
 A running stage shows how long it has been running (from its ``.started``
 file) and the run's start separately. A ``satp assess`` out folder (with
@@ -90,6 +91,16 @@ def _outputs(folder: Path) -> list[dict[str, Any]]:
     return rows
 
 
+def _extra_predictors(run: Path) -> list[dict[str, Any]]:
+    """The further predictors of RUN_DIR (``RUN_DIR/predictors/NAME/``, the ``predictors`` stage or
+    ``satp import-predictions``): [{"name", "predictions", "diagnostics"}] sorted by name, each list as
+    :func:`_outputs` gives it."""
+    root = RunLayout(run).predictors_root
+    subs = sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")) if root.is_dir() else []
+    return [{"name": p.name, "predictions": _outputs(RunLayout(p).predictions),
+             "diagnostics": _outputs(RunLayout(p).diagnostics)} for p in subs]
+
+
 def _why(done: dict, want: dict) -> str:
     """What differs between a stage's recorded manifest and the one the current config and code give."""
     what = []
@@ -143,14 +154,16 @@ def assess_status(out: str | Path) -> dict:
             "config_source": f"satp assess of {rec.get('trained_run', '?')} on {rec.get('raw', '?')} "
                               f"({rec.get('dataset', '?')})",
             "overrides": [], "lock": holder_if_locked(out), "stages": steps,
-            "predictions": _outputs(RunLayout(run).predictions), "diagnostics": _outputs(RunLayout(run).diagnostics)}
+            "predictions": _outputs(RunLayout(run).predictions), "diagnostics": _outputs(RunLayout(run).diagnostics),
+            "predictors": _extra_predictors(run)}
 
 
 def status(out: str | Path, config: str | Path | None = None, overrides: list[str] | None = None) -> dict:
     """The state of every stage of the pipeline out folder ``out``, and the methods and variants it holds.
 
     Returns {"out", "config", "config_source", "overrides", "lock" (holder or None), "stages": [{"stage",
-    "state", "detail"}], "predictions": [{"method", "variant", "rows", "file"}], "diagnostics": [...]}.
+    "state", "detail"}], "predictions": [{"method", "variant", "rows", "file"}], "diagnostics": [...],
+    "predictors": [{"name", "predictions": [...], "diagnostics": [...]}] (the further predictors' tables)}.
     Raises FileNotFoundError when ``out`` is no pipeline out folder.
     """
     out = Path(out)
@@ -211,7 +224,8 @@ def status(out: str | Path, config: str | Path | None = None, overrides: list[st
         stages.append({"stage": st.name, "state": state, "detail": detail})
     return {"out": str(out), "kind": "pipeline", "config": str(cfg_path) if cfg_path else None, "config_source": source,
             "overrides": ovr, "lock": lock, "stages": stages,
-            "predictions": _outputs(RunLayout(run).predictions), "diagnostics": _outputs(RunLayout(run).diagnostics)}
+            "predictions": _outputs(RunLayout(run).predictions), "diagnostics": _outputs(RunLayout(run).diagnostics),
+            "predictors": _extra_predictors(run)}
 
 
 def format_status(st: dict) -> str:
@@ -226,10 +240,11 @@ def format_status(st: dict) -> str:
     w = max(len(s["stage"]) for s in st["stages"]) if st["stages"] else 5
     for s in st["stages"]:
         lines.append(f"  {s['stage']:<{w}}  {s['state']:<11}  {s['detail']}".rstrip())
-    for kind in ("predictions", "diagnostics"):
-        items = st[kind]
-        lines.append(f"{kind}: " + (", ".join(f"{r['method']}/{r['variant']} ({r['rows']} rows)" for r in items)
-                                    if items else "none"))
+    for where, tables in [("", st), *((f" of predictor {p['name']}", p) for p in st.get("predictors", []))]:
+        for kind in ("predictions", "diagnostics"):
+            items = tables[kind]
+            lines.append(f"{kind}{where}: " + (", ".join(f"{r['method']}/{r['variant']} ({r['rows']} rows)"
+                                                         for r in items) if items else "none"))
     return "\n".join(lines)
 
 

@@ -46,6 +46,22 @@ def test_the_config_form_assessed_a_python_predictor_like_the_builtin_one(smoke)
     assert "Predictors side by side" in main and ">cv_python</th>" in main
 
 
+def test_status_lists_the_further_predictors_tables(smoke):
+    from satp.pipeline.status import format_status, status
+
+    out, _ = smoke
+    sub = RunLayout(out / "run").imported("cv_python")
+    [cv] = [p for p in status(out)["predictors"] if p["name"] == "cv_python"]
+    for kind in ("predictions", "diagnostics"):
+        files = sorted(f.name for f in (sub / kind).glob("*.parquet"))
+        assert files and [r["file"] for r in cv[kind]] == files
+        assert all(r["rows"] == pl.scan_parquet(sub / kind / r["file"]).select(pl.len()).collect().item()
+                   for r in cv[kind])
+    lines = format_status(status(out)).splitlines()
+    assert any(x.startswith("diagnostics of predictor cv_python: ") and "sa/concat-lstm-distance (" in x
+               for x in lines)
+
+
 def _doc_example() -> str:
     code = re.findall(r"```python\n(.*?)```", DOC.read_text(), re.S)
     ex = [c for c in code if "write_parquet(\"ca.parquet\")" in c]

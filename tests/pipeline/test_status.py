@@ -157,3 +157,38 @@ def test_cli_status_prints_every_stage(tmp_path, stubbed):
     res = CliRunner().invoke(app, ["status", str(tmp_path / "nothing")])
     assert res.exit_code == 2 and "no pipeline out folder" in res.output
     assert "Example: satp status" in CliRunner().invoke(app, ["status", "--help"]).output
+
+
+def test_the_further_predictors_tables_are_listed_too(tmp_path, stubbed):
+    """``[predictors.NAME]`` (bring your own) writes RUN_DIR/predictors/NAME/{predictions,diagnostics}: status
+    lists them per predictor, after the run's own, in the dict and in the text."""
+    out = tmp_path / "out"
+    run_pipeline(_cfg(tmp_path), out, quiet=True)
+    shutil.rmtree(out / "run" / "predictions")  # the stub stages made folders where the real ones write files
+    (out / "run" / "predictions").mkdir()
+    pl.DataFrame({"x": [1, 2, 3]}).write_parquet(out / "run" / "predictions" / "predictor__default.parquet")
+    cv = out / "run" / "predictors" / "cv_python"
+    for sub in ("predictions", "diagnostics"):
+        (cv / sub).mkdir(parents=True)
+    pl.DataFrame({"x": [1, 2, 3, 4]}).write_parquet(cv / "predictions" / "cv_python__default.parquet")
+    pl.DataFrame({"x": [1, 2]}).write_parquet(cv / "diagnostics" / "sa__concat-lstm-distance.parquet")
+    pl.DataFrame({"x": [1]}).write_parquet(cv / "diagnostics" / "floor_speed__default.parquet")
+    (out / "run" / "predictors" / "other").mkdir()  # imported, nothing assessed yet
+    (out / "run" / "predictors" / ".other.new").mkdir()  # a staging folder: not a predictor
+    st = status(out)
+    assert [(p["name"], [(r["method"], r["variant"], r["rows"]) for r in p["predictions"]],
+             [(r["method"], r["variant"], r["rows"]) for r in p["diagnostics"]]) for p in st["predictors"]] == [
+        ("cv_python", [("cv_python", "default", 4)], [("floor_speed", "default", 1), ("sa", "concat-lstm-distance", 2)]),
+        ("other", [], [])]
+    text = pipeline_status_text(out)
+    tail = text.splitlines()[-6:]
+    assert tail == ["predictions: predictor/default (3 rows)", "diagnostics: none",
+                    "predictions of predictor cv_python: cv_python/default (4 rows)",
+                    "diagnostics of predictor cv_python: floor_speed/default (1 rows), sa/concat-lstm-distance (2 rows)",
+                    "predictions of predictor other: none", "diagnostics of predictor other: none"]
+
+
+def pipeline_status_text(out: Path) -> str:
+    res = CliRunner().invoke(app, ["status", str(out)])
+    assert res.exit_code == 0, res.output
+    return res.output.rstrip("\n")
