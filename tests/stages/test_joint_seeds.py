@@ -112,3 +112,17 @@ def test_the_report_folds_the_joint_seeds_into_one_row_mean_min_max(two_seeds):
     [row] = [x for x in sas_table.rows if x[0].endswith(f"[{BASE}]")]
     test_cells = rows.filter(pl.col("split") == "test")
     assert row[-2] == "2" and all("[" in c for c in row[2:2 + 2 * test_cells["dataset"].n_unique()])
+
+
+def test_replay_and_the_online_api_find_each_seeds_model(two_seeds):
+    from satp.cli.replay import check_variant, trained_sa_variants
+    from satp.online.methods import load_method
+
+    root, _, _ = two_seeds
+    r = root / "run"
+    assert trained_sa_variants(r) == [f"{BASE}-seed0", f"{BASE}-seed1"]  # the tiny run trained no two-stage one
+    check_variant(r, "sa", f"{BASE}-seed1")
+    with pytest.raises(ValueError, match="seed2: .* has no trained SA variant"):
+        check_variant(r, "sa", f"{BASE}-seed2")
+    m = load_method(r, "sa", f"{BASE}-seed1", "cpu")
+    assert (m.variant, m.pred_method) == (f"{BASE}-seed1", "joint")
