@@ -14,12 +14,13 @@ _STAGES = ", ".join(STAGE_NAMES)
 
 
 def _finish(res: dict, out: Path, until: str | None = None) -> None:
-    """Print the headline SAS table (when evaluated) and where the report stands."""
-    from satp.eval.evaluate import headline, read_metrics
+    """Print the headline SAS table (when evaluated), how many seeds it rests on, and where the report stands."""
+    from satp.eval.evaluate import headline, read_metrics, seeds_line
 
     metrics = read_metrics(out / "run" / "metrics.parquet")
     if metrics is not None and res["status"].get("evaluate") in ("ran", "skipped"):
         typer.echo(headline(metrics))
+        typer.echo(seeds_line(metrics))
     typer.echo(report_line(res, out, until))
 
 
@@ -60,7 +61,7 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Run the stages of a pipeline config; unchanged stages are skipped, killed runs resume.
 
-        Ends by printing the headline SAS table and the report's path. Every config value is
+        Ends by printing the headline SAS table, its seeds and the report's path. Every config value is
         checked (type and range) before the first stage; one run at a time writes OUT (another
         one exits 2 naming its pid, or waits with --wait). `satp status OUT` shows where it stands.
 
@@ -82,7 +83,9 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Run pipeline/demo.toml (synthetic SinD- and INTERACTION-format data, every method of Table I).
 
-        Ends by printing the headline SAS table and the report's path.
+        It trains every learned method with one seed (the run seed; pipeline/converged.toml trains 3), so no
+        order between two methods is established across seeds. Ends by printing the headline SAS table, the
+        seeds line ("seeds: one seed for every method ...") and the report's path.
 
         Example: satp demo --out runs/demo
         """

@@ -304,6 +304,20 @@ def _label(method: str, variant: str) -> str:
     return f"{method}[{variant}]"
 
 
+def seeds_line(metrics_df: pl.DataFrame) -> str:
+    """How many seeds the metrics rest on, one line for the terminal: every method with one seed (the demo), or
+    the methods with several (variants named ``...-seed<k>`` / ``seed<k>``, :func:`split_seed`) and their count."""
+    seeds: dict[tuple[str, str], set] = {}
+    for m, v in metrics_df.select("method", "variant").unique().iter_rows():
+        base, seed = split_seed(v)
+        seeds.setdefault((m, base), set()).add(seed)
+    multi = sorted((k, len(s)) for k, s in seeds.items() if len(s) > 1)
+    if not multi:
+        return ("seeds: one seed for every method (no spread: an order between two methods may flip with the "
+                "seed or the CPU)")
+    return "seeds: " + ", ".join(f"{_label(*k)} {n}" for k, n in multi) + "; every other method one seed"
+
+
 def headline(metrics_df: pl.DataFrame) -> str:
     """Compact text table: Table I rows, method x test set, cells 'SAS ADE / SAS FDE'."""
     t = metrics_df.filter((pl.col("paper_table") == "I") & (pl.col("agent_group") == "all")

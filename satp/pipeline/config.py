@@ -357,7 +357,8 @@ def validate_config(path: Path, cfg: dict, origin: dict[str, dict[str, str]] | N
         except (ImportError, AttributeError) as e:
             raise ConfigError(f"{path}: [{dotted}] needs {mod}.{fn}, which is not available: {e}") from e
         if allowed is not None:
-            allowed = allowed - {"device"} | _EXTRA.get(dotted, set())
+            # name_seed is how the stage passes one entry of ``seeds`` (the config's form of it), not a key
+            allowed = allowed - {"device", "name_seed"} | _EXTRA.get(dotted, set())
         items = node if isinstance(node, list) else [node]
         for i, item in enumerate(items):
             if not isinstance(item, dict):

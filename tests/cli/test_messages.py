@@ -189,3 +189,33 @@ def test_progress_text_sums_what_will_run():
         "stage 3 of 5, 5 s elapsed, about 1 min 40 s left + 1 stage never timed here"
     assert eta.progress_text(1, 5, 0, ["report"], d).endswith("no estimate yet (this folder has not timed these stages)")
     assert eta.clock(3725) == "1 h 2 min"
+
+
+def _metrics(rows: list[tuple[str, str]]) -> pl.DataFrame:
+    """A metrics table of Table I rows: (method, variant) x the sind test set x ADE / FDE, SAS 0.5."""
+    return pl.DataFrame([{"method": m, "variant": v, "paper_table": "I", "agent_group": "all", "dataset": "sind",
+                          "error_kind": k, "sas": 0.5} for m, v in rows for k in ("ade", "fde")])
+
+
+def test_run_and_demo_end_with_how_many_seeds_the_headline_rests_on(tmp_path, capsys):
+    """The demo trains one seed per method and its terminal output says so; several seeds are counted per
+    method (a joint seed's predictions ``joint/seed<k>`` and its module ``...-joint-seed<k>`` too)."""
+    from satp.cli.run import _finish
+
+    (tmp_path / "run").mkdir()
+    res = {"report": str(tmp_path / "report" / "index.html"), "status": {"evaluate": "ran", "report": "disabled"}}
+    _metrics([("sa", "concat-lstm-distance"), ("mu_nmap", "default"), ("joint", "default")]).write_parquet(
+        tmp_path / "run" / "metrics.parquet")
+    _finish(res, tmp_path)
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == "SAS ADE / SAS FDE (test split)" and lines[-2:] == [
+        "seeds: one seed for every method (no spread: an order between two methods may flip with the seed or the CPU)",
+        f"done: {tmp_path} (no report: this config has no [report] table)"]
+    _metrics([*[("sa", f"concat-lstm-distance-seed{k}") for k in (0, 1, 2)], ("mu_nmap", "default"),
+              ("joint", "seed0"), ("joint", "seed1"), ("sa", "concat-lstm-distance-joint-seed0"),
+              ("sa", "concat-lstm-distance-joint-seed1")]).write_parquet(tmp_path / "run" / "metrics.parquet")
+    _finish(res, tmp_path)
+    assert capsys.readouterr().out.splitlines()[-2] == (
+        "seeds: joint 2, sa 3, sa[concat-lstm-distance-joint] 2; every other method one seed")
+    demo_help = " ".join(CliRunner().invoke(app, ["demo", "--help"]).output.split())
+    assert "It trains every learned method with one seed (the run seed; pipeline/converged.toml trains 3)" in demo_help

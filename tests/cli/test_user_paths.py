@@ -121,7 +121,9 @@ def test_demo_command_with_relative_out(user_dir):
     cwd, _ = user_dir
     p = satp("demo", "--config", "my.toml", "--out", "runs/smoke", cwd=cwd)
     assert "SAS ADE / SAS FDE" in p.stdout
-    assert p.stdout.strip().splitlines()[-1] == "report: runs/smoke/report/index.html"
+    assert p.stdout.strip().splitlines()[-2:] == [  # the smoke run, like the demo, trains one seed
+        "seeds: one seed for every method (no spread: an order between two methods may flip with the seed or the CPU)",
+        "report: runs/smoke/report/index.html"]
     assert "up to date, skipped" in p.stderr and "running" not in p.stderr
 
 

@@ -269,6 +269,7 @@ def test_tables_for():
     assert tables_for("sa", "add-conv-distance") == ["II"]
     assert tables_for("sa", "concat-lstm-position") == ["III"]
     assert tables_for("sa", "concat-lstm-distance-joint") == ["IV"]
+    assert tables_for("sa", "concat-lstm-distance-joint-seed2") == ["IV"]  # one seed of [joint] seeds
     assert tables_for("sa", "concat-lstm-distance-src_kfold") == ["I"]
     assert tables_for("ensemble", "default") == ["I"]
 

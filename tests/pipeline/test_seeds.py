@@ -70,7 +70,13 @@ def test_baseline_without_seeds_is_unchanged(tmp_path, monkeypatch):
 @pytest.mark.parametrize("table,text", [("[sa]\nseeds = [0, 1]\n", None), ("[sa]\nseeds = [0, -1]\n", "seeds"),
                                         ("[sa]\nseeds = 3\n", "seeds"),
                                         ("[baselines]\nmethods = [\"mu\"]\n[baselines.mu]\nseeds = [1]\n", None),
-                                        ("[joint]\nlam = 0.1\nseeds = [0, 1, 2]\n", None)])
+                                        ("[joint]\nlam = 0.1\nseeds = [0, 1, 2]\n", None),
+                                        # name_seed is the stage's way of passing a seed, `seeds` the config's
+                                        ("[joint]\nname_seed = true\n", r"\[joint\] unknown key\(s\) \['name_seed'\]"),
+                                        ("[sa]\nname_seed = true\n", r"\[sa\] unknown key\(s\) \['name_seed'\]"),
+                                        ("[sa]\nvariants = [{ name_seed = true }]\n", r"\[sa.variants\] unknown key"),
+                                        ("[baselines]\nmethods = [\"mu\"]\n[baselines.mu]\nname_seed = true\n",
+                                         r"\[baselines.mu\] unknown key\(s\) \['name_seed'\]")])
 def test_seeds_are_validated(tmp_path, table, text):
     p = tmp_path / "c.toml"
     p.write_text(table)

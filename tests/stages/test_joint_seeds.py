@@ -17,8 +17,9 @@ from satp.eval.evaluate import evaluate
 from satp.io import file_hash, read_parquet_metadata
 from satp.models.sa import SAConfig
 from satp.pipeline import stages as R
-from satp.report.budget import training_budgets
+from satp.report.budget import render_budgets, training_budgets
 from satp.report.results import headline, spread, steps_of
+from satp.report.tables import render_table
 from satp.report.verdict import headline_tables
 from tests.conftest import TINY_GRIP
 
@@ -112,6 +113,10 @@ def test_the_report_folds_the_joint_seeds_into_one_row_mean_min_max(two_seeds):
     [row] = [x for x in sas_table.rows if x[0].endswith(f"[{BASE}]")]
     test_cells = rows.filter(pl.col("split") == "test")
     assert row[-2] == "2" and all("[" in c for c in row[2:2 + 2 * test_cells["dataset"].n_unique()])
+    iv = render_table(metrics, "IV")  # the paper's table keeps one row per seed (docs/budgets.md)
+    assert [iv.count(f"Single-stage (weighting) [{BASE}-seed{k}]</th>") for k in (0, 1)] == [1, 1]
+    budgets = render_budgets(training_budgets(r))
+    assert [budgets.count(f"<td>Single-stage (weighting) [seed{k}]</td>") for k in (0, 1)] == [1, 1]
 
 
 def test_replay_and_the_online_api_find_each_seeds_model(two_seeds):
