@@ -132,6 +132,8 @@ def trainer_splits(run_dir: str | Path) -> dict[str, tuple[str, ...]]:
         out[f"sa/{cfg.parent.name}"] = ("val",) if source == "val" else TRAINING_SPLITS
     if (RunLayout(run).joint).is_dir():
         out["joint"] = TRAINING_SPLITS
+    for d in RunLayout(run).joint_seed_dirs():  # [joint] seeds: RUN_DIR/joint-seed<k>, trained like joint/
+        out[d.name] = TRAINING_SPLITS
     for b in sorted(p for p in (RunLayout(run).baselines).glob("*") if p.is_dir()):
         out[f"baselines/{b.name}"] = TRAINING_SPLITS  # mc_dropout is the predictor itself
     return out

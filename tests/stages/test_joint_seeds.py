@@ -131,3 +131,15 @@ def test_replay_and_the_online_api_find_each_seeds_model(two_seeds):
         check_variant(r, "sa", f"{BASE}-seed2")
     m = load_method(r, "sa", f"{BASE}-seed1", "cpu")
     assert (m.variant, m.pred_method) == (f"{BASE}-seed1", "joint")
+
+
+def test_calibrate_refuses_the_splits_each_joint_seed_trained_on(two_seeds):
+    from satp.eval.calibrate import check_calib_split, trainer_splits
+
+    root, _, _ = two_seeds
+    r = root / "run"
+    assert {k: v for k, v in trainer_splits(r).items() if k.startswith("joint")} == {
+        "joint-seed0": ("train", "val"), "joint-seed1": ("train", "val")}
+    with pytest.raises(ValueError, match=r"split 'val' was used to train or select predictor, joint-seed0, joint-seed1 "):
+        check_calib_split(r, "val")
+    check_calib_split(r, "calib")
