@@ -49,7 +49,7 @@ from satp.eval import metrics as M
 from satp.console import progress
 from satp.commit import Commit, settle
 from satp.io import file_hash, make_manifest, manifest_matches, write_json, write_parquet
-from satp.contracts.methods import METHOD_ORDER, SA, SA_DEFAULT, SA_JOINT, TABLE_II, TABLE_III  # noqa: F401
+from satp.contracts.methods import METHOD_ORDER, SA, SA_DEFAULT, SA_JOINT, TABLE_II, TABLE_III, split_seed  # noqa: F401
 from satp.contracts.schemas import load as load_schema
 from satp.contracts.paths import run_data_dir
 from satp.eval import test_sets as TS
@@ -64,6 +64,8 @@ def tables_for(method: str, variant: str) -> list[str]:
     """The ADE/FDE tables (of I-IV) that a (method, variant) belongs to, for agent_group 'all'."""
     if method != SA:
         return ["I"]
+    if split_seed(variant)[0] == SA_JOINT:  # the single-stage model, one seed of it too: Table IV
+        return ["IV"]
     out = []
     if variant == SA_DEFAULT:
         out.append("I")
@@ -300,6 +302,20 @@ def _label(method: str, variant: str) -> str:
     if variant == "default" or (method == SA and variant == SA_DEFAULT):
         return method
     return f"{method}[{variant}]"
+
+
+def seeds_line(metrics_df: pl.DataFrame) -> str:
+    """How many seeds the metrics rest on, one line for the terminal: every method with one seed (the demo), or
+    the methods with several (variants named ``...-seed<k>`` / ``seed<k>``, :func:`split_seed`) and their count."""
+    seeds: dict[tuple[str, str], set] = {}
+    for m, v in metrics_df.select("method", "variant").unique().iter_rows():
+        base, seed = split_seed(v)
+        seeds.setdefault((m, base), set()).add(seed)
+    multi = sorted((k, len(s)) for k, s in seeds.items() if len(s) > 1)
+    if not multi:
+        return ("seeds: one seed for every method (no spread: an order between two methods may flip with the "
+                "seed or the CPU)")
+    return "seeds: " + ", ".join(f"{_label(*k)} {n}" for k, n in multi) + "; every other method one seed"
 
 
 def headline(metrics_df: pl.DataFrame) -> str:
