@@ -13,7 +13,9 @@ import numpy as np
 import polars as pl
 
 from satp.contracts import schemas
+from satp.contracts.agents import RAW_TO_TYPE, TYPE_TO_GROUP
 from satp.data.ingest.base import (
+    STRUCTURE,
     apply_rejects,
     count_empty,
     count_repairs,
@@ -80,6 +82,9 @@ def canonical_tracks(df: pl.DataFrame, rep: FileReport, location: str, heading_c
     the tracks schema's non-partition columns, tracks in order of their
     first row in the file, frames ascending within a track.
     """
+    clean = clean_tracks(df, rep, location, heading_cols)
+    if clean is not None:
+        return clean
     present = set(df.columns)
     df = ensure_columns(df, {**BASE_DTYPES, **{c: F64 for c in heading_cols}})
     df = apply_rejects(df, rep, [
@@ -123,6 +128,86 @@ def canonical_tracks(df: pl.DataFrame, rep: FileReport, location: str, heading_c
         out = out.with_row_index("__row").sort([first, pl.col("frame")]).drop("__row")
     rep.rows_written = out.height
     rep.output_rows = out.height
+    return out
+
+
+def clean_tracks(df: pl.DataFrame, rep: FileReport, location: str, heading_cols: list[str]) -> pl.DataFrame | None:
+    """:func:`canonical_tracks` of a file that needs no rejection and no repair, or None (then the general path runs).
+
+    The usual file: every row complete and typed at the first read, no null where a rule rejects or
+    repairs it, every value inside the bounds, every label a known type as written, each track's rows
+    together with frames ascending, every timestamp on the file's own time line and rising. Decided per
+    column, not per row and rule: null counts (kept by polars), one finiteness test and the extremes of
+    each numeric column (numpy), the track-id rules on the first row of each run of equal ids (every
+    row of a run holds the same id), the labels on their few distinct values, the timestamp rules as in
+    :func:`reject_timestamps`. The speed rule holds for every row when it holds for the largest |vx| and
+    |vy| together (the rounded square, sum and root are monotonic), else it is computed per row. A
+    file that passes gets the same table and report as the general path would give it.
+    """
+    n = df.height
+    present = set(df.columns)
+    if n < 2 or "agent_type" not in present or (heading_cols and heading_cols[0] not in present):
+        return None
+    if df[STRUCTURE].null_count() != n or any(df[c].any() for c in df.columns if c.startswith("__invalid_")):
+        return None  # a row short of fields / blank, or a cell that did not parse
+    need = ["track_id", "frame_id", "timestamp_ms", "agent_type", "x", "y", *[c for c in NULLABLE if c in present]]
+    if any(df[c].null_count() for c in need + heading_cols[:1]):
+        return None
+    b = bounds(rep.dataset)
+    arr = {c: df[c].to_numpy() for c in ["timestamp_ms", "x", "y", *NULLABLE, *heading_cols, *ACCEL_DTYPES]
+           if c in present}
+    for c in ["timestamp_ms", "x", "y", *NULLABLE, *heading_cols]:  # NaN / inf: rejected or set to null
+        if c in arr and not np.isfinite(arr[c]).all():  # (a fallback heading's nulls are NaN: not clean either)
+            return None
+    frame = df["frame_id"].to_numpy()
+    if frame.min() < -b.frame_max or frame.max() > b.frame_max or max(np.abs(arr["x"]).max(), np.abs(arr["y"]).max()) > b.xy_max_m:
+        return None
+    vmax = [np.abs(arr[c]).max() if c in arr else 0.0 for c in ("vx", "vy")]
+    if max(vmax) > b.speed_max_mps:
+        return None
+    if np.sqrt(vmax[0] * vmax[0] + vmax[1] * vmax[1]) > b.speed_max_mps:
+        vx, vy = (arr.get(c, np.zeros(n)) for c in ("vx", "vy"))
+        if (np.sqrt(vx * vx + vy * vy) > b.speed_max_mps).any():
+            return None
+    for c in ACCEL_DTYPES:
+        if c in arr and (np.abs(arr[c][np.isfinite(arr[c])]) > b.accel_max_mps2).any():
+            return None
+    for c, lim in (("length", b.length_max_m), ("width", b.width_max_m)):
+        if c in arr and (arr[c].min() <= 0 or arr[c].max() > lim):
+            return None
+    run = df["track_id"].rle_id().to_numpy()  # no null ids here: the runs of equal ids
+    start = np.flatnonzero(np.r_[True, run[1:] != run[:-1]])
+    odd = [v for v in df["track_id"].gather(start).to_list() if not (v[:1].isascii() and v[:1].isalnum())]
+    if (odd and not pl.Series(odd, dtype=STR).str.contains(r"\S").all()) or not _in_track_order(df, start):
+        return None  # an id of spaces only; a track in two runs or frames not ascending (maybe duplicates)
+    labels = df["agent_type"].unique().to_list()
+    if any(RAW_TO_TYPE.get(lab, "unknown") == "unknown" for lab in labels):
+        return None  # unknown, or known only once folded: a repair
+    step, offset, source, (f, ts, start) = _clock(df, b.step_ms, start)
+    off = np.abs(ts - (offset + f * step)) > b.step_tol * step
+    if off.any() or _not_monotonic(ts, off, start).any():
+        return None
+    rep.nominal_step_ms, rep.step_ms, rep.step_source = b.step_ms, step, source
+    typ = {lab: RAW_TO_TYPE[lab] for lab in labels}
+    grp = {k: TYPE_TO_GROUP[v] for k, v in typ.items()}
+    if len(labels) == 1:  # one label in the file: constant columns
+        types = [pl.lit(typ[labels[0]]), pl.lit(labels[0]), pl.lit(grp[labels[0]])]
+    else:
+        types = [pl.col("agent_type").replace_strict(typ, return_dtype=STR), pl.col("agent_type"),
+                 pl.col("agent_type").replace_strict(grp, return_dtype=STR)]
+    heading = pl.col(heading_cols[0]) if heading_cols else pl.lit(None, F64)
+    out = df.select(
+        pl.lit(location).alias("location"), "track_id",
+        *[e.alias(c) for e, c in zip(types, ["agent_type", "raw_agent_type", "agent_group"])],
+        pl.col("frame_id").alias("frame"), (pl.col("timestamp_ms") / 1000.0).alias("t"), "x", "y",
+        *[pl.col(c) if c in present else pl.lit(None, F64).alias(c) for c in ("vx", "vy")],
+        heading.alias("heading"),
+        *[pl.col(c) if c in present else pl.lit(None, F64).alias(c) for c in ("length", "width")],
+    )
+    want = schemas.load("tracks").polars_schema(exclude_partitions=True)
+    if list(out.schema.items()) != list(want.items()):  # the columns above are the schema's, in its order and types: no cast needed
+        out = schemas.load("tracks").conform(out, exclude_partitions=True)
+    rep.rows_written = rep.output_rows = n
     return out
 
 
