@@ -111,6 +111,7 @@ from __future__ import annotations
 
 import abc
 import codecs
+import mmap
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
@@ -464,6 +465,15 @@ def diagnose(path: Path, header: list[str], err: Exception | None = None) -> Non
                           f"has {n}{more}{why}")
 
 
+def _has_quote(path: Path) -> bool:
+    """Whether ``path`` holds a quote character anywhere (one memchr over the mapped file)."""
+    with open(path, "rb") as fh:
+        if fh.seek(0, 2) == 0:
+            return False
+        with mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as m:
+            return m.find(b'"') >= 0
+
+
 def structure(path: Path, raw: pl.DataFrame, header: list[str]) -> tuple[np.ndarray | None, pl.Series | None]:
     """Physical line numbers and structure reject reasons of ``raw``'s rows, or (None, None) when trivial.
 
@@ -476,7 +486,7 @@ def structure(path: Path, raw: pl.DataFrame, header: list[str]) -> tuple[np.ndar
     """
     strs = [c for c, t in raw.schema.items() if t == pl.String]
     probe = [pl.col(header[-1]).is_null().any().alias("short")]
-    if strs:
+    if strs and _has_quote(path):  # only a quoted field can hold a newline
         probe.append(pl.any_horizontal([pl.col(c).str.contains("\n", literal=True).any() for c in strs]).alias("nl"))
     if not any(raw.select(probe).row(0)):
         return None, None

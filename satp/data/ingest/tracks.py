@@ -255,11 +255,12 @@ def _half_track_pairs(start: np.ndarray, rows: int) -> tuple[np.ndarray, np.ndar
     """Row indices (a, b) of the pairs half a track apart: row i and row i + n // 2 of each track of n >= 2
     rows, the tracks contiguous, starting at the rows ``start`` (of ``rows``)."""
     n = np.diff(np.append(start, rows))
-    track = np.repeat(np.arange(start.size), n)
-    lag = (n // 2)[track]
-    i = np.arange(rows) - start[track]
-    a = np.flatnonzero((lag > 0) & (i + lag < n[track]))
-    return a, a + lag[a]
+    lag = n // 2
+    cnt = n - lag  # rows i of a track with i + lag < n ...
+    cnt[lag == 0] = 0  # ... of the tracks of >= 2 rows
+    first = np.repeat(start - (np.cumsum(cnt) - cnt), cnt)  # ragged arange: start[k] + 0 .. cnt[k] - 1
+    a = np.arange(cnt.sum()) + first
+    return a, a + np.repeat(lag, cnt)
 
 
 def _track_starts(df: pl.DataFrame) -> np.ndarray:
