@@ -9,10 +9,14 @@ times interleaved (medians):
 (a) ``satp.data.ingest.ingest_interaction`` of the folder (every check, repair, report, commit),
 (b) the bare read: ``pl.read_csv(f)`` of every file (the same 68 CSVs, nothing written),
 (c) the bare conversion: ``pl.scan_csv(f).sink_parquet(...)`` of every file,
+(e) the floor: what no ingest can skip, without a single check: the SHA-256 of every file (the manifest's),
+    the typed read (track ids as strings, as satp reads them) and satp's Parquet write of what was read
+    (:func:`satp.io.write_parquet`, LZ4, dictionary strings, statistics: the settings of the ingest's partitions),
 (d) once, after (a): ``resample`` (2 Hz) + ``build_windows`` (stride 1, 40 slots: the science run's
     windows, pipeline/interaction_gl.toml) of what (a) wrote, for their peak RSS (target: < 4 GB).
 
-Prints rows/s of each, the ratios a/b and a/c (target a/b <= 2), the CPU seconds and the peak RSS.
+Prints first the headline, satp ingest / bare read in wall time and in CPU seconds (target <= 2x, both), then
+rows/s of each, the ratios a/c and e/b, the CPU seconds, the peak RSS and the load average before and after.
 The machine is shared: only the ratios of one run mean anything; satp's ingest works on two records
 at once (threads), the bare read is one thread, so on a machine with idle cores the wall ratio is
 below the CPU ratio and on a saturated one it moves towards it. Exits 0 with one line when the data
@@ -24,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -40,6 +45,14 @@ CHILD = {
     "b_polars_read": ("import polars as pl", "for f in FILES: pl.read_csv(f)"),
     "c_polars_parquet": ("import polars as pl",
                          "for i, f in enumerate(FILES): pl.scan_csv(f).sink_parquet(OUT + f'/{i}.parquet')"),
+    "e_floor": ("import polars as pl\nfrom satp.io import file_hash, write_parquet\n"
+                "from satp.data.ingest.stage import COMPRESSION\n"
+                "from satp.data.ingest.tracks import BASE_DTYPES\nTYPES = {**BASE_DTYPES, 'psi_rad': pl.Float64}",
+                "for i, f in enumerate(FILES):\n"
+                "    file_hash(f)\n"
+                "    df = pl.read_csv(f, glob=False, infer_schema=False, schema_overrides=TYPES)\n"
+                "    write_parquet(df.to_arrow(), OUT + f'/{i}.parquet', compression=COMPRESSION,\n"
+                "                  use_dictionary=[c for c, t in df.schema.items() if t == pl.String])"),
     "d_resample_windows": ("from satp.data.resample import resample\nfrom satp.data.windows import build_windows",
                            "resample(OUT + '/data', hz=2.0, max_gap=0.5, force=True)\n"
                            "build_windows(OUT + '/data', stride=1, max_agents=40, force=True,\n"
@@ -83,7 +96,8 @@ def main() -> None:
 
     rows = sum(pl.scan_csv(f).select(pl.len()).collect().item() for f in files)
     mb = sum(Path(f).stat().st_size for f in files) / 1e6
-    res: dict[str, list[dict]] = {k: [] for k in ("a_satp_ingest", "b_polars_read", "c_polars_parquet")}
+    load0 = os.getloadavg()
+    res: dict[str, list[dict]] = {k: [] for k in ("a_satp_ingest", "b_polars_read", "c_polars_parquet", "e_floor")}
     with tempfile.TemporaryDirectory() as td:
         for i in range(args.repeats):
             for name in res:  # interleaved: a load change hits every method alike
@@ -91,15 +105,22 @@ def main() -> None:
         med = {k: statistics.median(r["s"] for r in v) for k, v in res.items()}
         cpu = {k: statistics.median(r["cpu_s"] for r in v) for k, v in res.items()}
         rss = {k: max(r["maxrss_mb"] for r in v) for k, v in res.items()}
-        print(f"{len(files)} files, {rows:,} rows, {mb:.0f} MB CSV; medians of {args.repeats} interleaved repeats")
+        load1 = os.getloadavg()
+        wall = med["a_satp_ingest"] / med["b_polars_read"]
+        cpur = cpu["a_satp_ingest"] / cpu["b_polars_read"]
+        print(f"satp ingest / bare polars read: {wall:.2f}x wall, {cpur:.2f}x CPU (target <= 2x both; "
+              f"{med['a_satp_ingest']:.2f} s / {cpu['a_satp_ingest']:.2f} CPU s against "
+              f"{med['b_polars_read']:.2f} s / {cpu['b_polars_read']:.2f} CPU s)")
+        print(f"{len(files)} files, {rows:,} rows, {mb:.0f} MB CSV; medians of {args.repeats} interleaved repeats; "
+              f"load average {load0[0]:.2f} before, {load1[0]:.2f} after")
         for k in res:
             print(f"  {k:18s} {med[k]:7.2f} s  {rows / med[k]:12,.0f} rows/s  CPU {cpu[k]:6.2f} s  "
                   f"peak RSS {rss[k]:7.0f} MB")
-        print(f"  ratio satp ingest / bare polars read:     {med['a_satp_ingest'] / med['b_polars_read']:.2f}x "
-              "(target <= 2x)")
-        print(f"  ratio satp ingest / polars CSV->Parquet:  {med['a_satp_ingest'] / med['c_polars_parquet']:.2f}x")
-        print(f"  CPU seconds, satp ingest / bare read:     {cpu['a_satp_ingest'] / cpu['b_polars_read']:.2f}x "
-              "(all threads; what a loaded machine's wall ratio tends to)")
+        print(f"  ratio satp ingest / polars CSV->Parquet:  {med['a_satp_ingest'] / med['c_polars_parquet']:.2f}x wall, "
+              f"{cpu['a_satp_ingest'] / cpu['c_polars_parquet']:.2f}x CPU")
+        print(f"  floor (hash + read + write, no checks) / bare read: {med['e_floor'] / med['b_polars_read']:.2f}x wall, "
+              f"{cpu['e_floor'] / cpu['b_polars_read']:.2f}x CPU; satp ingest / floor: "
+              f"{med['a_satp_ingest'] / med['e_floor']:.2f}x wall, {cpu['a_satp_ingest'] / cpu['e_floor']:.2f}x CPU")
         if not args.no_windows:
             d = run_child("d_resample_windows", args.raw, Path(td) / "a_satp_ingest_0", files)
             print(f"  d_resample_windows {d['s']:7.2f} s  peak RSS {d['maxrss_mb']:7.0f} MB (target < 4096 MB)")
