@@ -241,13 +241,18 @@ def read_csv_checked(
     rep.extra_columns = [c for c in header if c not in known]
     cols = [c for c in dtypes if c in header]
     _sniff(path, rep)
-    if raw is not None:
-        df = raw.select(cols).with_columns([pl.lit(False).alias(f"__invalid_{c}") for c in cols])
-    else:  # a cell that does not parse, or the file's structure: say where, else read leniently
+    typed = raw is not None
+    if not typed:  # a cell that does not parse, or the file's structure: say where, else read leniently
         diagnose(path, header, err)
         raw = _read_strings(path)
-        df = _cast_lenient(raw, cols, dtypes)
     lines, reasons = structure(path, raw, header)
+    if typed and lines is None:  # the usual file: one select (line numbers, columns, no invalid cell, no fault)
+        df = raw.select(pl.int_range(2, raw.height + 2, dtype=pl.UInt32).alias(LINE), *cols,
+                        *[pl.lit(False).alias(f"__invalid_{c}") for c in cols], pl.lit(None, pl.String).alias(STRUCTURE))
+        rep.rows_read = df.height
+        return df
+    df = raw.select(cols).with_columns([pl.lit(False).alias(f"__invalid_{c}") for c in cols]) if typed \
+        else _cast_lenient(raw, cols, dtypes)
     del raw
     df = df.select(cols + [f"__invalid_{c}" for c in cols])
     if lines is None:

@@ -177,15 +177,18 @@ def clean_tracks(df: pl.DataFrame, rep: FileReport, location: str, heading_cols:
             return None
     run = df["track_id"].rle_id().to_numpy()  # no null ids here: the runs of equal ids
     start = np.flatnonzero(np.r_[True, run[1:] != run[:-1]])
-    odd = [v for v in df["track_id"].gather(start).to_list() if not (v[:1].isascii() and v[:1].isalnum())]
-    if (odd and not pl.Series(odd, dtype=STR).str.contains(r"\S").all()) or not _in_track_order(df, start):
+    blank = df["track_id"].gather(start).str.strip_chars().str.len_bytes().min() == 0  # \s = White_Space
+    if blank or not _in_track_order(df, start):
         return None  # an id of spaces only; a track in two runs or frames not ascending (maybe duplicates)
     labels = df["agent_type"].unique().to_list()
     if any(RAW_TO_TYPE.get(lab, "unknown") == "unknown" for lab in labels):
         return None  # unknown, or known only once folded: a repair
     step, offset, source, (f, ts, start) = _clock(df, b.step_ms, start)
-    off = np.abs(ts - (offset + f * step)) > b.step_tol * step
-    if off.any() or _not_monotonic(ts, off, start).any():
+    if (np.abs(ts - (offset + f * step)) > b.step_tol * step).any():
+        return None  # a timestamp off the file's time line
+    back = ts[1:] <= ts[:-1]  # every row on the line: the monotonic rule is one comparison per row
+    back[start[1:] - 1] = False  # (:func:`_not_monotonic`'s first test)
+    if back.any():
         return None
     rep.nominal_step_ms, rep.step_ms, rep.step_source = b.step_ms, step, source
     typ = {lab: RAW_TO_TYPE[lab] for lab in labels}
