@@ -139,3 +139,23 @@ def test_clean_path_sind(tmp_path, monkeypatch, veh_rows, fast):
     assert sorted(taken) == sorted([fast, True])  # vehicles (a heading from yaw_rad is a repair), then pedestrians
     assert got[0].sort("track_id", "frame").equals(want[0].sort("track_id", "frame"))
     assert got[1:] == want[1:]
+
+
+def test_time_line_drops_pairs_whose_frames_do_not_rise():
+    """:func:`~satp.data.ingest.tracks.time_line` on a track whose frames run backwards while its time runs
+    forwards: its half-track pairs (slope -100) are left out of the median (else it would be 0 and the nominal
+    step would be used); the other track gives 100 ms, offset 0."""
+    df = pl.DataFrame({"track_id": ["a"] * 4 + ["b"] * 4, "frame_id": [0, 1, 2, 3, 3, 2, 1, 0],
+                       "timestamp_ms": [0.0, 100.0, 200.0, 300.0, 0.0, 100.0, 200.0, 300.0]})
+    assert tracks.time_line(df, 90.0) == (100.0, 0.0, "data")
+    # the backward track alone: no pair of rising frames, so the nominal step and the median offset
+    assert tracks.time_line(df.filter(pl.col("track_id") == "b"), 90.0) == (90.0, 15.0, "nominal")
+
+
+def test_time_line_fits_only_the_rows_near_the_line():
+    """Rows 40 ms off the line (more than a quarter step) stay out of the least-squares refinement: the two
+    tracks on the line give offset 0 (with the third track's rows in the fit it would be 13.3 ms)."""
+    f = [0, 1, 2, 3]
+    df = pl.DataFrame({"track_id": ["a"] * 4 + ["b"] * 4 + ["c"] * 4, "frame_id": f * 3,
+                       "timestamp_ms": [100.0 * x for x in f] * 2 + [100.0 * x + 40 for x in f]})
+    assert tracks.time_line(df, 90.0) == (100.0, 0.0, "data")

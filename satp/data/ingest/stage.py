@@ -36,8 +36,6 @@ Tested per fault point with real subprocesses in ``tests/data/test_ingest_commit
 
 from __future__ import annotations
 
-import inspect
-import json
 import shutil
 import uuid
 from functools import lru_cache
@@ -52,7 +50,7 @@ from satp.commit import journal_path as commit_journal
 from satp.commit import recover as commit_recover
 from satp.commit import settle as commit_settle
 from satp.contracts import schemas
-from satp.io import atomic_path, read_json, write_json, write_parquet
+from satp.io import read_json, write_json, write_parquet
 from satp.contracts.tables import partition_path
 
 TABLES = ("tracks", "vehicle_meta", "ped_meta", "traffic_lights", "recording_meta")
@@ -117,38 +115,12 @@ def write_partition(root: Path, dataset: str, table: str, record: str, df: pl.Da
     :meth:`Stage.write`, and a worker process of a parallel ingest (:mod:`satp.parallel`; the
     parent collects the returned paths in record order).
     """
-    path = partition_path(Path(root) / table, dataset=dataset, record=record)
-    meta = {"satp_table": table, **metadata}
-    if _POLARS_WRITER and list(df.schema.items()) == list(_polars_schema(table).items()):
-        _write_polars(df, path, _arrow_schema(table), meta)
-        return str(path.relative_to(root))
     arrow = to_arrow(df, _arrow_schema(table))
+    path = partition_path(Path(root) / table, dataset=dataset, record=record)
     strings = [f.name for f in arrow.schema if pa.types.is_large_string(f.type) or pa.types.is_string(f.type)]
-    write_parquet(arrow, path, metadata=meta, use_dictionary=strings, compression=COMPRESSION)
+    write_parquet(arrow, path, metadata={"satp_table": table, **metadata}, use_dictionary=strings,
+                  compression=COMPRESSION)
     return str(path.relative_to(root))
-
-
-#: polars writes the partition itself (no Arrow copy of the frame first: about 0.1 CPU s less for the 68
-#: INTERACTION recordings) where its ``write_parquet`` takes an Arrow schema and key-value metadata (polars
-#: >= 1.2x); the file then reads back as :func:`satp.io.write_parquet`'s would (the same Arrow schema, the same
-#: metadata, values and row order). Otherwise, and for a frame whose types are not the table's, pyarrow writes it.
-_POLARS_WRITER = {"arrow_schema", "metadata"} <= set(inspect.signature(pl.DataFrame.write_parquet).parameters)
-
-
-@lru_cache(maxsize=None)
-def _polars_schema(table: str) -> dict[str, pl.DataType]:
-    return schemas.load(table).polars_schema(exclude_partitions=True)
-
-
-def _write_polars(df: pl.DataFrame, path: Path, schema: pa.Schema, metadata: dict[str, Any]) -> None:
-    """``df`` (the table's polars types) as Parquet at ``path``, atomically, with ``schema`` as its Arrow
-    schema and ``metadata`` JSON-encoded as in :func:`satp.io.write_parquet` (deterministic: same frame, same
-    bytes)."""
-    meta = {k.decode(): v.decode() for k, v in (schema.metadata or {}).items()}
-    meta.update({k: json.dumps(v, sort_keys=True, default=str) for k, v in metadata.items()})
-    with atomic_path(path) as tmp:
-        df.write_parquet(tmp, compression=COMPRESSION, statistics=True, metadata=meta,
-                         arrow_schema=schema.with_metadata(meta))
 
 
 class Stage:

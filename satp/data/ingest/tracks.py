@@ -180,7 +180,8 @@ def clean_tracks(df: pl.DataFrame, rep: FileReport, location: str, heading_cols:
     blank = df["track_id"].gather(start).str.strip_chars().str.len_bytes().min() == 0  # \s = White_Space
     if blank or not _in_track_order(df, start):
         return None  # an id of spaces only; a track in two runs or frames not ascending (maybe duplicates)
-    labels = df["agent_type"].unique().to_list()
+    first = df["agent_type"][0]  # one label in the whole file (the usual case): one comparison per row, no hashing
+    labels = [first] if (df["agent_type"] == first).all() else df["agent_type"].unique().to_list()
     if any(RAW_TO_TYPE.get(lab, "unknown") == "unknown" for lab in labels):
         return None  # unknown, or known only once folded: a repair
     step, offset, source, (f, ts, start) = _clock(df, b.step_ms, start)
@@ -238,15 +239,18 @@ def _clock(df: pl.DataFrame, nominal_ms: float, start: np.ndarray | None = None)
     ts = df["timestamp_ms"].to_numpy()
     arrays = (f, ts, start)
     a, b = _half_track_pairs(start, df.height)
-    a, b = a[f[b] > f[a]], b[f[b] > f[a]]
-    slopes = (ts[b] - ts[a]) / (f[b] - f[a])
+    fa, fb = f[a], f[b]
+    up = fb > fa
+    if not up.all():  # (the usual file: frames rise within every track, every pair is kept)
+        a, b, fa, fb = a[up], b[up], fa[up], fb[up]
+    slopes = (ts[b] - ts[a]) / (fb - fa)
     step = float(pl.Series(slopes).median()) if slopes.size else float("nan")
     if not (0.5 * nominal_ms <= step <= 2.0 * nominal_ms):
         return nominal_ms, float(pl.Series(ts - f * nominal_ms).median()), "nominal", arrays
     offset = float(pl.Series(ts - f * step).median())
     near = np.abs(ts - (offset + f * step)) <= 0.25 * step
-    if near.sum() >= 2 and f[near].min() < f[near].max():
-        fx, ty = f[near], ts[near]
+    fx, ty = (f, ts) if near.all() else (f[near], ts[near])  # (the usual file: every row near the line)
+    if fx.size >= 2 and fx.min() < fx.max():
         fm, tm = fx.mean(), ty.mean()
         k = float(((fx - fm) * (ty - tm)).sum() / ((fx - fm) ** 2).sum())
         if 0.5 * nominal_ms <= k <= 2.0 * nominal_ms:
