@@ -111,6 +111,7 @@ from __future__ import annotations
 
 import abc
 import codecs
+import mmap
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
@@ -240,13 +241,18 @@ def read_csv_checked(
     rep.extra_columns = [c for c in header if c not in known]
     cols = [c for c in dtypes if c in header]
     _sniff(path, rep)
-    if raw is not None:
-        df = raw.select(cols).with_columns([pl.lit(False).alias(f"__invalid_{c}") for c in cols])
-    else:  # a cell that does not parse, or the file's structure: say where, else read leniently
+    typed = raw is not None
+    if not typed:  # a cell that does not parse, or the file's structure: say where, else read leniently
         diagnose(path, header, err)
         raw = _read_strings(path)
-        df = _cast_lenient(raw, cols, dtypes)
     lines, reasons = structure(path, raw, header)
+    if typed and lines is None:  # the usual file: one select (line numbers, columns, no invalid cell, no fault)
+        df = raw.select(pl.int_range(2, raw.height + 2, dtype=pl.UInt32).alias(LINE), *cols,
+                        *[pl.lit(False).alias(f"__invalid_{c}") for c in cols], pl.lit(None, pl.String).alias(STRUCTURE))
+        rep.rows_read = df.height
+        return df
+    df = raw.select(cols).with_columns([pl.lit(False).alias(f"__invalid_{c}") for c in cols]) if typed \
+        else _cast_lenient(raw, cols, dtypes)
     del raw
     df = df.select(cols + [f"__invalid_{c}" for c in cols])
     if lines is None:
@@ -464,6 +470,15 @@ def diagnose(path: Path, header: list[str], err: Exception | None = None) -> Non
                           f"has {n}{more}{why}")
 
 
+def _has_quote(path: Path) -> bool:
+    """Whether ``path`` holds a quote character anywhere (one memchr over the mapped file)."""
+    with open(path, "rb") as fh:
+        if fh.seek(0, 2) == 0:
+            return False
+        with mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as m:
+            return m.find(b'"') >= 0
+
+
 def structure(path: Path, raw: pl.DataFrame, header: list[str]) -> tuple[np.ndarray | None, pl.Series | None]:
     """Physical line numbers and structure reject reasons of ``raw``'s rows, or (None, None) when trivial.
 
@@ -476,7 +491,7 @@ def structure(path: Path, raw: pl.DataFrame, header: list[str]) -> tuple[np.ndar
     """
     strs = [c for c, t in raw.schema.items() if t == pl.String]
     probe = [pl.col(header[-1]).is_null().any().alias("short")]
-    if strs:
+    if strs and _has_quote(path):  # only a quoted field can hold a newline
         probe.append(pl.any_horizontal([pl.col(c).str.contains("\n", literal=True).any() for c in strs]).alias("nl"))
     if not any(raw.select(probe).row(0)):
         return None, None
