@@ -29,7 +29,7 @@ import numpy as np
 import polars as pl
 import torch
 
-from satp.commit import Commit
+from satp.commit import Commit, settle
 from satp.contracts.layout import DataLayout, RunLayout
 from satp.console import progress
 from satp.contracts.cache_store import CACHE_ARRAYS, FUT_MASK, write_cache
@@ -172,6 +172,8 @@ def build_cache_for(run_dir: str | Path, data_dir: str | Path, out_run_dir: str 
     DATA_DIR and out_run_dir = run_dir); nothing in ``run_dir`` is written. Same return value.
     """
     run_dir, out_run_dir = Path(run_dir), Path(out_run_dir)
+    if out_run_dir.is_dir():  # a commit a killed writer left half done is finished before the manifest says "skip"
+        settle(out_run_dir)
     windows = DataLayout(data_dir).windows
     adapter, pmeta = load_predictor(run_dir, device)
     predictor = frozen_predictor(adapter)  # the online API's path: one function, batch and online

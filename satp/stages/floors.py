@@ -58,7 +58,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from satp.commit import Commit
+from satp.commit import Commit, settle
 from satp.contracts.layout import RunLayout
 from satp.contracts.agents import AGENT_GROUPS
 from satp.contracts.cache_store import CacheStore
@@ -259,6 +259,7 @@ def run_floors(run_dir: str | Path, methods: list[str] | tuple[str, ...] = FLOOR
     bad = sorted(set(methods) - set(FLOORS))
     if bad:
         raise ValueError(f"unknown floor(s) {bad}; expected some of {list(FLOORS)}")
+    settle(run_dir)  # a commit a killed writer left half done is finished before its manifest says "skip"
     store = CacheStore(RunLayout(run_dir).cache)
     windows = WindowStore(run_data_dir(run_dir) / "windows")
     mpath = RunLayout(run_dir).floors_manifest
