@@ -15,7 +15,6 @@ import hashlib
 import json
 import os
 import re
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -94,10 +93,10 @@ def slug(step: str) -> str:
 
 
 def kill_each(groups: list[dict], preload: list[str], timeout_s: float = 300) -> None:
-    """Kill each group's writer at every one of its steps (:mod:`tests._kill_driver`: ``{"stage", "work",
-    "steps", "dests", "argv" | "call" + "kwargs"}``; ``work`` a copy of the old state, gone afterwards, ``dests[i]``
-    what the kill at ``steps[i]`` left), in one driver process with a clean environment; assert that every
-    writer reached its commit and every kill died by SIGKILL."""
+    """Kill each group's writer at every one of its steps (:mod:`tests._kill_driver`: ``{"stage", "old", "work",
+    "steps", "dests", "argv" | "call" + "kwargs"}``; ``work`` where the writer runs over a copy of ``old``,
+    ``dests[i]`` what the kill at ``steps[i]`` left), in one driver process with a clean environment; assert
+    that every writer reached its commit, every kill died by SIGKILL and every rerun ended well."""
     spec = Path(groups[0]["work"]).parent / f"kill-spec-{os.getpid()}.json"
     spec.write_text(json.dumps({"preload": preload, "groups": groups, "timeout_s": timeout_s}))
     proc = subprocess.run([sys.executable, "-m", "tests._kill_driver", str(spec)], cwd=ROOT, env=CLEAN_ENV,
@@ -107,16 +106,29 @@ def kill_each(groups: list[dict], preload: list[str], timeout_s: float = 300) ->
     res = json.loads(proc.stdout.strip().splitlines()[-1])
     bad = [f"{w['stage']} writer: rc {w['rc']}\n{w['log']}" for w in res["writers"] if w["rc"] != 0]
     bad += [f"{r['kill']}: rc {r['rc']}\n{r['log']}" for r in res["kills"] if r["rc"] != -9]
-    assert not bad, "not killed at the fault point:\n" + "\n".join(bad)
-    want = [f"{g['stage']}.commit:{s}" for g in groups for s in g["steps"]]
-    assert [r["kill"] for r in res["kills"]] == want
+    bad += [f"{r['kill']}: rc {r['rc']}\n{r['log']}" for r in res["reruns"] if r["rc"] != 0]
+    assert not bad, "not killed at the fault point, or a rerun failed:\n" + "\n".join(bad)
+    assert [r["kill"] for r in res["kills"]] == [f"{g['stage']}.commit:{s}" for g in groups for s in g["steps"]]
+    assert len(res["reruns"]) == sum(len(g.get("reruns", ())) + len(g.get("reruns_whole", ())) for g in groups)
 
 
 def group(stage: str, old: Path, root: Path, steps: list[str], writer: dict) -> tuple[dict, dict[str, Path]]:
     """The driver's group killing ``stage``'s writer over a copy of ``old`` at each of ``steps``, and where
     each kill's folder will be (``root/<step>``)."""
-    work = root / "work"
-    shutil.copytree(old, work, symlinks=True)
+    root.mkdir(parents=True, exist_ok=True)
     dests = {step: root / slug(step) for step in steps}
-    return {"stage": stage, "work": str(work), "steps": steps, "dests": [str(dests[s]) for s in steps],
-            **writer}, dests
+    return {"stage": stage, "old": str(old), "work": str(root / "work"), "steps": steps,
+            "dests": [str(dests[s]) for s in steps], **writer}, dests
+
+
+def rerun_group(g: dict, cases: dict[str, Path], whole: bool) -> dict[str, Path]:
+    """Add the driver's reruns to group ``g``: per step, the folder the writer run again over a copy of what the
+    kill left ends in (``<step>-rerun``; the driver copies it there first). ``whole``: the whole writer in a
+    fresh child; else forked at the commit's constructor (:mod:`tests._kill_driver` step 3: a writer that
+    reads nothing of its folder before its commit and writes plain files after it)."""
+    again = {step: case.with_name(f"{case.name}-rerun") for step, case in cases.items()}
+    if whole:
+        g["reruns_whole"] = [str(p) for p in again.values()]
+        return again
+    g.update(rerun_work=g["work"], reruns=[str(p) for p in again.values()])
+    return again

@@ -3,16 +3,30 @@ imports and the writer's work before its commit once.
 
 ``python -m tests._kill_driver SPEC.json`` (a clean environment; :func:`tests._commit_kill.kill_each` starts it)
 imports the modules SPEC names (``preload``; nothing is computed in this process, so no thread pool exists
-yet), then for each group (one writer, ``{"stage", "work", "steps", "dests", "argv" | "call" + "kwargs"}``):
+yet), then for each group (one writer, ``{"stage", "old", "work", "steps", "dests", "argv" | "call" +
+"kwargs"}``, optionally ``"rerun_work"`` and ``"reruns"`` or ``"reruns_whole"``):
 
-1. forks a process W that works in ``work`` (a copy of the older committed state) and runs the writer: the
+1. copies ``old`` (the older committed state) to ``work``, forks a process W that works there and runs the
+   writer: the
    ``satp`` command line (``argv``: what ``python -m satp ARGV`` runs, :func:`satp.cli.main`) or a function
    (``call``: ``"module:function"`` with ``kwargs``; both name paths relative to ``work``);
 2. when W reaches ``<stage>.commit:staged`` (everything staged, nothing changed yet: the point every kill of
    the commit passes), it copies ``work`` aside and, per step, forks a child that sets
    ``SATP_KILL_AT=<stage>.commit:<step>`` and goes on with the commit, so it dies by the real SIGKILL of
    :func:`satp.faults.point` there (or exits, which the test then reports); ``work`` as the child left it
-   becomes ``dests[i]`` and the copy made at ``staged`` is put back for the next one. W then ends.
+   becomes ``dests[i]`` and the copy made at ``staged`` is put back for the next one. W then ends;
+3. (``reruns``: one folder per step, where a copy of what its kill left goes) for a writer that reads nothing of the folder it
+   commits into before its :class:`satp.commit.Commit` is made (the report, the replay: no skip check),
+   forks a process W' that runs the writer in ``rerun_work`` (again a copy of ``old``; the same path as
+   ``work``, so what the writer records of its paths is the same) up to that
+   constructor, then per folder puts it at ``rerun_work``'s place and forks a child that goes on from the
+   constructor (which finishes a half-done commit first, :func:`satp.commit.settle`) to the writer's end:
+   what running the writer again over that folder does, its own work before the commit paid once. Only
+   for a writer whose work after its constructor is plain file writes (the report): a child forked from a
+   process that has computed would hang in a thread pool the fork did not copy (polars, Arrow). Otherwise
+   (``reruns_whole``: one folder per step, likewise) each rerun is the whole writer, in a child forked
+   from this process, which has computed nothing. A writer that decides from the folder first (a manifest
+   skip: the floors, the cache) needs the whole rerun.
 
 The children run the writer's own commit code on the folder the writer staged, from the same absolute
 paths (the copy goes back under the same name; the child re-enters it), so what a kill leaves is what a
@@ -22,7 +36,8 @@ ended by the time the test looks, like a killed writer's.
 
 Prints one JSON line (:func:`run`): per step ``{"kill", "rc", "log", "cpu_s"}``, ``rc`` as
 :class:`subprocess.Popen` gives it (-9: killed by SIGKILL), ``log`` the end of the child's output, ``cpu_s``
-the child's CPU seconds; per group the same of W.
+the child's CPU seconds; per rerun the same (``rc`` 0: the writer ended well); per group the same of W
+(and W').
 """
 
 from __future__ import annotations
@@ -85,6 +100,9 @@ def _run_writer(group: dict) -> int:
     return 0
 
 
+_CHILD = False  # set in a child forked at the hook: it runs the writer to its end (or death) and exits
+
+
 def _writer(group: dict, out_path: str, deadline: float) -> None:
     """Process W (module docstring, steps 1-2): writes its results to ``out_path``, never returns."""
     import satp.commit as cm
@@ -94,6 +112,7 @@ def _writer(group: dict, out_path: str, deadline: float) -> None:
     results: list[dict] = []
 
     def at(name: str) -> None:
+        global _CHILD
         if name != f"{stage}.commit:staged" or results:
             return real(name)
         keep = work.rstrip("/") + ".at-staged"
@@ -102,6 +121,7 @@ def _writer(group: dict, out_path: str, deadline: float) -> None:
             log = f"{dest}.log"
             pid = os.fork()
             if pid == 0:  # the killed writer: on with the commit, to its death at ``step``
+                _CHILD = True
                 _log_to(log)
                 os.chdir(work)
                 cm.point = real
@@ -116,14 +136,68 @@ def _writer(group: dict, out_path: str, deadline: float) -> None:
         _finish(out_path, results)
 
     cm.point = at
+    _run_and_end(group, work)
+
+
+def _rerunner(group: dict, out_path: str, deadline: float) -> None:
+    """Process W' (module docstring, step 3): writes its results to ``out_path``, never returns."""
+    import satp.commit as cm
+
+    work, stage = group["rerun_work"], group["stage"]
+    real = cm.Commit.__init__
+    results: list[dict] = []
+
+    def init(self, folder, name, *a, **kw):
+        global _CHILD
+        if (kw.get("stage") or (a[0] if a else None) or name) != stage or results:
+            return real(self, folder, name, *a, **kw)
+        keep = work.rstrip("/") + ".before-commit"
+        os.rename(work, keep)
+        for again in group["reruns"]:
+            log = f"{again}.log"
+            os.rename(again, work)
+            pid = os.fork()
+            if pid == 0:  # the writer run again: on from its commit, over what the kill left
+                _CHILD = True
+                _log_to(log)
+                os.chdir(work)
+                cm.Commit.__init__ = real
+                return real(self, folder, name, *a, **kw)
+            rc, cpu = _wait(pid, deadline)
+            os.rename(work, again)
+            results.append({"kill": f"{stage}.rerun:{os.path.basename(again)}", "rc": rc, "log": _read_log(log),
+                            "cpu_s": cpu})
+        os.rename(keep, work)
+        _finish(out_path, results)
+
+    cm.Commit.__init__ = init
+    _run_and_end(group, work)
+
+
+def _rerun_whole(group: dict, folder: str, deadline: float) -> dict:
+    """Run the writer again, whole, in ``folder`` (a copy of what a kill left), in a child forked from this
+    process (nothing computed here yet: no thread pool to lose in the fork)."""
+    global _CHILD
+    log = f"{folder}.log"
+    pid = os.fork()
+    if pid == 0:
+        _CHILD = True
+        _log_to(log)
+        _run_and_end(group, folder)
+    rc, cpu = _wait(pid, deadline)
+    return {"kill": f"{group['stage']}.rerun:{os.path.basename(folder)}", "rc": rc, "log": _read_log(log),
+            "cpu_s": cpu}
+
+
+def _run_and_end(group: dict, work: str) -> None:
+    """Run the writer in ``work``; only a forked child (or a writer that never reached its hook) ends here."""
     os.chdir(work)
     code = _run_writer(group)
-    # only a forked child (it went on past ``staged``) or a writer that never reached it comes here
-    if os.environ.get("SATP_KILL_AT"):
-        sys.stdout.flush()
-        sys.stderr.flush()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    if _CHILD:
         os._exit(code)
-    print(f"the writer ended (exit {code}) without reaching {stage}.commit:staged")
+    print(f"the writer ended (exit {code}) without reaching {group['stage']}'s commit")
     sys.stdout.flush()
     os._exit(code or 3)
 
@@ -142,23 +216,32 @@ def run(spec: dict) -> dict:
     ``staged`` and forked every step)."""
     for m in spec.get("preload", []):
         importlib.import_module(m)
-    kills, writers = [], []
+    kills, writers, reruns = [], [], []
     for i, group in enumerate(spec["groups"]):
-        res_path = f"{group['work'].rstrip('/')}.results-{os.getpid()}-{i}.json"
-        log = f"{group['work'].rstrip('/')}.writer.log"
         deadline = time.monotonic() + float(spec.get("timeout_s", 240))
-        pid = os.fork()
-        if pid == 0:
-            _log_to(log)
-            _writer(group, res_path, deadline)
-        rc, cpu = _wait(pid, deadline)
-        writers.append({"stage": group["stage"], "rc": rc, "log": _read_log(log), "cpu_s": cpu})
-        if os.path.exists(res_path):
-            with open(res_path) as f:
-                kills += json.load(f)
-            os.unlink(res_path)
-        shutil.rmtree(group["work"], ignore_errors=True)
-    return {"kills": kills, "writers": writers}
+        for proc, into, what in ((_writer, kills, "work"), (_rerunner, reruns, "rerun_work")):
+            if what not in group:
+                continue
+            for dest, again in zip(group["dests"], group.get("reruns", []) if what == "rerun_work" else []):
+                shutil.copytree(dest, again, symlinks=True)  # the rerun goes over a copy of what the kill left
+            shutil.copytree(group["old"], group[what], symlinks=True)  # the old state, at the same path each time
+            base = group[what].rstrip("/")
+            res_path, log = f"{base}.results-{os.getpid()}-{i}.json", f"{base}.writer.log"
+            pid = os.fork()
+            if pid == 0:
+                _log_to(log)
+                proc(group, res_path, deadline)
+            rc, cpu = _wait(pid, deadline)
+            writers.append({"stage": f"{group['stage']} ({what})", "rc": rc, "log": _read_log(log), "cpu_s": cpu})
+            if os.path.exists(res_path):
+                with open(res_path) as f:
+                    into += json.load(f)
+                os.unlink(res_path)
+            shutil.rmtree(group[what], ignore_errors=True)
+        for dest, again in zip(group["dests"], group.get("reruns_whole", [])):
+            shutil.copytree(dest, again, symlinks=True)
+            reruns.append(_rerun_whole(group, again, deadline))
+    return {"kills": kills, "reruns": reruns, "writers": writers}
 
 
 if __name__ == "__main__":

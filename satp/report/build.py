@@ -26,9 +26,9 @@ from satp.contracts.methods import SA_DEFAULT, split_seed
 from satp.eval.bench import with_paths
 from satp.eval.evaluate import read_metrics
 from satp.contracts.paths import run_data_dir
-from satp.commit import Commit, settle
+from satp.commit import Commit, consistent_read, settle
 from satp.io import (
-    atomic_path, file_hash, git_commit, make_manifest, read_parquet_metadata, tree_hash, write_json,
+    file_hash, git_commit, make_manifest, read_parquet_metadata, tree_hash, write_json,
 )
 from satp.report import figures, paper
 from satp.report.guarantees import guarantees_section
@@ -152,19 +152,21 @@ def _ms(x) -> str:
     return "n/a" if x is None or (isinstance(x, float) and np.isnan(x)) else f"{x:.2f}"
 
 
-def _replay_section(run_dir: Path, out_dir: Path) -> str:
+def _replay_section(run_dir: Path, copies: dict[str, bytes]) -> str:
     """Online replays (RUN_DIR/replay/<record>/, ``satp replay``): each animation is copied beside the report
-    (``replay/<record>.html``, self-contained) and linked, with its per-frame latency over the frames that
-    predicted (frames with nothing to predict are counted, not timed)."""
+    (``replay/<record>.html``, self-contained; put in ``copies``, which the report's commit writes) and linked,
+    with its per-frame latency over the frames that predicted (frames with nothing to predict are counted,
+    not timed). Each replay folder is read as one state (its own commit: :func:`satp.commit.consistent_read`)."""
     rows = []
     for folder in sorted(p for p in RunLayout(run_dir).replay_root.glob("*") if (p / "latency.parquet").exists()):
-        lat = replay_latency(folder)
+        def read(folder=folder):
+            page = folder / "replay.html"
+            return replay_latency(folder), page.read_bytes() if page.exists() else None
+
+        lat, animation = consistent_read(folder, read)
         link = "-"
-        if (folder / "replay.html").exists():
-            dest = out_dir / "replay" / f"{folder.name}.html"
-            dest.parent.mkdir(parents=True, exist_ok=True)
-            with atomic_path(dest) as tmp:
-                tmp.write_bytes((folder / "replay.html").read_bytes())
+        if animation is not None:
+            copies[f"replay/{folder.name}.html"] = animation
             link = f"<a href='replay/{escape(folder.name)}.html'>animation</a>"
         empty = "not recorded (all frames timed)" if lat["empty"] is None else str(lat["empty"])
         rows.append(f"<tr data-r='{escape(folder.name)}'><th class='rowh'>{escape(folder.name)}</th>"
@@ -321,6 +323,7 @@ def build_report(run_dir: str | Path, out_dir: str | Path, title: str | None = N
         settle(data)
     date = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M:%S")
     facts = run_facts(run_dir)
+    copies: dict[str, bytes] = {}  # replay/<record>.html beside the page (_replay_section)
     metrics = by_test_set(read_metrics(RunLayout(run_dir).metrics))
     eff = read_optional(RunLayout(run_dir).efficiency)
     scores = agent_scores(run_dir)
@@ -331,12 +334,14 @@ def build_report(run_dir: str | Path, out_dir: str | Path, title: str | None = N
             + _run_section(run_dir, facts, date) + _tables_section(metrics, budgets, calibration_html(run_dir))
             + _efficiency_section(eff)
             + _figures_section(run_dir, facts, metrics, scores, sa_variant) + guarantees_section(run_dir, sa_variant)
-            + _replay_section(run_dir, out_dir) + predictors_section(run_dir))
+            + _replay_section(run_dir, copies) + predictors_section(run_dir))
     meta = (f"Run <code>{escape(str(run_dir))}</code> · satp {escape(satp.__version__)} · commit "
             f"{escape(git_commit()[:12])} · {date} UTC · self-contained, opens from disk")
     html = page(title or predictor_title(run_dir) or "Self-aware trajectory prediction: run report", meta, body)
     out = out_dir / "index.html"
-    with Commit(out_dir, "report", hint="satp report {folder}") as c:  # the page and its manifest at one point
+    with Commit(out_dir, "report", hint="satp report {folder}") as c:  # the page, its copies, its manifest at one point
+        for rel, data in copies.items():
+            c.path(rel).write_bytes(data)
         c.path("index.html").write_text(html, encoding="utf-8")
         write_json(c.path("manifest.json"), _manifest(run_dir))
         c.commit()
