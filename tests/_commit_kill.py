@@ -123,12 +123,9 @@ def group(stage: str, old: Path, root: Path, steps: list[str], writer: dict) -> 
 
 def rerun_group(g: dict, cases: dict[str, Path], whole: bool) -> dict[str, Path]:
     """Add the driver's reruns to group ``g``: per step, the folder the writer run again over a copy of what the
-    kill left ends in (``<step>-rerun``; the driver copies it there first). ``whole``: the whole writer in a
-    fresh child; else forked at the commit's constructor (:mod:`tests._kill_driver` step 3: a writer that
-    reads nothing of its folder before its commit and writes plain files after it)."""
+    kill left ends in (``<step>-rerun``). ``whole``: the whole writer in a fresh child; else forked at the
+    commit's constructor (:mod:`tests._kill_driver` step 3: a writer that reads nothing of its folder before
+    its commit and writes plain files after it)."""
     again = {step: case.with_name(f"{case.name}-rerun") for step, case in cases.items()}
-    if whole:
-        g["reruns_whole"] = [str(p) for p in again.values()]
-        return again
-    g.update(rerun_work=g["work"], reruns=[str(p) for p in again.values()])
+    g["reruns_whole" if whole else "reruns"] = [str(p) for p in again.values()]
     return again

@@ -4,7 +4,7 @@ imports and the writer's work before its commit once.
 ``python -m tests._kill_driver SPEC.json`` (a clean environment; :func:`tests._commit_kill.kill_each` starts it)
 imports the modules SPEC names (``preload``; nothing is computed in this process, so no thread pool exists
 yet), then for each group (one writer, ``{"stage", "old", "work", "steps", "dests", "argv" | "call" +
-"kwargs"}``, optionally ``"rerun_work"`` and ``"reruns"`` or ``"reruns_whole"``):
+"kwargs"}``, optionally ``"reruns"`` or ``"reruns_whole"``):
 
 1. copies ``old`` (the older committed state) to ``work``, forks a process W that works there and runs the
    writer: the
@@ -15,18 +15,18 @@ yet), then for each group (one writer, ``{"stage", "old", "work", "steps", "dest
    ``SATP_KILL_AT=<stage>.commit:<step>`` and goes on with the commit, so it dies by the real SIGKILL of
    :func:`satp.faults.point` there (or exits, which the test then reports); ``work`` as the child left it
    becomes ``dests[i]`` and the copy made at ``staged`` is put back for the next one. W then ends;
-3. (``reruns``: one folder per step, where a copy of what its kill left goes) for a writer that reads nothing of the folder it
-   commits into before its :class:`satp.commit.Commit` is made (the report, the replay: no skip check),
-   forks a process W' that runs the writer in ``rerun_work`` (again a copy of ``old``; the same path as
-   ``work``, so what the writer records of its paths is the same) up to that
-   constructor, then per folder puts it at ``rerun_work``'s place and forks a child that goes on from the
-   constructor (which finishes a half-done commit first, :func:`satp.commit.settle`) to the writer's end:
-   what running the writer again over that folder does, its own work before the commit paid once. Only
-   for a writer whose work after its constructor is plain file writes (the report): a child forked from a
-   process that has computed would hang in a thread pool the fork did not copy (polars, Arrow). Otherwise
-   (``reruns_whole``: one folder per step, likewise) each rerun is the whole writer, in a child forked
-   from this process, which has computed nothing. A writer that decides from the folder first (a manifest
-   skip: the floors, the cache) needs the whole rerun.
+3. (``reruns``: one folder per step, where a copy of what its kill left goes) for a writer that reads
+   nothing of the folder it commits into before its :class:`satp.commit.Commit` is made (the report: no
+   skip check), W stops at that constructor instead: a child K goes on to ``staged`` and the kills (step
+   2); then per step W copies what the kill left to ``reruns[i]``, puts it at ``work``'s place and forks
+   a child that goes on from the constructor (which finishes a half-done commit first,
+   :func:`satp.commit.settle`) to the writer's end: what running the writer again over that folder
+   does, the writer's work before its commit paid once for the kills and the reruns together. Only for
+   a writer whose work after its constructor is plain file writes: a child forked from a process that
+   has computed would hang in a thread pool the fork did not copy (polars, Arrow). Otherwise
+   (``reruns_whole``: likewise) each rerun is the whole writer, in a child forked from this process,
+   which has computed nothing. A writer that decides from the folder first (a manifest skip: the floors,
+   the cache) needs the whole rerun.
 
 The children run the writer's own commit code on the folder the writer staged, from the same absolute
 paths (the copy goes back under the same name; the child re-enters it), so what a kill leaves is what a
@@ -36,8 +36,7 @@ ended by the time the test looks, like a killed writer's.
 
 Prints one JSON line (:func:`run`): per step ``{"kill", "rc", "log", "cpu_s"}``, ``rc`` as
 :class:`subprocess.Popen` gives it (-9: killed by SIGKILL), ``log`` the end of the child's output, ``cpu_s``
-the child's CPU seconds; per rerun the same (``rc`` 0: the writer ended well); per group the same of W
-(and W').
+the child's CPU seconds; per rerun the same (``rc`` 0: the writer ended well); per group the same of W.
 """
 
 from __future__ import annotations
@@ -136,14 +135,18 @@ def _writer(group: dict, out_path: str, deadline: float) -> None:
         _finish(out_path, results)
 
     cm.point = at
+    if group.get("reruns"):
+        _rerun_at_commit(group, out_path, deadline, real)
     _run_and_end(group, work)
 
 
-def _rerunner(group: dict, out_path: str, deadline: float) -> None:
-    """Process W' (module docstring, step 3): writes its results to ``out_path``, never returns."""
+def _rerun_at_commit(group: dict, out_path: str, deadline: float, point) -> None:
+    """Step 3 of the module docstring, in W: at the commit's constructor a child K goes on to the kills (step 2),
+    then each rerun is a child forked here (``point``: the fault points as they are, no kill hook); their
+    results go to ``out_path + ".reruns"``."""
     import satp.commit as cm
 
-    work, stage = group["rerun_work"], group["stage"]
+    work, stage = group["work"], group["stage"]
     real = cm.Commit.__init__
     results: list[dict] = []
 
@@ -151,9 +154,15 @@ def _rerunner(group: dict, out_path: str, deadline: float) -> None:
         global _CHILD
         if (kw.get("stage") or (a[0] if a else None) or name) != stage or results:
             return real(self, folder, name, *a, **kw)
-        keep = work.rstrip("/") + ".before-commit"
-        os.rename(work, keep)
-        for again in group["reruns"]:
+        cm.Commit.__init__ = real
+        pid = os.fork()
+        if pid == 0:  # K: on with the commit, to ``staged`` and the kills
+            return real(self, folder, name, *a, **kw)
+        rc, cpu = _wait(pid, deadline)
+        results.append({"kill": f"{stage}.commit:(kills)", "rc": rc, "log": "", "cpu_s": cpu})
+        shutil.rmtree(work)  # the staged state K put back after its last kill
+        for dest, again in zip(group["dests"], group["reruns"]):
+            shutil.copytree(dest, again, symlinks=True)  # the rerun goes over a copy of what the kill left
             log = f"{again}.log"
             os.rename(again, work)
             pid = os.fork()
@@ -161,17 +170,19 @@ def _rerunner(group: dict, out_path: str, deadline: float) -> None:
                 _CHILD = True
                 _log_to(log)
                 os.chdir(work)
-                cm.Commit.__init__ = real
+                cm.point = point
                 return real(self, folder, name, *a, **kw)
             rc, cpu = _wait(pid, deadline)
             os.rename(work, again)
             results.append({"kill": f"{stage}.rerun:{os.path.basename(again)}", "rc": rc, "log": _read_log(log),
                             "cpu_s": cpu})
-        os.rename(keep, work)
-        _finish(out_path, results)
+        with open(out_path + ".reruns", "w") as f:
+            json.dump(results[1:], f)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0 if results[0]["rc"] == 0 else 4)
 
     cm.Commit.__init__ = init
-    _run_and_end(group, work)
 
 
 def _rerun_whole(group: dict, folder: str, deadline: float) -> dict:
@@ -219,25 +230,21 @@ def run(spec: dict) -> dict:
     kills, writers, reruns = [], [], []
     for i, group in enumerate(spec["groups"]):
         deadline = time.monotonic() + float(spec.get("timeout_s", 240))
-        for proc, into, what in ((_writer, kills, "work"), (_rerunner, reruns, "rerun_work")):
-            if what not in group:
-                continue
-            for dest, again in zip(group["dests"], group.get("reruns", []) if what == "rerun_work" else []):
-                shutil.copytree(dest, again, symlinks=True)  # the rerun goes over a copy of what the kill left
-            shutil.copytree(group["old"], group[what], symlinks=True)  # the old state, at the same path each time
-            base = group[what].rstrip("/")
-            res_path, log = f"{base}.results-{os.getpid()}-{i}.json", f"{base}.writer.log"
-            pid = os.fork()
-            if pid == 0:
-                _log_to(log)
-                proc(group, res_path, deadline)
-            rc, cpu = _wait(pid, deadline)
-            writers.append({"stage": f"{group['stage']} ({what})", "rc": rc, "log": _read_log(log), "cpu_s": cpu})
-            if os.path.exists(res_path):
-                with open(res_path) as f:
+        shutil.copytree(group["old"], group["work"], symlinks=True)
+        base = group["work"].rstrip("/")
+        res_path, log = f"{base}.results-{os.getpid()}-{i}.json", f"{base}.writer.log"
+        pid = os.fork()
+        if pid == 0:
+            _log_to(log)
+            _writer(group, res_path, deadline)
+        rc, cpu = _wait(pid, deadline)
+        writers.append({"stage": group["stage"], "rc": rc, "log": _read_log(log), "cpu_s": cpu})
+        for path, into in ((res_path, kills), (res_path + ".reruns", reruns)):
+            if os.path.exists(path):
+                with open(path) as f:
                     into += json.load(f)
-                os.unlink(res_path)
-            shutil.rmtree(group[what], ignore_errors=True)
+                os.unlink(path)
+        shutil.rmtree(group["work"], ignore_errors=True)
         for dest, again in zip(group["dests"], group.get("reruns_whole", [])):
             shutil.copytree(dest, again, symlinks=True)
             reruns.append(_rerun_whole(group, again, deadline))

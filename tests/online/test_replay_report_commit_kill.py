@@ -2,7 +2,7 @@
 :mod:`satp.commit`; the floors, cache and diagnose commits: ``tests/stages/test_run_commits_kill.py``).
 
 - The replay (``satp replay``: ``latency.parquet``, ``predictions.parquet``, ``replay.html`` at one point)
-  of the session's smoke run, over an older replay of the same record (40 frames; the new one 80). Its
+  of the session's smoke run, over an older replay of the same record (30 frames; the new one 40). Its
   reader is the report's replay section (:func:`satp.report.build._replay_section`: the latency row and
   the animation it copies).
 - The report (``satp report``: the page, its copy of each replay animation and its manifest at one point)
@@ -91,13 +91,13 @@ def states(smoke_out, tmp_path_factory):
     left (all made in one driver process)."""
     top = tmp_path_factory.mktemp("replay-report-commits")
     olds, out, groups = {}, {}, []
-    # the replay: an older replay of the same record (40 frames)
+    # the replay: an older replay of the same record (30 frames)
     old = top / "replay" / "old"
     (old / FOLDER["replay"]).mkdir(parents=True)
     with recording_points() as seen:
         replay(smoke_out, smoke_out / "raw" / "sind" / "Synthetic" / RECORD, out_dir=old / FOLDER["replay"],
-               threads=1, max_frames=40)
-    olds["replay"] = (old, seen, {"argv": _replay_argv(smoke_out, 80)})
+               threads=1, max_frames=30)
+    olds["replay"] = (old, seen, {"argv": _replay_argv(smoke_out, 40)})
     # the report: the fake run's report; then its replay and run.json change (the new report is the writer's)
     old = top / "report" / "old"
     assert make_fake_run(old, n_samples=12, baselines=False) == old
