@@ -18,7 +18,8 @@ from pathlib import Path
 from typing import Callable
 
 from satp.engine import distributed
-from satp.engine.training import TrainConfig, begin_staging, checkpoint_stale, commit_staging
+from satp.commit import settle
+from satp.engine.training import TrainConfig, begin_staging, checkpoint_stale, commit_staging, run_root
 from satp.io import manifest_matches, read_json, write_json
 
 
@@ -38,6 +39,7 @@ def train_or_skip(out_dir: Path, manifest: dict, force: bool, work: Callable[[Pa
     """
     decision = None
     if distributed.is_main():  # under torchrun rank 0 decides and stages; every rank trains into its folder
+        settle(run_root(out_dir))  # a commit a killed writer left half done is finished before the manifest says "skip"
         if (not force and manifest_matches(out_dir / "manifest.json", manifest)
                 and (require is None or (out_dir / require).exists())):
             decision = {**read_json(out_dir / "manifest.json").get("result", {}), "skipped": True}

@@ -1,7 +1,8 @@
 """A retrained SA module and its diagnostics are seen together (issue 34 item 2): `satp train sa --force` is
 killed with a real SIGKILL at every step of its commit (``SATP_KILL_AT=train.commit:<step>``); a reader then
 finishes the half-done commit and sees the old module with its table or the new one with its own, never a mix
-(the diagnostics' ``checkpoint_hash`` names the module folder's ``best.pt``)."""
+(the diagnostics' ``checkpoint_hash`` names the module folder's ``best.pt``); the same command run again
+instead finishes the commit before its skip check, so it leaves no journal or staging folder behind."""
 
 from __future__ import annotations
 
@@ -38,7 +39,7 @@ def _consistent(run) -> str:
 
 
 @pytest.mark.parametrize("step", STEPS)
-def test_a_kill_at_each_train_commit_step_leaves_the_module_and_its_table_together(old_run, step, tmp_path):
+def test_a_kill_at_each_train_commit_step_leaves_the_module_and_its_table_together(old_run, step, tmp_path, capsys):
     src, old_hash = old_run
     root = tmp_path / "root"
     shutil.copytree(src, root)
@@ -48,8 +49,18 @@ def test_a_kill_at_each_train_commit_step_leaves_the_module_and_its_table_togeth
                           env={**ENV, "SATP_KILL_AT": f"train.commit:{step}"}, capture_output=True, text=True,
                           timeout=300)
     assert proc.returncode == -9, proc.stderr  # really killed there
+    again = tmp_path / "again"
+    shutil.copytree(root, again)  # the same killed state, for the writer run again (no reader in between)
     n = query(run, f"SELECT count(*) AS n FROM diagnostics WHERE variant = '{VARIANT}'", fmt="json")  # settles
     assert '"n":' in n.replace(" ", "")
     assert not journals(run)
     ck = _consistent(run)
     assert (ck == old_hash) == (step == "staged")  # before the journal: the old pair; after it: the new pair
+    # the same command run again (without --force, as a resumed `satp run` does) finishes the commit first: after
+    # the journal its manifest is the new module's, so it skips, leaving no journal or staging folder behind
+    capsys.readouterr()
+    res = S.train_sa(again / "run", epochs=2, batch_size=8, device="cpu", seed=1, quiet=True)
+    assert not journals(again / "run") and not [p.name for p in (again / "run").iterdir() if ".tmp-" in p.name]
+    assert res["skipped"] == (step != "staged"), res
+    ck_again = _consistent(again / "run")  # the module with its own table
+    assert ck_again == ck if step != "staged" else ck_again != old_hash  # the killed command's module, or a new one
