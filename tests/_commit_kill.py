@@ -1,7 +1,7 @@
 """Helpers of the kill-per-fault-point tests of the commits (issue 34 item 2, :mod:`satp.commit`).
 
 A commit's fault points are not listed by hand: :func:`recording_points` records the ones the writer passes
-in the run that makes the new state (``<stage>.commit:staged``, ``:journal``, one per entry of the journal,
+in a real write of the commit (``<stage>.commit:staged``, ``:journal``, one per entry of the journal,
 ``:done``), and :func:`journal_steps` reads them back from the journal a kill at ``:journal`` leaves, so a new
 entry of a commit gets its kill test without an edit here. :func:`kill_each` then kills the real writer at
 every one of them (:mod:`tests._kill_driver`: one process per point, a real SIGKILL) over copies of the

@@ -7,9 +7,8 @@ yet), then for each group (one writer, ``{"stage", "old", "work", "steps", "dest
 "kwargs"}``, optionally ``"reruns"`` or ``"reruns_whole"``):
 
 1. copies ``old`` (the older committed state) to ``work``, forks a process W that works there and runs the
-   writer: the
-   ``satp`` command line (``argv``: what ``python -m satp ARGV`` runs, :func:`satp.cli.main`) or a function
-   (``call``: ``"module:function"`` with ``kwargs``; both name paths relative to ``work``);
+   writer: the ``satp`` command line (``argv``: what ``python -m satp ARGV`` runs, :func:`satp.cli.main`)
+   or a function (``call``: ``"module:function"`` with ``kwargs``; both name paths relative to ``work``);
 2. when W reaches ``<stage>.commit:staged`` (everything staged, nothing changed yet: the point every kill of
    the commit passes), it copies ``work`` aside and, per step, forks a child that sets
    ``SATP_KILL_AT=<stage>.commit:<step>`` and goes on with the commit, so it dies by the real SIGKILL of
@@ -31,8 +30,8 @@ yet), then for each group (one writer, ``{"stage", "old", "work", "steps", "dest
 The children run the writer's own commit code on the folder the writer staged, from the same absolute
 paths (the copy goes back under the same name; the child re-enters it), so what a kill leaves is what a
 ``kill -9`` of ``satp ...`` at that step leaves, and the state before ``staged`` is computed once instead
-of once per step (a report's figures, the floors' fits). The staging folder is named after W, which has
-ended by the time the test looks, like a killed writer's.
+of once per step (a report's figures, the floors' fits). The staging folder is named after W (K), which
+has ended by the time the test looks, like a killed writer's.
 
 Prints one JSON line (:func:`run`): per step ``{"kill", "rc", "log", "cpu_s"}``, ``rc`` as
 :class:`subprocess.Popen` gives it (-9: killed by SIGKILL), ``log`` the end of the child's output, ``cpu_s``

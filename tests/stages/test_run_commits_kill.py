@@ -1,5 +1,6 @@
 """A kill -9 at any step of the floors, stage-1 cache or baseline diagnose commit never shows a reader a mix
-(issue 34 item 2, :mod:`satp.commit`).
+(issue 34 item 2, :mod:`satp.commit`; the replay and report commits:
+``tests/online/test_replay_report_commit_kill.py``).
 
 Per commit, the tiny run holds an older committed version of the same outputs (floors of seed 0; the cache
 of the predictor before a retraining; ``mu``'s tables of the test split only). The real writer
