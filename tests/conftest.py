@@ -109,22 +109,48 @@ def smoke_copy(smoke_template, tmp_path_factory) -> tuple[Path, dict]:
     return dst, res
 
 
-def pytest_collection_modifyitems(session, config, items):
-    """Under xdist: the first file that reads the session's smoke run goes first, the other such files last.
+# The files that take longest (one process, the session's smoke run built beforehand; measured 2026-12-23 at nice 10
+# under load from other jobs, so only their order means something): under xdist they are handed out right after
+# the file that builds the smoke run, so that no long file starts last while the other worker has nothing left to
+# do. The two that do not read the smoke run come first (the other worker runs them while the smoke run is being
+# built), then the two that do, longest first.
+SLOW_FILES = (
+    "tests/test_real_samples.py",
+    "tests/test_real_gl.py",
+    "tests/cli/test_user_paths.py",
+    "tests/pipeline/test_assess.py",
+)
 
-    ``--dist loadfile`` hands out files in this order, so one worker builds the smoke run at the start
-    while the other works through the files that do not need it; by the time the rest of the smoke
-    files come up, the run is there and no worker waits on the lock. Without xdist the order is kept.
+
+def pytest_configure(config):
+    """Under xdist keep the order :func:`pytest_collection_modifyitems` gives: pytest-xdist >= 3.7 would otherwise
+    hand out ``--dist loadfile``'s files by their number of tests, most first (``--loadscope-reorder``, on by
+    default), which puts the long files with few tests (a pipeline run and two checks on it) at the very end."""
+    if hasattr(config.option, "loadscopereorder"):
+        config.option.loadscopereorder = False
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """Under xdist: the first file that reads the session's smoke run goes first, then :data:`SLOW_FILES`, the other
+    files that read the smoke run (they re-run stages of it: longer than most), and the rest.
+
+    ``--dist loadfile`` hands out files in this order (:func:`pytest_configure`), so one worker builds the smoke run
+    at the start while the other works through the long files that do not need it; the long files go early and the
+    short ones fill the end, when the two workers then finish close together. Without xdist the order is kept.
     """
     if not os.environ.get("PYTEST_XDIST_WORKER"):
         return
     smoke = [it.nodeid.split("::")[0] for it in items if "smoke_template" in it.fixturenames]
-    if not smoke:
-        return
-    first, rest = smoke[0], set(smoke[1:]) - {smoke[0]}
+    light = [f for f in smoke if f not in SLOW_FILES]
+    first = (light or smoke or [None])[0]
+    rest = set(smoke) - {first}
 
-    def rank(it) -> int:
+    def rank(it) -> tuple[int, int]:
         f = it.nodeid.split("::")[0]
-        return 0 if f == first else 2 if f in rest else 1
+        if f == first:
+            return 0, 0
+        if f in SLOW_FILES:
+            return 1, SLOW_FILES.index(f)
+        return (2 if f in rest else 3), 0
 
     items[:] = sorted(items, key=rank)  # stable: the order inside each group is pytest's
