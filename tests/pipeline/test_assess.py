@@ -9,6 +9,7 @@ agent_type, and on the real INTERACTION sample in ../shared/data when it is ther
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -182,9 +183,10 @@ def test_stride_override_and_refused_settings(trained, new_raw, assessed, tmp_pa
     assert {k for k, v in again["status"].items() if v == "skipped"} == {"ingest", "resample"}
 
 
-def test_a_failed_assess_leaves_no_results_of_the_previous_recording(trained, new_raw, tmp_path):
+def test_a_failed_assess_leaves_no_results_of_the_previous_recording(trained, assessed, tmp_path):
     out = tmp_path / "out"
-    assess(trained, new_raw, "interaction", out, quiet=True)
+    shutil.copytree(assessed[0], out, symlinks=True)  # a finished assess of new_raw (the module's), not a second one
+    assert list((out / "run").rglob("*.parquet")) and (out / "report" / "index.html").exists()
     with pytest.raises(ValueError, match="long enough"):
         assess(trained, write_tracks(tmp_path / "short", seconds=4.0), "interaction", out, quiet=True)
     assert not list((out / "run").rglob("*.parquet")) and not (out / "report" / "index.html").exists()
