@@ -2,7 +2,8 @@
 
 Runs the real ``satp`` command in a subprocess from a temporary working
 folder that is not the repository, on ``pipeline/smoke.toml`` with a relative
-``--out``; then queries and reports it, moves the whole folder elsewhere and
+``--out`` (the session's smoke run copied there, its later stages recomputed
+by that command); then queries and reports it, moves the whole folder elsewhere and
 queries and reports it again (issue 13). The ``satp`` that runs is a
 *non-editable* install: a wheel built from this checkout, installed into a
 fresh virtual environment that borrows only the third-party packages of the
@@ -65,9 +66,68 @@ def satp(*args: str, cwd: Path, check: bool = True) -> subprocess.CompletedProce
     return p
 
 
+# `python -m satp ARGS` for each case, each in a process of its own forked from one interpreter that has
+# imported satp.cli and the libraries the commands load (torch, polars, duckdb, pydantic, matplotlib) once:
+# every case gets the command's own exit status, stdout and stderr, as a fresh `satp` gives them, without
+# an interpreter start-up and those imports per case (seconds each on 2 cores)
+_EACH = r"""
+import json, os, runpy, sys, traceback
+# once, before the forks (no torch thread is started before them)
+import duckdb, matplotlib.pyplot, polars, pydantic, torch  # noqa: F401
+import satp.cli, satp.pipeline.runner, satp.query, satp.report.build  # noqa: F401
+cases, outdir = json.loads(sys.argv[1]), sys.argv[2]
+codes = []
+for i, args in enumerate(cases):
+    sys.stdout.flush(); sys.stderr.flush()
+    pid = os.fork()
+    if pid == 0:
+        for fd, name in ((1, "out"), (2, "err")):
+            os.dup2(os.open(os.path.join(outdir, f"{i}.{name}"), os.O_WRONLY | os.O_CREAT | os.O_TRUNC), fd)
+        sys.argv = ["satp", *args]
+        code = 0
+        try:
+            runpy.run_module("satp", run_name="__main__", alter_sys=True)
+        except SystemExit as e:  # what the interpreter does with it
+            code = e.code if isinstance(e.code, int) else 0 if e.code is None else (print(e.code, file=sys.stderr), 1)[1]
+        except BaseException:
+            traceback.print_exc()
+            code = 1
+        sys.stdout.flush(); sys.stderr.flush()
+        os._exit(code)
+    codes.append(os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]))
+print(json.dumps(codes))
+"""
+
+
+def satp_each(cases: list[tuple[str, ...]], cwd: Path) -> list[subprocess.CompletedProcess]:
+    """``satp *args`` for every case in ``cases``, each its own process from ``cwd`` (see ``_EACH``)."""
+    outdir = cwd / ".satp_each"
+    outdir.mkdir()
+    py = _PY.get("py", sys.executable)
+    d = subprocess.run([py, "-c", _EACH, json.dumps(cases), str(outdir)], cwd=cwd, env=clean_env(OMP_NUM_THREADS="2"),
+                       capture_output=True, text=True, check=True)
+    codes = json.loads(d.stdout.strip().splitlines()[-1])
+    assert len(codes) == len(cases), d.stdout
+    return [subprocess.CompletedProcess([py, "-m", "satp", *args], code, (outdir / f"{i}.out").read_text(),
+                                        (outdir / f"{i}.err").read_text())
+            for i, (args, code) in enumerate(zip(cases, codes))]
+
+
+# what the installed `satp run` recomputes on the copied smoke run: joint (it writes run.json) and every
+# stage after it, which read the schemas (evaluate, calibrate) and the recorded paths (report)
+RERUN = "joint"
+
+
 @pytest.fixture(scope="module")
-def user_dir(tmp_path_factory):
-    """A working folder outside the repository holding a copy of the smoke config and a finished run."""
+def user_dir(tmp_path_factory, smoke_template):
+    """A working folder outside the repository holding a copy of the smoke config and a finished run.
+
+    The run is the session's smoke run (tests/conftest.py) copied to ``runs/smoke`` without its run.json;
+    the installed ``satp run my.toml --out runs/smoke --force joint`` from this folder then trains the joint
+    model and runs every stage after it (evaluate, calibrate, predictors, replay, report) with the relative
+    ``--out``, and writes run.json afresh. A second whole smoke run would test the same paths: of the smoke run's
+    348 s of stage time (nice 10 at load ~8 on 2 cores, 2026-12-23) these stages took 137 s.
+    """
     cwd = tmp_path_factory.mktemp("user")
     py = installed_python(tmp_path_factory.mktemp("install"))
     where = subprocess.run([py, "-c", "import satp, satp.contracts.schemas as s; print(satp.__file__, s.SCHEMA_DIR)"],
@@ -75,7 +135,9 @@ def user_dir(tmp_path_factory):
     assert str(REPO) not in where, where  # the installed copy, not this checkout
     assert where.startswith(str(Path(py).parents[1])), where  # nor any other checkout on PYTHONPATH
     shutil.copy(PIPELINE_DIR / "smoke.toml", cwd / "my.toml")
-    p = satp("run", "my.toml", "--out", "runs/smoke", "--quiet", cwd=cwd)
+    shutil.copytree(smoke_template[0], cwd / "runs" / "smoke", symlinks=True)
+    (cwd / "runs" / "smoke" / "run" / "run.json").unlink()
+    p = satp("run", "my.toml", "--out", "runs/smoke", "--quiet", "--force", RERUN, cwd=cwd)
     return cwd, p
 
 
@@ -85,8 +147,11 @@ def test_run_with_relative_paths_ends_with_headline_and_report(user_dir):
     assert p.stdout.strip().splitlines()[-1] == "report: runs/smoke/report/index.html"
     assert (cwd / "runs/smoke/report/index.html").stat().st_size > 10_000
     assert p.stderr == ""  # --quiet: nothing but errors on the terminal
-    rec = json.loads((cwd / "runs/smoke/run/run.json").read_text())
+    rec = json.loads((cwd / "runs/smoke/run/run.json").read_text())  # written by this run (the copy had none)
     assert rec["data_dir"] == "../data" and "data_dir_abs" not in rec
+    ran = {s: json.loads((cwd / f"runs/smoke/manifests/{s}.json").read_text())["run"]["config"]
+           for s in (RERUN, "evaluate", "calibrate", "report")}
+    assert ran == dict.fromkeys(ran, "../../../my.toml")  # recomputed here, recorded relative to manifests/
 
 
 def test_query_and_report_relative(user_dir):
@@ -148,8 +213,7 @@ def test_bad_arguments_are_one_line_and_exit_2(tmp_path):
         ("status", "nowhere"),
         ("demo", "--config", "nowhere.toml"),
     ]
-    for args in cases:
-        p = satp(*args, cwd=tmp_path, check=False)
+    for args, p in zip(cases, satp_each(cases, tmp_path)):
         lines = p.stderr.strip().splitlines()
         assert p.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: "), (args, p.stderr)
         assert "Traceback" not in p.stderr
