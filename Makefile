@@ -23,7 +23,8 @@ lint: venv
 	$(BIN)/ruff check .
 
 # Two pytest-xdist workers, one file each at a time (--dist loadfile keeps a module's fixtures in one
-# worker; tests/conftest.py gives each worker one torch thread and builds the session's smoke run once).
+# worker; tests/conftest.py gives each worker one torch thread, builds the session's smoke run once and hands
+# out the longest files first, keeping that order against pytest-xdist's reordering by number of tests).
 # TEST_WORKERS=0 runs in this process; TEST_WORKERS=auto one worker per core.
 TEST_WORKERS ?= 2
 
