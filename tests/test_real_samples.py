@@ -1,7 +1,9 @@
 """pipeline/real_samples.toml end to end on the real samples in ../shared/data (skipped when absent).
 
-Tiny budgets through ``--set`` overrides; checks the report and every view, and that no
-window of one split overlaps in time a window of another (the time-block split).
+Tiny budgets through ``--set`` overrides and every 4th window (``windows.stride=4``: the trainings, the
+cache and the evaluation on a quarter of the windows); checks the report and every view. That no window of
+one split overlaps in time a window of another (the time-block split) is checked on the config's own
+windows (stride 1, every window the split had to place), from a run of the data stages only.
 """
 
 from __future__ import annotations
@@ -20,22 +22,36 @@ SHARED = REPO.parent / "shared" / "data"
 pytestmark = pytest.mark.skipif(not (SHARED / "sind").is_dir() or not (SHARED / "interaction").is_dir(),
                                 reason="../shared/data not present")
 
-TINY = ["predictor.epochs=1", "sa.epochs=1", "baselines.ensemble.members=2", "bench.frames=3",
-        "evaluate.n_boot=5"]
+# bench: 3 timed frames after 1 untimed on one thread (the stage runs, its numbers are not checked here; the
+# default 20 warm-up frames at 2 threads were 493 of 856 s of stages in this run, nice 10 at load ~8 on 2 cores)
+TINY = ["predictor.epochs=1", "sa.epochs=1", "baselines.ensemble.members=2", "bench.frames=3", "bench.warmup=1",
+        "bench.threads=1", "evaluate.n_boot=5", "windows.stride=4"]
+
+
+def _run(out: Path, **kw) -> dict:
+    import os
+
+    cwd = os.getcwd()
+    os.chdir(REPO)  # the config's paths are the README's: relative to the repository root
+    try:
+        return run_pipeline(PIPELINE_DIR / "real_samples.toml", out, quiet=True, **kw)
+    finally:
+        os.chdir(cwd)
 
 
 @pytest.fixture(scope="module")
 def real_run(tmp_path_factory):
-    import os
-
     out = tmp_path_factory.mktemp("real") / "out"
-    cwd = os.getcwd()
-    os.chdir(REPO)  # the config's paths are the README's: relative to the repository root
-    try:
-        res = run_pipeline(PIPELINE_DIR / "real_samples.toml", out, quiet=True, overrides=TINY)
-    finally:
-        os.chdir(cwd)
-    return out, res
+    return out, _run(out, overrides=TINY)
+
+
+@pytest.fixture(scope="module")
+def real_windows(tmp_path_factory):
+    """The config as it is (stride 1) through its data stages (ingest, resample, windows) -> the out folder."""
+    out = tmp_path_factory.mktemp("real_windows") / "out"
+    res = _run(out, until="windows")
+    assert {k for k, v in res["status"].items() if v == "ran"} == {"ingest", "resample", "windows"}, res["status"]
+    return out
 
 
 def test_every_stage_ran_and_the_report_and_views_exist(real_run):
@@ -51,13 +67,14 @@ def test_every_stage_ran_and_the_report_and_views_exist(real_run):
     assert splits == {"train", "val", "calib", "test"}
 
 
-def test_no_window_overlaps_another_splits_window_in_time(real_run):
-    out, _ = real_run
-    meta = json.loads((out / "data" / "windows" / "meta.json").read_text())
-    hz, th, tf = float(meta["hz"]), int(meta["history"]), int(meta["future"])
-    s = pl.read_parquet(out / "data" / "windows" / "samples.parquet").with_columns(
-        (pl.col("t0") - (th - 1) / hz).alias("start"), (pl.col("t0") + tf / hz).alias("end"))
-    pairs = s.join(s, on=["dataset", "record"], suffix="_b").filter(
-        (pl.col("split") != pl.col("split_b")) & (pl.col("start") <= pl.col("end_b"))
-        & (pl.col("start_b") <= pl.col("end")))
-    assert pairs.height == 0
+def test_no_window_overlaps_another_splits_window_in_time(real_windows, real_run):
+    for out, stride in ((real_windows, 1), (real_run[0], 4)):  # every window the split placed; the trained ones
+        meta = json.loads((out / "data" / "windows" / "meta.json").read_text())
+        hz, th, tf = float(meta["hz"]), int(meta["history"]), int(meta["future"])
+        assert int(meta["stride"]) == stride
+        s = pl.read_parquet(out / "data" / "windows" / "samples.parquet").with_columns(
+            (pl.col("t0") - (th - 1) / hz).alias("start"), (pl.col("t0") + tf / hz).alias("end"))
+        pairs = s.join(s, on=["dataset", "record"], suffix="_b").filter(
+            (pl.col("split") != pl.col("split_b")) & (pl.col("start") <= pl.col("end_b"))
+            & (pl.col("start_b") <= pl.col("end")))
+        assert pairs.height == 0, (stride, pairs.height)
