@@ -126,7 +126,8 @@ def user_dir(tmp_path_factory, smoke_template):
     the installed ``satp run my.toml --out runs/smoke --force joint`` from this folder then trains the joint
     model and runs every stage after it (evaluate, calibrate, predictors, replay, report) with the relative
     ``--out``, and writes run.json afresh. A second whole smoke run would test the same paths: of the smoke run's
-    348 s of stage time (nice 10 at load ~8 on 2 cores, 2026-12-23) these stages took 137 s.
+    348 s of stage time (nice 10 at load ~8 on 2 cores, 2026-12-23) these stages took 137 s; this fixture took
+    267 s against 351 s for the whole smoke run in its place (the two started 45 s apart, nice 10, load 2-4.5).
     """
     cwd = tmp_path_factory.mktemp("user")
     py = installed_python(tmp_path_factory.mktemp("install"))
