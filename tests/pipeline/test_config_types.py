@@ -65,13 +65,19 @@ def test_bad_value_via_set_is_named_with_its_override(tmp_path, item, message):
     assert not out.exists()  # nothing at all was written
 
 
-def test_cli_one_line_exit_2(tmp_path):
+@pytest.mark.parametrize("item, message", [
+    ("predictor.epochs=two",
+     '[predictor] epochs = "two" (from --set predictor.epochs=two): Input should be a valid integer; allowed: an '
+     "integer >= 1"),
+    ("joint.seeds=[0, -1]",
+     "[joint] seeds = [0, -1] (from --set joint.seeds=[0, -1]): -1: Input should be greater than or equal to 0; "
+     "allowed: a list of integers >= 0"),
+])
+def test_cli_one_line_exit_2(tmp_path, item, message):
     res = subprocess.run([sys.executable, "-m", "satp.cli", "run", str(SMOKE), "--out", str(tmp_path / "o"),
-                          "--set", "predictor.epochs=two"], capture_output=True, text=True, timeout=120)
+                          "--set", item], capture_output=True, text=True, timeout=120)
     assert res.returncode == 2
-    assert res.stderr.strip().splitlines() == [
-        f'error: {SMOKE}: [predictor] epochs = "two" (from --set predictor.epochs=two): '
-        "Input should be a valid integer; allowed: an integer >= 1"]
+    assert res.stderr.strip().splitlines() == [f"error: {SMOKE}: {message}"]
     assert not (tmp_path / "o").exists()
 
 

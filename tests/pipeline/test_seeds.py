@@ -3,8 +3,6 @@ name; without ``seeds`` the calls and names are exactly as before."""
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import tomllib
 from pathlib import Path
 
@@ -116,14 +114,3 @@ def test_bad_joint_seeds_give_one_line_naming_the_file_and_key(tmp_path, value, 
     with pytest.raises(runner.ConfigError) as e:
         runner.validate_config(p, tomllib.loads(p.read_text()))
     assert str(e.value) == f"{p}: {message}"
-
-
-def test_cli_bad_joint_seeds_one_line_exit_2(tmp_path):
-    smoke = runner.PIPELINE_DIR / "smoke.toml"
-    res = subprocess.run([sys.executable, "-m", "satp.cli", "run", str(smoke), "--out", str(tmp_path / "o"),
-                          "--set", "joint.seeds=[0, -1]"], capture_output=True, text=True, timeout=120)
-    assert res.returncode == 2
-    assert res.stderr.strip().splitlines() == [
-        f"error: {smoke}: [joint] seeds = [0, -1] (from --set joint.seeds=[0, -1]): -1: Input should be greater "
-        "than or equal to 0; allowed: a list of integers >= 0"]
-    assert not (tmp_path / "o").exists()
