@@ -197,7 +197,7 @@ def piece_fns(adapter, module, plan, batch: dict) -> dict:
     return {"graph input": lambda: sa_graph_input(adapter, batch, "target", plan),
             "graph blocks": lambda: plan.features(x, A, idx),
             "decoders": lambda: sa_decoders(model, module, feat, x, idx, plan),
-            "SA estimator": lambda: step_estimates(sa_estimate(model, module, outs, batch, idx)[1], label)}
+            "SA estimator": lambda: step_estimates(sa_estimate(model, module, outs, batch, idx, plan)[1], label)}
 
 
 def _stream_pass(p, frames, pieces_of, model_ms, piece_ms, step_ms, agents) -> None:

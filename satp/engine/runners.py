@@ -110,7 +110,7 @@ def inference_plan(adapter, module: SAModule | None = None) -> InferencePlan | N
     if not isinstance(model, GripPredictor) or (module is not None and not _fusable(model, module)):
         return None
     return InferencePlan(model, () if module is None else (module.gf,),
-                         () if module is None else ((module.feat_mean, module.feat_std),))
+                         () if module is None else ((module.feat_mean, module.feat_std),), module)
 
 
 def _graph(batch: dict):
@@ -171,7 +171,7 @@ def predict_with_sa(adapter, module: SAModule, batch: dict, slots: str = "target
     x, A, idx = sa_graph_input(adapter, batch, slots, plan)
     feat = plan.features(x, A, idx) if plan is not None else model.pack(model.encode(x, A), idx)
     outs = sa_decoders(model, module, feat, x, idx, plan)
-    pred_rel, raw = sa_estimate(model, module, outs, batch, idx)
+    pred_rel, raw = sa_estimate(model, module, outs, batch, idx, plan)
     return PredictorOutput(pred_rel, feat, idx), raw
 
 
@@ -196,9 +196,15 @@ def sa_decoders(model: GripPredictor, module: SAModule, feat: torch.Tensor, x: t
             else fused_seq2seq([*model.decoders, module.gf], xs, lasts, model.cfg.future))
 
 
-def sa_estimate(model: GripPredictor, module: SAModule, outs: torch.Tensor, batch: dict, idx: torch.Tensor):
-    """-> pred_rel (N, T_f, 2) m (mean of the D decoders, cumulated), the module's raw output (N, T_f, D_out)."""
+def sa_estimate(model: GripPredictor, module: SAModule, outs: torch.Tensor, batch: dict, idx: torch.Tensor,
+                plan: InferencePlan | None = None):
+    """-> pred_rel (N, T_f, 2) m (mean of the D decoders, cumulated), the module's raw output (N, T_f, D_out).
+
+    One sample (the online frame) with a plan that holds the module's estimator: through the plan (one
+    scripted function; ``tests/models/test_fast.py`` holds it to float64); otherwise the module."""
     D = len(model.decoders)
     pred_rel = outs[:D].mean(0).cumsum(1)
+    if plan is not None and plan.estimator is not None and batch["present"].shape[0] == 1:
+        return pred_rel, plan.estimate(outs[D], pred_rel)
     hist = packed_hist(batch, idx) if module.cfg.needs_hist else None
     return pred_rel, module.estimate(outs[D], pred_rel, hist)

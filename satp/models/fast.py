@@ -26,6 +26,11 @@ computes the encoder and decoders exactly as :meth:`GripPredictor.encode` and
 - The decoders' GRU weights stacked once, not per call, a GRU step of 6
   operators instead of 13 (:func:`~satp.models.grip.gru_step_lean`), and the
   step loop compiled by TorchScript.
+- The SA module's estimator (the paper's form: concat fusion, a 2-layer LSTM over T_f steps) as one
+  TorchScript function, :func:`lstm_estimate`, for one sample (the online frame): pos_scale and
+  out_scale folded into its weights, the LSTM's biases summed and its gates reordered so that one
+  sigmoid covers three of them. 17 agents: 0.66x (p10) / 0.58x (p50) of ``SAModule.estimate``'s time
+  (2026-12-23, 1 thread, load 8, interleaved; oneDNN's LSTM alone is most of the module's time).
 
 The plan holds copies of the weights: build it after the weights are final
 (frozen models only) and build it again if they change. The frozen predictor's
@@ -39,6 +44,7 @@ from __future__ import annotations
 
 import functools
 import warnings
+from typing import List
 
 import torch
 from torch import nn
@@ -60,9 +66,73 @@ def _scripted_loop():
     try:  # TorchScript is deprecated (torch 2.13 warns); where it is gone or fails, the loop runs eagerly
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)
-            return torch.jit.script(seq2seq_loop), torch.jit.script(seq2seq_gates_loop)
+            return torch.jit.script(seq2seq_loop), torch.jit.script(seq2seq_gates_loop), torch.jit.script(lstm_estimate)
     except Exception:  # noqa: BLE001 - any failure of the optional compiler leaves the same function, uncompiled
-        return seq2seq_loop, seq2seq_gates_loop
+        return seq2seq_loop, seq2seq_gates_loop, lstm_estimate
+
+
+def lstm_estimate(g: torch.Tensor, pred: torch.Tensor, w_in: torch.Tensor, b_in: torch.Tensor,
+                  layers: List[List[torch.Tensor]], w_out: torch.Tensor, b_out: torch.Tensor) -> torch.Tensor:
+    """The paper's SA estimator (:meth:`~satp.models.sa.SAModule.estimate`, fusion concat, LSTM) in one function.
+
+    g (N, T, 2) the processed graph feature, pred (N, T, 2) m -> (N, T, D) =
+    ReLU(Linear(LSTM(ReLU(Linear([g, pred / pos_scale]))))) * out_scale, with pos_scale folded into ``w_in``'s
+    pred rows and out_scale (> 0) into ``w_out`` / ``b_out``; each LSTM layer ``[w_ih (F, 4W), w_hh (W, 4W),
+    b (4W,)]`` with its gate columns reordered i, f, o, g (one sigmoid for three gates) and its two biases summed.
+    (Also measured: both layers as one wavefront, T + 1 steps of one (N, 2W) x (2W, 8W) product instead of
+    2 T steps: 1.1x this function's time; not kept.)
+    """
+    N, T, _ = g.shape
+    x = torch.relu(torch.addmm(b_in, torch.cat([g, pred], 2).reshape(N * T, -1), w_in))
+    for ws in layers:
+        w_hh = ws[1]
+        W = w_hh.shape[0]
+        gx = torch.addmm(ws[2], x, ws[0]).view(N, T, 4 * W)
+        h = gx.new_zeros(N, W)
+        c = gx.new_zeros(N, W)
+        outs: List[torch.Tensor] = []
+        for t in range(T):
+            gates = gx[:, t] if t == 0 else torch.addmm(gx[:, t], h, w_hh)
+            s = torch.sigmoid(gates[:, :3 * W])
+            cand = torch.tanh(gates[:, 3 * W:])
+            c = s[:, :W] * cand if t == 0 else torch.addcmul(s[:, W:2 * W] * c, s[:, :W], cand)
+            h = s[:, 2 * W:] * torch.tanh(c)
+            outs.append(h)
+        x = torch.stack(outs, 1).reshape(N * T, W)
+    return torch.relu(torch.addmm(b_out, x, w_out)).view(N, T, -1)
+
+
+class _Estimator:
+    """An :class:`~satp.models.sa.SAModule`'s estimator weights for :func:`lstm_estimate` (eval mode), or None
+    where the module is not the paper's form (fusion concat, LSTM estimator, world frame, no kinematics)."""
+
+    @staticmethod
+    def of(module) -> "_Estimator | None":
+        cfg = getattr(module, "cfg", None)
+        if cfg is None or cfg.full or cfg.fusion != "concat" or cfg.estimator != "lstm" or cfg.needs_hist \
+                or cfg.residual:
+            return None
+        return _Estimator(module)
+
+    def __init__(self, module):
+        lin = module.encoder[0]
+        w = lin.weight.t().clone()  # (4, W): rows g (2), pred (2)
+        w[-2:] /= module.pos_scale
+        self.w_in, self.b_in = w.contiguous(), lin.bias.clone()
+        lstm = module.temporal.lstm
+        W = lstm.hidden_size
+        order = torch.cat([torch.arange(0, 2 * W), torch.arange(3 * W, 4 * W), torch.arange(2 * W, 3 * W)])  # i f o g
+        self.layers = []
+        for k in range(lstm.num_layers):
+            w_ih, w_hh = getattr(lstm, f"weight_ih_l{k}")[order], getattr(lstm, f"weight_hh_l{k}")[order]
+            b = (getattr(lstm, f"bias_ih_l{k}") + getattr(lstm, f"bias_hh_l{k}"))[order]
+            self.layers.append([w_ih.t().contiguous(), w_hh.t().contiguous(), b.contiguous()])
+        s = module.out_scale
+        self.w_out = (module.decoder.weight.t() * s[None, :]).contiguous()
+        self.b_out = (module.decoder.bias * s).contiguous()
+
+    def __call__(self, g: torch.Tensor, pred: torch.Tensor) -> torch.Tensor:
+        return _scripted_loop()[2](g, pred.to(g.dtype), self.w_in, self.b_in, self.layers, self.w_out, self.b_out)
 
 
 def _bn_affine(bn: nn.BatchNorm2d) -> tuple[torch.Tensor, torch.Tensor]:
@@ -150,11 +220,15 @@ class InferencePlan:
         model: the GRIP++-style predictor (its eval-mode weights are copied).
         extra: further :class:`~satp.models.grip.Seq2Seq` modules decoded with the predictor's
             decoders in one fused pass (the SA module's graph-feature Seq2Seq).
+        norms: each extra decoder's input normalisation (mean, std), folded into its first weights.
+        sa: the SA module whose estimator :meth:`estimate` runs (:func:`lstm_estimate`; ``estimator`` None
+            where the module is not of that form).
     """
 
     def __init__(self, model: GripPredictor, extra: tuple[nn.Module, ...] = (),
-                 norms: tuple[tuple[torch.Tensor, torch.Tensor] | None, ...] = ()):
+                 norms: tuple[tuple[torch.Tensor, torch.Tensor] | None, ...] = (), sa: nn.Module | None = None):
         with torch.no_grad():
+            self.estimator = None if sa is None else _Estimator.of(sa)
             s0, t0 = _bn_affine(model.input_bn)
             self.s0, self.t0 = s0[None, :, None, None].clone(), t0[None, :, None, None].clone()
             self.blocks = [_Block(b) for b in model.blocks]
@@ -205,6 +279,11 @@ class InferencePlan:
         feat (N, T_h, F) or (D, N, T_h, F), last (N, 1, 2) or (D, N, 1, 2) -> (D, N, T_f, 2).
         """
         return fused_seq2seq(self.decoders, feat, last, self.future, self.weights, lean=True, loop=_scripted_loop()[0])
+
+    @torch.no_grad()
+    def estimate(self, g: torch.Tensor, pred: torch.Tensor) -> torch.Tensor:
+        """The SA module's ``estimate(g, pred)`` (N, T_f, D) through :func:`lstm_estimate` (``estimator`` set)."""
+        return self.estimator(g, pred)
 
     @torch.no_grad()
     def decode_shared(self, feat: torch.Tensor, lasts: torch.Tensor) -> torch.Tensor:

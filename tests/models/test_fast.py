@@ -128,3 +128,31 @@ def test_shared_decoding_folds_the_sa_normalisation():
         xs = torch.stack([f64] * 3 + [(f64 - sa.feat_mean.double()) / sa.feat_std.double()])
         exact = fused_seq2seq(decoders64, xs, lasts.double(), 6)
     _assert_within_1e5_m_of_float64(outs, exact)
+
+
+@pytest.mark.parametrize("layers", [1, 2])
+def test_plan_estimator_is_the_sa_module_to_float32_rounding(layers):
+    """The plan's SA estimator (one scripted function, scales folded, LSTM gates reordered) against the module's
+    estimate in float64, with non-trivial pos_scale / out_scale; modules of another form get none."""
+    torch.manual_seed(4)
+    sa = SAModule(SAConfig(feature_dim=64, history=T, future=6, layers=layers)).eval()
+    with torch.no_grad():
+        sa.pos_scale.fill_(3.7)
+        sa.out_scale.fill_(1.9)
+        for p in sa.parameters():
+            p.uniform_(-0.4, 0.4)
+    plan = InferencePlan(_model(), (sa.gf,), ((sa.feat_mean, sa.feat_std),), sa)
+    assert plan.estimator is not None
+    g = torch.randn(23, 6, 2)
+    pred = torch.randn(23, 6, 2).cumsum(1) * 4
+    with torch.no_grad():
+        got = plan.estimate(g, pred)
+        exact = copy.deepcopy(sa).double().estimate(g.double(), pred.double())
+        eager = sa.estimate(g, pred)
+    assert got.shape == exact.shape == (23, 6, 1)
+    err, err_eager = (got.double() - exact).abs().max(), (eager.double() - exact).abs().max()
+    print(f"estimate vs float64: plan {err:.2e} m, module in float32 {err_eager:.2e} m (scale {exact.abs().max():.2f} m)")
+    # float32 rounding of ~100 sequential operations on O(1) values (eps32 = 1.2e-7): measured ~5e-8 m
+    assert err < 1e-6 * max(1.0, float(exact.abs().max()))
+    for other in (SAConfig(estimator="mlp"), SAConfig(kinematics=True), SAConfig(frame="agent")):
+        assert InferencePlan(_model(), (), (), SAModule(other).eval()).estimator is None
