@@ -34,6 +34,7 @@ from satp.data.windows import DenseRecord, choose_slots, gather, heading_values
 from satp.online.frames import Frame
 
 _GROUP_CODE = {g: i for i, g in enumerate(AGENT_GROUPS)}
+_NO_AGENTS = pl.DataFrame()  # DenseRecord.agents: gather never reads it (one empty frame, built once)
 
 
 def nearest_slots(x: np.ndarray, y: np.ndarray, max_agents: int) -> np.ndarray:
@@ -84,6 +85,7 @@ class GridHistory:
         self.xyh = np.full((3, self.H, 0), np.nan)
         self.atype = np.zeros(0, dtype=object)
         self.agroup = np.zeros(0, dtype=object)
+        self.gcode = np.zeros(0, dtype=np.int8)  # AGENT_GROUPS index of agroup, kept beside it
         self._k_ring: int | None = None  # grid index of the ring's last frame
 
     # -- raw samples -------------------------------------------------------------------------
@@ -151,6 +153,9 @@ class GridHistory:
             return
         old = self.last
         keep = ~np.isin(old.ids, f.ids, assume_unique=True) & (f.t - old.row_times() <= self.max_gap + 1e-9)
+        if not keep.any():  # every remembered track is in f (or silent too long): f's rows, already sorted by id
+            self.last = f
+            return
         merged = {k: np.concatenate([getattr(old, k)[keep], getattr(f, k)]) for k in _ARR}
         tt = np.concatenate([old.row_times()[keep], f.row_times()])
         order = np.argsort(merged["ids"], kind="stable")
@@ -176,6 +181,8 @@ class GridHistory:
             self.xyh = np.concatenate([self.xyh, np.full((3, self.H, int(new.sum())), np.nan)], axis=2)[:, :, order]
             self.atype = np.concatenate([self.atype, atype[new].astype(object)])[order]
             self.agroup = np.concatenate([self.agroup, agroup[new].astype(object)])[order]
+            codes = np.array([_GROUP_CODE.get(g, _GROUP_CODE["unknown"]) for g in agroup[new]], dtype=np.int8)
+            self.gcode = np.concatenate([self.gcode, codes])[order]
         col = np.searchsorted(self.ids, ids)
         self.xyh[0, -1, col], self.xyh[1, -1, col], self.xyh[2, -1, col] = x, y, h
 
@@ -183,7 +190,7 @@ class GridHistory:
         keep = ~np.isnan(self.xyh[0]).all(0)
         if not keep.all():
             self.ids, self.xyh = self.ids[keep], self.xyh[:, :, keep]
-            self.atype, self.agroup = self.atype[keep], self.agroup[keep]
+            self.atype, self.agroup, self.gcode = self.atype[keep], self.agroup[keep], self.gcode[keep]
 
     def window(self) -> Window | None:
         """The arrays of the window whose last history frame is the latest closed grid time (None: nobody there)."""
@@ -196,12 +203,12 @@ class GridHistory:
         xyh = np.full((3, self.H + 1, A + 1), np.nan)  # + the pad agent, + one unobserved future frame
         xyh[:, :self.H, :A] = self.xyh
         group = np.full(A + 1, -1, dtype=np.int8)
-        group[:A] = [_GROUP_CODE.get(g, _GROUP_CODE["unknown"]) for g in self.agroup]
+        group[:A] = self.gcode
         slots = np.full((self.H + 1, self.V), A, dtype=np.int64)
         slots[self.H - 1, :len(slot_agents)] = slot_agents
         n = np.zeros(self.H + 1, dtype=np.int64)
         n[self.H - 1] = int((~np.isnan(self.xyh[0, -1])).sum())
-        d = DenseRecord("online", "online", "", self.hz, self.k - self.H + 1, xyh, pl.DataFrame(), group, slots,
+        d = DenseRecord("online", "online", "", self.hz, self.k - self.H + 1, xyh, _NO_AGENTS, group, slots,
                         n, np.maximum(n - self.V, 0))
         # gather needs >= 1 future frame: the padded one is unobserved, so ``target`` is all False here
         arrays = gather(d, np.array([self.H - 1], dtype=np.int64), self.H, 1, "full")
