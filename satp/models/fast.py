@@ -159,6 +159,7 @@ class _Block:
         s1, t1 = _bn_affine(bn1)
         w = conv.weight.view(k, c_out, c_in) * s1[None, :, None]  # (K, C, C_in)
         self.w = w.permute(0, 2, 1).reshape(k * c_in, c_out).contiguous()  # (K * C_in, C), rows (k, c_in)
+        self.wk = [self.w[i * c_in:(i + 1) * c_in] for i in range(k)]  # (C_in, C) per hop (contiguous views)
         self.b = (conv.bias.view(k, c_out) * s1[None, :]).contiguous()  # (K, C)
         self.t1 = t1.contiguous()
         s2, t2 = _bn_affine(bn2)
@@ -198,8 +199,15 @@ class _Block:
             aT = aT.index_select(2, cols)
         W = aT.shape[2]
         z = torch.matmul(aT.reshape(B, K * W, V), x)  # (B, K * W, T * C_in): sum_v A[v, w] x_v, every hop
-        z = z.view(B, K, W, T, c_in).permute(0, 2, 3, 1, 4).reshape(B * W * T, K * c_in)
-        y = torch.mm(z, self.w).view(B, W, T, C)  # the 1x1 graph convolution
+        if B == 1:  # the 1x1 graph convolution hop by hop, each hop's rows (w, t) as they lie: no re-layout
+            zk = z.view(K, W * T, c_in)
+            y = torch.mm(zk[0], self.wk[0])
+            for k in range(1, K):
+                y.addmm_(zk[k], self.wk[k])
+            y = y.view(B, W, T, C)
+        else:
+            z = z.view(B, K, W, T, c_in).permute(0, 2, 3, 1, 4).reshape(B * W * T, K * c_in)
+            y = torch.mm(z, self.w).view(B, W, T, C)  # the 1x1 graph convolution
         bias = torch.matmul(aT.sum(3).transpose(1, 2), self.b) + self.t1  # (B, W, C): conv bias through A, BN1
         y = torch.relu_(y + bias[:, :, None, :]).view(B * W, T * C)
         wt, bt = self.toeplitz(T)
