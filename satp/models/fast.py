@@ -202,8 +202,8 @@ class _Block:
         if B == 1:  # the 1x1 graph convolution hop by hop, each hop's rows (w, t) as they lie: no re-layout
             zk = z.view(K, W * T, c_in)
             y = torch.mm(zk[0], self.wk[0])
-            for k in range(1, K):
-                y.addmm_(zk[k], self.wk[k])
+            for k in range(1, K):  # out of place: FlopCounterMode counts addmm, not addmm_
+                y = torch.addmm(y, zk[k], self.wk[k])
             y = y.view(B, W, T, C)
         else:
             z = z.view(B, K, W, T, c_in).permute(0, 2, 3, 1, 4).reshape(B * W * T, K * c_in)
