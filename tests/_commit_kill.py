@@ -56,6 +56,39 @@ def residue(folder: Path, staging: bool = True) -> list[str]:
                   and (staging or ".tmp-" not in p.name))
 
 
+def reader_faults(step: str, st: dict, answer: object, said: str, folder: Path,
+                  normalise: dict[str, Callable[[bytes], bytes]] | None = None) -> list[str]:
+    """What a reader run after a kill at ``step`` got wrong, one line a fault (none: all old or all new).
+
+    ``st`` holds the two states' ``old_answer`` / ``new_answer`` and ``old_snap`` / ``new_snap``: before the
+    journal is written (``staged``) the reader must see the old state, from the journal on the new one (the
+    journal is the commit point); it must leave no journal or swap (a dead staging folder no journal names
+    may stay) and say it finished the commit exactly when there was one to finish.
+    """
+    state = "old" if step == "staged" else "new"
+    bad = []
+    if answer != st[f"{state}_answer"]:
+        bad.append(f"{step}: the reader saw {answer}, the {state} state is {st[f'{state}_answer']}")
+    if changed := differ(snapshot(folder, normalise), st[f"{state}_snap"]):
+        bad.append(f"{step}: after the reader, not the {state} state: {changed}")
+    if left := residue(folder, staging=step != "staged"):
+        bad.append(f"{step}: the reader left {left}")
+    if ("finished the" in said) != (step not in ("staged", "done")):
+        bad.append(f"{step}: the reader said {said!r}")
+    return bad
+
+
+def rerun_faults(step: str, new_snap: dict[str, str], folder: Path,
+                 normalise: dict[str, Callable[[bytes], bytes]] | None = None) -> list[str]:
+    """What the writer, run again after a kill at ``step``, left wrong in ``folder``: not the new state, residue."""
+    bad = []
+    if changed := differ(snapshot(folder, normalise), new_snap):
+        bad.append(f"{step}: after the rerun, not the new state: {changed}")
+    if left := residue(folder):
+        bad.append(f"{step}: the rerun left {left}")
+    return bad
+
+
 @contextlib.contextmanager
 def recording_points() -> Iterator[list[str]]:
     """Every fault point (:func:`satp.faults.point`) the commits of this process pass, in order."""

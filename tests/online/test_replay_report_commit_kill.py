@@ -34,8 +34,8 @@ from satp.commit import settle
 from satp.io import read_json, write_json, write_parquet
 from satp.online.replay import replay
 from satp.report.build import _replay_section, build_report
-from tests._commit_kill import (commit_steps, differ, group, journal_steps, kill_each, recording_points,
-                                rerun_group, residue, snapshot)
+from tests._commit_kill import (commit_steps, group, journal_steps, kill_each, reader_faults, recording_points,
+                                rerun_faults, rerun_group, snapshot)
 from tests._report_fake import make_fake_run
 
 RECORD = "syn_4"
@@ -144,20 +144,9 @@ def test_the_fault_points_are_the_journals_entries(states, commit):
 def test_a_reader_after_a_kill_at_each_step_sees_all_old_or_all_new(states, commit, capsys):
     st, bad = states[commit], []
     for step, case in st["cases"].items():
-        state = "old" if step == "staged" else "new"  # the journal is the commit point
         capsys.readouterr()
         answer = _reader(commit, case)
-        said = capsys.readouterr().err
-        folder = case / FOLDER[commit]
-        if answer != st[f"{state}_answer"]:
-            bad.append(f"{step}: the reader saw {answer}, the {state} state is {st[f'{state}_answer']}")
-        if differ(snapshot(folder, NORMALISE[commit]), st[f"{state}_snap"]):
-            bad.append(f"{step}: after the reader, not the {state} state: "
-                       f"{differ(snapshot(folder, NORMALISE[commit]), st[f'{state}_snap'])}")
-        if residue(folder, staging=step != "staged"):
-            bad.append(f"{step}: the reader left {residue(folder)}")
-        if ("finished the" in said) != (step not in ("staged", "done")):
-            bad.append(f"{step}: the reader said {said!r}")
+        bad += reader_faults(step, st, answer, capsys.readouterr().err, case / FOLDER[commit], NORMALISE[commit])
     assert not bad, "\n".join(bad)
 
 
@@ -165,10 +154,5 @@ def test_a_reader_after_a_kill_at_each_step_sees_all_old_or_all_new(states, comm
 def test_the_writer_run_again_after_a_kill_at_each_step_finishes_the_commit(states, commit):
     st, bad = states[commit], []
     for step, again in st["again"].items():
-        folder = again / FOLDER[commit]
-        if differ(snapshot(folder, NORMALISE[commit]), st["new_snap"]):
-            bad.append(f"{step}: after the rerun, not the new state: "
-                       f"{differ(snapshot(folder, NORMALISE[commit]), st['new_snap'])}")
-        if residue(folder):
-            bad.append(f"{step}: the rerun left {residue(folder)}")
+        bad += rerun_faults(step, st["new_snap"], again / FOLDER[commit], NORMALISE[commit])
     assert not bad, "\n".join(bad)

@@ -35,8 +35,8 @@ from satp.stages.baselines import diagnose, train_baseline
 from satp.stages.cache import build_cache
 from satp.stages.floors import run_floors
 from satp.stages.predictor import train_predictor
-from tests._commit_kill import (CLEAN_ENV, ROOT, commit_steps, differ, group, journal_steps, kill_each,
-                                recording_points, residue, snapshot)
+from tests._commit_kill import (CLEAN_ENV, ROOT, commit_steps, group, journal_steps, kill_each, reader_faults,
+                                recording_points, rerun_faults, snapshot)
 from tests.conftest import TINY_GRIP
 
 # one query over every table each commit changes: a mix of old and new tables answers neither state
@@ -178,7 +178,6 @@ def test_the_fault_points_are_the_journals_entries(states, commit):
 def test_a_reader_after_a_kill_at_each_step_sees_all_old_or_all_new(states, commit, capsys):
     st, bad = states[commit], []
     for step, case in st["cases"].items():
-        state = "old" if step == "staged" else "new"  # the journal is the commit point
         if commit == "floors" and step == st["steps"][2]:  # once the command line itself (a clean subprocess)
             res = subprocess.run([sys.executable, "-m", "satp", "query", str(case / "run"), SQL[commit], "--format",
                                   "json"], cwd=ROOT, env=CLEAN_ENV, capture_output=True, text=True, timeout=120)
@@ -187,16 +186,9 @@ def test_a_reader_after_a_kill_at_each_step_sees_all_old_or_all_new(states, comm
         else:
             answer = _answer_of(commit, case)  # `satp query` settles the folder first
             said = capsys.readouterr().err
-        if answer != st[f"{state}_answer"]:
-            bad.append(f"{step}: the reader answered {answer}, the {state} state is {st[f'{state}_answer']}")
-        if differ(snapshot(case / "run"), st[f"{state}_snap"]):
-            bad.append(f"{step}: after the reader, not the {state} state: {differ(snapshot(case / 'run'), st[f'{state}_snap'])}")
-        if _loader(commit, case) != st[f"{state}_loader"]:
-            bad.append(f"{step}: the cache loader does not see the {state} cache")
-        if residue(case / "run", staging=step != "staged"):  # before the journal: the dead stage is hidden
-            bad.append(f"{step}: the reader left {residue(case / 'run')}")
-        if ("finished the" in said) != (step not in ("staged", "done")):
-            bad.append(f"{step}: the reader said {said!r}")
+        bad += reader_faults(step, st, answer, said, case / "run")
+        if _loader(commit, case) != st[f"{'old' if step == 'staged' else 'new'}_loader"]:
+            bad.append(f"{step}: the cache loader does not see the {'old' if step == 'staged' else 'new'} cache")
     assert not bad, "\n".join(bad)
 
 
@@ -206,10 +198,7 @@ def test_the_writer_run_again_after_a_kill_at_each_step_finishes_the_commit(stat
     for step, case in st["cases"].items():
         again = case.parent / f"{case.name}-rerun"
         _write(commit, again)
-        if differ(snapshot(again / "run"), st["new_snap"]):
-            bad.append(f"{step}: after the rerun, not the new state: {differ(snapshot(again / 'run'), st['new_snap'])}")
-        if residue(again / "run"):
-            bad.append(f"{step}: the rerun left {residue(again / 'run')}")
+        bad += rerun_faults(step, st["new_snap"], again / "run")
         if _answer_of(commit, again) != st["new_answer"] or _loader(commit, again) != st["new_loader"]:
             bad.append(f"{step}: the reader does not see the new state after the rerun")
     assert not bad, "\n".join(bad)
