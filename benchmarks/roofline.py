@@ -20,7 +20,9 @@ and loss of :func:`satp.stages.predictor.train_predictor`) in samples/s over GRI
 computation (``benchmarks/bench_predictor.py``: every graph convolution in GRIP++'s order,
 the decoders over all 120 slots, each batch gathered inside the clock as fit does) on the same data,
 interleaved; and ``train_flop_ratio``: GRIP++'s FLOPs of one training step (forward + backward) over
-satp's (the work satp skips; at equal arithmetic rates ``train_ratio`` would be this).
+satp's (the work satp skips; at equal arithmetic rates ``train_ratio`` would be this); and
+``train_ratio_encoder_bound``: satp's graph encoder alone (forward + backward, interleaved with the
+rest) in samples/s over GRIP++'s: the ratio satp's loop would reach if all but the encoder were free.
 
 The frame: ``--agents`` (default 17) agents streamed at 10 Hz onto the 2 Hz grid (T_h = T_f = 6,
 V = 120 slots, radius 20 m): pedestrians at 1-1.8 m/s and cars at 3-10 m/s, slowly turning, in
@@ -298,7 +300,7 @@ def training(args) -> dict:
 
     bs, steps = args.train_batch, args.train_steps
     n = bs * (steps + 2)
-    ours, grip = [], []
+    ours, grip, enc = [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         store = WindowStore(padded_windows(Path(tmp), n))
         ids = np.arange(n)
@@ -316,11 +318,32 @@ def training(args) -> dict:
             h = res["history"][-1]
             ours.append(h["samples"] / h["seconds"])
             grip.append(train_throughput(adapter, store, ids, bs, steps, all_slots=True, grip_order=True))
+            enc.append(encoder_throughput(adapter, store, ids[2 * bs:], bs))
         f_ours, f_grip = train_flops(adapter, store, ids[:bs], loss_fn)
-    o, g = statistics.median(ours), statistics.median(grip)
+    o, g, e = statistics.median(ours), statistics.median(grip), statistics.median(enc)
     return {"train_sps": o, "train_sps_gripp": g, "train_ratio": o / g, "train_batch": bs, "train_steps": steps,
             "train_gflop_batch": f_ours / 1e9, "train_gflop_batch_gripp": f_grip / 1e9,
-            "train_flop_ratio": f_grip / f_ours}
+            "train_flop_ratio": f_grip / f_ours, "train_sps_encoder": e, "train_ratio_encoder_bound": e / g}
+
+
+def encoder_throughput(adapter, store, ids: np.ndarray, bs: int) -> float:
+    """Samples/s of satp's graph encoder alone in training (``GripPredictor.encode``, forward + backward, its
+    BatchNorm in train mode) on the batches of ``ids``, their inputs built outside the clock. Over GRIP++'s
+    samples/s this bounds ``train_ratio``: what satp's loop would reach if everything but the encoder (the
+    decoders, the loss, the graph, the optimiser step) took no time, the encoder being the same operators
+    (oneDNN convolutions, ``bmm`` aggregation) as GRIP++'s computation's."""
+    from satp.engine.batches import gather_batch
+
+    model = adapter.model
+    model.train()
+    inputs = [adapter.inputs(gather_batch(store, ids[i:i + bs]))[:2] for i in range(0, len(ids), bs)]
+    model.encode(*inputs[0]).sum().backward()  # warm-up
+    t0 = time.perf_counter()
+    for x, A in inputs:
+        model.encode(x, A).sum().backward()
+    dt = time.perf_counter() - t0
+    model.zero_grad(set_to_none=True)
+    return len(ids) / dt
 
 
 def train_flops(adapter, store, ids: np.ndarray, loss_fn) -> tuple[int, int]:
@@ -404,6 +427,8 @@ def main() -> None:
               f"samples/s: {res['train_ratio']:.2f}x (target >= 4); work per batch of {res['train_batch']} "
               f"{res['train_gflop_batch']:.2f} vs {res['train_gflop_batch_gripp']:.2f} GFLOP: "
               f"{res['train_flop_ratio']:.2f}x")
+        print(f"  the graph encoder alone (forward + backward): {res['train_sps_encoder']:.1f} samples/s, "
+              f"{res['train_ratio_encoder_bound']:.2f}x GRIP++'s: train_ratio's bound with everything else free")
 
 
 if __name__ == "__main__":

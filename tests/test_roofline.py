@@ -32,3 +32,7 @@ def test_roofline_json_has_the_keys():
     # GRIP++'s computation decodes every slot and convolves before it aggregates: more work than satp's loop
     assert r["train_gflop_batch_gripp"] > r["train_gflop_batch"] > 0
     assert abs(r["train_flop_ratio"] - r["train_gflop_batch_gripp"] / r["train_gflop_batch"]) < 1e-9 * r["train_flop_ratio"]
+    # the encoder-only bound: satp's graph encoder alone, over GRIP++'s samples/s
+    assert r["train_sps_encoder"] > 0
+    assert abs(r["train_ratio_encoder_bound"] - r["train_sps_encoder"] / r["train_sps_gripp"]) < \
+        1e-9 * r["train_ratio_encoder_bound"]
