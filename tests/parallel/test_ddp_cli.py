@@ -83,11 +83,44 @@ def test_a_killed_two_process_run_resumes_to_the_uninterrupted_curve(root, two):
     assert _curve(root / "kill") == pytest.approx(_curve(two[0]), rel=1e-6)
 
 
-def test_torchrun_trains_sa_and_an_ensemble_member(root, two):
+@pytest.fixture(scope="module")
+def held(root, two) -> dict:
+    """``torchrun -m satp train sa`` (2 epochs) on a copy of ``two`` with rank 1 held after training, before it
+    loads best.pt from the staging folder; released 3 s after it reached that point. One launch serves the two
+    tests below (each launch of 2 ranks imports torch three times): what a 2-process SA training writes, and that
+    rank 0 does not commit while rank 1 still reads the staging folder.
+
+    -> {run, flag_seen, committed_while_held, returncode, stdout, stderr}."""
     run = root / "sa_run"
     shutil.copytree(two[0], run)
     _ok(_run([*SATP, "cache", "sa_run", "--device", "cpu"], root))
-    res = _ok(_run([*TORCHRUN, "train", "sa", "sa_run", "--epochs", "2", "--device", "cpu"], root))
+    flag = root / "held.flag"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "SATP_PAUSE_AT": "sa.trained:rank1", "SATP_PAUSE_FILE": str(flag)}
+    p = subprocess.Popen([*TORCHRUN, "train", "sa", "sa_run", "--epochs", "2", "--device", "cpu"], cwd=root,
+                         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    seen, committed = False, None
+    try:
+        for _ in range(1200):
+            if flag.exists() or p.poll() is not None:
+                break
+            time.sleep(0.1)
+        seen = flag.exists()
+        if seen:
+            time.sleep(3.0)  # rank 0 has long finished its own work
+            committed = [str(f) for f in (run / "sa").glob("concat-*/best.pt")]  # must stay empty while rank 1 is held
+            flag.unlink()
+        out, err = p.communicate(timeout=300)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    return {"run": run, "flag_seen": seen, "committed_while_held": committed, "returncode": p.returncode,
+            "stdout": out, "stderr": err}
+
+
+def test_torchrun_trains_sa_and_an_ensemble_member(root, held):
+    run = held["run"]
+    assert held["returncode"] == 0, held["stderr"][-3000:]
+    res = json.loads(held["stdout"])  # one JSON document: printed by rank 0 only
     sub = f"sa/{res['variant']}"
     assert json.loads((run / sub / "budget.json").read_text())["world_size"] == 2
     assert len(_curve(run, sub)) == 2
@@ -99,32 +132,14 @@ def test_torchrun_trains_sa_and_an_ensemble_member(root, two):
     assert json.loads((member / "budget.json").read_text())["world_size"] == 2
 
 
-def test_the_commit_waits_for_every_rank_to_finish_with_the_staging_folder(root, two):
+def test_the_commit_waits_for_every_rank_to_finish_with_the_staging_folder(held):
     """Rank 1 held after training, before it loads best.pt from the staging folder: rank 0 must not commit
     (move that folder) until rank 1 is done, or rank 1 fails on a missing file (a CI flake of 2026-12-18)."""
-    run = root / "held_run"
-    shutil.copytree(two[0], run)
-    _ok(_run([*SATP, "cache", "held_run", "--device", "cpu"], root))
-    flag = root / "held.flag"
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "SATP_PAUSE_AT": "sa.trained:rank1", "SATP_PAUSE_FILE": str(flag)}
-    p = subprocess.Popen([*TORCHRUN, "train", "sa", "held_run", "--epochs", "1", "--device", "cpu"], cwd=root,
-                         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        for _ in range(1200):
-            if flag.exists() or p.poll() is not None:
-                break
-            time.sleep(0.1)
-        assert flag.exists(), "rank 1 never reached the pause point"
-        time.sleep(3.0)  # rank 0 has long finished its own work
-        assert not list((run / "sa").glob("concat-*/best.pt"))  # nothing committed while rank 1 is held
-        flag.unlink()
-        out, err = p.communicate(timeout=300)
-    finally:
-        if p.poll() is None:
-            p.kill()
-    assert p.returncode == 0, err[-3000:]
-    assert json.loads(out)["skipped"] is False
-    assert list((run / "sa").glob("concat-*/best.pt"))
+    assert held["flag_seen"], "rank 1 never reached the pause point"
+    assert held["committed_while_held"] == []  # nothing committed while rank 1 is held
+    assert held["returncode"] == 0, held["stderr"][-3000:]
+    assert json.loads(held["stdout"])["skipped"] is False
+    assert list((held["run"] / "sa").glob("concat-*/best.pt"))
 
 
 @pytest.mark.parametrize("args", [
