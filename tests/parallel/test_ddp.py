@@ -52,26 +52,32 @@ def _train(out: Path, bn: bool = False) -> dict:
     return res
 
 
-def _worker(rank: int, world: int, init: str, out: str, bn: bool, result: str) -> None:
+def _worker(rank: int, world: int, init: str, out: str, result: str) -> None:
     import torch.distributed as dist
 
     dist.init_process_group("gloo", init_method=init, rank=rank, world_size=world)
     try:
         torch.set_num_threads(1)
-        res = _train(Path(out), bn)
-        torch.save({"history": res["history"], "val_calls": res["val_calls"], "state": res["state"]},
-                   f"{result}.{rank}")
+        for bn in (False, True):  # one launch, both trainings one after the other on the same process group
+            res = _train(Path(f"{out}_bn" if bn else out), bn)
+            torch.save({"history": res["history"], "val_calls": res["val_calls"], "state": res["state"]},
+                       f"{result}{'_bn' if bn else ''}.{rank}")
     finally:
         dist.destroy_process_group()
 
 
-def _ddp(tmp_path: Path, bn: bool, world: int = 2) -> list[dict]:
+@pytest.fixture(scope="module")
+def ddp(tmp_path_factory) -> tuple[Path, dict[bool, list[dict]]]:
+    """One ``mp.spawn`` of 2 processes (gloo) that trains without and then with BatchNorm (each spawn starts two
+    interpreters that import torch): -> (folder, {bn: every rank's result}); the checkpoints of the run without
+    BatchNorm are in folder/ddp, with it in folder/ddp_bn."""
     import torch.multiprocessing as mp
 
-    res = tmp_path / "res"
-    mp.spawn(_worker, args=(world, f"file://{tmp_path / 'pg'}", str(tmp_path / "ddp"), bn, str(res)),
-             nprocs=world, join=True)
-    return [torch.load(f"{res}.{r}", weights_only=False) for r in range(world)]
+    root, world = tmp_path_factory.mktemp("ddp"), 2
+    res = root / "res"
+    mp.spawn(_worker, args=(world, f"file://{root / 'pg'}", str(root / "ddp"), str(res)), nprocs=world, join=True)
+    return root, {bn: [torch.load(f"{res}{'_bn' if bn else ''}.{r}", weights_only=False) for r in range(world)]
+                  for bn in (False, True)}
 
 
 def test_sampler_deals_out_the_single_process_batches():
@@ -92,9 +98,9 @@ def test_sampler_deals_out_the_single_process_batches():
             assert real[0] + real[1] == whole
 
 
-def test_ddp_two_processes_match_one_process_and_the_checkpoint_loads(tmp_path):
+def test_ddp_two_processes_match_one_process_and_the_checkpoint_loads(ddp, tmp_path):
     one = _train(tmp_path / "one")
-    ranks = _ddp(tmp_path, bn=False)
+    ranks = ddp[1][False]
     curve1 = [h["train_loss"] for h in one["history"]]
     for r in ranks:  # every rank sees the same (global) curve and rank 0's validation
         assert [h["train_loss"] for h in r["history"]] == pytest.approx(curve1, rel=1e-5)
@@ -106,18 +112,18 @@ def test_ddp_two_processes_match_one_process_and_the_checkpoint_loads(tmp_path):
         torch.testing.assert_close(ranks[0]["state"][k], v, rtol=1e-5, atol=1e-6)
         torch.testing.assert_close(ranks[1]["state"][k], ranks[0]["state"][k])
     # rank 0 wrote the checkpoints and the log once; they load in a single process
-    ddp = tmp_path / "ddp"
-    assert len((ddp / "train_log.jsonl").read_text().splitlines()) == CFG["epochs"]
-    assert json.loads((ddp / "budget.json").read_text())["world_size"] == 2
+    folder = ddp[0] / "ddp"
+    assert len((folder / "train_log.jsonl").read_text().splitlines()) == CFG["epochs"]
+    assert json.loads((folder / "budget.json").read_text())["world_size"] == 2
     model = _model()
-    model.load_state_dict(load_checkpoint(ddp / "best.pt")["model"])
-    last = load_checkpoint(ddp / "last.pt")
+    model.load_state_dict(load_checkpoint(folder / "best.pt")["model"])
+    last = load_checkpoint(folder / "last.pt")
     assert last["world_size"] == 2 and last["epoch"] == CFG["epochs"] - 1
 
 
-def test_ddp_with_batchnorm_on_cpu_keeps_rank0_statistics_and_stays_close(tmp_path):
+def test_ddp_with_batchnorm_on_cpu_keeps_rank0_statistics_and_stays_close(ddp, tmp_path):
     one = _train(tmp_path / "one", bn=True)
-    ranks = _ddp(tmp_path, bn=True)
+    ranks = ddp[1][True]
     # per-rank batch statistics (no SyncBatchNorm on the CPU; shares of 4 samples here): the curve is not one
     # process's (measured: epoch 1 13.7 vs 12.1, epoch 4 6.4 vs 3.8), but it trains and starts alike
     c1 = [h["train_loss"] for h in one["history"]]
@@ -130,4 +136,4 @@ def test_ddp_with_batchnorm_on_cpu_keeps_rank0_statistics_and_stays_close(tmp_pa
         if not k.endswith(("running_mean", "running_var", "num_batches_tracked")):
             torch.testing.assert_close(ranks[1]["state"][k], ranks[0]["state"][k])
     model = _model(bn=True)
-    model.load_state_dict(load_checkpoint(tmp_path / "ddp" / "best.pt")["model"])
+    model.load_state_dict(load_checkpoint(ddp[0] / "ddp_bn" / "best.pt")["model"])
