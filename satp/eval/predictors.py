@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import polars as pl
 
 from satp.contracts.layout import RunLayout
@@ -21,9 +22,18 @@ from satp.stages.imported import imported_names
 
 
 def _predictions_summary(path: Path, label: str) -> pl.DataFrame:
-    p = pl.scan_parquet(path).filter(pl.col("step") == 1)
-    return p.group_by("split").agg(pl.len().alias("n_agents"), pl.col("ade").mean(), pl.col("fde").mean()) \
-        .with_columns(pl.lit(label).alias("predictor")).collect()
+    """Per split: agents, mean ADE and FDE (m) of a predictions table (one row per agent at ``step`` 1).
+
+    The means are numpy's pairwise sums over the agents in file order, so equal tables give equal
+    numbers to the last bit (a parallel group-by's summation order varies with the scheduler: one
+    unit in the last place between two equal tables, seen under load).
+    """
+    df = pl.read_parquet(path, columns=["split", "step", "ade", "fde"]).filter(pl.col("step") == 1)
+    rows = [{"split": split, "n_agents": g.height, "ade": float(np.mean(g["ade"].to_numpy())),
+             "fde": float(np.mean(g["fde"].to_numpy()))}
+            for (split,), g in df.group_by("split", maintain_order=True)]
+    schema = {"split": df.schema["split"], "n_agents": pl.UInt32, "ade": pl.Float64, "fde": pl.Float64}
+    return pl.DataFrame(rows, schema=schema).with_columns(pl.lit(label).alias("predictor"))
 
 
 def _sas(t: pl.DataFrame, method: str, variant: str, what: str) -> pl.DataFrame:
