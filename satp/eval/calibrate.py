@@ -589,7 +589,7 @@ def calibrate(
             sel_c[is_c] = src
             sel_t = is_t & (tset == t)
             if loc is not None and not shift:  # a location no calibration window comes from: a shift set
-                shift = not bool(np.isin(loc[sel_t], loc[sel_c]).any())
+                shift = set(loc[sel_t].tolist()).isdisjoint(loc[sel_c].tolist())  # (np.isin on objects: 4 s a call)
             base = {"dataset": d, "test_set": t, "split": test_split, "method": cell["method"],
                     "variant": cell["variant"], "pred_method": cell["pred_method"],
                     "pred_variant": cell["pred_variant"]}
