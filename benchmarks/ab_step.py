@@ -41,7 +41,8 @@ def extract(commit: str, dest: Path) -> None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                 epilog="example: python benchmarks/ab_step.py --base bee1d60 --repeats 8")
     ap.add_argument("--base", default="HEAD~1")
     ap.add_argument("--repeats", type=int, default=8)
     ap.add_argument("--seconds", type=float, default=20.0)
