@@ -185,12 +185,11 @@ def connect(path: str | Path) -> duckdb.DuckDBPyConnection:
 def _predictor_views(con: duckdb.DuckDBPyConnection, run: Path) -> None:
     """``predictor_summary`` and ``predictor_metrics`` of a run that holds further predictors."""
     from satp.eval.predictors import predictor_summary
-    from satp.stages.imported import imported_names
 
     con.register("__predictor_summary", predictor_summary(run).to_arrow())
     con.execute("CREATE VIEW predictor_summary AS SELECT * FROM __predictor_summary")
     parts = [("predictor", RunLayout(run).metrics)] + [(n, RunLayout(RunLayout(run).imported(n)).metrics)
-                                                        for n in imported_names(run)]
+                                                        for n in RunLayout(run).imported_names()]
     sel = [f"SELECT '{n}' AS predictor, * FROM read_parquet({_sql_str(p)})" for n, p in parts if p.exists()]
     if sel:
         con.execute("CREATE VIEW predictor_metrics AS " + " UNION ALL BY NAME ".join(sel))

@@ -29,12 +29,13 @@ def sind(
     (then: satp ingest sind runs/raw/sind --out runs/data)
     """
     from satp.data.synth import SIND_SCENE, synth_sind
-    from satp.data.synth.plot import plot_sind_record
 
     folders = synth_sind(out_dir, records=records, minutes=minutes, seed=seed, city=city, density=density)
     for f in folders:
         typer.echo(str(f))
     if plot is not None and folders:
+        from satp.data.synth.plot import plot_sind_record  # matplotlib: only when a plot is asked for
+
         typer.echo(str(plot_sind_record(folders[0], SIND_SCENE, plot)))
 
 
@@ -52,11 +53,12 @@ def interaction(
     Example: satp synth interaction runs/raw/interaction --scenario SYN_Intersection_VA --minutes 3 --seed 0
     """
     from satp.data.synth import INTERACTION_SCENE, synth_interaction
-    from satp.data.synth.plot import plot_interaction
 
     folder = synth_interaction(out_dir, scenario=scenario, minutes=minutes, seed=seed, density=density)
     typer.echo(str(folder))
     if plot is not None:
+        from satp.data.synth.plot import plot_interaction  # matplotlib: only when a plot is asked for
+
         typer.echo(str(plot_interaction(folder, INTERACTION_SCENE, plot)))
 
 

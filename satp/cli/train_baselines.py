@@ -92,7 +92,8 @@ def bench_inference_cmd(
 
     Example: satp bench-inference runs/run --frames 200 --threads 2 --device auto
     """
-    from satp.eval.bench import bench_inference, format_ratios
+    from satp.eval.bench import bench_inference
+    from satp.eval.efficiency import format_ratios
 
     df = bench_inference(run_dir, frames=frames, threads=threads, device=device, warmup=warmup, quiet=True)
     typer.echo(format_ratios(df))

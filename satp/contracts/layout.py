@@ -91,6 +91,12 @@ class RunLayout:
         run.json names the same DATA_DIR; cache/, predictions/, sa/, diagnostics/, metrics, calibrate)."""
         return self.predictors_root / name
 
+    def imported_names(self) -> list[str]:
+        """The names of the further predictors RUN_DIR/predictors/<name>/ holds (those with their
+        predictor_source.json), sorted."""
+        root = self.predictors_root
+        return sorted(p.parent.name for p in root.glob(f"*/{self.predictor_source.name}")) if root.is_dir() else []
+
     @property
     def sa_root(self) -> Path:
         return self.root / "sa"

@@ -1,4 +1,5 @@
-"""On-disk format of the window samples and a zero-copy torch ``Dataset`` over it.
+"""On-disk format of the window samples (the torch ``Dataset`` over it is
+:class:`satp.engine.batches.WindowsDataset`; this module imports no torch).
 
 ``DATA_DIR/windows/`` holds one ``.npy`` file per array, each with the sample
 axis first, read with ``numpy.load(mmap_mode='r')``: a sample is a slice of a
@@ -44,8 +45,6 @@ from pathlib import Path
 
 import numpy as np
 import polars as pl
-import torch
-from torch.utils.data import Dataset
 
 from satp.io import atomic_path, write_json
 
@@ -141,34 +140,3 @@ class WindowStore(MemmapFolder):
         if split is not None:
             s = s.filter(pl.col("split") == split)
         return s["sample_id"].to_numpy()
-
-
-class WindowsDataset(Dataset):
-    """A torch Dataset over (a split of) a windows folder; one item = one sample.
-
-    Items are dicts of tensors: features (4, T_h, V) float32, hist_xy (2, T_h, V),
-    fut_xy (2, T_f, V) float32 (relative metres), fut_mask (T_f, V), present (V,),
-    target (V,), origin (2,) float64, group (V,) int64, sample_id () int64.
-    """
-
-    def __init__(self, store: WindowStore | str | Path, split: str | None = None, ids: np.ndarray | None = None):
-        self.store = store if isinstance(store, WindowStore) else WindowStore(store)
-        self.ids = np.asarray(ids if ids is not None else self.store.sample_ids(split), dtype=np.int64)
-
-    def __len__(self) -> int:
-        return len(self.ids)
-
-    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
-        s = int(self.ids[i])
-        a = self.store.array
-        return {
-            "features": torch.from_numpy(np.array(a("features")[s], dtype=np.float32)),
-            "hist_xy": torch.from_numpy(np.array(a("hist_xy")[s], dtype=np.float32)),
-            "fut_xy": torch.from_numpy(np.array(a("fut_xy")[s], dtype=np.float32)),
-            "fut_mask": torch.from_numpy(np.array(a("fut_mask")[s])),
-            "present": torch.from_numpy(np.array(a("present")[s])),
-            "target": torch.from_numpy(np.array(a("target")[s])),
-            "origin": torch.from_numpy(np.array(a("origin")[s])),
-            "group": torch.from_numpy(np.array(a("group")[s], dtype=np.int64)),
-            "sample_id": torch.tensor(s, dtype=torch.int64),
-        }

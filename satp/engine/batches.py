@@ -7,6 +7,9 @@ relative metres, masks, origin (B, 2) world metres, group, sample_id). Agents
 are addressed by flat slot index ``idx = b * V + v``; ``agent_rows`` packs
 any per-slot tensor to (N, ...) rows of those agents. Every stage, model
 wrapper and benchmark builds on these functions; none of them imports a stage.
+:class:`WindowsDataset` is the same samples as a torch ``Dataset`` (one item a
+sample, for a ``DataLoader``); it lives here, not beside the format in
+:mod:`satp.contracts.window_store`, so that the data stages import no torch.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch.utils.data import Dataset
 
 from satp.contracts.layout import DataLayout
 from satp.contracts.window_store import WindowStore
@@ -159,3 +163,34 @@ def history_inputs(batch: dict, idx: torch.Tensor) -> tuple[torch.Tensor, torch.
     h = agent_rows(batch["hist_xy"].to(dev, torch.float32), idx)  # (N, T_h, 2)
     mask = agent_rows(batch["features"][:, 3].to(dev), idx) > 0.5  # (N, T_h)
     return h - h[:, -1:], mask
+
+
+class WindowsDataset(Dataset):
+    """A torch Dataset over (a split of) a windows folder; one item = one sample.
+
+    Items are dicts of tensors: features (4, T_h, V) float32, hist_xy (2, T_h, V),
+    fut_xy (2, T_f, V) float32 (relative metres), fut_mask (T_f, V), present (V,),
+    target (V,), origin (2,) float64, group (V,) int64, sample_id () int64.
+    """
+
+    def __init__(self, store: WindowStore | str | Path, split: str | None = None, ids: np.ndarray | None = None):
+        self.store = store if isinstance(store, WindowStore) else WindowStore(store)
+        self.ids = np.asarray(ids if ids is not None else self.store.sample_ids(split), dtype=np.int64)
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        s = int(self.ids[i])
+        a = self.store.array
+        return {
+            "features": torch.from_numpy(np.array(a("features")[s], dtype=np.float32)),
+            "hist_xy": torch.from_numpy(np.array(a("hist_xy")[s], dtype=np.float32)),
+            "fut_xy": torch.from_numpy(np.array(a("fut_xy")[s], dtype=np.float32)),
+            "fut_mask": torch.from_numpy(np.array(a("fut_mask")[s])),
+            "present": torch.from_numpy(np.array(a("present")[s])),
+            "target": torch.from_numpy(np.array(a("target")[s])),
+            "origin": torch.from_numpy(np.array(a("origin")[s])),
+            "group": torch.from_numpy(np.array(a("group")[s], dtype=np.int64)),
+            "sample_id": torch.tensor(s, dtype=torch.int64),
+        }

@@ -46,13 +46,11 @@ from satp.contracts.paths import run_data_dir
 from satp.engine.batches import data_hash, gather_batch, windows_path
 from satp.contracts.window_store import WindowStore
 from satp.device import resolve
+from satp.eval.efficiency import format_ratios
 from satp.engine.runners import predict_with_sa
 from satp.models.base import GripAdapter, PredictorOutput
 from satp.models.sa import SAModule, step_estimates
 
-#: Issue 5's targets for predictor + self-awareness module.
-SA_MAX_RATIO = 1.25
-SA_MAX_MS = 10.66
 PAPER_SA_VARIANT = SA_DEFAULT
 
 
@@ -165,31 +163,6 @@ def bench_inference(run_dir: str | Path, frames: int = 200, threads: int = 2, de
     if not quiet:
         say(format_ratios(df))
     return df
-
-
-def with_paths(df: pl.DataFrame) -> pl.DataFrame:
-    """``df`` with a ``path`` column: tables written before issue 19 have none and are all eager."""
-    return df if "path" in df.columns else df.with_columns(pl.lit("eager").alias("path"))
-
-
-def format_ratios(df: pl.DataFrame) -> str:
-    """A printable table of each method's time and parameter ratios to the predictor on the same device
-    and path (the eager predictor for the baselines, which have no plan)."""
-    df = with_paths(df)
-    ref = df.filter(pl.col("method") == "predictor").select(
-        "device", "path", pl.col("ms_per_frame").alias("ref_ms"), pl.col("params").alias("ref_params"))
-    t = df.join(ref, on=["device", "path"]).with_columns(
-        (pl.col("ms_per_frame") / pl.col("ref_ms")).alias("time_x"),
-        (pl.col("params") / pl.col("ref_params")).alias("params_x"))
-    lines = [f"{'method':<28}{'path':<7}{'device':<28}{'params':>11}{'x':>6}{'ms/frame':>10}{'p90':>8}{'x':>7}"]
-    for r in t.iter_rows(named=True):
-        lines.append(f"{r['method']:<28}{r['path']:<7}{r['device'][:27]:<28}{r['params']:>11,}{r['params_x']:>6.2f}"
-                     f"{r['ms_per_frame']:>11.2f}{r['ms_p90']:>11.2f}{r['time_x']:>7.2f}")
-    for r in t.filter(pl.col("method") == "sa").iter_rows(named=True):
-        ok = r["time_x"] <= SA_MAX_RATIO and r["ms_per_frame"] <= SA_MAX_MS
-        lines.append(f"target sa ({r['path']}) on {r['device']}: <= {SA_MAX_RATIO}x and <= {SA_MAX_MS} ms -> "
-                     f"{r['time_x']:.2f}x, {r['ms_per_frame']:.2f} ms: {'met' if ok else 'NOT met'}")
-    return "\n".join(lines)
 
 
 def sa_frame_fn(predictor_model, predictor_meta: dict | None, sa_module: SAModule,

@@ -18,7 +18,6 @@ import polars as pl
 from satp.contracts.layout import RunLayout
 from satp.contracts.methods import SA, SA_DEFAULT
 from satp.io import read_json
-from satp.stages.imported import imported_names
 
 
 def _predictions_summary(path: Path, label: str) -> pl.DataFrame:
@@ -105,7 +104,7 @@ def predictor_summary(run_dir: str | Path) -> pl.DataFrame:
     cv = lay.table("predictions", "cv")
     if cv.exists():
         parts.append(_predictions_summary(cv, "cv").with_columns(pl.lit("built-in").alias("source")))
-    for name in imported_names(run_dir):
+    for name in RunLayout(run_dir).imported_names():
         sub = lay.imported(name)
         p = RunLayout(sub).table("predictions", "predictor")
         if not p.exists():

@@ -1,6 +1,6 @@
 """A small predictor interface, so the self-awareness module attaches to any predictor.
 
-A *batch* is the dict produced by :class:`satp.contracts.window_store.WindowsDataset` and
+A *batch* is the dict produced by :class:`satp.engine.batches.WindowsDataset` and
 the default collate (or :func:`satp.engine.batches.gather_batch`): features
 (B, 4, T_h, V), hist_xy (B, 2, T_h, V), fut_xy (B, 2, T_f, V) (relative metres),
 fut_mask (B, T_f, V), present (B, V), target (B, V), origin (B, 2), group,

@@ -23,7 +23,7 @@ import polars as pl
 import satp
 from satp.contracts.layout import DataLayout, RunLayout
 from satp.contracts.methods import SA_DEFAULT, split_seed
-from satp.eval.bench import with_paths
+from satp.eval.efficiency import with_paths
 from satp.eval.evaluate import read_metrics
 from satp.contracts.paths import run_data_dir
 from satp.commit import Commit, consistent_read, settle

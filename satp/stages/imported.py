@@ -316,9 +316,3 @@ def cache_python_predictor(run_dir: str | Path, spec: str, name: str, kwargs: di
     predictor = ProtocolPredictor(obj, int(store.meta["future"]), int(store.meta["history"]))
     source = {"source": "python", "class": spec, "kwargs": kwargs or {}, "features": []}
     return _write(run_dir, name, predictor, source, force, batch_size, quiet)
-
-
-def imported_names(run_dir: str | Path) -> list[str]:
-    """The names of the further predictors RUN/predictors/<name>/ holds (sorted)."""
-    root = RunLayout(run_dir).predictors_root
-    return sorted(p.parent.name for p in root.glob("*/predictor_source.json")) if root.is_dir() else []

@@ -1,5 +1,6 @@
 """Start-up of the ``satp`` command (issue 31): ``satp --help``, ``satp query`` and ``satp status``
-import no heavy library they do not use. A behaviour test (which modules get imported, read from
+import no heavy library they do not use, and the commands that need no torch (the data stages, evaluate,
+calibrate, report) import none. A behaviour test (which modules get imported, read from
 ``sys.modules`` of a fresh interpreter), not a timing test.
 """
 
@@ -44,6 +45,44 @@ def test_help_loads_no_heavy_library():
 def test_the_modules_query_and_status_need_load_no_torch():
     got = _loaded("import satp.cli, satp.query, satp.pipeline.status")
     assert not any(got[m] for m in HEAVY), got
+
+
+#: the modules of the commands that use no torch: the data stages (whose per-record functions every ray / dask /
+#: process-pool worker of satp.parallel.map_records imports to unpickle them), export-targets, evaluate,
+#: calibrate (its slices read the windows lazily), the predictors' table, the efficiency table and the Markdown
+#: results; the HTML report's satp.report.build draws with matplotlib but needs no torch either
+NO_TORCH = ("satp.contracts.window_store", "satp.data.ingest", "satp.data.resample", "satp.data.windows",
+            "satp.data.targets", "satp.eval.evaluate", "satp.eval.calibrate", "satp.eval.slices",
+            "satp.eval.predictors", "satp.eval.efficiency", "satp.report", "satp.report.markdown")
+
+
+def test_the_modules_of_the_commands_without_torch_load_no_torch():
+    got = _loaded(f"import {', '.join(NO_TORCH)}")
+    assert not got["torch"] and not got["matplotlib"] and not got["sklearn"] and not got["scipy"], got
+    got = _loaded("import satp.report.build")
+    assert not got["torch"] and not got["sklearn"], got
+
+
+def test_build_windows_and_the_markdown_results_load_no_torch(tmp_path):
+    """The commands themselves (imports inside their functions included): `satp build-windows` on a record and
+    `satp report RUN --markdown FILE` on a fake run."""
+    import numpy as np
+
+    from tests._report_fake import make_fake_run
+    from tests.windows_helpers import random_record, write_record
+
+    data = tmp_path / "data"
+    write_record(data, random_record(np.random.default_rng(9), 5, 20))
+    out = make_fake_run(tmp_path / "out", n_samples=12, V=4, baselines=False)
+    md = tmp_path / "results.md"
+    got = _loaded("from satp.cli import app\n"
+                  "from typer.testing import CliRunner\n"
+                  f"r = CliRunner().invoke(app, ['build-windows', {str(data)!r}, '--max-agents', '8', '--allow-empty'])\n"
+                  "assert r.exit_code == 0 and 'n_samples' in r.output, r.output\n"
+                  f"r = CliRunner().invoke(app, ['report', {str(out)!r}, '--markdown', {str(md)!r}])\n"
+                  "assert r.exit_code == 0, r.output")
+    assert not got["torch"] and not got["matplotlib"] and not got["sklearn"], got
+    assert (data / "windows" / "meta.json").exists() and "SAS ADE" in md.read_text()
 
 
 def test_status_of_a_pipeline_folder_loads_no_torch(tmp_path):

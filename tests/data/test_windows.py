@@ -14,8 +14,9 @@ from typer.testing import CliRunner
 from satp.contracts import schemas
 from satp.contracts.agents import AGENT_GROUPS
 from satp.data.splits import SplitSpec
-from satp.contracts.window_store import ARRAYS, WindowsDataset, WindowStore
+from satp.contracts.window_store import ARRAYS, WindowStore
 from satp.data.windows import DEFAULT_NEIGHBOR_RADIUS, build_windows
+from satp.engine.batches import WindowsDataset
 from tests.windows_helpers import agent_rows, random_record, write_record
 
 H, F = 6, 6

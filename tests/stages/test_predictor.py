@@ -179,7 +179,7 @@ def test_frame_fn_predicts_every_present_agent(trained, data):
 def test_adapter_accepts_a_collated_windows_dataset_batch(data):
     from torch.utils.data import DataLoader
 
-    from satp.contracts.window_store import WindowsDataset
+    from satp.engine.batches import WindowsDataset
 
     torch.manual_seed(2)
     store = WindowStore(data / "windows")
