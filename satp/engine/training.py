@@ -60,8 +60,10 @@ from torch.utils.data.distributed import DistributedSampler
 from satp import faults
 from satp.contracts.layout import RunLayout
 from satp.console import progress, say
-from satp.engine import distributed
+from satp.engine import distributed, torch_start
 from satp.io import atomic_path, write_json
+
+torch_start.install()  # optimisers without importing torch._dynamo (2.5 s a process): see satp/engine/torch_start.py
 
 
 @dataclass
