@@ -12,9 +12,12 @@ the wrappers import ``torch._dynamo`` on their first call, even when nothing is 
   ``torch._dynamo.graph_break()``, a no-op outside a compile, around the step run with grad mode set to
   ``defaults["differentiable"]``.
 
-That import cost 2.4-2.7 s of CPU in every training process (``import torch`` ~2 s, ``import torch,
-torch._dynamo`` 4.1-4.7 s, torch 2.13.0 CPU, this 2-core AMD EPYC); in the test suite (py-spy, 2026-12-23)
-~48 CPU-s over its ``satp train`` subprocesses, kill-test drivers and in-process fits.
+That import cost ~1.9 s of CPU in every training process: ``import torch`` 1.9-2.2 CPU-s, ``import torch,
+torch._dynamo`` 3.9-4.2 CPU-s (torch 2.13.0 CPU, this 2-core AMD EPYC, load 4, 2026-12-23); the suite's
+py-spy profile (same day) put ~48 CPU-s of it in its ``satp train`` subprocesses, kill-test drivers and
+in-process fits. With :func:`install`, a tiny ``satp train predictor`` (tests/parallel's: 18 windows, 3
+epochs) took 3.40 instead of 5.28 CPU-s and 6.7 instead of 11.0 s wall (medians of 5 interleaved runs each,
+nice 10, load 4-5), with identical model, optimiser, scheduler and RNG states in ``last.pt``.
 
 What :func:`install` does, while ``torch._dynamo`` is not imported (no compile can be under way then, so the
 disable and the graph breaks are no-ops): for every ``_disable_dynamo``-wrapped function of torch.optim it
@@ -26,7 +29,7 @@ from then on torch.optim is exactly what torch shipped (the ``inner`` wrappers i
 real disable; the steps are torch's ``_use_grad``). Detection compares code objects with those of wrappers
 built by torch's own decorators, so if torch changes these wrappers nothing matches and nothing is patched
 (:func:`install` returns the counts; tests/engine/test_torch_start.py fails then). ``_use_grad`` is also
-checked against the names and constants its body used in torch 2.13 before its copy replaces it.
+checked against the names its body used in torch 2.13.0 before its copy replaces it.
 
 Not avoided: ``DistributedDataParallel(...)`` reads ``torch._dynamo.utils.get_optimize_ddp_mode()`` in its
 constructor, so the ranks of a data-parallel fit still import dynamo (then the finder restores torch.optim).
@@ -53,7 +56,7 @@ def _probe() -> None:
 
 _DISABLE_CODE = torch._disable_dynamo(_probe).__code__  # torch/_compile.py's ``inner``
 _USE_GRAD_CODE = _optimizer._use_grad_for_differentiable(_probe).__code__  # optimizer.py's ``_use_grad``
-#: ``_use_grad``'s names and constants in torch 2.13.0: set grad mode to defaults["differentiable"], graph
+#: ``_use_grad``'s names in torch 2.13.0: set grad mode to defaults["differentiable"], graph
 #: break, call, graph break, restore grad mode. :func:`_eager_use_grad` copies that body, so a torch whose
 #: ``_use_grad`` uses anything else keeps its own.
 _USE_GRAD_NAMES = ("torch._dynamo", "cast", "Optimizer", "is_grad_enabled", "set_grad_enabled",
