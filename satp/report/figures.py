@@ -21,9 +21,13 @@ import matplotlib
 matplotlib.use("Agg")
 import numpy as np  # noqa: E402
 import polars as pl  # noqa: E402
+from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 from matplotlib.collections import PatchCollection  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
+
+from PIL import Image  # noqa: E402
+from PIL.PngImagePlugin import PngInfo  # noqa: E402
 
 from satp.contracts.methods import split_seed  # noqa: E402
 from satp.eval.metrics import cutoff_curve  # noqa: E402
@@ -74,9 +78,40 @@ def series_styles(methods: list[tuple[str, str]]) -> dict[tuple[str, str], dict]
 
 
 def png_b64(fig: Figure, dpi: int = 110) -> str:
-    """Render ``fig`` to PNG and return it base64-encoded (ASCII)."""
+    """Render ``fig`` to PNG at ``dpi`` and return it base64-encoded (ASCII), with one draw.
+
+    ``savefig`` draws a figure that has a layout engine (ours are constrained) twice: once with
+    rendering disabled, to run the layout, then again to render, running the layout again. Here the
+    layout runs once, at ``dpi`` on the canvas that renders (so its text measures are the drawing's),
+    and the figure is drawn without the engine to raw RGBA, which PIL encodes: as RGB when every pixel
+    is opaque (our white figures), else RGBA; zlib level 3. The pixels are savefig's (checked on every
+    figure of a smoke run, the GL benchmark and the report tests' fake runs;
+    tests/report/test_png_render.py), the PNG about 8 % smaller. ``fig`` keeps the layout (axes
+    positions) and gets its engine and dpi back.
+    """
+    engine, dpi0 = fig.get_layout_engine(), fig.dpi
+    canvas = FigureCanvasAgg(fig)  # the renderer the layout measures text with is the one that draws it
+    raw = io.BytesIO()
+    try:
+        fig.set_dpi(dpi)
+        if engine is not None:
+            engine.execute(fig)
+            with matplotlib.rc_context({"figure.autolayout": False, "figure.constrained_layout.use": False}):
+                fig.set_layout_engine(None)  # None, not "none": a placeholder engine would still cost a draw
+        fig.savefig(raw, format="raw", dpi=dpi)
+        r = canvas.get_renderer()
+        size = (int(r.width), int(r.height))
+    finally:
+        if engine is not None:
+            fig.set_layout_engine(engine)
+        fig.set_dpi(dpi0)
+    img = Image.frombuffer("RGBA", size, raw.getvalue(), "raw", "RGBA", 0, 1)
+    if np.frombuffer(raw.getbuffer(), np.uint8)[3::4].min() == 255:
+        img = img.convert("RGB")
+    info = PngInfo()
+    info.add_text("Software", f"Matplotlib version{matplotlib.__version__}, https://matplotlib.org/")  # as savefig
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi)
+    img.save(buf, format="png", dpi=(dpi, dpi), pnginfo=info, compress_level=3)
     return base64.b64encode(buf.getvalue()).decode("ascii")
 
 
