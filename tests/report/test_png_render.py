@@ -84,13 +84,17 @@ def test_one_draw_same_pixels_and_layout_as_savefig(tmp_path, monkeypatch):
         assert fig.dpi == dpi == 100.0
 
 
-def test_a_transparent_figure_keeps_its_alpha():
-    def fig() -> Figure:  # one per rendering: a second layout of a laid-out figure may move it
-        f = Figure(figsize=(3, 2), layout="constrained")
-        f.patch.set_alpha(0.0)
+def test_a_transparent_figure_keeps_its_alpha_and_one_without_engine_renders_as_savefig():
+    def fig(layout: str | None, alpha: float) -> Figure:  # one per rendering: a second layout may move it
+        f = Figure(figsize=(3, 2), layout=layout)
+        f.patch.set_alpha(alpha)
         f.subplots().plot([0, 1], [1, 0])
         return f
 
-    got, ref = _pixels(F.png_b64(fig())), _pixels(_savefig_b64(fig()))
+    got, ref = _pixels(F.png_b64(fig("constrained", 0.0))), _pixels(_savefig_b64(fig("constrained", 0.0)))
     assert got.shape == ref.shape == (220, 330, 4) and (ref[..., 3] == 0).any()
     assert np.array_equal(got, ref)
+    f = fig(None, 1.0)
+    got, ref = _pixels(F.png_b64(f)), _pixels(_savefig_b64(fig(None, 1.0)))
+    assert got.shape == (220, 330, 3) and np.array_equal(got, ref[..., :3]) and (ref[..., 3] == 255).all()
+    assert f.get_layout_engine() is None and f.dpi == 100.0
