@@ -114,13 +114,13 @@ def test_rerun_is_skipped_and_byte_identical(cached_run):
 
 def test_fitted_floor_learns_a_learnable_signal():
     rng = np.random.default_rng(0)
-    n = 3000
+    n, n_fit = 1000, 600  # 600 fitting rows: SAS 0.996 / 0.985 on the other 400 (3,000 / 2,000: 0.997 / 0.987)
     X = np.column_stack([rng.uniform(0, 15, n), rng.uniform(0, 3, n), rng.normal(0, 0.3, n), rng.uniform(0, 1, n),
                          rng.integers(0, 4, n), rng.integers(0, 10, n), rng.uniform(0, 40, n)])
     err = (0.2 * X[:, :1] * np.arange(1, 7) / 6) * rng.lognormal(0, 0.1, (n, 6))  # grows with speed and horizon
-    models = F.fit_floor(X[:2000], err[:2000])
-    est = F.predict_floor(models, X[2000:])
-    assert sas(err[2000:].mean(1), est.mean(1)) > 0.9 and sas(err[2000:, -1], est[:, -1]) > 0.9
+    models = F.fit_floor(X[:n_fit], err[:n_fit])
+    est = F.predict_floor(models, X[n_fit:])
+    assert sas(err[n_fit:].mean(1), est.mean(1)) > 0.9 and sas(err[n_fit:, -1], est[:, -1]) > 0.9
 
 
 def test_unknown_floor_is_an_error(cached_run):
@@ -288,12 +288,12 @@ def test_floor_gbt_is_not_refitted_when_inputs_are_unchanged(cached_run, monkeyp
 def test_floor_gbt_learns_a_full_history_signal():
     """The error grows with the speed two steps before t0, which no last-step feature shows."""
     rng = np.random.default_rng(0)
-    n, T_h, T_f = 3000, 6, 6
+    n, n_fit, T_h, T_f = 1000, 600, 6, 6  # SAS 0.993 / 0.992 on the 400 held-out rows (3,000 / 2,000: 0.999 / 0.998)
     X = rng.normal(size=(n, len(FF.feature_names(T_h, T_f))))
     X[:, -1] = rng.integers(0, 4, n)
     err = np.abs(X[:, 2:3]) * np.arange(1, T_f + 1) / T_f + rng.uniform(0, 0.05, (n, T_f))  # speed_3
-    est = F.predict_floor(F.fit_gbt(X[:2000], err[:2000]), X[2000:])
-    assert sas(err[2000:].mean(1), est.mean(1)) > 0.9 and sas(err[2000:, -1], est[:, -1]) > 0.9
+    est = F.predict_floor(F.fit_gbt(X[:n_fit], err[:n_fit]), X[n_fit:])
+    assert sas(err[n_fit:].mean(1), est.mean(1)) > 0.9 and sas(err[n_fit:, -1], est[:, -1]) > 0.9
 
 
 def test_trained_models_on_new_rows_are_the_runs_own(cached_run):
