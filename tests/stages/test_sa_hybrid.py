@@ -88,7 +88,9 @@ def test_record_folds_keep_records_whole():
 
 @pytest.fixture(scope="module")
 def run3(tmp_path_factory):
-    """A tiny run whose training split spans three records (rec0..rec2), with its floors."""
+    """A tiny run whose training split spans three records (rec0..rec2), with its floors and the hybrid's
+    floor_gbt estimates (``hybrid_floor``), computed once for the module with every ``fit_gbt`` call and
+    ``gbt_hybrid_inputs``' result recorded -> (data, run, {"fits": [(X, err, seed, models)], "got", "est"})."""
     torch.set_num_threads(1)
     root = tmp_path_factory.mktemp("hybrid")
     make_windows(root / "data" / "windows", n_samples=24, V=8, seed=3, splits=("train", "train", "val", "test"))
@@ -96,51 +98,67 @@ def run3(tmp_path_factory):
     train_predictor(root / "data", run, epochs=1, batch_size=4, device="cpu", quiet=True)
     build_cache(run, device="cpu", quiet=True)
     F.run_floors(run, methods=["floor_gbt"])
-    return root / "data", run
+    seen = {"fits": [], "got": []}
+    real_fit, real_inputs = F.fit_gbt, F.gbt_hybrid_inputs
+
+    def fit_spy(Xf, err, seed=0):
+        models = real_fit(Xf, err, seed)
+        seen["fits"].append((Xf.copy(), err.copy(), seed, models))
+        return models
+
+    def inputs_spy(*a, **k):
+        got = real_inputs(*a, **k)
+        seen["got"].append(got)
+        return got
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(F, "fit_gbt", fit_spy)
+        mp.setattr(F, "gbt_hybrid_inputs", inputs_spy)
+        seen["est"] = hybrid_floor(run, CacheStore(run / "cache"), seed=0)
+    assert len(seen["got"]) == 1  # computed here, not read back
+    seen["got"] = seen["got"][0]
+    return root / "data", run, seen
 
 
 def _row_keys(X: np.ndarray) -> list[bytes]:
     return [r.tobytes() for r in np.nan_to_num(X, nan=-1e300)]
 
 
-def test_no_training_row_gets_an_estimate_from_a_model_that_saw_its_record(run3, monkeypatch):
-    data, run = run3
+def test_no_training_row_gets_an_estimate_from_a_model_that_saw_its_record(run3):
+    data, run, seen = run3
     store, win = CacheStore(run / "cache"), WindowStore(data / "windows")
     X = F.gbt_features(store, win)
     keys = _row_keys(X)
     assert len(set(keys)) == len(keys)  # every row's features are distinct: a fitted matrix names its rows
     row_of = {k: i for i, k in enumerate(keys)}
     record = store.index.sort("row")["record"].to_numpy()
-    fits, real_fit = [], F.fit_gbt
-
-    def spy(Xf, err, seed=0):
-        fits.append({row_of[k] for k in _row_keys(Xf)})
-        return real_fit(Xf, err, seed)
-
-    monkeypatch.setattr(F, "fit_gbt", spy)
-    got = F.gbt_hybrid_inputs(store, win, seed=0)
+    err = np.asarray(store.array("err"), dtype=np.float64)
+    got = seen["got"]
+    fits = [[row_of[k] for k in _row_keys(Xf)] for Xf, *_ in seen["fits"]]  # each fit's rows, in its order
     fit_rows, _ = source_rows(store, "train")
     assert np.array_equal(got["fit_rows"], fit_rows)
+    assert np.array_equal(seen["est"], got["est"])  # hybrid_floor hands back gbt_hybrid_inputs' estimate
     assert set(np.unique(record[fit_rows]).tolist()) == {"rec0", "rec1", "rec2"}
     assert (got["fold"][fit_rows] >= 0).all() and (np.delete(got["fold"], fit_rows) == -1).all()
     assert len(set(got["fold"][fit_rows].tolist())) == 3  # min(5 folds, 3 records)
-    assert fits[0] == set(fit_rows.tolist())  # the first fit: floor_gbt on all training rows
+    assert set(fits[0]) == set(fit_rows.tolist())  # the first fit: floor_gbt on all training rows
     assert len(fits) == 1 + 3
-    for f, seen in zip(range(3), fits[1:]):
+    for rows, (_, err_f, seed, _) in zip(fits, seen["fits"]):
+        np.testing.assert_array_equal(err_f, err[rows])  # each fit's targets are its own rows' errors
+        assert seed == 0
+    for f, rows, (_, _, _, models) in zip(range(3), fits[1:], seen["fits"][1:]):
         held = fit_rows[got["fold"][fit_rows] == f]
-        assert seen == set(fit_rows.tolist()) - set(held.tolist())  # every training row of the other folds
-        assert not set(record[list(seen)].tolist()) & set(record[held].tolist())  # none of the held records
-        # the held rows' estimates are exactly that model's
-        err = np.asarray(store.array("err"), dtype=np.float64)
-        others = np.array(sorted(seen))
-        ref = F.predict_floor(real_fit(X[others], err[others], 0), X[held])
-        np.testing.assert_array_equal(got["est"][held], ref)
+        assert set(rows) == set(fit_rows.tolist()) - set(held.tolist())  # every training row of the other folds
+        assert not set(record[rows].tolist()) & set(record[held].tolist())  # none of the held records
+        assert rows == sorted(rows)
+        # the held rows' estimates are exactly that model's (fit_gbt, floor_gbt's settings, on those rows)
+        np.testing.assert_array_equal(got["est"][held], F.predict_floor(models, X[held]))
 
 
-def test_other_rows_get_floor_gbts_own_estimate_and_the_oof_differs(run3):
-    data, run = run3
+def test_other_rows_get_floor_gbts_own_estimate_and_the_oof_differs(run3, monkeypatch):
+    data, run, seen = run3
     store = CacheStore(run / "cache")
-    est = hybrid_floor(run, store, seed=0)
+    est = seen["est"]
     diag = pl.read_parquet(run / "diagnostics" / "floor_gbt__default.parquet").sort("sample_id", "slot", "step")
     idx = store.index.sort("row")
     fit_rows, _ = source_rows(store, "train")
@@ -149,16 +167,26 @@ def test_other_rows_get_floor_gbts_own_estimate_and_the_oof_differs(run3):
             ["est"].to_numpy().reshape(len(idx), -1))
     np.testing.assert_array_equal(est[rows], want[rows])  # the same model on the same features
     assert not np.allclose(est[fit_rows], want[fit_rows])  # in-sample estimates are not what the hybrid reads
+
+    def boom(*a, **k):
+        raise AssertionError("refitted although the cache, windows, settings and seed are unchanged")
+
+    monkeypatch.setattr(F, "fit_gbt", boom)
     assert np.array_equal(hybrid_floor(run, store, seed=0), est)  # kept: read back, not refitted
     assert (run / "sa" / ".floor_gbt" / "manifest.json").exists()
 
 
-# -- end to end on the smoke run -----------------------------------------------------------------------
-def test_hybrid_trains_and_scores_end_to_end_on_the_smoke_run(smoke_copy):
+# -- end to end ----------------------------------------------------------------------------------------
+def test_hybrid_trains_and_scores_end_to_end(run3, tmp_path):
+    """On a copy of the tiny three-record run (its floor_gbt estimates for the hybrid already kept by
+    ``hybrid_floor``, so nothing is cross-fitted again): train, diagnostics, evaluate, skip, refusals."""
+    import shutil
+
     from satp.eval.evaluate import evaluate
 
-    out, _ = smoke_copy
-    run = out / "run"
+    data, src, _ = run3
+    shutil.copytree(data.parent, tmp_path / "root", symlinks=True)
+    run = tmp_path / "root" / src.name
     res = train_sa(run, **HYBRID, epochs=2, batch_size=256, device="cpu", quiet=True)
     v = "full-mlp-distance-agent-kin-resid-gbt"
     assert res["variant"] == v and not res["skipped"]
