@@ -12,8 +12,9 @@ from satp.eval.metrics import sas
 from satp.stages.sa import train_sa
 
 
-def _cache(root, n=3000, seed=0):
-    """Errors grow with the predicted displacement (|pred_t| * 0.3) and with feature channel 0."""
+def _cache(root, n=3000, seed=0, n_eval=500):
+    """Errors grow with the predicted displacement (|pred_t| * 0.3) and with feature channel 0; the last
+    2 * n_eval rows are validation then test rows."""
     rng = np.random.default_rng(seed)
     T_h, T_f, F = 6, 6, 16
     feat = rng.normal(size=(n, T_h, F)).astype(np.float32)
@@ -27,7 +28,7 @@ def _cache(root, n=3000, seed=0):
     gt = pred + err[..., None] * np.stack([np.cos(ang), np.sin(ang)], -1).astype(np.float32)
     hist = -(speed[:, None, None] * np.arange(T_h - 1, -1, -1)[None, :, None]
              * np.stack([np.cos(heading), np.sin(heading)], -1)[:, None, :]).astype(np.float32)
-    split = np.array(["train"] * (n - 1000) + ["val"] * 500 + ["test"] * 500)
+    split = np.array(["train"] * (n - 2 * n_eval) + ["val"] * n_eval + ["test"] * n_eval)
     index = pl.DataFrame({"row": np.arange(n), "sample_id": np.arange(n), "slot": np.zeros(n, np.int16),
                           "track_id": [str(i) for i in range(n)], "dataset": ["sind"] * n, "record": ["r"] * n,
                           "agent_type": ["car"] * n, "agent_group": ["small_vehicle"] * n, "split": split})
@@ -39,9 +40,10 @@ def _cache(root, n=3000, seed=0):
 
 def test_module_learns_a_known_error_function(tmp_path):
     torch.set_num_threads(1)
-    split = _cache(tmp_path)
-    res = train_sa(tmp_path, epochs=30, batch_size=256, lr=3e-3, device="cpu", quiet=True)
-    assert res["history"][-1]["epoch"] * 8 >= 200  # a few hundred optimiser steps (2000 rows / 256 = 8 per epoch)
+    split = _cache(tmp_path, n=1500, n_eval=250)  # SAS 0.995 / 0.997 (3,000 rows, batch 256: 0.997 / 0.998)
+    res = train_sa(tmp_path, epochs=30, batch_size=128, lr=3e-3, device="cpu", quiet=True)
+    assert res["history"][-1]["epoch"] * 8 >= 200  # a few hundred optimiser steps (1000 rows / 128 = 8 per epoch)
+    assert sum(h["steps"] for h in res["history"]) == res["history"][-1]["epoch"] * 8
     d = pl.read_parquet(res["diagnostics"]).filter(pl.col("step") == 6).sort("sample_id")
     err = np.load(tmp_path / "cache" / "err.npy")
     test = split == "test"
