@@ -91,25 +91,6 @@ def test_local_two_workers_is_byte_identical(raw, serial, tmp_path):
     assert all(v["skipped"] for v in again.values())
 
 
-def test_dask_is_byte_identical(raw, serial, tmp_path):
-    pytest.importorskip("dask")
-    distributed = pytest.importorskip("distributed")
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as c, \
-            distributed.Client(c):
-        summary = _chain(raw, tmp_path, "dask", 2)
-    _same_as_serial(serial, tmp_path, summary)
-
-
-def test_ray_is_byte_identical(raw, serial, tmp_path):
-    ray = pytest.importorskip("ray")
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
-    try:
-        summary = _chain(raw, tmp_path, "ray", 2)
-    finally:
-        ray.shutdown()
-    _same_as_serial(serial, tmp_path, summary)
-
-
 def _broken_copy(raw: Path, dest: Path) -> Path:
     """The SinD records with record syn_2's vehicle meta lacking a required column."""
     shutil.copytree(raw / "sind", dest)
@@ -172,14 +153,19 @@ def _worker_pid(_item) -> int:
 
 
 @pytest.mark.parametrize("backend", ["dask", "ray"])
-def test_a_shared_engine_is_started_once_for_every_call_inside(backend):
-    """``satp run`` wraps a pipeline in shared_engine(): one cluster / session for all its data stages."""
+def test_an_engine_is_byte_identical_and_shared_once_for_every_call_inside(backend, raw, serial, tmp_path):
+    """``satp run`` wraps a pipeline in shared_engine(): one cluster / session for all its data stages; the data
+    chain run on that engine (its stages find the engine already running) is byte-identical to the serial one."""
     pytest.importorskip(backend)
+    if backend == "dask":
+        pytest.importorskip("distributed")
     from satp.parallel import shared_engine
 
     with shared_engine():
         first = set(map_records(_worker_pid, range(4), backend, 2))
         second = set(map_records(_worker_pid, range(4), backend, 2))
+        summary = _chain(raw, tmp_path, backend, 2)
     assert first & second  # the same worker processes served both calls
+    _same_as_serial(serial, tmp_path, summary)
     apart = set(map_records(_worker_pid, range(4), backend, 2))
     assert not apart & first  # outside the block each call starts (and closes) its own
