@@ -45,6 +45,28 @@ def write_tracks(folder: Path, seconds: float = 30.0, hz: float = 10.0, scale: f
     return folder
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _fitted_floors_fitted_once():
+    """Every assess fits the trained run's fitted floors again, deterministically, on the same training rows of
+    the same (untouched) trained cache; in this module the first fit of each (method, cache content, feature
+    matrix, seed) is the one every later assess reads (test_floors.py checks the fit is deterministic)."""
+    import hashlib
+
+    from satp.stages import floors as F
+
+    real, memo = F.fitted_models, {}
+
+    def once(method, store, X, seed=0):
+        key = (method, tree_hash(store.path), hashlib.sha256(np.ascontiguousarray(X).tobytes()).hexdigest(), seed)
+        if key not in memo:
+            memo[key] = real(method, store, X, seed)
+        return memo[key]
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(F, "fitted_models", once)
+        yield
+
+
 @pytest.fixture(scope="module")
 def trained(smoke_copy) -> Path:
     """A copy of the session's smoke run (tests/conftest.py; every training stage), rather than a second run."""
