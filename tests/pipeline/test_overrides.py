@@ -11,6 +11,16 @@ from satp.pipeline.runner import PIPELINE_DIR, ConfigError, apply_overrides, loa
 SMOKE = PIPELINE_DIR / "smoke.toml"
 
 
+def _short_smoke(tmp_path):
+    """pipeline/smoke.toml with 0.2 synthetic minutes per recording (1.0 there): the tests that run its first stages
+    check what a run records and skips, not the data."""
+    text = SMOKE.read_text()
+    assert text.count("minutes = 1.0") == 2  # [synth.sind] and [synth.interaction]
+    cfg = tmp_path / "smoke_short.toml"
+    cfg.write_text(text.replace("minutes = 1.0", "minutes = 0.2"))
+    return cfg
+
+
 @pytest.mark.parametrize("item,parts,value", [
     ("predictor.epochs=50", ["predictor", "epochs"], 50),
     ("resample.max_gap=0.25", ["resample", "max_gap"], 0.25),
@@ -45,12 +55,12 @@ def test_overrides_apply_on_a_copy_and_are_validated():
 
 
 def test_override_changes_the_stage_key_and_is_recorded(tmp_path):
-    out = tmp_path / "out"
-    run_pipeline(SMOKE, out, until="synth", quiet=True)
+    out, cfg = tmp_path / "out", _short_smoke(tmp_path)
+    run_pipeline(cfg, out, until="synth", quiet=True)
     key = json.loads((out / "manifests" / "synth.json").read_text())["key"]
-    res = run_pipeline(SMOKE, out, until="synth", quiet=True)
+    res = run_pipeline(cfg, out, until="synth", quiet=True)
     assert res["status"]["synth"] == "skipped"
-    res = run_pipeline(SMOKE, out, until="synth", quiet=True, overrides=["synth.sind.seed=9"])
+    res = run_pipeline(cfg, out, until="synth", quiet=True, overrides=["synth.sind.seed=9"])
     assert res["status"]["synth"] == "ran"
     man = json.loads((out / "manifests" / "synth.json").read_text())
     assert man["key"] != key and man["overrides"] == ["synth.sind.seed=9"]
@@ -67,7 +77,7 @@ def test_a_failed_stage_is_named_in_run_log_and_manifests(tmp_path, monkeypatch)
     monkeypatch.setattr(P._BY_NAME["resample"], "run", boom)
     out = tmp_path / "out"
     with pytest.raises(ValueError, match="resampling went wrong"):
-        run_pipeline(SMOKE, out, until="windows", quiet=True)
+        run_pipeline(_short_smoke(tmp_path), out, until="windows", quiet=True)
     log = (out / "run.log").read_text()
     assert "[resample] FAILED" in log and "pipeline FAILED at stage resample" in log
     assert "pipeline finished" not in log
