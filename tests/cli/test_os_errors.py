@@ -25,6 +25,16 @@ from satp.pipeline.runner import PIPELINE_DIR, run_pipeline
 from satp.data.synth import synth_interaction
 
 SMOKE = PIPELINE_DIR / "smoke.toml"
+
+
+def _short_smoke(tmp_path: Path) -> Path:
+    """pipeline/smoke.toml with 0.2 synthetic minutes per recording (1.0 there): the tests that run its first stages
+    check how a failure is reported and resumed, not the data."""
+    text = SMOKE.read_text()
+    assert text.count("minutes = 1.0") == 2  # [synth.sind] and [synth.interaction]
+    cfg = tmp_path / "smoke_short.toml"
+    cfg.write_text(text.replace("minutes = 1.0", "minutes = 0.2"))
+    return cfg
 SCEN = "SYN_Intersection_VA"
 
 
@@ -156,7 +166,8 @@ def test_disk_full_during_a_stage_of_satp_run_then_rerun_resumes(tmp_path, monke
         return real_write(table, where, *a, **kw)
 
     monkeypatch.setattr(pq, "write_table", full_disk)
-    res = CliRunner().invoke(app, ["run", str(SMOKE), "--out", str(out), "--until", "windows", "--quiet"])
+    cfg = _short_smoke(tmp_path)
+    res = CliRunner().invoke(app, ["run", str(cfg), "--out", str(out), "--until", "windows", "--quiet"])
     assert res.exit_code == 2, res.output
     err = res.stderr if hasattr(res, "stderr") else res.output
     lines = [ln for ln in err.splitlines() if ln.startswith("error: ")]
@@ -172,7 +183,7 @@ def test_disk_full_during_a_stage_of_satp_run_then_rerun_resumes(tmp_path, monke
     assert "[windows] FAILED" in (out / "run.log").read_text()
     # space freed: the rerun resumes at the failed stage and completes
     monkeypatch.setattr(pq, "write_table", real_write)
-    again = run_pipeline(SMOKE, out, until="windows", quiet=True)
+    again = run_pipeline(cfg, out, until="windows", quiet=True)
     first4 = {k: again["status"][k] for k in ("synth", "ingest", "resample", "windows")}
     assert first4 == {"synth": "skipped", "ingest": "skipped", "resample": "skipped", "windows": "ran"}
     assert (out / "data" / "windows" / "features.npy").exists()
@@ -196,7 +207,7 @@ def test_failure_record_that_cannot_be_written_does_not_hide_the_error(tmp_path,
     monkeypatch.setattr(P._BY_NAME["resample"], "run", boom)
     monkeypatch.setattr(P, "write_json", write_json)
     with pytest.raises(OSError) as e:
-        run_pipeline(SMOKE, tmp_path / "out", until="resample", quiet=True)
+        run_pipeline(_short_smoke(tmp_path), tmp_path / "out", until="resample", quiet=True)
     assert e.value.filename == str(tmp_path / "out" / "data" / "tracks_2hz")
     log = (tmp_path / "out" / "run.log").read_text()
     assert "[resample] FAILED" in log and "could not record the failure" in log
