@@ -1,8 +1,8 @@
 """pipeline/real_samples.toml end to end on the real samples in ../shared/data (skipped when absent).
 
-Tiny budgets through ``--set`` overrides and every 8th window (``windows.stride=8``: the trainings, the
-cache and the evaluation on an eighth of the windows, ~400 of 3,141; every record and split keeps windows, which
-is all the checks below read); checks the report and every view. That no window of
+Tiny budgets through ``--set`` overrides and every 16th window (``windows.stride=16``: the trainings, the
+cache and the evaluation on a sixteenth of the windows, 201 of 3,141; every record and split keeps windows, as at
+stride 8, which is all the checks below read); checks the report and every view. That no window of
 one split overlaps in time a window of another (the time-block split) is checked on the config's own
 windows (stride 1, every window the split had to place), from a run of the data stages only.
 """
@@ -26,7 +26,7 @@ pytestmark = pytest.mark.skipif(not (SHARED / "sind").is_dir() or not (SHARED / 
 # bench: 3 timed frames after 1 untimed on one thread (the stage runs, its numbers are not checked here; the
 # default 20 warm-up frames at 2 threads were 493 of 856 s of stages in this run, nice 10 at load ~8 on 2 cores)
 TINY = ["predictor.epochs=1", "sa.epochs=1", "baselines.ensemble.members=2", "bench.frames=3", "bench.warmup=1",
-        "bench.threads=1", "evaluate.n_boot=5", "windows.stride=8"]
+        "bench.threads=1", "evaluate.n_boot=5", "windows.stride=16"]
 
 
 def _run(out: Path, **kw) -> dict:
@@ -69,7 +69,7 @@ def test_every_stage_ran_and_the_report_and_views_exist(real_run):
 
 
 def test_no_window_overlaps_another_splits_window_in_time(real_windows, real_run):
-    for out, stride in ((real_windows, 1), (real_run[0], 8)):  # every window the split placed; the trained ones
+    for out, stride in ((real_windows, 1), (real_run[0], 16)):  # every window the split placed; the trained ones
         meta = json.loads((out / "data" / "windows" / "meta.json").read_text())
         hz, th, tf = float(meta["hz"]), int(meta["history"]), int(meta["future"])
         assert int(meta["stride"]) == stride
