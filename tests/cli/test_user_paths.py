@@ -57,8 +57,13 @@ def installed_python(root: Path) -> str:
     return _PY["py"]
 
 
+#: one intra-op thread in every `satp` this file starts, as the test workers use (tests/conftest.py): the other
+#: worker keeps the second core busy, and two threads on one busy core wait on each other at every op
+THREADS = {"OMP_NUM_THREADS": "1"}
+
+
 def satp(*args: str, cwd: Path, check: bool = True) -> subprocess.CompletedProcess:
-    env = clean_env(OMP_NUM_THREADS="2")
+    env = clean_env(**THREADS)
     py = _PY.get("py", sys.executable)
     p = subprocess.run([py, "-m", "satp", *args], cwd=cwd, env=env, capture_output=True, text=True)
     if check and p.returncode != 0:
@@ -104,7 +109,7 @@ def satp_each(cases: list[tuple[str, ...]], cwd: Path) -> list[subprocess.Comple
     outdir = cwd / ".satp_each"
     outdir.mkdir()
     py = _PY.get("py", sys.executable)
-    d = subprocess.run([py, "-c", _EACH, json.dumps(cases), str(outdir)], cwd=cwd, env=clean_env(OMP_NUM_THREADS="2"),
+    d = subprocess.run([py, "-c", _EACH, json.dumps(cases), str(outdir)], cwd=cwd, env=clean_env(**THREADS),
                        capture_output=True, text=True, check=True)
     codes = json.loads(d.stdout.strip().splitlines()[-1])
     assert len(codes) == len(cases), d.stdout
