@@ -100,6 +100,19 @@ def smoke_template(tmp_path_factory) -> tuple[Path, dict]:
     return root / "out", res
 
 
+@pytest.fixture
+def short_smoke_config(tmp_path) -> Path:
+    """pipeline/smoke.toml with 0.2 synthetic minutes per recording (1.0 there), in ``tmp_path``: for the tests
+    that run its first stages and check what a run records, skips, reports or resumes, not the data."""
+    from satp.pipeline.runner import PIPELINE_DIR
+
+    text = (PIPELINE_DIR / "smoke.toml").read_text()
+    assert text.count("minutes = 1.0") == 2  # [synth.sind] and [synth.interaction]
+    cfg = tmp_path / "smoke_short.toml"
+    cfg.write_text(text.replace("minutes = 1.0", "minutes = 0.2"))
+    return cfg
+
+
 @pytest.fixture(scope="module")
 def smoke_copy(smoke_template, tmp_path_factory) -> tuple[Path, dict]:
     """A private copy of the session's smoke run (the folder is relocatable) -> (out folder, result)."""

@@ -21,20 +21,9 @@ from typer.testing import CliRunner
 
 from satp.cli import app
 from satp.io import atomic_path
-from satp.pipeline.runner import PIPELINE_DIR, run_pipeline
+from satp.pipeline.runner import run_pipeline
 from satp.data.synth import synth_interaction
 
-SMOKE = PIPELINE_DIR / "smoke.toml"
-
-
-def _short_smoke(tmp_path: Path) -> Path:
-    """pipeline/smoke.toml with 0.2 synthetic minutes per recording (1.0 there): the tests that run its first stages
-    check how a failure is reported and resumed, not the data."""
-    text = SMOKE.read_text()
-    assert text.count("minutes = 1.0") == 2  # [synth.sind] and [synth.interaction]
-    cfg = tmp_path / "smoke_short.toml"
-    cfg.write_text(text.replace("minutes = 1.0", "minutes = 0.2"))
-    return cfg
 SCEN = "SYN_Intersection_VA"
 
 
@@ -150,7 +139,7 @@ def test_a_sind_file_that_is_a_broken_link_is_fatal_as_in_interaction(tmp_path, 
     assert _tables(data) == []
 
 
-def test_disk_full_during_a_stage_of_satp_run_then_rerun_resumes(tmp_path, monkeypatch):
+def test_disk_full_during_a_stage_of_satp_run_then_rerun_resumes(tmp_path, monkeypatch, short_smoke_config):
     """The windows stage has streamed its tensors when the disk fills up writing its index."""
     import pyarrow.parquet as pq
 
@@ -166,7 +155,7 @@ def test_disk_full_during_a_stage_of_satp_run_then_rerun_resumes(tmp_path, monke
         return real_write(table, where, *a, **kw)
 
     monkeypatch.setattr(pq, "write_table", full_disk)
-    cfg = _short_smoke(tmp_path)
+    cfg = short_smoke_config
     res = CliRunner().invoke(app, ["run", str(cfg), "--out", str(out), "--until", "windows", "--quiet"])
     assert res.exit_code == 2, res.output
     err = res.stderr if hasattr(res, "stderr") else res.output
@@ -190,7 +179,8 @@ def test_disk_full_during_a_stage_of_satp_run_then_rerun_resumes(tmp_path, monke
     assert not (out / "manifests" / "windows.failed").exists()
 
 
-def test_failure_record_that_cannot_be_written_does_not_hide_the_error(tmp_path, monkeypatch):
+def test_failure_record_that_cannot_be_written_does_not_hide_the_error(tmp_path, monkeypatch,
+                                                                    short_smoke_config):
     """On a full disk the stage's .failed file may not fit either: the stage's own error is reported."""
     import satp.pipeline.runner as P
 
@@ -207,7 +197,7 @@ def test_failure_record_that_cannot_be_written_does_not_hide_the_error(tmp_path,
     monkeypatch.setattr(P._BY_NAME["resample"], "run", boom)
     monkeypatch.setattr(P, "write_json", write_json)
     with pytest.raises(OSError) as e:
-        run_pipeline(_short_smoke(tmp_path), tmp_path / "out", until="resample", quiet=True)
+        run_pipeline(short_smoke_config, tmp_path / "out", until="resample", quiet=True)
     assert e.value.filename == str(tmp_path / "out" / "data" / "tracks_2hz")
     log = (tmp_path / "out" / "run.log").read_text()
     assert "[resample] FAILED" in log and "could not record the failure" in log

@@ -11,16 +11,6 @@ from satp.pipeline.runner import PIPELINE_DIR, ConfigError, apply_overrides, loa
 SMOKE = PIPELINE_DIR / "smoke.toml"
 
 
-def _short_smoke(tmp_path):
-    """pipeline/smoke.toml with 0.2 synthetic minutes per recording (1.0 there): the tests that run its first stages
-    check what a run records and skips, not the data."""
-    text = SMOKE.read_text()
-    assert text.count("minutes = 1.0") == 2  # [synth.sind] and [synth.interaction]
-    cfg = tmp_path / "smoke_short.toml"
-    cfg.write_text(text.replace("minutes = 1.0", "minutes = 0.2"))
-    return cfg
-
-
 @pytest.mark.parametrize("item,parts,value", [
     ("predictor.epochs=50", ["predictor", "epochs"], 50),
     ("resample.max_gap=0.25", ["resample", "max_gap"], 0.25),
@@ -54,8 +44,8 @@ def test_overrides_apply_on_a_copy_and_are_validated():
         load_config(SMOKE, ["nosuchtable.x=1"])
 
 
-def test_override_changes_the_stage_key_and_is_recorded(tmp_path):
-    out, cfg = tmp_path / "out", _short_smoke(tmp_path)
+def test_override_changes_the_stage_key_and_is_recorded(tmp_path, short_smoke_config):
+    out, cfg = tmp_path / "out", short_smoke_config
     run_pipeline(cfg, out, until="synth", quiet=True)
     key = json.loads((out / "manifests" / "synth.json").read_text())["key"]
     res = run_pipeline(cfg, out, until="synth", quiet=True)
@@ -68,7 +58,7 @@ def test_override_changes_the_stage_key_and_is_recorded(tmp_path):
     assert "override: --set synth.sind.seed=9" in (out / "run.log").read_text()
 
 
-def test_a_failed_stage_is_named_in_run_log_and_manifests(tmp_path, monkeypatch):
+def test_a_failed_stage_is_named_in_run_log_and_manifests(tmp_path, monkeypatch, short_smoke_config):
     import satp.pipeline.runner as P
 
     def boom(ctx):
@@ -77,7 +67,7 @@ def test_a_failed_stage_is_named_in_run_log_and_manifests(tmp_path, monkeypatch)
     monkeypatch.setattr(P._BY_NAME["resample"], "run", boom)
     out = tmp_path / "out"
     with pytest.raises(ValueError, match="resampling went wrong"):
-        run_pipeline(_short_smoke(tmp_path), out, until="windows", quiet=True)
+        run_pipeline(short_smoke_config, out, until="windows", quiet=True)
     log = (out / "run.log").read_text()
     assert "[resample] FAILED" in log and "pipeline FAILED at stage resample" in log
     assert "pipeline finished" not in log
