@@ -28,7 +28,11 @@ lint: venv
 # TEST_WORKERS=0 runs in this process; TEST_WORKERS=auto one worker per core.
 TEST_WORKERS ?= 2
 
+# Byte-compiled first (1 s; incremental): with PYTHONDONTWRITEBYTECODE set, as in this project's containers, no
+# process writes a .pyc, so in a fresh clone both workers and each of the suite's ~200 subprocesses compiled
+# satp from source: 12 -> 8 CPU-s a worker's collection, up to 0.2 CPU-s a subprocess (2026-12-24, docs/history.md).
 test: lint
+	$(BIN)/python -m compileall -q satp tests
 	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadfile
 
 bench: venv
