@@ -349,8 +349,14 @@ def _coverage_rows(cell, sel_c, sel_t, shift, alphas, modes, eps, base, n_boot: 
     g_c = cell["agents"]["agent_group"].to_numpy()[sel_c].astype(str)
     g_t = cell["agents"]["agent_group"].to_numpy()[sel_t].astype(str)
     a_t = cell["agents"].filter(pl.Series(sel_t))
-    track = (a_t["record"] + "/" + a_t["track_id"]).to_numpy()
+    # the bootstrap's clusters (tracks) as integer codes in the labels' sorted order, once: the same clusters in the
+    # same order as the "record/track_id" strings, without sorting strings for each of the rows below
+    track = np.unique((a_t["record"] + "/" + a_t["track_id"]).to_numpy(), return_inverse=True)[1].reshape(-1)
     groups = [g for g in AGENT_GROUPS if (g_t == g).any()]
+    masks = {"all": np.ones(len(g_t), bool), **{g: g_t == g for g in groups}}
+    err_g = {g: err_t[m] for g, m in masks.items()}
+    track_g = {g: track[m] for g, m in masks.items()}
+    n_cal_g = {g: len(g_c) if g == "all" else int((g_c == g).sum()) for g in masks}
     rows = []
     for alpha in alphas:
         for mode in modes:
@@ -359,18 +365,18 @@ def _coverage_rows(cell, sel_c, sel_t, shift, alphas, modes, eps, base, n_boot: 
             qm = C.fit_mondrian(err_c, est_c, g_c, alpha, mode, eps) if len(g_c) else {}
             r_mond = C.radius_mondrian(est_t, g_t, qm, eps, missing="inf")
             for calib, r in (("global", r_glob), ("mondrian", r_mond)):
-                for g in ("all", *groups):
-                    m = np.ones(len(g_t), bool) if g == "all" else g_t == g
-                    n_cal = len(g_c) if (g == "all" or calib == "global") else int((g_c == g).sum())
-                    fin = np.isfinite(r[m])
+                for g, m in masks.items():
+                    n_cal = len(g_c) if calib == "global" else n_cal_g[g]
+                    r_g = r[m]
+                    fin = np.isfinite(r_g)
                     # the calibration fixed, the test tracks resampled: how much the coverage moves with them
-                    lo, hi = M.cluster_mean_ci(np.all(err_t[m] <= r[m], axis=1).astype(float), track[m], n_boot,
+                    lo, hi = M.cluster_mean_ci(np.all(err_g[g] <= r_g, axis=1).astype(float), track_g[g], n_boot,
                                                _seed(seed, (*_seed_key(base), alpha, mode, calib, g)))
                     rows.append({**base, "agent_group": g, "alpha": float(alpha), "mode": mode, "calibration": calib,
-                                 "shift": shift, "n_calib": n_cal, **C.coverage(err_t[m], r[m]),
+                                 "shift": shift, "n_calib": n_cal, **C.coverage(err_g[g], r_g),
                                  "joint_coverage_lo": _nan_none(lo), "joint_coverage_hi": _nan_none(hi),
                                  "inf_fraction": float(1.0 - fin.mean()) if fin.size else 0.0,
-                                 "mean_finite_radius": float(r[m][fin].mean()) if fin.any() else None})
+                                 "mean_finite_radius": float(r_g[fin].mean()) if fin.any() else None})
     return rows
 
 
@@ -449,16 +455,24 @@ def min_calibration_rows(alpha: float) -> int:
     return int(ns[C.conformal_rank(ns, alpha) <= ns][0])
 
 
-def _bounds_frame(cell, sel_t, q: np.ndarray, r: np.ndarray, alpha: float, mode: str) -> pl.DataFrame:
+def _bounds_frames(cell, sel_t, sel_c, alphas, modes, eps: float, key: tuple) -> list[tuple[tuple, pl.DataFrame]]:
+    """bounds.parquet's rows of one cell and test set: ((method, variant, alpha, mode, *key), frame) per level and
+    mode, each frame one row per (test agent, step) in the cell's agent order."""
     a = cell["agents"].filter(pl.Series(sel_t))
-    T = r.shape[1]
+    T = cell["est"].shape[1]
     rep = lambda c: np.repeat(a[c].to_numpy(), T)  # noqa: E731
-    return pl.DataFrame({
+    agents = pl.DataFrame({
         "sample_id": rep("sample_id"), "slot": rep("slot"), "step": np.tile(np.arange(1, T + 1, dtype=np.int8), len(a)),
         "dataset": rep("dataset"), "test_set": rep("test_set"), "split": rep("split"), "agent_group": rep("agent_group"),
-        "method": cell["method"], "variant": cell["variant"], "alpha": float(alpha), "mode": mode,
-        "radius": r.ravel(),
-    })
+        "method": cell["method"], "variant": cell["variant"]})
+    err_c, est_c, est_t = cell["err"][sel_c], cell["est"][sel_c], cell["est"][sel_t]
+    out = []
+    for alpha in alphas:
+        for mode in modes:
+            r = C.radius(est_t, C.fit_bounds(err_c, est_c, alpha, mode, eps), eps)
+            out.append(((cell["method"], cell["variant"], float(alpha), mode, *key), agents.with_columns(
+                alpha=pl.lit(float(alpha)), mode=pl.lit(mode), radius=pl.Series(r.ravel()))))
+    return out
 
 
 def _table(name: str, rows: list[dict] | pl.DataFrame, sort: list[str]) -> pl.DataFrame:
@@ -595,10 +609,7 @@ def calibrate(
                     "pred_variant": cell["pred_variant"]}
             crow = _coverage_rows(cell, sel_c, sel_t, shift, alphas, modes, eps, base, n_boot, seed)
             cov.extend(crow)
-            for alpha in bounds_alphas:
-                for mode in modes:
-                    q = C.fit_bounds(cell["err"][sel_c], cell["est"][sel_c], alpha, mode, eps)
-                    bounds.append(_bounds_frame(cell, sel_t, q, C.radius(cell["est"][sel_t], q, eps), alpha, mode))
+            bounds.extend(_bounds_frames(cell, sel_t, sel_c, bounds_alphas, modes, eps, (d, t)))
             fc, sc = failure_labels(cell, sel_c, failure, failure_threshold, step_tau, top_p, failure_per_group)
             ft, st = failure_labels(cell, sel_t, failure, failure_threshold, step_tau, top_p, failure_per_group)
             if cell["method"] != CONSTANT:
@@ -613,8 +624,10 @@ def calibrate(
                                              "alpha", "agent_group"]),
         "alarms": _table("alarms", alarm, ["dataset", "test_set", "method", "variant", "agent_group"]),
         "slices": _table("slices", sl, ["dataset", "test_set", "method", "variant", "slice_kind", "slice"]),
-        "bounds": _table("bounds", pl.concat(bounds), ["method", "variant", "alpha", "mode", "dataset", "test_set",
-                                                       "sample_id", "slot", "step"]),
+        # the frames in the table's order first (each is sorted inside): sorting 650,000 shuffled rows by these 9 keys
+        # took 5 s, nearly sorted ones 0.3 s (the smoke run, 2026-12-24)
+        "bounds": _table("bounds", pl.concat([f for _, f in sorted(bounds, key=lambda b: b[0])]),
+                         ["method", "variant", "alpha", "mode", "dataset", "test_set", "sample_id", "slot", "step"]),
     }
     manifest["skipped_methods"] = skipped
     meta = {"stage": "calibrate", "inputs": manifest["inputs"], "params": params, "manifest_key": manifest["key"],
