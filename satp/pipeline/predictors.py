@@ -10,15 +10,29 @@ paper's fusion on the prediction, the agent-frame and kinematics variants,
 the user's features in the feature path when the file has them), evaluate,
 calibrate and the report, titled with NAME. The side-by-side comparison of
 every predictor of a run is :func:`satp.eval.predictors.predictor_summary`.
+
+A rerun of the pipeline's ``predictors`` stage (:func:`add_predictors`)
+recomputes only what changed: a predictor whose source (the file's hash, or
+``module:Class`` with its kwargs and the hash of the module's file), the
+windows and the code are unchanged (``RUN_DIR/predictors/NAME/``
+:data:`SOURCE_MANIFEST`) keeps its predictions; its floors, SA variants,
+evaluate and calibrate are then skipped by their own manifests (which hash
+their inputs) when those are unchanged, and the report is rebuilt. What none of
+them owns is removed first, and so are a predictor no longer configured and an
+SA variant the run no longer trains. Any other predictor is imported afresh
+(its folder replaced). ``satp run --force predictors`` clears
+``RUN_DIR/predictors`` and recomputes everything (:mod:`satp.pipeline.runner`).
 """
 
 from __future__ import annotations
 
+import importlib
+import shutil
 from pathlib import Path
 
 from satp.console import say
 from satp.contracts.layout import RunLayout
-from satp.io import read_json
+from satp.io import file_hash, make_manifest, manifest_matches, read_json, write_json
 
 #: SA variants an imported predictor gets when the run has trained none: the paper's fusion on the
 #: prediction, and the agent-frame + kinematics variant (history and prediction in the heading frame).
@@ -100,12 +114,28 @@ def assess_predictor(run_dir: str | Path, name: str, sa_variants: list[dict] | N
         trained.append(res["variant"])
     for n in notes:
         say(n)
+    if sa_variants is None:  # the sub-run mirrors the run's variants: one the run no longer trains is stale
+        _drop_other_sa_variants(sub, trained)
     evaluate(sub, **{"seed": seed, **(evaluate_kw or {})})
     calibrate(sub, **{"seed": seed, **(calibrate_kw or {})})
     report = None
     if report_dir is None or report_dir:
         report = build_report(sub, Path(report_dir) if report_dir else sub / "report")
     return {"folder": str(sub), "notes": notes, "sa": trained, "report": str(report) if report else None}
+
+
+def _drop_other_sa_variants(sub: Path, keep: list[str]) -> None:
+    """Remove SUB's SA variants (sa/<variant>/ and diagnostics/sa__<variant>.parquet) not named in ``keep``;
+    the dot-folders of sa/ (staging of a training, the shared floor_gbt estimates) have their own manifests."""
+    lay = RunLayout(sub)
+    if lay.sa_root.is_dir():
+        for d in lay.sa_root.iterdir():
+            if d.is_dir() and not d.name.startswith(".") and d.name not in keep:
+                shutil.rmtree(d)
+    tables = {lay.table("diagnostics", "sa", v).name for v in keep}
+    for f in lay.diagnostics.glob("sa__*.parquet") if lay.diagnostics.is_dir() else ():
+        if f.name not in tables:
+            f.unlink()
 
 
 #: Keys of one ``[predictors.NAME]`` table of a run config.
@@ -152,21 +182,108 @@ def predictor_files(table: dict, config_dir: Path) -> dict[str, Path]:
     return out
 
 
+#: RUN_DIR/predictors/NAME/source.manifest.json: what NAME's predictions were made from (:func:`source_manifest`);
+#: written after the import, so a folder without it (a kill in between, a ``satp import-predictions``) is imported again
+SOURCE_MANIFEST = "source.manifest.json"
+
+
+def _module_hash(spec: str) -> str:
+    """The hash of the file of ``module:Class``'s module ("unloadable": the import fails, and the import step says
+    why; "no file": a module without one). satp's own modules are in the code version as well."""
+    mod = spec.partition(":")[0]
+    try:
+        f = getattr(importlib.import_module(mod), "__file__", None) if mod else None
+    except Exception:  # noqa: BLE001 (cache_python_predictor reports it, one line)
+        return "unloadable"
+    return file_hash(f) if f else "no file"
+
+
+def source_manifest(run_dir: str | Path, entry: dict, file: Path | None = None) -> dict:
+    """The manifest of one ``[predictors.NAME]`` table's predictions in RUN_DIR: the source (``file`` with the
+    file's hash, or ``module:Class`` with its kwargs and its module file's hash), the windows' hash and the code
+    version (:func:`satp.io.make_manifest`). ``file``: the predictions file (:func:`predictor_files`)."""
+    from satp.contracts.layout import DataLayout
+    from satp.contracts.paths import run_data_dir
+    from satp.engine.batches import data_hash
+
+    inputs = {"windows": data_hash(DataLayout(run_data_dir(run_dir)).windows)}
+    if entry["source"] == "file":
+        inputs["file"] = file_hash(file) if file is not None and Path(file).is_file() else "missing"
+        params = {"source": "file"}
+    else:
+        inputs["module"] = _module_hash(entry["source"])
+        params = {"source": entry["source"], "kwargs": entry.get("kwargs") or {}}
+    return make_manifest("predictors.source", inputs, params)
+
+
+def _kept(sub: Path) -> set[str]:
+    """What a rerun keeps of a predictor's folder whose predictions are unchanged: the import (run.json, cache,
+    predictions, source and its manifest), and what each later step skips by a manifest of its own that hashes its
+    inputs: the floors (their manifest and tables), the SA variants (sa/ and their diagnostics), evaluate (metrics,
+    test sets) and calibrate (its four tables); each step recomputes what its manifest shows changed."""
+    from satp.eval import calibrate, evaluate
+
+    lay = RunLayout(sub)
+    return {"run.json", "cache", "predictions", "diagnostics", "sa", lay.predictor_source.name, SOURCE_MANIFEST,
+            lay.floors_manifest.name, lay.metrics.name, lay.test_sets.name, evaluate.MANIFEST_NAME,
+            calibrate.MANIFEST_NAME, *(f"{t}.parquet" for t in calibrate.TABLES)}
+
+
+def _keep_reusable(sub: Path) -> None:
+    """Remove from SUB everything but :func:`_kept` (the report, anything else): in predictions/ all but the
+    predictor's own table, in diagnostics/ all but the floors' and SA variants' tables. Dot-entries (a commit's
+    journal and staging, settled by the step that owns them; the folder's lock) are left alone."""
+    from satp.stages.floors import FLOORS
+
+    lay = RunLayout(sub)
+    keep = _kept(sub)
+    keep_tables = {"predictions": {lay.table("predictions", "predictor").name},
+                   "diagnostics": {lay.table("diagnostics", m).name for m in FLOORS}}
+    for p in sub.iterdir():
+        if p.name.startswith("."):
+            continue
+        if p.name not in keep:
+            shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+        elif p.name in keep_tables and p.is_dir():
+            for f in p.iterdir():
+                if f.name in keep_tables[p.name] or (p.name == "diagnostics" and f.name.startswith("sa__")):
+                    continue
+                shutil.rmtree(f) if f.is_dir() and not f.is_symlink() else f.unlink()
+
+
 def add_predictors(run_dir: str | Path, table: dict, config_dir: Path, device: str = "auto", seed: int = 0,
                    evaluate_kw: dict | None = None, calibrate_kw: dict | None = None, quiet: bool = False) -> dict:
     """The pipeline's ``predictors`` stage: import (or run) and assess every ``[predictors.NAME]``.
+
+    A predictor whose :func:`source_manifest` matches the one in its folder keeps its predictions, and what of
+    its floors and SA variants their own manifests show unchanged (module docstring); any other is imported
+    afresh (its folder replaced). A folder of RUN_DIR/predictors not in ``table`` is removed.
 
     Returns {NAME: :func:`assess_predictor` result}."""
     from satp.stages.imported import cache_python_predictor, import_predictions
 
     check_predictors("[predictors]", table)
     files = predictor_files(table, Path(config_dir))
+    lay = RunLayout(run_dir)
+    if lay.predictors_root.is_dir():
+        for p in lay.predictors_root.iterdir():
+            if p.name not in table and not p.name.startswith("."):
+                shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
     out = {}
     for name, t in table.items():
-        if t["source"] == "file":
-            import_predictions(run_dir, files[name], name, force=True, quiet=quiet)
+        sub = lay.imported(name)
+        manifest = source_manifest(run_dir, t, files.get(name))
+        mpath = sub / SOURCE_MANIFEST
+        if manifest_matches(mpath, manifest) and RunLayout(sub).predictor_source.exists() and RunLayout(sub).cache.is_dir():
+            _keep_reusable(sub)
+            if not quiet:
+                say(f"[predictors {name}] predictions up to date, kept")
         else:
-            cache_python_predictor(run_dir, t["source"], name, t.get("kwargs"), force=True, quiet=quiet)
+            if t["source"] == "file":
+                import_predictions(run_dir, files[name], name, force=True, quiet=quiet)
+            else:
+                cache_python_predictor(run_dir, t["source"], name, t.get("kwargs"), force=True, quiet=quiet)
+            write_json(mpath, manifest)
         out[name] = assess_predictor(run_dir, name, device=device, seed=seed, evaluate_kw=evaluate_kw,
                                      calibrate_kw=calibrate_kw, quiet=quiet)
     return out

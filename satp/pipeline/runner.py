@@ -21,7 +21,10 @@ parameter re-runs that stage and everything that depends on it, nothing else.
 Before a stage runs, ``DIR/manifests/<stage>.started`` records its key; a run
 killed mid-stage resumes that stage on the next call (training stages continue
 from their last completed epoch) when the key is unchanged, and starts it
-afresh (its outputs cleared) when it changed.
+afresh (its outputs cleared) when it changed. An ``incremental`` stage
+(``predictors``) keeps its outputs when it reruns, unless ``--force`` names it:
+its body recomputes only the parts whose own manifests changed and removes
+what is stale (:mod:`satp.pipeline.predictors`).
 """
 
 from __future__ import annotations
@@ -206,8 +209,8 @@ def _run_pipeline(
             started = lay.started(stage.name)
             resumable = (started.exists() and read_json(started).get("key") == manifest["key"]
                          and stage.name not in forced)
-            if not resumable:
-                _clear(stage.outputs(ctx))
+            if not resumable and (not stage.incremental or stage.name in force):
+                _clear(stage.outputs(ctx))  # an incremental stage not forced itself reuses what is unchanged
             done_path.unlink(missing_ok=True)
             write_json(started, manifest)
             where = progress_text(todo.index(stage) + 1, len(todo), time.perf_counter() - t_all,

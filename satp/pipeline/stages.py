@@ -3,8 +3,9 @@
 :data:`STAGES` lists the stages in run order; each :class:`Stage` names the
 stages it depends on, its body (a call of one library function with the keyword
 arguments of its config table, imported when it runs), whether the config
-enables it, the outputs it owns (cleared before it runs afresh) and its raw
-inputs (hashed into its key). :func:`stage_key` is the caching key of a stage
+enables it, the outputs it owns (cleared before it runs afresh; an
+``incremental`` stage keeps them unless it is itself forced: its body reuses
+what its own manifests show unchanged) and its raw inputs (hashed into its key). :func:`stage_key` is the caching key of a stage
 (its parameters, the keys of the stages it depends on, raw input hashes, the
 code version), shared by the runner (:mod:`satp.pipeline.runner`) and ``satp
 status`` (:mod:`satp.pipeline.status`).
@@ -53,6 +54,10 @@ class Stage:
     outputs: Callable[[Ctx], list[Path]] = field(default=lambda ctx: [])
     raw_inputs: Callable[[Ctx], dict[str, Path]] = field(default=lambda ctx: {})
     help: str = ""
+    #: the stage's body recomputes only what changed in its outputs, by manifests of its own, and removes what is
+    #: stale: a rerun for a changed key (or for a ``--force`` of a stage upstream) keeps its outputs for it; only
+    #: ``--force`` of this stage clears them first (the ``predictors`` stage, satp.pipeline.predictors)
+    incremental: bool = False
 
 
 def _kw(ctx: Ctx, section: str, drop: tuple[str, ...] = ()) -> dict:
@@ -295,7 +300,7 @@ STAGES: list[Stage] = [
           help="conformal error bounds, failure alarms, scenario slices"),
     Stage("predictors", ("cache", "sa", "floors", "evaluate", "calibrate"), _predictors, _has("predictors"),
           lambda c: [RunLayout(c.run).predictors_root], raw_inputs=_predictor_files,
-          help="further predictors (a predictions file or module:Class), assessed side by side"),
+          help="further predictors (a predictions file or module:Class), assessed side by side", incremental=True),
     Stage("replay", ("calibrate",), _replay, _has("replay"), lambda c: [RunLayout(c.run).replay_root],
           help="stream one raw record through the online API: latency and an animation"),
     Stage("bench", ("cache", "sa", *_BASELINES), _bench, _has("bench"),

@@ -118,8 +118,8 @@ def satp_each(cases: list[tuple[str, ...]], cwd: Path) -> list[subprocess.Comple
             for i, (args, code) in enumerate(zip(cases, codes))]
 
 
-# what the installed `satp run` recomputes on the copied smoke run: joint (it writes run.json) and every
-# stage after it, which read the schemas (evaluate, calibrate) and the recorded paths (report)
+# what the installed `satp run` recomputes on the copied smoke run: joint (the cheapest stage that writes run.json)
+# and every stage after it, which read the schemas (evaluate, calibrate) and the recorded paths (predictors, report)
 RERUN = "joint"
 
 
@@ -133,6 +133,8 @@ def user_dir(tmp_path_factory, smoke_template):
     ``--out``, and writes run.json afresh. A second whole smoke run would test the same paths: of the smoke run's
     348 s of stage time (nice 10 at load ~8 on 2 cores, 2026-12-23) these stages took 137 s; this fixture took
     267 s against 351 s for the whole smoke run in its place (the two started 45 s apart, nice 10, load 2-4.5).
+    The predictors stage reruns (downstream of joint) but keeps what of cv_python is unchanged (its predictions,
+    floors, SA variant, metrics and calibration: satp.pipeline.predictors) and rebuilds its report.
     """
     cwd = tmp_path_factory.mktemp("user")
     py = installed_python(tmp_path_factory.mktemp("install"))
@@ -156,7 +158,7 @@ def test_run_with_relative_paths_ends_with_headline_and_report(user_dir):
     rec = json.loads((cwd / "runs/smoke/run/run.json").read_text())  # written by this run (the copy had none)
     assert rec["data_dir"] == "../data" and "data_dir_abs" not in rec
     ran = {s: json.loads((cwd / f"runs/smoke/manifests/{s}.json").read_text())["run"]["config"]
-           for s in (RERUN, "evaluate", "calibrate", "report")}
+           for s in (RERUN, "evaluate", "calibrate", "predictors", "report")}
     assert ran == dict.fromkeys(ran, "../../../my.toml")  # recomputed here, recorded relative to manifests/
 
 

@@ -7,6 +7,7 @@ The worked example of docs/byo_predictor.md (constant acceleration in polars) is
 from __future__ import annotations
 
 import re
+import shutil
 from pathlib import Path
 
 import polars as pl
@@ -105,3 +106,38 @@ def test_a_graph_feature_variant_is_skipped_with_a_note(smoke):
     assert res["sa"] == [] and res["report"] is None
     assert res["notes"] == ["[cv_python] SA variant gf-lstm-distance skipped: it reads only the predictor's graph "
                             "feature, and satp.models.cv:ConstantVelocity has no feature columns"]
+
+
+def test_a_predictor_is_imported_afresh_only_when_its_source_changed(smoke, tmp_path, monkeypatch):
+    """The predictors stage (satp.pipeline.predictors.add_predictors) keeps a predictor's folder while its source
+    manifest matches (module, kwargs, windows, code), and replaces it when the source changed; a file source's key
+    follows the file's bytes."""
+    from satp.io import read_json
+    from satp.pipeline import predictors as P
+
+    out, _ = smoke
+    run = tmp_path / "out" / "run"  # cv_python's folder beside the smoke run's data (run.json: ../data)
+    run.mkdir(parents=True)
+    (tmp_path / "out" / "data").symlink_to(out / "data")
+    shutil.copy(out / "run" / "run.json", run)
+    sub = RunLayout(run).imported("cv_python")
+    shutil.copytree(RunLayout(out / "run").imported("cv_python"), sub)
+    assessed: list[str] = []
+    monkeypatch.setattr(P, "assess_predictor", lambda run_dir, name, **kw: assessed.append(name) or {})
+    gbt = sub / "diagnostics" / "floor_gbt__default.parquet"
+    table = {"cv_python": {"source": "satp.models.cv:ConstantVelocity"}}
+    P.add_predictors(run, table, tmp_path, quiet=True)  # the smoke run's own source: kept
+    assert gbt.exists() and assessed == ["cv_python"]
+    assert not (sub / "report").exists()  # what the assessment rebuilds and no manifest keeps: removed first
+    table["cv_python"]["kwargs"] = {"future": 6}  # the same predictions, another source: imported afresh
+    P.add_predictors(run, table, tmp_path, quiet=True)
+    assert not gbt.exists() and assessed == ["cv_python"] * 2
+    assert read_json(sub / P.SOURCE_MANIFEST)["params"] == {"source": "satp.models.cv:ConstantVelocity",
+                                                           "kwargs": {"future": 6}}
+    f = tmp_path / "p.parquet"
+    keys = []
+    for body in (b"a", b"a", b"b"):
+        f.write_bytes(body)
+        keys.append(P.source_manifest(run, {"source": "file", "path": str(f)}, f)["key"])
+    assert keys[0] == keys[1] != keys[2]
+

@@ -105,6 +105,34 @@ def test_force_reruns_stage_and_downstream(tmp_path, stubbed):
     assert ran == ["cache", "sa", "ae", "evaluate", "bench", "report"]
 
 
+def test_the_predictors_stage_keeps_its_outputs_unless_forced_itself(tmp_path, stubbed):
+    """The incremental predictors stage (satp.pipeline.predictors reuses what its sub-runs' manifests show unchanged):
+    a rerun for a changed key or a --force of a stage upstream keeps RUN_DIR/predictors; --force predictors clears it
+    first, so everything in it is recomputed; an ordinary stage is cleared on any rerun."""
+    ran, _ = stubbed
+    out = tmp_path / "out"
+    extra = '\n[predictors.cv2]\nsource = "satp.models.cv:ConstantVelocity"\n'
+    cfg = _cfg(tmp_path)
+    cfg.write_text(cfg.read_text() + extra)
+    run_pipeline(cfg, out, quiet=True)
+    assert "predictors" in ran
+    kept, sa_mark = out / "run" / "predictors" / "kept", out / "run" / "sa" / "mark"
+    kept.write_text("x")
+    sa_mark.write_text("x")
+    changed = tmp_path / "changed.toml"
+    changed.write_text(CONFIG.format(sa_epochs=4) + extra)
+    ran.clear()
+    run_pipeline(changed, out, quiet=True)
+    assert ran == ["sa", "evaluate", "predictors", "bench", "report"]
+    assert kept.exists() and not sa_mark.exists()
+    ran.clear()
+    run_pipeline(changed, out, quiet=True, force=["evaluate"])
+    assert ran == ["evaluate", "predictors", "report"] and kept.exists()
+    ran.clear()
+    run_pipeline(changed, out, quiet=True, force=["predictors"])
+    assert ran == ["predictors", "report"] and not kept.exists()
+
+
 def test_killed_stage_resumes_without_clearing(tmp_path, stubbed):
     ran, crash = stubbed
     out = tmp_path / "out"

@@ -9,6 +9,7 @@ with exactly the result of an uninterrupted run; `satp query OUT` sees every vie
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -18,8 +19,10 @@ import polars as pl
 import pytest
 import torch
 
-from satp.io import file_hash
+from satp.contracts.layout import RunLayout
+from satp.io import file_hash, read_json
 from satp.pipeline.runner import PIPELINE_DIR, run_pipeline
+from satp.stages.floors import FLOORS
 
 SMOKE = PIPELINE_DIR / "smoke.toml"
 
@@ -57,15 +60,45 @@ def test_second_run_recomputes_nothing(smoke_run):
 
 
 def test_changed_sa_parameter_reruns_only_stage2_onward(smoke_run, tmp_path):
+    """Nothing upstream of the SA module reruns; inside the predictors stage (satp.pipeline.predictors) the further
+    predictor cv_python keeps its predictions and floors, whose inputs did not change, and retrains its SA variant
+    with the new epochs; what is stale there (an SA variant the run does not train, a predictor the config does not
+    name, a file no step owns) is removed, and the sub-run's metrics and calibration are those of its tables now."""
     out, _ = smoke_run
     cfg = tmp_path / "smoke_sa.toml"
     cfg.write_text(SMOKE.read_text().replace("[sa]\nepochs = 3", "[sa]\nepochs = 4"))
     pred = out / "run" / "predictor" / "best.pt"
     h_pred = file_hash(pred)
+    sub = RunLayout(out / "run").imported("cv_python")
+    kept = [sub / "cache" / "err.npy", sub / "cache" / "pred.npy", sub / "predictions" / "predictor__default.parquet",
+            sub / "floors.manifest.json", *[sub / "diagnostics" / f"{m}__default.parquet" for m in FLOORS]]
+    before = {p: (file_hash(p), p.stat().st_mtime_ns) for p in kept}
+    recomputed = [sub / "sa" / "concat-lstm-distance" / "manifest.json", sub / "report" / "index.html"]
+    old = {p: p.stat().st_mtime_ns for p in recomputed}
+    stale = [sub / "sa" / "gone-lstm-distance", sub / "diagnostics" / "sa__gone-lstm-distance.parquet",
+             out / "run" / "predictors" / "gone", sub / "report" / "stale.html", sub / "stale.parquet"]
+    shutil.copytree(sub / "sa" / "concat-lstm-distance", stale[0])
+    shutil.copy(sub / "diagnostics" / "sa__concat-lstm-distance.parquet", stale[1])
+    shutil.copytree(sub / "cache", stale[2] / "cache")
+    shutil.copy(sub / "predictor_source.json", stale[2])
+    for p in stale[3:]:
+        p.write_text("stale")
     res = run_pipeline(cfg, out, quiet=True)
     ran = {k for k, v in res["status"].items() if v == "ran"}
     assert ran == {"sa", "evaluate", "calibrate", "predictors", "replay", "bench", "report"}
     assert file_hash(pred) == h_pred
+    assert {p: (file_hash(p), p.stat().st_mtime_ns) for p in kept} == before  # not rewritten
+    assert all(p.stat().st_mtime_ns != old[p] for p in recomputed)
+    assert read_json(recomputed[0])["params"]["train"]["epochs"] == 4
+    assert [p for p in stale if p.exists()] == []
+    tables = {str(p.relative_to(sub)): file_hash(p) for k in ("predictions", "diagnostics")
+              for p in sorted((sub / k).glob("*.parquet"))}
+    for made in ("metrics", "calibrate"):  # made from the tables there now (their manifests hash what they read)
+        inputs = read_json(sub / f"{made}.manifest.json")["inputs"]
+        assert {k: v for k, v in inputs.items() if k.startswith(("predictions/", "diagnostics/"))} == tables, made
+    m = pl.read_parquet(sub / "metrics.parquet")
+    assert set(m.filter(pl.col("method") == "sa")["variant"]) == {"concat-lstm-distance"}
+    assert set(m["method"]) == {"sa", *FLOORS}
 
 
 def test_query_sees_every_view(smoke_run):
