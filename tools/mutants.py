@@ -37,6 +37,7 @@ BL_REF = "tests/models/test_baselines_reference.py"
 MASKED = "tests/stages/test_masked_boundaries.py"
 GRAPH = "tests/data/test_windows_graph.py"
 BL = "tests/stages/test_baselines.py"
+LOGIC = "tests/pipeline/test_logic.py"
 
 # (name, file, exact original snippet, replacement, test files). Names marked "issue 21" are the bugs
 # that survived the suite before the reference tests existed.
@@ -174,6 +175,12 @@ MUTANTS: list[tuple[str, str, str, str, tuple[str, ...]]] = [
      "            elif ds in self.test_only:\n                out[(ds, rec)] = \"test\"\n",
      "            if ds in self.test_only:\n                out[(ds, rec)] = \"test\"\n"
      "            elif explicit is not None:\n                out[(ds, rec)] = explicit\n", (MASKED,)),
+    # -- the incremental predictors stage (issue 31) ------------------------------------------------
+    ("predictors-stage-always-cleared", "satp/pipeline/runner.py",
+     "if not resumable and (not stage.incremental or stage.name in force):", "if not resumable:", (LOGIC,)),
+    ("predictors-stage-kept-when-forced", "satp/pipeline/runner.py",
+     "if not resumable and (not stage.incremental or stage.name in force):",
+     "if not resumable and not stage.incremental:", (LOGIC,)),
 ]
 
 IGNORE = shutil.ignore_patterns(".venv", ".git", "runs", "__pycache__", "*.pyc", ".pytest_cache", ".hypothesis",
