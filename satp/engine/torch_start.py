@@ -31,8 +31,15 @@ built by torch's own decorators, so if torch changes these wrappers nothing matc
 (:func:`install` returns the counts; tests/engine/test_torch_start.py fails then). ``_use_grad`` is also
 checked against the names its body used in torch 2.13.0 before its copy replaces it.
 
-Not avoided: ``DistributedDataParallel(...)`` reads ``torch._dynamo.utils.get_optimize_ddp_mode()`` in its
-constructor, so the ranks of a data-parallel fit still import dynamo (then the finder restores torch.optim).
+Data-parallel fits (:func:`ddp`, issue 31): ``DistributedDataParallel(...)`` reads
+``torch._dynamo.utils.get_optimize_ddp_mode()`` in its constructor (``== "python_reducer"`` selects the
+experimental Python reducer for compiled autograd) and its forward enters ``_inside_ddp_forward``, a
+``_disable_dynamo(recursive=False)`` function; both import dynamo in every rank. While dynamo is not imported,
+nothing can have set ``torch._dynamo.config.optimize_ddp`` (no environment variable sets it), so the mode is
+the config's default, ``True`` -> ``"ddp_optimizer"``: :func:`ddp` builds the module with a stand-in for
+``torch._dynamo`` on the ``torch`` module that answers exactly that (:class:`_DynamoStandIn`; anything else it
+is asked for imports the real dynamo and answers from it), and gives ``_inside_ddp_forward`` the same
+``__dynamo_disable = fn`` as torch.optim's functions (undone by the same finder).
 """
 
 from __future__ import annotations
@@ -182,3 +189,56 @@ def _patch(classes: list[type]) -> _Undo:
                 nxt = _closure(fn).get("func")
                 fn = nxt if nxt is not fn else None
     return undo
+
+
+#: what ``torch._dynamo.utils.get_optimize_ddp_mode()`` returns while ``torch._dynamo.config.optimize_ddp``
+#: has its default, ``True`` (torch 2.13.0's torch/_dynamo/config.py and utils.py; tests/parallel/test_ddp.py
+#: checks it against the real dynamo)
+_DEFAULT_DDP_MODE = "ddp_optimizer"
+
+
+def _real_dynamo() -> types.ModuleType:
+    """Import the real ``torch._dynamo`` (the stand-in taken off first; the finder restores torch.optim)."""
+    import importlib
+
+    if isinstance(torch.__dict__.get("_dynamo"), _DynamoStandIn):
+        del torch._dynamo
+    return importlib.import_module(_DYNAMO)
+
+
+class _DynamoUtilsStandIn:
+    def get_optimize_ddp_mode(self) -> str:
+        return _DEFAULT_DDP_MODE
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(_real_dynamo().utils, name)
+
+
+class _DynamoStandIn:
+    """``torch._dynamo`` while :func:`ddp` builds the module: ``utils.get_optimize_ddp_mode()`` is the default
+    mode; any other attribute imports the real dynamo (so a torch that asks for more gets what it would have)."""
+
+    utils = _DynamoUtilsStandIn()
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(_real_dynamo(), name)
+
+
+def ddp(module: torch.nn.Module, **kwargs: Any) -> torch.nn.Module:
+    """``DistributedDataParallel(module, **kwargs)``, without importing ``torch._dynamo`` while :func:`install`'s
+    patches are in place (see the module docstring); torch's own constructor, unchanged, otherwise."""
+    from torch.nn.parallel import DistributedDataParallel
+
+    if _installed is None or _DYNAMO in sys.modules or "_dynamo" in torch.__dict__:
+        return DistributedDataParallel(module, **kwargs)
+    if not any(fn.__qualname__.startswith("DistributedDataParallel.") for fn in _installed.disabled):
+        more = _patch([DistributedDataParallel])  # _inside_ddp_forward's disable: a no-op outside a compile
+        _installed.disabled.extend(more.disabled)
+        _installed.steps.extend(more.steps)
+    stand_in = _DynamoStandIn()
+    torch._dynamo = stand_in
+    try:
+        return DistributedDataParallel(module, **kwargs)
+    finally:
+        if torch.__dict__.get("_dynamo") is stand_in:
+            del torch._dynamo

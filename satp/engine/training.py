@@ -483,7 +483,6 @@ def _fit_ddp(model, train_set, loss_fn, val_fn, out_dir, cfg: TrainConfig, metri
     all-reduce hooks on that forward).
     """
     import torch.distributed as dist
-    from torch.nn.parallel import DistributedDataParallel
 
     out = Path(out_dir)
     if rank == 0:
@@ -498,8 +497,9 @@ def _fit_ddp(model, train_set, loss_fn, val_fn, out_dir, cfg: TrainConfig, metri
         model = nn.SyncBatchNorm.convert_sync_batchnorm(model)
     # find_unused_parameters: which parameters a batch uses can depend on the batch (the predictor's
     # per-group heads); DDP then marks the others ready instead of waiting for their gradients forever
-    wrapped = DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None,
-                                      find_unused_parameters=True)
+    # (torch_start.ddp: DistributedDataParallel's own constructor, without importing torch._dynamo: ~2 CPU-s a rank)
+    wrapped = torch_start.ddp(model, device_ids=[dev.index] if dev.type == "cuda" else None,
+                              find_unused_parameters=True)
     sampler = GlobalBatchSampler(train_set, cfg.batch_size, cfg.seed, world, rank)
     cap = cfg.epoch_cap(len(train_set))
     for epoch in range(start, cap):

@@ -65,6 +65,7 @@ def main(root: Path) -> dict:
     patched = {"disabled": sorted(f.__qualname__ for f in undo.disabled),
                "steps": sorted(f"{c.__name__}.{n}" for c, n, _, _ in undo.steps)}
     ours = run(root / "patched")
+    ddp_before = _ddp(root)
     finder_before = undo in sys.meta_path
 
     import torch._dynamo  # the finder gives torch.optim back as torch shipped it, before dynamo's first line runs
@@ -76,6 +77,11 @@ def main(root: Path) -> dict:
                                          for n in ("add_param_group", "zero_grad", "state_dict", "load_state_dict")),
                 "step_is_torchs": step_func.__code__ is torch_start._USE_GRAD_CODE}
     theirs = run(root / "stock")
+    ddp_after = _ddp(root, stock=True)
+    ddp_after["mode"] = torch._dynamo.utils.get_optimize_ddp_mode()  # what torch_start.ddp's stand-in answered
+    import torch.distributed as dist
+
+    dist.destroy_process_group()
     # a compiled function calling zero_grad: torch's inner now caches and runs dynamo's real disable
     model = _model()
     opt = torch.optim.Adam(model.parameters())
@@ -90,7 +96,32 @@ def main(root: Path) -> dict:
     compiled = {"y": y.tolist(), "grads_cleared": all(p.grad is None for p in model.parameters()),
                 "real_disable": getattr(zero_grad.__dict__.get("__dynamo_disable"), "_torchdynamo_disable", False)}
     return {"counts": counts, "patched": patched, "finder_before": finder_before, "ours": ours,
-            "restored": restored, "theirs": theirs, "compiled": compiled}
+            "restored": restored, "theirs": theirs, "compiled": compiled, "ddp_before": ddp_before,
+            "ddp_after": ddp_after}
+
+
+def _ddp(root: Path, stock: bool = False) -> dict:
+    """torch_start.ddp (``stock``: torch's own DistributedDataParallel) on a 1-process gloo group, a forward and
+    backward through it: whether dynamo was imported by then, the reducer it chose, _inside_ddp_forward's cached
+    disable, the gradients."""
+    import torch.distributed as dist
+    from torch.nn.parallel import DistributedDataParallel
+
+    if not dist.is_initialized():
+        dist.init_process_group("gloo", init_method=f"file://{root / 'pg'}", rank=0, world_size=1)
+    torch.manual_seed(0)
+    model = _model()
+    wrapped = DistributedDataParallel(model) if stock else torch_start.ddp(model)
+    built = DYNAMO in sys.modules
+    wrapped(torch.ones(2, 3)).pow(2).sum().backward()
+    fn = _inner_fn(_inner_fn(DistributedDataParallel.__dict__["_inside_ddp_forward"])["func"])["fn"]
+    cached = fn.__dict__.get("__dynamo_disable")
+    return {"dynamo_built": built, "dynamo_after_backward": DYNAMO in sys.modules,
+            "python_reducer": wrapped._use_python_reducer, "stand_in_left": "_dynamo" in torch.__dict__ and
+            isinstance(torch.__dict__["_dynamo"], torch_start._DynamoStandIn),
+            "disable": "none" if cached is None else "fn" if cached is fn else
+            "real" if getattr(cached, "_torchdynamo_disable", False) else "other",
+            "grads": [p.grad.tolist() for p in model.parameters()]}
 
 
 if __name__ == "__main__":

@@ -56,6 +56,17 @@ def test_importing_dynamo_restores_torch_optim(probe):
     assert probe["compiled"] == {"y": [0.0, 2.0, 4.0], "grads_cleared": True, "real_disable": True}
 
 
+def test_ddp_is_built_without_dynamo_exactly_as_torchs_own(probe):
+    """torch_start.ddp: DistributedDataParallel's constructor and forward without importing dynamo; the stand-in's
+    mode is the real dynamo's default, and importing dynamo gives _inside_ddp_forward torch's real disable."""
+    ours, theirs = probe["ddp_before"], probe["ddp_after"]
+    assert ours["dynamo_built"] is False and ours["dynamo_after_backward"] is False and ours["disable"] == "fn"
+    assert theirs["mode"] == torch_start._DEFAULT_DDP_MODE == "ddp_optimizer"
+    assert ours["python_reducer"] is theirs["python_reducer"] is False
+    assert theirs["disable"] == "real" and ours["stand_in_left"] is theirs["stand_in_left"] is False
+    assert ours["grads"] == theirs["grads"]
+
+
 class _Toy(torch.optim.Optimizer):
     def __init__(self, params):
         super().__init__(params, {"lr": 0.5, "differentiable": False})

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from pathlib import Path
 
 import pytest
@@ -60,8 +61,8 @@ def _worker(rank: int, world: int, init: str, out: str, result: str) -> None:
         torch.set_num_threads(1)
         for bn in (False, True):  # one launch, both trainings one after the other on the same process group
             res = _train(Path(f"{out}_bn" if bn else out), bn)
-            torch.save({"history": res["history"], "val_calls": res["val_calls"], "state": res["state"]},
-                       f"{result}{'_bn' if bn else ''}.{rank}")
+            torch.save({"history": res["history"], "val_calls": res["val_calls"], "state": res["state"],
+                        "dynamo": "torch._dynamo" in sys.modules}, f"{result}{'_bn' if bn else ''}.{rank}")
     finally:
         dist.destroy_process_group()
 
@@ -108,6 +109,8 @@ def test_ddp_two_processes_match_one_process_and_the_checkpoint_loads(ddp, tmp_p
                                                                        rel=1e-5)
         assert [h["steps"] for h in r["history"]] == [h["steps"] for h in one["history"]]
     assert ranks[0]["val_calls"] == CFG["epochs"] and ranks[1]["val_calls"] == 0
+    # DistributedDataParallel built and run without importing torch._dynamo (satp.engine.torch_start.ddp)
+    assert [r["dynamo"] for r in ddp[1][False] + ddp[1][True]] == [False] * 4
     for k, v in one["state"].items():
         torch.testing.assert_close(ranks[0]["state"][k], v, rtol=1e-5, atol=1e-6)
         torch.testing.assert_close(ranks[1]["state"][k], ranks[0]["state"][k])

@@ -53,7 +53,13 @@ def two(root) -> tuple[Path, dict]:
     return root / "two", res
 
 
-def test_predictor_on_two_processes_is_written_once_skips_and_loads_in_one(root, two):
+@pytest.fixture(scope="module")
+def cached(root, two) -> dict:
+    """``satp cache two`` in one process: the 2-process checkpoint loads there (and ``held`` copies the cached run)."""
+    return _ok(_run([*SATP, "cache", "two", "--device", "cpu"], root))
+
+
+def test_predictor_on_two_processes_is_written_once_skips_and_loads_in_one(root, two, cached):
     run, res = two
     assert res["skipped"] is False and res["epochs_run"] == 3
     pdir = run / "predictor"
@@ -68,8 +74,7 @@ def test_predictor_on_two_processes_is_written_once_skips_and_loads_in_one(root,
     assert one["parameters"] == res["parameters"]
     again = _ok(_run([*SATP, "train", "predictor", "data", "--run", "two", *TRAIN, "--nproc", "2"], root))
     assert again["skipped"] is True
-    cache = _ok(_run([*SATP, "cache", "two", "--device", "cpu"], root))  # the checkpoint, in one process
-    assert cache["skipped"] is False and (run / "cache" / "manifest.json").exists()
+    assert cached["skipped"] is False and (run / "cache" / "manifest.json").exists()  # the checkpoint, in one process
 
 
 def test_a_killed_two_process_run_resumes_to_the_uninterrupted_curve(root, two):
@@ -84,16 +89,15 @@ def test_a_killed_two_process_run_resumes_to_the_uninterrupted_curve(root, two):
 
 
 @pytest.fixture(scope="module")
-def held(root, two) -> dict:
-    """``torchrun -m satp train sa`` (2 epochs) on a copy of ``two`` with rank 1 held after training, before it
+def held(root, two, cached) -> dict:
+    """``torchrun -m satp train sa`` (2 epochs) on a copy of the cached ``two`` with rank 1 held after training, before it
     loads best.pt from the staging folder; released 3 s after it reached that point. One launch serves the two
     tests below (each launch of 2 ranks imports torch three times): what a 2-process SA training writes, and that
     rank 0 does not commit while rank 1 still reads the staging folder.
 
     -> {run, flag_seen, committed_while_held, returncode, stdout, stderr}."""
     run = root / "sa_run"
-    shutil.copytree(two[0], run)
-    _ok(_run([*SATP, "cache", "sa_run", "--device", "cpu"], root))
+    shutil.copytree(two[0], run)  # with its cache (``cached``)
     flag = root / "held.flag"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "SATP_PAUSE_AT": "sa.trained:rank1", "SATP_PAUSE_FILE": str(flag)}
     p = subprocess.Popen([*TORCHRUN, "train", "sa", "sa_run", "--epochs", "2", "--device", "cpu"], cwd=root,
