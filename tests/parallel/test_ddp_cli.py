@@ -88,12 +88,42 @@ def test_a_killed_two_process_run_resumes_to_the_uninterrupted_curve(root, two):
     assert _curve(root / "kill") == pytest.approx(_curve(two[0]), rel=1e-6)
 
 
+def _rank_pid(launcher: int, rank: int) -> int | None:
+    """The pid of torchrun's worker ``rank`` (a child of the ``launcher`` process with ``RANK=rank``)."""
+    for d in Path("/proc").iterdir():
+        try:
+            if (d.name.isdigit() and int((d / "stat").read_text().rpartition(")")[2].split()[1]) == launcher
+                    and f"RANK={rank}".encode() in (d / "environ").read_bytes().split(b"\0")):
+                return int(d.name)
+        except OSError:  # a process that ended meanwhile
+            continue
+    return None
+
+
+def _waiting(launcher: int, rank: int, polls: int = 5, timeout: float = 60.0) -> None:
+    """Return once worker ``rank``'s main thread has been asleep (state S: blocked, e.g. in a gloo barrier) for
+    ``polls`` polls 0.1 s apart in a row, or after ``timeout`` s; without /proc: after 3 s."""
+    pid = _rank_pid(launcher, rank) if Path("/proc/self/stat").exists() else None
+    if pid is None:
+        time.sleep(3.0)
+        return
+    asleep, deadline = 0, time.monotonic() + timeout
+    while asleep < polls and time.monotonic() < deadline:
+        try:
+            state = Path(f"/proc/{pid}/task/{pid}/stat").read_text().rpartition(")")[2].split()[0]
+        except OSError:  # it ended: nothing more to wait for
+            return
+        asleep = asleep + 1 if state == "S" else 0
+        time.sleep(0.1)
+
+
 @pytest.fixture(scope="module")
 def held(root, two, cached) -> dict:
     """``torchrun -m satp train sa`` (2 epochs) on a copy of the cached ``two`` with rank 1 held after training, before it
-    loads best.pt from the staging folder; released 3 s after it reached that point. One launch serves the two
-    tests below (each launch of 2 ranks imports torch three times): what a 2-process SA training writes, and that
-    rank 0 does not commit while rank 1 still reads the staging folder.
+    loads best.pt from the staging folder; released once rank 0 waits (:func:`_waiting`: at the barrier before the
+    commit, or, were that barrier missing, at the one after it). One launch serves the two tests below (each
+    launch of 2 ranks imports torch three times): what a 2-process SA training writes, and that rank 0 does not
+    commit while rank 1 still reads the staging folder.
 
     -> {run, flag_seen, committed_while_held, returncode, stdout, stderr}."""
     run = root / "sa_run"
@@ -110,7 +140,7 @@ def held(root, two, cached) -> dict:
             time.sleep(0.1)
         seen = flag.exists()
         if seen:
-            time.sleep(3.0)  # rank 0 has long finished its own work
+            _waiting(p.pid, rank=0)  # rank 0 has finished its own work
             committed = [str(f) for f in (run / "sa").glob("concat-*/best.pt")]  # must stay empty while rank 1 is held
             flag.unlink()
         out, err = p.communicate(timeout=300)
