@@ -100,11 +100,13 @@ class _Undo:
 
     def find_spec(self, name: str, path=None, target=None):
         if name == _DYNAMO:
-            self.restore()
+            # left in sys.meta_path (empty from now on): the import machinery is looping over that list, and
+            # removing this finder now would skip the next one for this very import
+            self.restore(leave_finder=True)
         return None  # the import itself goes on, by the other finders
 
-    def restore(self) -> None:
-        if self in sys.meta_path:
+    def restore(self, leave_finder: bool = False) -> None:
+        if self in sys.meta_path and not leave_finder:
             sys.meta_path.remove(self)
         for fn in self.disabled:
             if fn.__dict__.get("__dynamo_disable") is fn:

@@ -67,12 +67,19 @@ def main(root: Path) -> dict:
     ours = run(root / "patched")
     ddp_before = _ddp(root)
     finder_before = undo in sys.meta_path
+    asked = []  # a finder right after ours: the import machinery must still ask it for dynamo
+
+    class _Spy:
+        def find_spec(self, name, path=None, target=None):
+            asked.append(name)
+
+    sys.meta_path.insert(sys.meta_path.index(undo) + 1, _Spy())
 
     import torch._dynamo  # the finder gives torch.optim back as torch shipped it, before dynamo's first line runs
 
     opt_cls = torch.optim.Optimizer
     step_func = _inner_fn(torch.optim.Adam.__dict__["step"])["func"]  # profile_hook_step's (Adam was constructed)
-    restored = {"finder_gone": undo not in sys.meta_path,
+    restored = {"next_finder_asked": "torch._dynamo" in asked,
                 "no_cached_disable": all("__dynamo_disable" not in _inner_fn(opt_cls.__dict__[n])["fn"].__dict__
                                          for n in ("add_param_group", "zero_grad", "state_dict", "load_state_dict")),
                 "step_is_torchs": step_func.__code__ is torch_start._USE_GRAD_CODE}

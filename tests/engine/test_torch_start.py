@@ -51,7 +51,7 @@ def test_results_equal_torchs_own_optimiser_exactly(probe):
 
 
 def test_importing_dynamo_restores_torch_optim(probe):
-    assert probe["restored"] == {"finder_gone": True, "no_cached_disable": True, "step_is_torchs": True}
+    assert probe["restored"] == {"next_finder_asked": True, "no_cached_disable": True, "step_is_torchs": True}
     # and a compiled function calling zero_grad runs through dynamo's real disable
     assert probe["compiled"] == {"y": [0.0, 2.0, 4.0], "grads_cleared": True, "real_disable": True}
 
