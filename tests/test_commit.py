@@ -5,6 +5,9 @@ real SIGKILL (``SATP_KILL_AT``, :mod:`satp.faults`) at every step of their commi
 a real subprocess, with no writer in between) then answers on the old or the new state, never a mix, and
 the folder is byte for byte one of them; the next writer finishes. A folder swap (:func:`satp.io.swap_folder`)
 killed between its steps never leaves the folder missing (exchange), or is restored (the two-rename fallback).
+
+Every killed writer and ``satp query`` is a real process of its own, forked from one interpreter that imported
+the libraries once (:mod:`tests._forkserver`).
 """
 
 from __future__ import annotations
@@ -13,7 +16,6 @@ import json
 import os
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -23,9 +25,21 @@ from satp.eval.calibrate import TABLES, calibrate
 from satp.eval.evaluate import evaluate
 from satp.io import file_hash
 from satp.query import query
+from tests._forkserver import CLI_PRELOAD, fork_server
 from tests.eval.test_calibrate import make_run
 
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "POLARS_MAX_THREADS": "1"}
+_FORK: list = []  # the module's fork server (fixture ``_fork``)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _fork():
+    preload = [*CLI_PRELOAD, "satp.cli.calibrate", "satp.cli.evaluate", "satp.eval.calibrate", "satp.eval.evaluate",
+               "numpy.random", "pyarrow.compute", "satp.io"]
+    with fork_server(preload, ENV) as server:
+        _FORK.append(server)
+        yield server
+        _FORK.remove(server)
 
 
 def snapshot(run: Path) -> dict[str, str]:
@@ -35,9 +49,8 @@ def snapshot(run: Path) -> dict[str, str]:
 
 
 def _satp(*args: str, kill: str | None = None) -> subprocess.CompletedProcess:
-    env = {**ENV, **({"SATP_KILL_AT": kill} if kill else {})}
-    return subprocess.run([sys.executable, "-m", "satp.cli", *args], env=env, capture_output=True, text=True,
-                          timeout=180)
+    """``satp ARGS`` as a real process (environment ``ENV``; ``kill``: the fault point it dies at)."""
+    return _FORK[0].run(list(args), env={"SATP_KILL_AT": kill} if kill else None)
 
 
 # one query over every table the commits change: a mix of old and new answers neither state
@@ -213,8 +226,7 @@ def test_a_folder_swap_killed_in_the_middle_leaves_the_folder(tmp_path, mode, po
     dest = tmp_path / "windows"
     dest.mkdir()
     (dest / "v").write_text("old")
-    proc = subprocess.run([sys.executable, "-c", SWAP, str(dest), mode], env={**ENV, "SATP_KILL_AT": point},
-                          capture_output=True, text=True, timeout=60)
+    proc = _FORK[0].run([str(dest), mode], code=SWAP, env={"SATP_KILL_AT": point}, timeout=60)  # python -c SWAP
     assert proc.returncode == -9, proc.stderr
     if mode == "exchange":
         assert (dest / "v").read_text() == "new"  # never missing: exchanged in one step
