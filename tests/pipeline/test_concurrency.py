@@ -5,6 +5,9 @@ A first ingest is paused while it holds the data folder's lock
 exits 2 with one line naming the first one's pid, or waits with ``--wait``;
 the first one's row accounting is intact afterwards; a lock left by a
 ``kill -9`` is taken over; two ``satp run`` on one ``--out`` behave the same.
+
+Every ``satp`` (and ``python -c``) command is a real process of its own, forked from one interpreter that
+imported the libraries once (:mod:`tests._forkserver`): its own pid, the one the lock records.
 """
 
 from __future__ import annotations
@@ -13,8 +16,6 @@ import json
 import os
 import signal
 import socket
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -25,21 +26,35 @@ import pytest
 from satp import locks
 from satp.data.ingest import ingest_sind
 from satp.locks import folder_lock, read_holder
-from satp.pipeline.runner import PIPELINE_DIR
 from satp.data.synth import synth_sind
+from tests._forkserver import CLI_PRELOAD, Child, fork_server
 
-SMOKE = PIPELINE_DIR / "smoke.toml"
-
-
-def _cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "satp.cli", *map(str, args)]
-
-
-def _env(**extra: str) -> dict:
-    return {**os.environ, "OMP_NUM_THREADS": "1", **extra}
+#: ``satp run`` imports every stage's module (torch among them) before its first stage
+PRELOAD = [*CLI_PRELOAD, "satp.cli.run", "satp.pipeline.runner", "satp.pipeline.predictors", "satp.stages.baselines",
+           "satp.stages.joint", "satp.stages.imported", "satp.stages.floors", "satp.stages.cache", "satp.stages.sa",
+           "satp.online.replay", "satp.eval.bench", "satp.eval.evaluate", "satp.eval.calibrate", "satp.data.resample",
+           "satp.data.windows", "satp.data.synth"]
+_FORK: list = []
 
 
-_STARTED: list[subprocess.Popen] = []
+@pytest.fixture(scope="module", autouse=True)
+def _fork():
+    with fork_server(PRELOAD, {**os.environ, "OMP_NUM_THREADS": "1"}) as server:
+        _FORK.append(server)
+        yield server
+        _FORK.remove(server)
+
+
+def _cli(*args) -> list[str]:
+    return [str(a) for a in args]
+
+
+def _run(argv: list[str], code: str | None = None):
+    """``satp ARGV`` (or ``python -c CODE``) to its end as a real process -> a CompletedProcess."""
+    return _FORK[0].run(argv, code=code, timeout=120)
+
+
+_STARTED: list[Child] = []
 
 
 @pytest.fixture(autouse=True)
@@ -52,10 +67,9 @@ def _no_leftover_processes():
             p.wait()
 
 
-def _paused(cmd: list[str], flag: Path, at: str = "ingest.commit:staged") -> subprocess.Popen:
-    """Start ``cmd`` and return once it is paused at ``at`` (holding its locks)."""
-    proc = subprocess.Popen(cmd, env=_env(SATP_PAUSE_AT=at, SATP_PAUSE_FILE=str(flag)),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+def _paused(cmd: list[str], flag: Path, at: str = "ingest.commit:staged") -> Child:
+    """Start ``satp CMD`` and return once it is paused at ``at`` (holding its locks)."""
+    proc = _FORK[0].start(cmd, env={"SATP_PAUSE_AT": at, "SATP_PAUSE_FILE": str(flag)})
     _STARTED.append(proc)
     deadline = time.time() + 180
     while not flag.exists():
@@ -91,8 +105,7 @@ def test_second_ingest_exits_2_naming_the_first_and_first_stays_intact(tmp_path,
     data, flag = tmp_path / "data", tmp_path / "paused"
     first = _paused(_cli("ingest", "sind", big, "--out", data, "--json"), flag)
     try:
-        second = subprocess.run(_cli("ingest", "sind", small, "--out", data, "--json"), env=_env(),
-                                capture_output=True, text=True, timeout=120)
+        second = _run(_cli("ingest", "sind", small, "--out", data, "--json"))
         assert second.returncode == 2, second.stderr
         lines = second.stderr.strip().splitlines()
         assert len(lines) == 1, second.stderr
@@ -117,10 +130,10 @@ def test_second_ingest_with_wait_runs_after_the_first(tmp_path, raws):
     big, small = raws
     data, flag = tmp_path / "data", tmp_path / "paused"
     first = _paused(_cli("ingest", "sind", big, "--out", data, "--json"), flag)
-    threading.Timer(1.5, lambda: flag.unlink(missing_ok=True)).start()
+    threading.Timer(0.6, lambda: flag.unlink(missing_ok=True)).start()
     t0 = time.time()
     res = ingest_sind(small, data, wait=120)  # blocks until the first one has finished
-    assert time.time() - t0 > 1.0
+    assert time.time() - t0 > 0.5
     first.communicate(timeout=120)
     assert first.returncode == 0
     n_rec, written, rows = _accounting(data)
@@ -139,8 +152,7 @@ def test_lock_of_a_killed_process_is_taken_over(tmp_path, raws):
     assert read_holder(data)["pid"] == first.pid  # left behind, pid no longer alive
     assert not locks.pid_alive(first.pid)
     assert _accounting(data) == before  # killed before its commit: the old state
-    res = subprocess.run(_cli("ingest", "sind", big, "--out", data, "--json"), env=_env(), capture_output=True, text=True,
-                         timeout=120)
+    res = _run(_cli("ingest", "sind", big, "--out", data, "--json"))
     assert res.returncode == 0, res.stderr
     assert f"took over the lock of pid {first.pid}" in res.stderr
     n_rec, written, rows = _accounting(data)
@@ -155,7 +167,7 @@ def test_still_held_lock_of_a_dead_pid_is_broken_and_taken_over(tmp_path):
 
     folder = tmp_path / "d"
     folder.mkdir()
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead = _run([], code="import os; print(os.getpid())")
     dead_pid = int(dead.stdout)
     held = FileLock(str(folder / locks.LOCK_NAME), thread_local=False)
     held.acquire(timeout=0)
@@ -163,7 +175,7 @@ def test_still_held_lock_of_a_dead_pid_is_broken_and_taken_over(tmp_path):
                                                       "since": "2026-01-01 00:00:00"}))
     code = ("import sys; from satp.locks import folder_lock, read_holder\n"
             f"with folder_lock({str(folder)!r}): print(read_holder({str(folder)!r})['pid'])")
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, env=_env())
+    res = _run([], code=code)
     held.release()
     assert res.returncode == 0, res.stderr
     assert f"took over the lock of pid {dead_pid}" in res.stderr
@@ -177,25 +189,23 @@ def test_lock_is_reentrant_in_one_process_and_exclusive_across(tmp_path):
             assert read_holder(d)["pid"] == os.getpid()
         assert read_holder(d)["pid"] == os.getpid()  # still held after the inner block
         code = f"from satp.locks import folder_lock\nwith folder_lock({str(d)!r}): pass"
-        res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, env=_env())
+        res = _run([], code=code)
         assert res.returncode != 0 and "is being written by pid" in res.stderr
     assert read_holder(d) is None
     with folder_lock(d):  # free again
         pass
 
 
-def test_two_pipeline_runs_on_one_out(tmp_path):
-    out, flag = tmp_path / "out", tmp_path / "paused"
-    first = _paused(_cli("run", SMOKE, "--out", out, "--until", "ingest", "--quiet"), flag)
+def test_two_pipeline_runs_on_one_out(tmp_path, short_smoke_config):
+    out, flag, cfg = tmp_path / "out", tmp_path / "paused", short_smoke_config  # the smoke run's config, less data
+    first = _paused(_cli("run", cfg, "--out", out, "--until", "ingest", "--quiet"), flag)
     try:
-        second = subprocess.run(_cli("run", SMOKE, "--out", out, "--until", "synth", "--quiet"), env=_env(),
-                                capture_output=True, text=True, timeout=120)
+        second = _run(_cli("run", cfg, "--out", out, "--until", "synth", "--quiet"))
         assert second.returncode == 2
         lines = second.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith(f"error: {out} is being written by pid {first.pid} (since ")
         # a plain ingest into the run's data folder is refused too: the run holds OUT/data for its whole length
-        third = subprocess.run(_cli("ingest", "sind", out / "raw" / "sind", "--out", out / "data"), env=_env(),
-                               capture_output=True, text=True, timeout=120)
+        third = _run(_cli("ingest", "sind", out / "raw" / "sind", "--out", out / "data"))
         assert third.returncode == 2 and f"{out / 'data'} is being written by pid {first.pid}" in third.stderr
     finally:
         flag.unlink(missing_ok=True)
