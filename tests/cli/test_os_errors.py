@@ -4,6 +4,9 @@ An unreadable file, a symlink loop in an INTERACTION folder and a full disk
 (``pyarrow.parquet.write_table`` raising ENOSPC partway through the windows stage of
 ``satp run pipeline/smoke.toml``): nothing partial is left behind, and a
 rerun (after "freeing space") resumes and completes.
+
+The ``satp`` commands are real processes: under ``setpriv`` (a root user without its file-permission override)
+whole ones; the others forked from one interpreter that imported the libraries once (:mod:`tests._forkserver`).
 """
 
 from __future__ import annotations
@@ -23,13 +26,26 @@ from satp.cli import app
 from satp.io import atomic_path
 from satp.pipeline.runner import run_pipeline
 from satp.data.synth import synth_interaction
+from tests._forkserver import CLI_PRELOAD, fork_server
 
 SCEN = "SYN_Intersection_VA"
+ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
+_FORK: list = []
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _fork():
+    with fork_server(CLI_PRELOAD, ENV) as server:
+        _FORK.append(server)
+        yield server
+        _FORK.remove(server)
 
 
 def _satp(*args, prefix: tuple[str, ...] = ()) -> subprocess.CompletedProcess:
+    if not prefix:
+        return _FORK[0].run(list(args))
     return subprocess.run([*prefix, sys.executable, "-m", "satp.cli", *map(str, args)], capture_output=True, text=True,
-                          timeout=180, env={**os.environ, "OMP_NUM_THREADS": "1"})
+                          timeout=180, env=ENV)
 
 
 def _error_line(res: subprocess.CompletedProcess) -> str:
@@ -41,6 +57,25 @@ def _error_line(res: subprocess.CompletedProcess) -> str:
 
 def _tables(data: Path) -> list[str]:
     return sorted(p.relative_to(data).as_posix() for p in data.rglob("*.parquet")) if data.exists() else []
+
+
+@pytest.fixture(scope="module")
+def ingested(tmp_path_factory):
+    """The short smoke config (conftest's ``short_smoke_config``) run up to its ingest once -> (config text, out):
+    the two tests that fail a later stage of ``satp run`` start from a copy (synth is 3.5 CPU-s)."""
+    from satp.pipeline.runner import PIPELINE_DIR
+
+    root = tmp_path_factory.mktemp("ingested")
+    cfg = root / "smoke_short.toml"
+    cfg.write_text((PIPELINE_DIR / "smoke.toml").read_text().replace("minutes = 1.0", "minutes = 0.2"))
+    run_pipeline(cfg, root / "out", until="ingest", quiet=True)
+    return cfg.read_text(), root / "out"
+
+
+def _from_ingested(ingested, cfg: Path, out: Path) -> None:
+    """``out``: a copy of :func:`ingested`'s run (made with the same config as ``cfg``)."""
+    assert cfg.read_text() == ingested[0]
+    shutil.copytree(ingested[1], out, symlinks=True)
 
 
 @pytest.fixture(scope="module")
@@ -139,11 +174,12 @@ def test_a_sind_file_that_is_a_broken_link_is_fatal_as_in_interaction(tmp_path, 
     assert _tables(data) == []
 
 
-def test_disk_full_during_a_stage_of_satp_run_then_rerun_resumes(tmp_path, monkeypatch, short_smoke_config):
+def test_disk_full_during_a_stage_of_satp_run_then_rerun_resumes(tmp_path, monkeypatch, short_smoke_config, ingested):
     """The windows stage has streamed its tensors when the disk fills up writing its index."""
     import pyarrow.parquet as pq
 
     out = tmp_path / "out"
+    _from_ingested(ingested, short_smoke_config, out)
     real_write = pq.write_table
     calls = {"n": 0}
 
@@ -180,10 +216,11 @@ def test_disk_full_during_a_stage_of_satp_run_then_rerun_resumes(tmp_path, monke
 
 
 def test_failure_record_that_cannot_be_written_does_not_hide_the_error(tmp_path, monkeypatch,
-                                                                    short_smoke_config):
+                                                                    short_smoke_config, ingested):
     """On a full disk the stage's .failed file may not fit either: the stage's own error is reported."""
     import satp.pipeline.runner as P
 
+    _from_ingested(ingested, short_smoke_config, tmp_path / "out")
     def boom(ctx):
         raise OSError(errno.ENOSPC, "No space left on device", str(ctx.data / "tracks_2hz"))
 
