@@ -17,6 +17,13 @@ ARGV`` (or ``python -c CODE ARGS``) would be from then on:
 - it ends as an interpreter does: ``SystemExit``'s code, 1 and the traceback for an exception, the
   ``atexit`` handlers run, then ``os._exit``.
 
+Measured (2026-12-24 02:00-02:13 UTC, this 2-core machine shared, load 3.3-7.7, nice 10, OMP_NUM_THREADS=1; two
+interleaved rounds, each file alone in pytest, CPU-s = user+sys of the process tree, then wall), main at 3a0beb4
+against this series: tests/data/test_ingest_commit.py 33.6/37.9 -> 12.1/11.5 CPU-s (wall 114/94 -> 32/29 s),
+tests/pipeline/test_concurrency.py 18.8/20.3 -> 12.1/11.5 (41/48 -> 25/20), tests/test_commit.py 24.2/21.8 ->
+12.8/11.1 (53/28 -> 24/11), tests/stages/test_sa_commit_kill.py 18.5/16.4 -> 9.9/7.7 (41/17 -> 21/8),
+tests/cli/test_os_errors.py 13.7/15.3 -> 10.3/10.8 (31/16 -> 24/11): 110 -> 55 CPU-s and 241 -> 103 s a round.
+
 ``python -m tests._forkserver PRELOAD...`` is the server (requests and replies are JSON lines on its stdin
 and stdout); :class:`ForkServer` starts it and hands out :class:`Child` handles, :func:`fork_server` is a
 module-scoped fixture's body.
