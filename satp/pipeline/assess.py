@@ -23,8 +23,9 @@ Steps: ingest -> resample -> windows -> fit -> predictor -> sa -> floors -> join
 -> mu -> mc_dropout -> ensemble -> ae -> evaluate -> report (methods the run did
 not train are skipped as ``disabled``). ``satp query OUT`` sees every view.
 The no-learning floors of :mod:`satp.stages.floors` are computed on the new data; the
-fitted floor keeps no model in a run, so its regressions are fitted again,
-deterministically, on the trained run's own training rows (never on the new data).
+fitted floors use the regressions the trained run's floors stage kept (``RUN_DIR/floors.models.pkl``)
+when their record matches the run, else they are fitted again, deterministically, on the
+trained run's own training rows (never on the new data): the same estimates either way.
 
 A recording that does not fit the run stops with a ``ValueError`` naming what
 does not fit (the CLI prints it as ``error: ...``, exit code 2):

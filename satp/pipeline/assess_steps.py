@@ -152,9 +152,11 @@ def _floors(c: AssessCtx) -> dict:
     """The run's no-learning floors on the new cache (module docstring of :mod:`satp.stages.floors`).
 
     floor_speed / floor_accel / floor_path need no training. The fitted floors (floor_fitted,
-    floor_gbt) keep no model in the run: their gradient-boosted regressions are fitted again,
-    deterministically, on exactly the trained run's own training cache rows (the same models as the
-    run's), never on the new data.
+    floor_gbt) use the gradient-boosted regressions the trained run's floors stage kept
+    (RUN_DIR/floors.models.pkl) when their record matches the run; otherwise (an older run, another
+    scikit-learn) they are fitted again, deterministically, on exactly the trained run's own training
+    cache rows (the same models), never on the new data. The result says which: {"models": {method:
+    "kept" | "fitted again"}}.
     """
     from satp.stages import floors as F
     from satp.contracts.cache_store import CacheStore
@@ -163,7 +165,8 @@ def _floors(c: AssessCtx) -> dict:
 
     store = CacheStore(c.run_layout.cache)
     methods = c.trained.floors["methods"]
-    est, _ = F.floor_estimates(methods, store, WindowStore(c.data_layout.windows), _fitted_floors(c, methods))
+    models, how = _fitted_floors(c, methods)
+    est, _ = F.floor_estimates(methods, store, WindowStore(c.data_layout.windows), models)
     index = store.index.sort("row")
     meta = {"stage": "floors", "trained_floors_key": c.trained.floors["key"], "features": list(F.FEATURES)}
     out = {}
@@ -171,25 +174,21 @@ def _floors(c: AssessCtx) -> dict:
         e = est[m]
         path = write_diagnostics(c.run, m, "default", "predictor", "default", index, e, e.mean(1), e[:, -1], meta)
         out[m] = c.rel(path)
-    return out
+    return {**out, **({"models": how} if how else {})}
 
 
-def _fitted_floors(c: AssessCtx, methods) -> dict:
-    """{fitted floor: its per-step regressors}, fitted on the trained run's training cache rows (its seed)."""
+def _fitted_floors(c: AssessCtx, methods) -> tuple[dict, dict]:
+    """({fitted floor: its per-step regressors}, {fitted floor: "kept" | "fitted again"}): the trained run's
+    (:func:`satp.stages.floors.run_models`, its seed)."""
     from satp.stages import floors as F
-    from satp.contracts.cache_store import CacheStore
-    from satp.contracts.window_store import WindowStore
 
     fitted = [m for m in methods if m in F.FITTED]
     if not fitted:
-        return {}
+        return {}, {}
     if c.trained.data is None:
         raise FileNotFoundError(f"{c.trained.layout.run_json}: the run's data folder is missing; {fitted[0]} needs "
                                 "its training windows")
-    old = CacheStore(c.trained.layout.cache)
-    win = WindowStore(DataLayout(c.trained.data).windows)
-    seed = c.trained.floors["seed"]
-    return {m: F.fitted_models(m, old, F.floor_matrix(m, old, win), seed)[0] for m in fitted}
+    return F.run_models(c.trained.run, fitted, c.trained.floors["seed"])
 
 
 def _baseline(name: str) -> Callable[[AssessCtx], dict]:

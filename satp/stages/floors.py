@@ -49,10 +49,23 @@ exactly the stage-2 training rows, on one thread, ``random_state`` = seed.
 The choices (L1 against squared loss, one model per step against one model
 with the step as a feature, the tree sizes) were made on the stage-2
 validation rows of the demo (docs/floors.md).
+
+The fitted floors' regressors are kept in the run: ``RUN_DIR/floors.models.pkl``
+(:data:`MODELS_FILE`), committed with the diagnostics and ``floors.manifest.json`` at one
+commit point, and described by the manifest's ``models`` entry (:func:`models_record`: format
+version, file SHA-256, scikit-learn version, the seed, each method's parameters and the input
+hashes they were fitted on). ``satp assess`` and a hybrid SA variant on new data read them
+(:func:`trained_models`) when that record matches the run as it is now (same cache and windows
+hashes, seed, parameters of this code, scikit-learn version and file hash), and fit them again,
+deterministically and with identical results, otherwise. The file is a plain pickle of the run's
+own artefact: the run's torch checkpoints are pickles as well (``torch.load(weights_only=False)``),
+so reading it trusts nothing the run folder is not trusted with already, and its hash is checked
+against the manifest before it is unpickled.
 """
 
 from __future__ import annotations
 
+import pickle
 from pathlib import Path
 
 import numpy as np
@@ -63,7 +76,7 @@ from satp.contracts.layout import RunLayout
 from satp.contracts.agents import AGENT_GROUPS
 from satp.contracts.cache_store import CacheStore
 from satp.console import say
-from satp.io import file_hash, make_manifest, manifest_matches, write_json
+from satp.io import file_hash, make_manifest, manifest_matches, read_json, write_json
 from satp.contracts.outputs import agent_errors, write_diagnostics
 from satp.contracts.window_store import WindowStore
 from satp.stages import floor_features as FF
@@ -77,6 +90,10 @@ GBT_PARAMS = {"max_iter": 200, "max_leaf_nodes": 31, "learning_rate": 0.1, "earl
 #: floor_gbt's regressor (one per future step; chosen on the demo's stage-2 validation rows, docs/floors.md).
 GBT_STRONG_PARAMS = {"loss": "absolute_error", "max_iter": 300, "max_leaf_nodes": 63, "learning_rate": 0.05,
                      "min_samples_leaf": 40, "l2_regularization": 1.0, "early_stopping": False}
+#: The fitted floors' regressors in a run (RUN_DIR/<MODELS_FILE>; described by floors.manifest.json's ``models``).
+MODELS_FILE = "floors.models.pkl"
+#: Version of the kept models' format: a pickled ``{"version", "models": {method: [regressor per step]}}``.
+MODELS_VERSION = 1
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:
@@ -215,12 +232,13 @@ def fitted_models(method: str, store: CacheStore, X: np.ndarray, seed: int = 0) 
 
 
 def floor_estimates(methods, store: CacheStore, windows: WindowStore, models: dict | None = None,
-                    seed: int = 0) -> tuple[dict[str, np.ndarray], dict[str, int]]:
+                    seed: int = 0, fitted: dict | None = None) -> tuple[dict[str, np.ndarray], dict[str, int]]:
     """({method: est (M, T_f) metres or score}, {fitted floor: training rows}) for every cache row of
     ``store`` (row order) and the floors ``methods``.
 
     A fitted floor uses ``models[method]`` when given (``satp assess``: the trained run's regressors
-    on new data; training rows then 0), else it is fitted on ``store``'s own stage-2 training rows.
+    on new data; training rows then 0), else it is fitted on ``store``'s own stage-2 training rows;
+    ``fitted``, when given, receives {fitted floor: its regressors} either way.
     """
     T = int(store.array("err").shape[1])
     feats = cache_features(store, windows) if set(methods) - {"floor_gbt"} else None
@@ -232,6 +250,8 @@ def floor_estimates(methods, store: CacheStore, windows: WindowStore, models: di
                 mod, n_fit[m] = models[m], 0
             else:
                 mod, n_fit[m] = fitted_models(m, store, X, seed)
+            if fitted is not None:
+                fitted[m] = mod
             out[m] = predict_floor(mod, X)
         else:
             out[m] = np.repeat(simple_scores(feats)[m][:, None], T, 1)
@@ -271,8 +291,9 @@ def run_floors(run_dir: str | Path, methods: list[str] | tuple[str, ...] = FLOOR
         return {m: str(p) for m, p in paths.items()}
     index = store.index.sort("row")
     meta = {"stage": "floors", "manifest_key": manifest["key"]}
-    est, n_fit = floor_estimates(methods, store, windows, None, seed)
-    with Commit(run_dir, "floors", hint="satp train floors {folder}") as c:  # every table + manifest at one point
+    fitted: dict = {}
+    est, n_fit = floor_estimates(methods, store, windows, None, seed, fitted)
+    with Commit(run_dir, "floors", hint="satp train floors {folder}") as c:  # tables, models, manifest at one point
         for m in methods:
             c.path(paths[m].relative_to(run_dir))
             e = est[m]
@@ -285,9 +306,89 @@ def run_floors(run_dir: str | Path, methods: list[str] | tuple[str, ...] = FLOOR
             else:
                 write_diagnostics(c.root, m, "default", "predictor", "default", index, e, e[:, 0], e[:, 0],
                                   {**meta, "features": list(FEATURES)})
+        if fitted:
+            staged = c.path(MODELS_FILE)
+            with open(staged, "wb") as f:
+                pickle.dump({"version": MODELS_VERSION, "models": fitted}, f, protocol=pickle.HIGHEST_PROTOCOL)
+            manifest["models"] = models_record(fitted, manifest["inputs"], seed, file_hash(staged))
+        else:
+            c.remove(MODELS_FILE)  # no fitted floor this time: no models of an earlier commit stay beside it
         write_json(c.path(mpath.relative_to(run_dir)), manifest)
         c.commit()
     return {m: str(p) for m, p in paths.items()}
+
+
+def _params(method: str) -> dict:
+    return GBT_STRONG_PARAMS if method == "floor_gbt" else GBT_PARAMS
+
+
+def _sklearn_version() -> str:
+    import sklearn
+
+    return sklearn.__version__
+
+
+def models_record(fitted: dict, inputs: dict, seed: int, sha256: str) -> dict:
+    """floors.manifest.json's ``models`` entry: what RUN_DIR/:data:`MODELS_FILE` holds and was fitted on.
+
+    {"file", "version" (:data:`MODELS_VERSION`), "sha256" (of the file), "sklearn" (its version),
+    "seed", "methods", "params": {method: regressor parameters}, "inputs": the cache and windows hashes}.
+    """
+    return {"file": MODELS_FILE, "version": MODELS_VERSION, "sha256": sha256, "sklearn": _sklearn_version(),
+            "seed": int(seed), "methods": sorted(fitted), "params": {m: _params(m) for m in sorted(fitted)},
+            "inputs": dict(inputs)}
+
+
+def trained_models(run_dir: str | Path, methods, seed: int = 0) -> dict[str, list]:
+    """{fitted floor: the regressors RUN_DIR's floors stage kept} for those of ``methods`` whose record
+    (:func:`models_record`) matches the run now: the same cache and windows hashes, seed, parameters
+    (this code's :data:`GBT_PARAMS` / :data:`GBT_STRONG_PARAMS`), scikit-learn version and file SHA-256.
+    A method missing here must be fitted again (:func:`fitted_models`: the same regressors, deterministically);
+    an older run without kept models, or one whose record does not match, gives {}."""
+    from satp.contracts.paths import run_data_dir
+
+    run_dir = Path(run_dir)
+    lay = RunLayout(run_dir)
+    want = [m for m in methods if m in FITTED]
+    try:
+        rec = read_json(lay.floors_manifest).get("models") if want else None
+    except (OSError, ValueError):
+        return {}
+    if not rec or rec.get("version") != MODELS_VERSION or rec.get("sklearn") != _sklearn_version() \
+            or rec.get("seed") != int(seed):
+        return {}
+    ok = [m for m in want if m in rec.get("methods", []) and rec.get("params", {}).get(m) == _params(m)]
+    path = lay.root / rec.get("file", MODELS_FILE)
+    if not ok or not path.is_file() or not CacheStore.exists(lay.cache):
+        return {}
+    try:
+        windows = WindowStore(run_data_dir(run_dir) / "windows")
+    except FileNotFoundError:
+        return {}
+    if _inputs(run_dir, CacheStore(lay.cache), windows) != rec.get("inputs") or file_hash(path) != rec.get("sha256"):
+        return {}
+    with open(path, "rb") as f:
+        kept = pickle.load(f)  # the run's own artefact, its hash checked above (module docstring)
+    return {m: kept["models"][m] for m in ok}
+
+
+def run_models(run_dir: str | Path, methods, seed: int = 0) -> tuple[dict[str, list], dict[str, str]]:
+    """({fitted floor: regressors}, {fitted floor: "kept" | "fitted again"}) of RUN_DIR for ``methods``:
+    the kept models where they match (:func:`trained_models`), else fitted again on exactly RUN_DIR's
+    stage-2 training rows (:func:`fitted_models`), never on other data."""
+    from satp.contracts.paths import run_data_dir
+
+    want = [m for m in methods if m in FITTED]
+    models = trained_models(run_dir, want, seed)
+    how = {m: "kept" for m in models}
+    rest = [m for m in want if m not in models]
+    if rest:
+        store = CacheStore(RunLayout(run_dir).cache)
+        windows = WindowStore(run_data_dir(run_dir) / "windows")
+        for m in rest:
+            models[m], _ = fitted_models(m, store, floor_matrix(m, store, windows), seed)
+            how[m] = "fitted again"
+    return models, how
 
 
 def feature_table(run_dir: str | Path) -> pl.DataFrame:
@@ -364,9 +465,9 @@ def gbt_hybrid_inputs(store: CacheStore, windows: WindowStore, seed: int = 0,
     return {"est": est, "fold": fold, "fit_rows": fit_rows}
 
 
-def gbt_on_new_rows(trained: CacheStore, trained_windows: WindowStore, store: CacheStore, windows: WindowStore,
-                    seed: int = 0) -> np.ndarray:
-    """floor_gbt fitted on the stage-2 training rows of the ``trained`` run, applied to every row of another
-    cache ``store`` (row order): (M, T_f) m (the hybrid's input on new data, ``satp assess``)."""
-    models, _ = fitted_models("floor_gbt", trained, gbt_features(trained, trained_windows), seed)
-    return predict_floor(models, gbt_features(store, windows))
+def gbt_on_new_rows(run_dir: str | Path, store: CacheStore, windows: WindowStore, seed: int = 0) -> np.ndarray:
+    """floor_gbt of RUN_DIR (fitted on its stage-2 training rows: the kept models when they match, else fitted
+    again, :func:`run_models`), applied to every row of another cache ``store`` (row order): (M, T_f) m (the
+    hybrid's input on new data, ``satp assess``)."""
+    models, _ = run_models(run_dir, ["floor_gbt"], seed)
+    return predict_floor(models["floor_gbt"], gbt_features(store, windows))

@@ -489,8 +489,9 @@ def diagnose_cache(run_dir: str | Path, variant: str, cache_dir: str | Path, out
 
 def _floor_for(run_dir: str | Path, store: CacheStore, out_run_dir: str | Path, seed: int) -> np.ndarray:
     """A hybrid's floor input for every row of ``store``: RUN_DIR's own cache -> :func:`hybrid_floor`; another
-    cache (``satp assess``: OUT_RUN_DIR's, its windows beside it) -> floor_gbt fitted on RUN_DIR's stage-2
-    training rows (:func:`satp.stages.floors.gbt_on_new_rows`), never on the new data."""
+    cache (``satp assess``: OUT_RUN_DIR's, its windows beside it) -> RUN_DIR's floor_gbt, fitted on its stage-2
+    training rows (the floors stage's kept models when they match, else fitted again;
+    :func:`satp.stages.floors.gbt_on_new_rows`), never on the new data."""
     from satp.contracts.paths import run_data_dir
     from satp.contracts.window_store import WindowStore
     from satp.stages.floors import gbt_on_new_rows
@@ -498,8 +499,7 @@ def _floor_for(run_dir: str | Path, store: CacheStore, out_run_dir: str | Path, 
     own = CacheStore(RunLayout(run_dir).cache)
     if Path(store.path).resolve() == Path(own.path).resolve():
         return hybrid_floor(run_dir, own, seed)
-    return gbt_on_new_rows(own, WindowStore(run_data_dir(run_dir) / "windows"), store,
-                           WindowStore(run_data_dir(out_run_dir) / "windows"), seed)
+    return gbt_on_new_rows(run_dir, store, WindowStore(run_data_dir(out_run_dir) / "windows"), seed)
 
 
 def remove_sa(run_dir: str | Path, variant: str) -> None:

@@ -45,28 +45,6 @@ def write_tracks(folder: Path, seconds: float = 30.0, hz: float = 10.0, scale: f
     return folder
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _fitted_floors_fitted_once():
-    """Every assess fits the trained run's fitted floors again, deterministically, on the same training rows of
-    the same (untouched) trained cache; in this module the first fit of each (method, cache content, feature
-    matrix, seed) is the one every later assess reads (test_floors.py checks the fit is deterministic)."""
-    import hashlib
-
-    from satp.stages import floors as F
-
-    real, memo = F.fitted_models, {}
-
-    def once(method, store, X, seed=0):
-        key = (method, tree_hash(store.path), hashlib.sha256(np.ascontiguousarray(X).tobytes()).hexdigest(), seed)
-        if key not in memo:
-            memo[key] = real(method, store, X, seed)
-        return memo[key]
-
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(F, "fitted_models", once)
-        yield
-
-
 @pytest.fixture(scope="module")
 def trained(smoke_copy) -> Path:
     """A copy of the session's smoke run (tests/conftest.py; every training stage), rather than a second run."""
@@ -290,3 +268,39 @@ def test_inference_entry_points_reproduce_the_runs_own_tables(trained, tmp_path)
     for t in ("predictions/predictor__default", "predictions/cv__default", "predictions/joint__default",
               "diagnostics/sa__concat-lstm-distance", f"diagnostics/sa__{meta['variant']}"):
         assert pl.read_parquet(tmp_path / f"{t}.parquet").equals(pl.read_parquet(run / f"{t}.parquet")), t
+
+
+def test_the_fitted_floor_uses_the_runs_kept_models_and_refitting_gives_the_same(assessed, trained, tmp_path):
+    """The trained run's floors stage kept its fitted regressors (RUN_DIR/floors.models.pkl); assess read them. A
+    copy of the run whose kept file or record does not match fits them again: the same estimates, exactly."""
+    from satp.contracts.cache_store import CacheStore
+    from satp.contracts.window_store import WindowStore
+    from satp.stages import floors as F
+
+    out, res, _ = assessed
+    assert res["results"]["floors"]["models"] == {"floor_fitted": "kept"}
+    kept = F.trained_models(trained / "run", ["floor_fitted"], 0)["floor_fitted"]
+    store, win = CacheStore(out / "run" / "cache"), WindowStore(out / "data" / "windows")
+    X = F.floor_matrix("floor_fitted", store, win)
+    est = F.predict_floor(kept, X)
+    diag = pl.read_parquet(out / "run" / "diagnostics" / "floor_fitted__default.parquet").sort("sample_id", "slot", "step")
+    order = store.index.sort("sample_id", "slot")["row"].to_numpy()
+    np.testing.assert_array_equal(diag["est"].to_numpy().reshape(len(order), -1), est[order])
+    # a copy of the run's floors (cache, manifest, kept file; its data linked): kept while everything matches
+    run = tmp_path / "root" / "run"
+    shutil.copytree(trained / "run" / "cache", run / "cache")
+    for f in ("run.json", "floors.manifest.json", F.MODELS_FILE):
+        shutil.copy(trained / "run" / f, run / f)
+    (tmp_path / "root" / "data").symlink_to((trained / "data").resolve())
+    assert F.run_models(run, ["floor_fitted"], 0)[1] == {"floor_fitted": "kept"}
+    assert F.trained_models(run, ["floor_fitted"], 1) == {}  # another seed
+    man = json.loads((run / "floors.manifest.json").read_text())
+    man["models"]["inputs"]["cache_err"] = "0" * 64  # fitted on another cache
+    (run / "floors.manifest.json").write_text(json.dumps(man))
+    assert F.trained_models(run, ["floor_fitted"], 0) == {}
+    shutil.copy(trained / "run" / "floors.manifest.json", run / "floors.manifest.json")
+    with open(run / F.MODELS_FILE, "ab") as f:
+        f.write(b"\0")  # not the file the manifest describes
+    models, how = F.run_models(run, ["floor_fitted"], 0)
+    assert how == {"floor_fitted": "fitted again"}
+    np.testing.assert_array_equal(F.predict_floor(models["floor_fitted"], X), est)
