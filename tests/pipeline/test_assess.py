@@ -16,7 +16,7 @@ import numpy as np
 import polars as pl
 import pytest
 
-from satp.pipeline.assess import assess
+from satp.pipeline.assess import STEP_NAMES, assess
 from satp.io import file_hash, tree_hash
 from satp.data.synth import synth_interaction
 
@@ -154,6 +154,21 @@ def test_predictor_and_sa_equal_running_them_directly(assessed, trained, tmp_pat
     np.testing.assert_allclose(diag["est"].to_numpy().reshape(est.shape), est, rtol=1e-6, atol=1e-6)
 
 
+@pytest.fixture(scope="module")
+def short_untyped(trained, new_raw, tmp_path_factory):
+    """The first 20 s (of 60) of ``new_raw`` without its agent_type column, assessed -> (raw, out, result): for
+    the files-without-agent_type test and the stride override (a third of new_raw's windows: a third of the
+    models' work; ingest accepts files without agent_type, as unknown)."""
+    raw = tmp_path_factory.mktemp("short_raw")
+    dst = raw / "recorded_trackfiles" / SCENARIO
+    dst.mkdir(parents=True)
+    for f in (new_raw / "recorded_trackfiles" / SCENARIO).glob("*.csv"):
+        df = pl.read_csv(f)
+        df.filter(pl.col("timestamp_ms") <= df["timestamp_ms"].min() + 20_000).drop("agent_type").write_csv(dst / f.name)
+    out = tmp_path_factory.mktemp("short_out") / "out"
+    return raw, out, assess(trained, raw, "interaction", out, quiet=True)
+
+
 def test_second_assess_recomputes_nothing(assessed, trained, new_raw):
     out, _, _ = assessed
     before = _hashes(out)
@@ -165,22 +180,25 @@ def test_second_assess_recomputes_nothing(assessed, trained, new_raw):
     assert "[predictor] up to date, skipped" in (out / "assess.log").read_text()
 
 
-def test_stride_override_and_refused_settings(trained, new_raw, assessed, tmp_path):
-    out1, _, _ = assessed
+def test_stride_override_and_refused_settings(trained, new_raw, short_untyped, tmp_path):
+    raw, out3, _ = short_untyped
     for item, what in (("windows.history=8", "refused"), ("windows.max_agents=60", "refused"),
                        ("resample.hz=10", "refused"), ("windows.neighbor_radius=10", "refused"),
                        ("windows.colour=3", "unknown setting"), ("windows.stride=0", "positive")):
         with pytest.raises(ValueError, match=what):
             assess(trained, new_raw, "interaction", tmp_path / "x", overrides=[item], quiet=True)
     assert not (tmp_path / "x" / "data").exists()  # refused before anything is written
-    res = assess(trained, new_raw, "interaction", tmp_path / "s1", overrides=["windows.stride=1", "windows.history=6"],
-                 quiet=True)
-    n1 = pl.read_parquet(tmp_path / "s1" / "data" / "windows" / "samples.parquet").height
-    n3 = pl.read_parquet(out1 / "data" / "windows" / "samples.parquet").height
+    s1 = tmp_path / "s1"
+    shutil.copytree(out3, s1, symlinks=True)  # a finished assess at the run's stride (3), not a second one
+    res = assess(trained, raw, "interaction", s1, overrides=["windows.stride=1", "windows.history=6"], quiet=True)
+    assert {k for k, v in res["status"].items() if v == "skipped"} == {"ingest", "resample"}  # the stride reruns
+    assert {k for k, v in res["status"].items() if v == "ran"} == set(STEP_NAMES) - {"ingest", "resample"}
+    n1 = pl.read_parquet(s1 / "data" / "windows" / "samples.parquet").height
+    n3 = pl.read_parquet(out3 / "data" / "windows" / "samples.parquet").height
     assert res["settings"]["windows"]["stride"] == 1 and n1 > 2 * n3
-    assert (tmp_path / "s1" / "report" / "index.html").exists()
-    again = assess(trained, new_raw, "interaction", tmp_path / "s1", overrides=["windows.stride=2"], quiet=True)
-    assert {k for k, v in again["status"].items() if v == "skipped"} == {"ingest", "resample"}
+    assert file_hash(s1 / "report" / "index.html") != file_hash(out3 / "report" / "index.html")  # a new report
+    pred = pl.read_parquet(s1 / "run" / "predictions" / "predictor__default.parquet")
+    assert pred["sample_id"].n_unique() == n1  # every stride-1 window predicted, none of the stride-3 ones left
 
 
 def test_a_failed_assess_leaves_no_results_of_the_previous_recording(trained, assessed, tmp_path):
@@ -221,30 +239,23 @@ def test_cli_turns_a_misfit_into_error_and_exit_2(trained, tmp_path):
     assert "error:" in r.output and "long enough for one window" in r.output
 
 
-def test_files_without_agent_type_are_assessed_as_unknown(trained, new_raw, tmp_path):
-    src = new_raw / "recorded_trackfiles" / SCENARIO
-    dst = tmp_path / "raw" / "recorded_trackfiles" / SCENARIO
-    dst.mkdir(parents=True)
-    for f in src.glob("*.csv"):
-        pl.read_csv(f).drop("agent_type").write_csv(dst / f.name)
-    try:
-        res = assess(trained, tmp_path / "raw", "interaction", tmp_path / "out", quiet=True)
-    except ValueError as e:
-        if "agent_type" in str(e):
-            pytest.skip(f"ingest does not accept INTERACTION files without agent_type yet: {e}")
-        raise
-    pred = pl.read_parquet(tmp_path / "out" / "run" / "predictions" / "predictor__default.parquet")
+def test_files_without_agent_type_are_assessed_as_unknown(short_untyped):
+    _, out, res = short_untyped
+    pred = pl.read_parquet(out / "run" / "predictions" / "predictor__default.parquet")
     assert set(pred["agent_type"]) == {"unknown"} and set(pred["agent_group"]) == {"unknown"}
     assert any("agent_type" in n for n in res["notes"])
-    assert (tmp_path / "out" / "report" / "index.html").exists()
+    assert (out / "report" / "index.html").exists()
 
 
 @pytest.mark.skipif(not (REAL / "recorded_trackfiles" / "DR_DEU_Roundabout_OF").is_dir(),
                     reason="the real INTERACTION sample (../shared/data/interaction) is not on this machine")
 def test_real_interaction_sample(trained, tmp_path):
+    """Every method of the smoke run on the real recording at every other window start of the run's (stride 6,
+    not 3: half the windows; tests/test_real_gl.py assesses it with a GL-trained run at that run's stride, 8)."""
     before = tree_hash(REAL)
-    res = assess(trained, REAL, "interaction", tmp_path / "out", quiet=True)
+    res = assess(trained, REAL, "interaction", tmp_path / "out", overrides=["windows.stride=6"], quiet=True)
     assert tree_hash(REAL) == before  # read only
+    assert res["settings"]["windows"]["stride"] == 6
     assert res["name"] == "DR_DEU_Roundabout_OF"
     assert "DR_DEU_Roundabout_OF (INTERACTION)" in (tmp_path / "out" / "report" / "index.html").read_text()
     pred = pl.read_parquet(tmp_path / "out" / "run" / "predictions" / "predictor__default.parquet")
