@@ -186,6 +186,11 @@ class RunLayout:
         return self.root / "floors.manifest.json"
 
     @property
+    def floors_models(self) -> Path:
+        """The fitted floors' regressors the floors stage keeps (satp.stages.floors; its manifest describes it)."""
+        return self.root / "floors.models.pkl"
+
+    @property
     def replay_root(self) -> Path:
         return self.root / "replay"
 

@@ -281,9 +281,9 @@ STAGES: list[Stage] = [
           help="cache predictions and graph features"),
     Stage("sa", ("cache",), _sa, _has("sa"), lambda c: [RunLayout(c.run).sa_root], help="train the self-awareness module"),
     Stage("floors", ("cache",), _floors, _has("floors"),
-          lambda c: [RunLayout(c.run).floors_manifest, *[RunLayout(c.run).table("diagnostics", m)
-                                                         for m in ("floor_speed", "floor_accel", "floor_path",
-                                                                   "floor_fitted", "floor_gbt")]],
+          lambda c: [RunLayout(c.run).floors_manifest, RunLayout(c.run).floors_models,
+                     *[RunLayout(c.run).table("diagnostics", m)
+                       for m in ("floor_speed", "floor_accel", "floor_path", "floor_fitted", "floor_gbt")]],
           help="no-learning floors: kinematic scores and a fitted regression"),
     Stage("joint", ("windows",), _joint, _has("joint"), _joint_outputs,
           help="single-stage predictor + module (Table IV)"),

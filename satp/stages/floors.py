@@ -91,7 +91,7 @@ GBT_PARAMS = {"max_iter": 200, "max_leaf_nodes": 31, "learning_rate": 0.1, "earl
 GBT_STRONG_PARAMS = {"loss": "absolute_error", "max_iter": 300, "max_leaf_nodes": 63, "learning_rate": 0.05,
                      "min_samples_leaf": 40, "l2_regularization": 1.0, "early_stopping": False}
 #: The fitted floors' regressors in a run (RUN_DIR/<MODELS_FILE>; described by floors.manifest.json's ``models``).
-MODELS_FILE = "floors.models.pkl"
+MODELS_FILE = RunLayout(".").floors_models.name
 #: Version of the kept models' format: a pickled ``{"version", "models": {method: [regressor per step]}}``.
 MODELS_VERSION = 1
 
