@@ -33,6 +33,7 @@ from pathlib import Path
 from satp.console import say
 from satp.contracts.layout import RunLayout
 from satp.io import file_hash, make_manifest, manifest_matches, read_json, write_json
+from satp.pipeline.stages import clear_outputs
 
 #: SA variants an imported predictor gets when the run has trained none: the paper's fusion on the
 #: prediction, and the agent-frame + kinematics variant (history and prediction in the heading frame).
@@ -243,12 +244,10 @@ def _keep_reusable(sub: Path) -> None:
         if p.name.startswith("."):
             continue
         if p.name not in keep:
-            shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+            clear_outputs([p])
         elif p.name in keep_tables and p.is_dir():
-            for f in p.iterdir():
-                if f.name in keep_tables[p.name] or (p.name == "diagnostics" and f.name.startswith("sa__")):
-                    continue
-                shutil.rmtree(f) if f.is_dir() and not f.is_symlink() else f.unlink()
+            clear_outputs([f for f in p.iterdir() if f.name not in keep_tables[p.name]
+                           and not (p.name == "diagnostics" and f.name.startswith("sa__"))])
 
 
 def add_predictors(run_dir: str | Path, table: dict, config_dir: Path, device: str = "auto", seed: int = 0,
@@ -266,9 +265,7 @@ def add_predictors(run_dir: str | Path, table: dict, config_dir: Path, device: s
     files = predictor_files(table, Path(config_dir))
     lay = RunLayout(run_dir)
     if lay.predictors_root.is_dir():
-        for p in lay.predictors_root.iterdir():
-            if p.name not in table and not p.name.startswith("."):
-                shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+        clear_outputs([p for p in lay.predictors_root.iterdir() if p.name not in table and not p.name.startswith(".")])
     out = {}
     for name, t in table.items():
         sub = lay.imported(name)

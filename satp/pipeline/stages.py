@@ -345,11 +345,12 @@ def downstream(name: str) -> set[str]:
 
 
 def clear_outputs(paths: list[Path]) -> None:
-    """Remove what a stage (or an assess step) wrote: folders and files; missing ones are fine."""
+    """Remove what a stage (or an assess step) wrote: folders and files; a symbolic link itself, not what it points
+    to; missing ones are fine."""
     for p in paths:
-        if p.is_dir():
+        if p.is_dir() and not p.is_symlink():
             shutil.rmtree(p)
-        elif p.exists():
+        elif p.is_symlink() or p.exists():
             p.unlink()
 
 

@@ -194,3 +194,21 @@ def test_a_key_the_stage_function_does_not_take_is_an_error(tmp_path):
     p.write_text("[predictor]\nepochs = 1\nepoch = 2\n")
     with pytest.raises(ConfigError, match=r"\[predictor\] unknown key\(s\) \['epoch'\]"):
         pipeline.load_config(p)
+
+
+def test_clear_outputs_removes_a_link_not_what_it_points_to(tmp_path):
+    from satp.pipeline.stages import clear_outputs
+
+    target = tmp_path / "target"
+    (target / "sub").mkdir(parents=True)
+    (target / "sub" / "f").write_text("x")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "dir").mkdir()
+    (out / "dir" / "g").write_text("y")
+    (out / "file").write_text("z")
+    (out / "link").symlink_to(target)
+    (out / "dangling").symlink_to(tmp_path / "missing")
+    clear_outputs([out / n for n in ("dir", "file", "link", "dangling", "never_there")])
+    assert list(out.iterdir()) == []
+    assert (target / "sub" / "f").read_text() == "x"
