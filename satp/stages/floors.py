@@ -299,7 +299,7 @@ def run_floors(run_dir: str | Path, methods: list[str] | tuple[str, ...] = FLOOR
             e = est[m]
             if m in FITTED:
                 feats = FF.feature_names(int(windows.meta["history"]), e.shape[1]) if m == "floor_gbt" else list(FEATURES)
-                params = GBT_STRONG_PARAMS if m == "floor_gbt" else GBT_PARAMS
+                params = _params(m)
                 say(f"[floors] {m}: {n_fit[m]} training rows, {e.shape[1]} models, {len(feats)} features")
                 write_diagnostics(c.root, m, "default", "predictor", "default", index, e, e.mean(1), e[:, -1],
                                   {**meta, "features": feats, "fit_rows": int(n_fit[m]), "gbt": params, "seed": seed})
@@ -358,7 +358,7 @@ def trained_models(run_dir: str | Path, methods, seed: int = 0) -> dict[str, lis
             or rec.get("seed") != int(seed):
         return {}
     ok = [m for m in want if m in rec.get("methods", []) and rec.get("params", {}).get(m) == _params(m)]
-    path = lay.root / rec.get("file", MODELS_FILE)
+    path = lay.floors_models
     if not ok or not path.is_file() or not CacheStore.exists(lay.cache):
         return {}
     try:
