@@ -196,6 +196,16 @@ def clean_stale_tmp(folder: str | os.PathLike) -> int:
     return n
 
 
+def clear_outputs(paths: list[Path]) -> None:
+    """Remove what a stage (or an assess step) wrote: folders and files; a symbolic link itself, not what it points
+    to; missing ones are fine."""
+    for p in paths:
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        elif p.is_symlink() or p.exists():
+            p.unlink()
+
+
 def write_json(path: str | os.PathLike, obj: Any) -> None:
     """Write ``obj`` as sorted, indented JSON atomically."""
     with atomic_path(path) as tmp:

@@ -32,8 +32,7 @@ from pathlib import Path
 
 from satp.console import say
 from satp.contracts.layout import RunLayout
-from satp.io import file_hash, make_manifest, manifest_matches, read_json, write_json
-from satp.pipeline.stages import clear_outputs
+from satp.io import clear_outputs, file_hash, make_manifest, manifest_matches, read_json, write_json
 
 #: SA variants an imported predictor gets when the run has trained none: the paper's fusion on the
 #: prediction, and the agent-frame + kinematics variant (history and prediction in the heading frame).

@@ -16,7 +16,6 @@ status`` and ``satp --help`` read the table without loading a model.
 
 from __future__ import annotations
 
-import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -24,7 +23,7 @@ from typing import Any, Callable
 from satp.contracts.layout import DataLayout, OutFolders, OutLayout, RunLayout
 from satp.contracts.methods import BASELINE_DIAGNOSTICS, DEFAULT_VARIANT, with_seed
 from satp.contracts.paths import record_path
-from satp.io import make_manifest, tree_hash
+from satp.io import clear_outputs, make_manifest, tree_hash
 from satp.pipeline.config import BASELINES, ConfigError
 
 
@@ -342,16 +341,6 @@ def downstream(name: str) -> set[str]:
                 found.add(s.name)
                 changed = True
     return found
-
-
-def clear_outputs(paths: list[Path]) -> None:
-    """Remove what a stage (or an assess step) wrote: folders and files; a symbolic link itself, not what it points
-    to; missing ones are fine."""
-    for p in paths:
-        if p.is_dir() and not p.is_symlink():
-            shutil.rmtree(p)
-        elif p.is_symlink() or p.exists():
-            p.unlink()
 
 
 _stage_key = stage_key  # the names the runner's callers and tests knew

@@ -197,7 +197,7 @@ def test_a_key_the_stage_function_does_not_take_is_an_error(tmp_path):
 
 
 def test_clear_outputs_removes_a_link_not_what_it_points_to(tmp_path):
-    from satp.pipeline.stages import clear_outputs
+    from satp.io import clear_outputs
 
     target = tmp_path / "target"
     (target / "sub").mkdir(parents=True)
